@@ -192,27 +192,6 @@ def _polar_rotation(A: np.ndarray) -> np.ndarray:
     return u @ np.diag([1.0, 1.0, d]) @ vt
 
 
-def _lcp(src, tgt, T: np.ndarray, delta: float) -> float:
-    """LCP fraction, as ``align_clouds`` scores it, of whitened motion ``T`` (4, 4)."""
-    moved = src.points @ T[:3, :3].T + T[:3, 3]
-    d, _ = tgt.tree.query(moved, distance_upper_bound=delta * tgt.spacing)
-    return float(np.isfinite(d).mean())
-
-
-def _icp(src, tgt, T: np.ndarray, max_correspondence: float) -> np.ndarray:
-    """Point-to-plane ICP from ``T`` with the settings of ``align_clouds``' refinement."""
-    import small_gicp
-
-    res = small_gicp.align(
-        tgt.gicp_cloud, src.gicp_cloud, tgt.gicp_tree, init_T_target_source=T,
-        registration_type="PLANE_ICP", max_correspondence_distance=max_correspondence,
-        num_threads=1, max_iterations=30,
-    )
-    out = np.asarray(res.T_target_source, dtype=np.float64).copy()
-    out[:3, :3] = _polar_rotation(out[:3, :3])
-    return out
-
-
 @dataclass
 class RigidPair:
     """A segment and a randomly moved, noisy, resampled copy of it."""
@@ -278,7 +257,7 @@ class _NoisySamples:
 
 
 def make_rigid_pair(mesh, face_ids, rng, n_points, noise, noise_mode, params, meta) -> RigidPair:
-    from segxfer.alignment import segment_cloud
+    from segxfer.alignment import refine_map, score_map, segment_cloud
     from segxfer.rigid import random_rotation
 
     V = np.asarray(mesh.vertices, dtype=np.float64)
@@ -299,14 +278,11 @@ def make_rigid_pair(mesh, face_ids, rng, n_points, noise, noise_mode, params, me
         if patch.calls != 1:
             raise RuntimeError("segment_cloud no longer samples through "
                                "segxfer.alignment.sample_surface; --noise-mode samples needs updating")
-    # The true motion in whitened space (affine in general; nearly rigid).
-    T_true = tgt.whitening.matrix @ _rigid4(R0, t0) @ src.whitening.inverse_matrix
-    T_rigid = T_true.copy()
-    T_rigid[:3, :3] = _polar_rotation(T_true[:3, :3])
-    true_lcp = max(
-        _lcp(src, tgt, T_true, params.delta),
-        _lcp(src, tgt, _icp(src, tgt, T_rigid, params.max_correspondence), params.delta),
-    )
+    # The true map from source to target coordinates, and the LCP it scores (as is and
+    # after the same ICP refinement align_clouds applies).
+    T_true = _rigid4(R0, t0)
+    true_lcp = max(score_map(src, tgt, T_true, params.delta)[0],
+                   score_map(src, tgt, refine_map(src, tgt, T_true, params), params.delta)[0])
     return RigidPair(
         meta[0], meta[1], meta[2], meta[3], len(face_ids), size, src, tgt, V[vid], moved[vid],
         np.searchsorted(vid, F[face_ids]), src.whitening.centroid, R0, t0, true_lcp,
@@ -407,19 +383,23 @@ def run_alignment(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
 
 
 def run_super4pcs(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
+    from segxfer.alignment import score_map
+
     c0, t0 = time.process_time(), time.perf_counter()
     res = probe.original(pair.src.points, pair.tgt.points, overlap=params.s4pcs_overlap,
                     delta=params.s4pcs_delta, n_samples=params.s4pcs_samples, rng=rng)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     T = _rigid4(res.R, res.t)
     composite = pair.tgt.whitening.inverse_matrix @ T @ pair.src.whitening.matrix
-    lcp = _lcp(pair.src, pair.tgt, T, params.delta)  # align_clouds' LCP, for the symmetry test
+    lcp = score_map(pair.src, pair.tgt, composite, params.delta)[0]  # align_clouds' LCP
     return {**_pair_meta(pair), **judge(pair, composite, lcp), "s4pcs_lcp": res.lcp,
             "bases": res.n_bases_tried, "ms": 1e3 * wall, "cpu_ms": 1e3 * cpu}
 
 
 def run_open3d(pair: RigidPair, o3d, params, rng) -> dict:
     """RANSAC on FPFH features (Open3D), then point-to-plane ICP, in whitened space."""
+    from segxfer.alignment import score_map
+
     reg = o3d.pipelines.registration
     voxel = 2.0 * pair.tgt.spacing
 
@@ -440,13 +420,13 @@ def run_open3d(pair: RigidPair, o3d, params, rng) -> dict:
          reg.CorrespondenceCheckerBasedOnDistance(3 * voxel)],
         reg.RANSACConvergenceCriteria(100000, 0.999),
     )
-    icp = reg.registration_icp(ps, pt, params.max_correspondence, ransac.transformation,
+    icp = reg.registration_icp(ps, pt, 0.5, ransac.transformation,
                                reg.TransformationEstimationPointToPlane())
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     T = np.asarray(icp.transformation, dtype=np.float64).copy()
     T[:3, :3] = _polar_rotation(T[:3, :3])
     composite = pair.tgt.whitening.inverse_matrix @ T @ pair.src.whitening.matrix
-    lcp = _lcp(pair.src, pair.tgt, T, params.delta)
+    lcp = score_map(pair.src, pair.tgt, composite, params.delta)[0]
     return {**_pair_meta(pair), **judge(pair, composite, lcp), "ms": 1e3 * wall,
             "cpu_ms": 1e3 * cpu}
 
@@ -565,6 +545,12 @@ def accuracy_table(acc: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _accept_lcp() -> float:
+    from segxfer.alignment import AlignmentParams
+
+    return AlignmentParams().accept_lcp
+
+
 def timing_row(label: str, rows: list[dict], total: int | None = None) -> dict:
     n = len(rows)
     paths = [r["path"] for r in rows]
@@ -584,7 +570,7 @@ def timing_row(label: str, rows: list[dict], total: int | None = None) -> dict:
         "s4pcs_time_share": sum(r["s4pcs_ms"] for r in rows) / sum(ms) if n else None,
         "lcp_min": _q(lcp, 0), "lcp_p5": _q(lcp, 5), "lcp_p25": _q(lcp, 25),
         "lcp_median": _q(lcp, 50), "lcp_p75": _q(lcp, 75),
-        "lcp_below_accept": sum(x < 0.8 for x in lcp),
+        "lcp_below_accept": sum(x < _accept_lcp() for x in lcp),
     }
 
 
@@ -592,7 +578,7 @@ def timing_table(trows: list[dict]) -> str:
     lines = [
         "| pairs | n | result path: frame / Super4PCS / none | Super4PCS ran | wall ms median / p95 / max "
         "| CPU ms median / p95 | ms, frame only: median / p95 | ms, Super4PCS ran: median / p95 "
-        "| time in Super4PCS | LCP min / p5 / p25 / median / p75 | LCP < 0.8 |",
+        "| time in Super4PCS | LCP min / p5 / p25 / median / p75 | LCP < accept_lcp |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t in trows:
@@ -700,7 +686,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cats = [c for c in args.categories.split(",") if c]
     cache_dir = Path(args.cache_dir) if args.cache_dir else None
-    params = AlignmentParams()
+    params = AlignmentParams(**json.loads(os.environ.get('SEGXFER_ALIGN_PARAMS', '{}')))
     load = {"start": os.getloadavg()}
 
     # ---- segment (several processes), before pinning to one core

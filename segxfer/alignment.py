@@ -2,20 +2,31 @@
 
 Each segment is sampled (area-weighted) and *whitened*: centred, rotated onto its
 principal axes and scaled so all three principal variances are one. In whitened
-space two similar segments differ by a rotation, found in two ways:
+space two similar segments differ by about a rotation; the map from source to
+target is then ``unwhiten_target(R @ whiten_source(x))``, affine in general (it
+stretches a short mug onto a tall one), rigid when the two segments are copies.
+
+The rotation is found in two ways:
 
 * the **frame path**: the rotations that map one whitened principal frame onto
-  the other — the four sign flips of the axes with determinant +1, and the axis
-  permutations where two eigenvalues are close — each scored by its largest
-  common point set (LCP); the best few are refined locally by point-to-plane ICP
-  (small_gicp) and kept when the LCP fraction reaches ``accept_lcp``;
-* **Super4PCS** (:mod:`segxfer.super4pcs`), run when the frame is ambiguous
-  (close eigenvalues) or the frame path scores below ``accept_lcp``; its result
-  is refined the same way and the better of the two paths wins.
+  the other — the four sign flips of the axes (determinant +1) and, where two
+  variances are close and the axes in their plane are arbitrary, rotations about
+  the third axis every ``sweep_degrees`` (all of the octahedral and icosahedral
+  groups when all three are close). Every start is scored at once by its largest
+  common point set (LCP) on a subsample, and the best ``refine_top`` are refined;
+* **Super4PCS** (:mod:`segxfer.super4pcs`) on the whitened clouds, the paper's
+  method, run when the frame path's LCP stays below ``accept_lcp`` (or always,
+  with ``AlignmentParams.paper()``); its result is refined the same way and the
+  better of the two paths wins.
 
-The result maps source coordinates to target coordinates through
-``unwhiten_target(R @ whiten_source(x) + t)``: an affine map, rigid in whitened
-space. Its score is the LCP fraction within ``delta`` (whitened units) and the
+Scoring and refinement happen in the *target's own coordinates*, not in
+whitened space: whitening stretches a thin segment's thickness to the size of
+its length, so there a sample's noise or a slight misfit across the thin axis
+weighs as much as one along the length, and a small whitened rotation becomes a
+large shear once mapped back. The refinement is a rigid ICP (point-to-point by default)
+(small_gicp) of the mapped source samples onto the target samples, in target
+coordinates normalised by the target's size, composed after the whitened map.
+The score is the LCP fraction within ``delta`` target sample spacings and the
 RMS of those inlier distances.
 """
 
@@ -23,28 +34,41 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import small_gicp
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from segxfer.d2 import principal_frame, sample_surface, triangle_moments
 from segxfer.errors import ParameterError
 
 __all__ = [
+    "ICP_TYPES",
+    "PATHS",
     "Alignment",
     "AlignmentParams",
     "SegmentCloud",
     "Whitening",
     "align_clouds",
     "frame_rotations",
+    "refine_map",
+    "score_map",
     "segment_cloud",
+    "start_rotations",
+    "whitening_of_surface",
 ]
 
 log = logging.getLogger(__name__)
 
+#: Values of :attr:`Alignment.path`.
+PATHS = ("frame", "super4pcs", "none")
+
 _EIGEN_FLOOR = 1e-12
+
+#: small_gicp registration types :attr:`AlignmentParams.icp_type` accepts.
+ICP_TYPES = ("ICP", "PLANE_ICP", "GICP")
 
 
 @dataclass(frozen=True)
@@ -89,6 +113,11 @@ class Whitening:
         return m
 
     @property
+    def size(self) -> float:
+        """RMS distance of the surface from its centroid, ``sqrt(sum of variances)``."""
+        return float(np.sqrt(np.sum(self.scales**2)))
+
+    @property
     def variance_ratios(self) -> tuple[float, float]:
         """Ratios of consecutive variances ``(var1 / var0, var2 / var1)``; 1 = indistinguishable axes."""
         var = self.scales**2
@@ -112,27 +141,55 @@ def whitening_of_surface(triangles: np.ndarray) -> Whitening:
 
 @dataclass(eq=False)
 class SegmentCloud:
-    """A whitened sample of one segment, with what registration needs, built once.
+    """A sample of one segment with what registration needs, built once per segment.
 
     Attributes
     ----------
     whitening : Whitening
+        Of the exact segment surface.
+    samples : (n, 3) float64
+        Area-weighted surface samples in the segment's own coordinates, drawn
+        independently, so every prefix is a uniform subsample.
     points : (n, 3) float64
-        Whitened surface samples.
+        The same samples whitened (Super4PCS works on them).
     tree : scipy.spatial.cKDTree
-        On ``points``, for LCP scoring.
+        On ``samples``, for LCP scoring.
     spacing : float
-        Median distance from a sample to its nearest other sample (whitened units).
-    gicp_cloud, gicp_tree
-        small_gicp point cloud (with estimated normals) and KD-tree of ``points``.
+        Median distance from a sample to its nearest other sample (original units).
+    dense_cloud, dense_tree
+        small_gicp point cloud (with normals and covariances from 20 nearest
+        neighbours, for the point-to-plane and GICP variants) and KD-tree of
+        ``samples`` plus ``refine_factor`` times as many more drawn with them,
+        normalised to ``(x - centroid) / whitening.size``: the target of the ICP
+        refinement, whose accuracy is otherwise limited by the spacing of two
+        independent 2,000-point samples (known motions of PSB segments: 71 %
+        recovered without, 88 % with ``refine_factor=3``; BENCHMARKS.md).
     """
 
     whitening: Whitening
+    samples: np.ndarray
     points: np.ndarray
     tree: cKDTree
     spacing: float
-    gicp_cloud: object = field(repr=False)
-    gicp_tree: object = field(repr=False)
+    dense_cloud: object = field(repr=False)
+    dense_tree: object = field(repr=False)
+
+    @property
+    def size(self) -> float:
+        """The segment's RMS radius (:attr:`Whitening.size`)."""
+        return self.whitening.size
+
+    def normalize(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) float64 original -> the normalised frame of ``dense_cloud``."""
+        return (np.asarray(points, dtype=np.float64) - self.whitening.centroid) / self.size
+
+    @property
+    def normalize_matrix(self) -> np.ndarray:
+        """(4, 4) float64 matrix of :meth:`normalize`."""
+        m = np.eye(4) / self.size
+        m[3, 3] = 1.0
+        m[:3, 3] = -self.whitening.centroid / self.size
+        return m
 
 
 def segment_cloud(
@@ -141,6 +198,7 @@ def segment_cloud(
     face_ids: np.ndarray | None,
     rng: np.random.Generator,
     n_points: int = 2000,
+    refine_factor: int = 3,
 ) -> SegmentCloud:
     """Sample and whiten a segment (the faces ``face_ids`` of a mesh; all when None).
 
@@ -151,7 +209,9 @@ def segment_cloud(
     face_ids : (f,) int64 or None
     rng : numpy.random.Generator
     n_points : int
-        Area-weighted surface samples.
+        Area-weighted surface samples (scored, and registered by Super4PCS).
+    refine_factor : int
+        Extra samples per sample for the ICP refinement's target (0 = none).
     """
     if n_points < 10:
         raise ParameterError(f"n_points must be >= 10, got {n_points}")
@@ -159,13 +219,14 @@ def segment_cloud(
     if len(tri) == 0:
         raise ParameterError("a segment needs at least one face")
     whitening = whitening_of_surface(tri)
-    points = whitening.apply(sample_surface(tri, n_points, rng))
-    cloud = small_gicp.PointCloud(points)
-    gtree = small_gicp.KdTree(cloud)
-    small_gicp.estimate_normals(cloud, gtree, 20)
-    tree = cKDTree(points)
-    spacing = float(np.median(tree.query(points, k=2)[0][:, 1]))
-    return SegmentCloud(whitening, points, tree, spacing, cloud, gtree)
+    drawn = sample_surface(tri, n_points * (1 + max(0, refine_factor)), rng)
+    samples = drawn[:n_points]
+    tree = cKDTree(samples)
+    spacing = float(np.median(tree.query(samples, k=2)[0][:, 1]))
+    dense = small_gicp.PointCloud((drawn - whitening.centroid) / whitening.size)
+    dense_tree = small_gicp.KdTree(dense)
+    small_gicp.estimate_normals_covariances(dense, dense_tree, 20)
+    return SegmentCloud(whitening, samples, whitening.apply(samples), tree, spacing, dense, dense_tree)
 
 
 @dataclass(frozen=True)
@@ -179,41 +240,113 @@ class AlignmentParams:
         spacing. Two independent uniform samples of one surface, perfectly
         aligned, score ``1 - 2 ** -(delta ** 2)``: 0.94 at 2, 0.99 at 2.5.
     accept_lcp : float
-        LCP fraction at which the frame path is accepted without Super4PCS.
+        Frame-path LCP below which Super4PCS runs as well.
     min_lcp : float
-        Below this no alignment is returned (``no_alignment``).
+        Below this no alignment is returned (``path == "none"``).
     ambiguity : float
         Variance ratio above which two principal axes count as indistinguishable:
-        their permutations join the frame path and Super4PCS runs as well.
+        the starts then sweep the plane of those axes.
+    sweep_degrees : float
+        Spacing of the starts about the third axis in that case.
+    all_permutations : bool
+        Start from all 24 signed axis permutations, not only the 4 sign flips
+        (plus the swaps of close axes): between two *different* segments the
+        variance order of the axes need not agree.
     refine_top : int
-        Frame-path starts refined by ICP (best by unrefined LCP).
+        Frame-path starts refined by ICP (lowest unrefined cost, see :func:`score_map`).
+    frame_preference : float
+        A start other than the four sign flips of the principal frame (or the
+        Super4PCS result) wins only if its refined cost is lower by more than
+        this fraction: the principal frame is defined whenever the variances
+        differ at all, and a pose as good as it on a near-symmetric segment
+        (a cup body turned about its axis) is more likely noise than signal.
+        The best sign flip is always refined.
+    score_points : int
+        Source samples (a prefix of the cloud) used to score the starts.
+    icp_points : int
+        Source samples used by the ICP refinement.
     max_correspondence : float
-        ICP correspondence distance, whitened units.
+        ICP correspondence distance as a fraction of the target's RMS radius.
+    icp_iterations : int
+        ICP iterations at most, per pass.
+    fine_correspondence : float
+        Correspondence distance of a second, fine ICP pass, in target sample
+        spacings (0 = one coarse pass only).
+    icp_type : str
+        small_gicp registration type, one of :data:`ICP_TYPES`. Point-to-point
+        ``"ICP"`` is the default: on PSB segments with 1 % noise it recovered
+        known motions most often (71 % of trials, against 60 % point-to-plane
+        and 31 % GICP; see BENCHMARKS.md), the normals and covariances of noisy
+        samples being noisy themselves.
+    frame_path : bool
+        Try the frame rotations (False: Super4PCS only).
     super4pcs : bool
         Allow the Super4PCS path.
-    s4pcs_overlap, s4pcs_delta, s4pcs_samples
+    always_super4pcs : bool
+        Run Super4PCS on every pair, not only when the frame path scores low.
+    refine : bool
+        Refine the chosen motions by ICP.
+    s4pcs_overlap, s4pcs_delta, s4pcs_samples, s4pcs_max_time, s4pcs_refine_iterations
         Super4PCS parameters (see :func:`segxfer.super4pcs.super4pcs`; a
-        ``None`` delta derives it from the target's sample spacing).
+        ``None`` delta derives it from the whitened target's sample spacing;
+        ``s4pcs_max_time`` bounds its search in seconds, None = no bound).
     """
 
     delta: float = 2.5
-    accept_lcp: float = 0.8
+    accept_lcp: float = 0.5
     min_lcp: float = 0.3
     ambiguity: float = 0.85
-    refine_top: int = 2
-    max_correspondence: float = 0.5
+    sweep_degrees: float = 30.0
+    all_permutations: bool = True
+    refine_top: int = 3
+    frame_preference: float = 0.05
+    score_points: int = 200
+    icp_points: int = 400
+    max_correspondence: float = 0.25
+    icp_iterations: int = 30
+    fine_correspondence: float = 2.5
+    icp_type: str = "ICP"
+    frame_path: bool = True
     super4pcs: bool = True
+    always_super4pcs: bool = False
+    refine: bool = True
     s4pcs_overlap: float = 0.7
     s4pcs_delta: float | None = None
-    s4pcs_samples: int = 200
+    s4pcs_samples: int = 100
+    s4pcs_max_time: float | None = 0.03
+    s4pcs_refine_iterations: int = 3
 
     def __post_init__(self) -> None:
-        if not (self.delta > 0 and 0 <= self.min_lcp <= self.accept_lcp <= 1 and self.refine_top >= 1):
-            raise ParameterError(
-                "AlignmentParams needs delta > 0, 0 <= min_lcp <= accept_lcp <= 1 and refine_top >= 1; "
-                f"got delta={self.delta}, min_lcp={self.min_lcp}, accept_lcp={self.accept_lcp}, "
-                f"refine_top={self.refine_top}"
-            )
+        problems = []
+        if not self.delta > 0:
+            problems.append(f"delta={self.delta} (needs > 0)")
+        if not 0 <= self.min_lcp <= self.accept_lcp <= 1:
+            problems.append(f"min_lcp={self.min_lcp}, accept_lcp={self.accept_lcp} (needs 0 <= min <= accept <= 1)")
+        if not 0 < self.sweep_degrees <= 90:
+            problems.append(f"sweep_degrees={self.sweep_degrees} (needs 0 < s <= 90)")
+        for name in ("refine_top", "score_points", "icp_points", "icp_iterations", "s4pcs_samples"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name}={getattr(self, name)} (needs >= 1)")
+        if not self.frame_preference >= 0:
+            problems.append(f"frame_preference={self.frame_preference} (needs >= 0)")
+        if not self.max_correspondence > 0:
+            problems.append(f"max_correspondence={self.max_correspondence} (needs > 0)")
+        if self.icp_type not in ICP_TYPES:
+            problems.append(f"icp_type={self.icp_type!r} (needs one of {ICP_TYPES})")
+        if not (self.frame_path or self.super4pcs):
+            problems.append("frame_path and super4pcs both off (no way to align)")
+        if problems:
+            raise ParameterError("AlignmentParams: " + "; ".join(problems))
+
+    @classmethod
+    def paper(cls, **overrides) -> AlignmentParams:
+        """The paper's registration: Super4PCS on the whitened clouds of every pair,
+        with its overlap 0.25 and 100 samples, no frame path and no extra ICP (the
+        paper's delta of 0.002 whitened units is far below the sample spacing; the
+        spacing-derived default is used instead)."""
+        base = cls(frame_path=False, always_super4pcs=True, refine=False, s4pcs_overlap=0.25,
+                   s4pcs_samples=100, s4pcs_max_time=None)
+        return replace(base, **overrides)
 
 
 @dataclass(frozen=True)
@@ -222,54 +355,49 @@ class Alignment:
 
     Attributes
     ----------
+    matrix : (4, 4) float64
+        Affine map from source to target coordinates (last row 0 0 0 1).
     rotation : (3, 3) float64
-    translation : (3,) float64
-        The rigid motion in whitened space: ``y_t = R y_s + t``.
+        The whitened-space rotation the map started from (``y_t = R y_s``).
     source : Whitening
     target : Whitening
     lcp : float
         Fraction of source samples within ``delta`` target sample spacings of a
-        target sample after alignment.
+        target sample after mapping.
     rms : float
-        RMS distance of those inliers (whitened units).
+        RMS distance of those inliers, as a fraction of the target's RMS radius.
+    cost : float
+        Truncated least-squares cost of the map (see :func:`score_map`), what
+        candidate maps were ranked by.
     path : str
         ``"frame"`` or ``"super4pcs"``; ``"none"`` when no alignment reached ``min_lcp``.
     seconds : float
+    super4pcs_ran : bool
+        Whether Super4PCS was run for this pair (whichever path won).
     """
 
+    matrix: np.ndarray
     rotation: np.ndarray
-    translation: np.ndarray
     source: Whitening
     target: Whitening
     lcp: float
     rms: float
+    cost: float
     path: str
     seconds: float
+    super4pcs_ran: bool = False
 
     @property
     def ok(self) -> bool:
         return self.path != "none"
 
-    @property
-    def matrix(self) -> np.ndarray:
-        """(4, 4) float64 affine map from source to target coordinates."""
-        rigid = np.eye(4)
-        rigid[:3, :3] = self.rotation
-        rigid[:3, 3] = self.translation
-        return self.target.inverse_matrix @ rigid @ self.source.matrix
-
     def map_points(self, points: np.ndarray) -> np.ndarray:
         """(n, 3) float64 source coordinates -> target coordinates."""
-        y = self.source.apply(points) @ self.rotation.T + self.translation
-        return self.target.invert(y)
-
-    def to_whitened_target(self, points: np.ndarray) -> np.ndarray:
-        """(n, 3) float64 source coordinates -> whitened target coordinates."""
-        return self.source.apply(points) @ self.rotation.T + self.translation
+        return np.asarray(points, dtype=np.float64) @ self.matrix[:3, :3].T + self.matrix[:3, 3]
 
 
 def frame_rotations(ambiguous_pairs: tuple[tuple[int, int], ...] = ()) -> np.ndarray:
-    """Rotations mapping one whitened principal frame onto another.
+    """Signed permutations mapping one whitened principal frame onto another.
 
     Parameters
     ----------
@@ -280,7 +408,7 @@ def frame_rotations(ambiguous_pairs: tuple[tuple[int, int], ...] = ()) -> np.nda
     -------
     rotations : (r, 3, 3) float64
         Signed permutation matrices with determinant +1: the 4 sign flips,
-        times each allowed permutation.
+        times each allowed permutation (all 24 when both pairs are given).
     """
     perms = [np.eye(3)]
     for i, j in ambiguous_pairs:
@@ -300,40 +428,158 @@ def frame_rotations(ambiguous_pairs: tuple[tuple[int, int], ...] = ()) -> np.nda
     return np.array(out)
 
 
+def start_rotations(
+    ambiguous_pairs: tuple[tuple[int, int], ...] = (),
+    sweep_degrees: float = 30.0,
+    all_permutations: bool = False,
+) -> np.ndarray:
+    """Whitened-space starts of the frame path.
+
+    Parameters
+    ----------
+    ambiguous_pairs : tuple of (i, j)
+        Axis pairs whose variances are close.
+    sweep_degrees : float
+        With one ambiguous pair, rotations about the third axis every this many
+        degrees, each with and without the flip that reverses that axis.
+    all_permutations : bool
+        Start from every signed axis permutation (the 24 rotations of the cube),
+        not only those the ambiguity allows: two different segments' axes need
+        not come in the same variance order.
+
+    Returns
+    -------
+    rotations : (r, 3, 3) float64
+        Proper rotations, no two equal: the 4 sign flips (or the 24 signed
+        permutations) and, with one ambiguous pair, 2 x 360 / sweep rotations
+        about the third axis; with both pairs, the octahedral and icosahedral
+        groups (84).
+    """
+    base = Rotation.create_group("O").as_matrix() if all_permutations else frame_rotations()
+    if len(ambiguous_pairs) >= 2:
+        extra = np.concatenate([Rotation.create_group("O").as_matrix(), Rotation.create_group("I").as_matrix()])
+    elif ambiguous_pairs:
+        i, j = ambiguous_pairs[0]
+        k = 3 - i - j
+        n = max(1, round(360.0 / sweep_degrees))
+        axis = np.zeros(3)
+        axis[k] = 1.0
+        spin = Rotation.from_rotvec(np.outer(np.arange(n) * (2 * np.pi / n), axis)).as_matrix()
+        flip_axis = np.zeros(3)
+        flip_axis[i] = np.pi
+        flip = Rotation.from_rotvec(flip_axis).as_matrix()
+        extra = np.concatenate([spin, spin @ flip])
+    else:
+        extra = np.zeros((0, 3, 3))
+    rots = np.concatenate([base, extra])
+    _, keep = np.unique(np.round(rots.reshape(len(rots), 9), 9), axis=0, return_index=True)
+    return rots[np.sort(keep)]
+
+
 def _ambiguous_pairs(w: Whitening, threshold: float) -> tuple[tuple[int, int], ...]:
     r01, r12 = w.variance_ratios
     return tuple(pair for pair, r in (((0, 1), r01), ((1, 2), r12)) if r > threshold)
 
 
-def _lcp(points: np.ndarray, tree: cKDTree, delta: float) -> tuple[float, float]:
-    d, _ = tree.query(points, distance_upper_bound=delta)
+def _whitened_maps(src: SegmentCloud, tgt: SegmentCloud, rotations: np.ndarray) -> np.ndarray:
+    """(r, 4, 4) affine maps ``unwhiten_t @ R @ whiten_s`` for rotations ``(r, 3, 3)``."""
+    rigid = np.tile(np.eye(4), (len(rotations), 1, 1))
+    rigid[:, :3, :3] = rotations
+    return tgt.whitening.inverse_matrix @ rigid @ src.whitening.matrix
+
+
+def score_map(
+    src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, delta: float = 2.5, n_points: int | None = None
+) -> tuple[float, float, float]:
+    """How well an affine map puts the source samples onto the target surface.
+
+    Parameters
+    ----------
+    src, tgt : SegmentCloud
+    matrix : (4, 4) float64
+        Source -> target coordinates.
+    delta : float
+        Inlier distance in target sample spacings.
+    n_points : int, optional
+        Score on the first ``n_points`` source samples (default all).
+
+    Returns
+    -------
+    lcp : float
+        Fraction of the source samples within ``delta * tgt.spacing`` of a target sample.
+    rms : float
+        RMS of those distances over the target's RMS radius (inf without inliers).
+    cost : float
+        Truncated least-squares cost ``mean(min(d, limit) ** 2) / limit ** 2`` of
+        the nearest-sample distances ``d``, ``limit = delta * tgt.spacing``: 0 =
+        every sample on a target sample, 1 = no inlier. Poses are ranked by it:
+        unlike the LCP fraction it keeps telling poses apart when both put every
+        sample within ``delta`` (a near-symmetric segment). (Point-to-plane
+        residuals were tried and ranked worse: normals of noisy samples are noisy.)
+    """
+    pts = src.samples[:n_points] @ matrix[:3, :3].T + matrix[:3, 3]
+    limit = delta * tgt.spacing
+    d, _ = tgt.tree.query(pts, distance_upper_bound=limit)
     inl = np.isfinite(d)
-    frac = float(inl.mean())
-    rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
-    return frac, rms
+    rms = float(np.sqrt(np.mean(d[inl] ** 2)) / tgt.size) if inl.any() else float("inf")
+    return float(inl.mean()), rms, float(np.mean(np.minimum(d, limit) ** 2) / limit**2)
 
 
-def _refine(src: SegmentCloud, tgt: SegmentCloud, transform: np.ndarray, params: AlignmentParams) -> np.ndarray:
-    result = small_gicp.align(
-        tgt.gicp_cloud,
-        src.gicp_cloud,
-        tgt.gicp_tree,
-        init_T_target_source=transform,
-        registration_type="PLANE_ICP",
-        max_correspondence_distance=params.max_correspondence,
-        num_threads=1,
-        max_iterations=30,
-    )
-    t = np.asarray(result.T_target_source, dtype=np.float64)
-    # Whitened clouds have unit variance: keep the rotation proper and rigid.
+def _start_costs(src: SegmentCloud, tgt: SegmentCloud, maps: np.ndarray, params: AlignmentParams) -> np.ndarray:
+    """(r,) cost (see :func:`score_map`) of each map ``(r, 4, 4)`` on ``score_points``
+    source samples, in one tree query."""
+    pts = src.samples[: params.score_points]
+    moved = pts @ maps[:, :3, :3].transpose(0, 2, 1) + maps[:, None, :3, 3]
+    limit = params.delta * tgt.spacing
+    d, _ = tgt.tree.query(moved.reshape(-1, 3), distance_upper_bound=limit)
+    return (np.minimum(d.reshape(len(maps), -1), limit) ** 2).mean(axis=1) / limit**2
+
+
+def refine_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None) -> np.ndarray:
+    """Rigid point-to-plane ICP correction of an affine source -> target map.
+
+    The first ``icp_points`` source samples are mapped by ``matrix`` into the
+    target's normalised frame and registered onto the target cloud there
+    (small_gicp ``PLANE_ICP``, correspondences within ``max_correspondence``).
+
+    Parameters
+    ----------
+    src, tgt : SegmentCloud
+    matrix : (4, 4) float64
+    params : AlignmentParams, optional
+
+    Returns
+    -------
+    (4, 4) float64
+        ``correction @ matrix``, the correction a proper rigid motion of target coordinates.
+    """
+    params = params or AlignmentParams()
+    norm = tgt.normalize_matrix
+    start = norm @ matrix
+    source = small_gicp.PointCloud(src.samples[: params.icp_points] @ start[:3, :3].T + start[:3, 3])
+    if params.icp_type == "GICP":
+        small_gicp.estimate_covariances(source, small_gicp.KdTree(source), 20)
+    t = np.eye(4)
+    # Coarse, then fine: the second pass only matches samples within the LCP
+    # distance, so a partial overlap is fitted rather than averaged with the rest.
+    for distance in (params.max_correspondence, params.fine_correspondence * tgt.spacing / tgt.size):
+        if distance <= 0:
+            continue
+        result = small_gicp.align(
+            tgt.dense_cloud,
+            source,
+            tgt.dense_tree,
+            init_T_target_source=t,
+            registration_type=params.icp_type,
+            max_correspondence_distance=distance,
+            num_threads=1,
+            max_iterations=params.icp_iterations,
+        )
+        t = np.asarray(result.T_target_source, dtype=np.float64).copy()
     u, _, vt = np.linalg.svd(t[:3, :3])
     t[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    return t
-
-
-def _score(src: SegmentCloud, tgt: SegmentCloud, transform: np.ndarray, delta: float) -> tuple[float, float]:
-    moved = src.points @ transform[:3, :3].T + transform[:3, 3]
-    return _lcp(moved, tgt.tree, delta * tgt.spacing)
+    t[3] = (0.0, 0.0, 0.0, 1.0)
+    return np.linalg.inv(norm) @ t @ start
 
 
 def align_clouds(
@@ -342,7 +588,7 @@ def align_clouds(
     params: AlignmentParams | None = None,
     rng: np.random.Generator | None = None,
 ) -> Alignment:
-    """Align two whitened segment clouds (frame path, then Super4PCS if needed).
+    """Align two segment clouds (frame path, then Super4PCS if it scores low).
 
     Parameters
     ----------
@@ -350,49 +596,66 @@ def align_clouds(
     params : AlignmentParams, optional
     rng : numpy.random.Generator, optional
         For Super4PCS's sampling (default: seeded with 0, so results are repeatable).
+
+    Returns
+    -------
+    Alignment
+        The best map found, its score and the path that found it.
     """
     params = params or AlignmentParams()
     rng = rng if rng is not None else np.random.default_rng(0)
     start = time.perf_counter()
-    ambiguous = tuple(sorted(set(_ambiguous_pairs(src.whitening, params.ambiguity))
-                             | set(_ambiguous_pairs(tgt.whitening, params.ambiguity))))
-    rots = frame_rotations(ambiguous)
-    # Score every start without refinement (one KD-tree query each), refine the best.
-    starts = []
-    for r in rots:
-        t = np.eye(4)
-        t[:3, :3] = r
-        starts.append((_score(src, tgt, t, params.delta), t))
-    starts.sort(key=lambda s: (-s[0][0], s[0][1]))
-    best_score, best_t, path = (-1.0, np.inf), np.eye(4), "frame"
-    for _, t0 in starts[: params.refine_top]:
-        t = _refine(src, tgt, t0, params)
-        score = _score(src, tgt, t, params.delta)
-        if (score[0], -score[1]) > (best_score[0], -best_score[1]):
-            best_score, best_t = score, t
-    if params.super4pcs and (ambiguous or best_score[0] < params.accept_lcp):
+    best_score, best_map, best_rot, path = (0.0, np.inf, np.inf), np.eye(4), np.eye(3), "none"
+    best_rank = np.inf
+
+    def consider(rotation: np.ndarray, matrix: np.ndarray, name: str, canonical: bool) -> None:
+        nonlocal best_score, best_map, best_rot, path, best_rank
+        if params.refine:
+            matrix = refine_map(src, tgt, matrix, params)
+        score = score_map(src, tgt, matrix, params.delta)
+        rank = score[2] * (1.0 if canonical else 1.0 + params.frame_preference)
+        if rank < best_rank:
+            best_score, best_map, best_rot, path, best_rank = score, matrix, rotation, name, rank
+
+    if params.frame_path:
+        ambiguous = tuple(sorted(set(_ambiguous_pairs(src.whitening, params.ambiguity))
+                                 | set(_ambiguous_pairs(tgt.whitening, params.ambiguity))))
+        rots = start_rotations(ambiguous, params.sweep_degrees, params.all_permutations)
+        maps = _whitened_maps(src, tgt, rots)
+        costs = _start_costs(src, tgt, maps, params)
+        canonical = np.all(np.isclose(np.abs(np.diagonal(rots, axis1=1, axis2=2)), 1.0), axis=1)
+        order = np.argsort(costs, kind="stable")
+        chosen = list(order[: params.refine_top])
+        best_flip = next(int(k) for k in order if canonical[k])
+        if best_flip not in chosen:
+            chosen.append(best_flip)
+        for k in chosen:
+            consider(rots[k], maps[k], "frame", bool(canonical[k]))
+    ran = False
+    if params.super4pcs and (params.always_super4pcs or best_score[0] < params.accept_lcp):
         from segxfer.super4pcs import super4pcs
 
+        ran = True
         res = super4pcs(
             src.points, tgt.points,
             overlap=params.s4pcs_overlap, delta=params.s4pcs_delta,
-            n_samples=params.s4pcs_samples, rng=rng,
+            n_samples=params.s4pcs_samples, max_time=params.s4pcs_max_time,
+            refine_iterations=params.s4pcs_refine_iterations, rng=rng,
         )
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = res.R, res.t
-        t = _refine(src, tgt, t, params)
-        score = _score(src, tgt, t, params.delta)
-        if (score[0], -score[1]) > (best_score[0], -best_score[1]):
-            best_score, best_t, path = score, t, "super4pcs"
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = res.R, res.t
+        consider(res.R, tgt.whitening.inverse_matrix @ m @ src.whitening.matrix, "super4pcs", False)
     if best_score[0] < params.min_lcp:
         path = "none"
     return Alignment(
-        rotation=best_t[:3, :3].copy(),
-        translation=best_t[:3, 3].copy(),
+        matrix=best_map,
+        rotation=np.asarray(best_rot, dtype=np.float64).copy(),
         source=src.whitening,
         target=tgt.whitening,
         lcp=best_score[0],
         rms=best_score[1],
+        cost=best_score[2],
         path=path,
         seconds=time.perf_counter() - start,
+        super4pcs_ran=ran,
     )

@@ -788,7 +788,14 @@ def super4pcs(
         log.debug("super4pcs: base %d: %d congruent sets", n_bases, len(quads))
         if len(quads) == 0:
             continue
-        R, t = _quad_motions(base, Qs[quads])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            R, t = _quad_motions(base, Qs[quads])
+        # A target set whose two segments are parallel (or of zero length) has no frame.
+        good = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        if not good.all():
+            quads, R, t = quads[good], R[good], t[good]
+            if len(quads) == 0:
+                continue
         # Stage 1: every candidate on a few source points, at the coarse tolerance of
         # the raw motions. Stage 2: the best, re-fitted by least squares (batched
         # Kabsch on their four points), on more points. Stage 3: the best few of

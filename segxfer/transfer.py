@@ -1,13 +1,13 @@
 """Grasp transfer between matching segments, or whole meshes (paper Section VI).
 
 For a grasp with contacts ``c1, c2`` on source segment S and a target segment S'
-(both whitened, see :mod:`segxfer.alignment`):
+(aligned by :mod:`segxfer.alignment`):
 
 1. the contacts, kept as barycentric coordinates on their source triangles, are
-   mapped through the alignment into the whitened target frame (the map is affine,
-   so re-applying barycentrics to mapped triangles and mapping the points agree);
-2. the line through the mapped contacts is intersected with the whitened target
-   segment (trimesh rays; embreex makes them fast), giving every crossing along it;
+   mapped through the alignment (an affine map, so re-applying barycentrics to
+   mapped triangles and mapping the points agree) into target coordinates;
+2. the line through the mapped contacts is intersected with the target segment
+   (trimesh rays; embreex makes them fast), giving every crossing along it;
 3. the two target contacts are the crossings nearest to each mapped contact such
    that the first is where the line enters the surface and the second where it
    leaves it, in the order of the line — the jaws then hold material between
@@ -112,7 +112,8 @@ class TransferResult:
     transform : (4, 4) float64
         Affine map from source to target coordinates found by the alignment.
     lcp, rms : float
-        Alignment score (largest common point fraction, inlier RMS in whitened units).
+        Alignment score (largest common point fraction, inlier RMS as a fraction
+        of the target segment's RMS radius).
     path : str
         Which alignment path found it: ``"frame"``, ``"super4pcs"`` or ``"none"``.
     seconds : float
@@ -157,7 +158,7 @@ class TransferResult:
 @dataclass(eq=False)
 class _Target:
     faces: np.ndarray  # (f,) int64 global face ids of the segment
-    whitened: trimesh.Trimesh = field(repr=False)
+    surface: trimesh.Trimesh = field(repr=False)  # the segment alone, target coordinates
 
 
 def _stable_seed(*parts: Hashable) -> int:
@@ -210,10 +211,9 @@ class GraspTransferer:
         if key not in self._targets:
             m = self.meshes[mesh]
             faces = m.segment_faces(segment)
-            w = self.cloud(mesh, segment).whitening
             sub = m.faces[faces]
             used, inverse = np.unique(sub, return_inverse=True)
-            tm = trimesh.Trimesh(w.apply(m.vertices[used]), inverse.reshape(-1, 3), process=False)
+            tm = trimesh.Trimesh(m.vertices[used], inverse.reshape(-1, 3), process=False)
             self._targets[key] = _Target(faces, tm)
         return self._targets[key]
 
@@ -342,9 +342,9 @@ class GraspTransferer:
         faces = np.array([[g.c1.face, g.c2.face] for g in grasps], dtype=np.int64)
         bary = np.array([[g.c1.barycentric, g.c2.barycentric] for g in grasps], dtype=np.float64)
         points = contacts_from_barycentric(src.vertices, src.faces, faces.ravel(), bary.reshape(-1, 3))
-        mapped = alignment.to_whitened_target(points).reshape(n, 2, 3)
+        mapped = alignment.map_points(points).reshape(n, 2, 3)
         tgt = self._target(*target)
-        hits = _line_crossings(tgt.whitened, mapped[:, 0], mapped[:, 1])
+        hits = _line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])
         tmesh = self.meshes[target[0]]
         out = []
         for k, g in enumerate(grasps):
@@ -356,7 +356,7 @@ class GraspTransferer:
             (p1, t1), (p2, t2) = pick
             local = np.array([t1, t2])
             glob = tgt.faces[local]
-            b = barycentric_of(tgt.whitened.vertices, tgt.whitened.faces, local, np.array([p1, p2]))
+            b = barycentric_of(tgt.surface.vertices, tgt.surface.faces, local, np.array([p1, p2]))
             q = contacts_from_barycentric(tmesh.vertices, tmesh.faces, glob, b)
             width = float(np.linalg.norm(q[1] - q[0]))
             reason, new = None, None

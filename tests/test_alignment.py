@@ -10,10 +10,14 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from segxfer.alignment import (
+    PATHS,
     AlignmentParams,
     align_clouds,
     frame_rotations,
+    refine_map,
+    score_map,
     segment_cloud,
+    start_rotations,
     whitening_of_surface,
 )
 from segxfer.datasets.synthetic import make_mesh
@@ -133,3 +137,88 @@ def test_alignment_of_rotated_box_pieces_recovers_rotation(seed):
     )
     angle = np.degrees(Rotation.from_matrix(res.matrix[:3, :3] @ rot.T).magnitude())
     assert res.ok and angle < 2.0
+
+
+def test_start_rotations_are_distinct_proper_rotations():
+    assert len(start_rotations()) == 4
+    assert len(start_rotations(all_permutations=True)) == 24
+    one = start_rotations(((1, 2),), sweep_degrees=30.0)
+    assert len(one) == 24  # 12 turns about axis 0, with and without reversing it
+    both = start_rotations(((0, 1), (1, 2)))
+    assert len(both) == 84 - 12  # octahedral + icosahedral groups share 12 rotations
+    for rots in (one, both):
+        np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-9)
+        np.testing.assert_allclose(rots @ rots.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rots.shape), atol=1e-9)
+        assert len(np.unique(np.round(rots.reshape(len(rots), 9), 6), axis=0)) == len(rots)
+    # The turns about axis 0 keep axis 0 fixed or reverse it.
+    np.testing.assert_allclose(np.abs(one[:, 0, 0]), 1.0, atol=1e-9)
+
+
+def test_score_map_prefers_the_true_map_to_a_flip(handle):
+    v, f, faces = handle
+    moved, rot, shift = _moved(v, 5)
+    rng = np.random.default_rng(5)
+    src, tgt = segment_cloud(v, f, faces, rng), segment_cloud(moved, f, faces, rng)
+    truth = np.eye(4)
+    truth[:3, :3], truth[:3, 3] = rot, shift
+    flip = truth @ np.diag([-1.0, -1.0, 1.0, 1.0])
+    lcp, rms, cost = score_map(src, tgt, truth)
+    lcp_f, _, cost_f = score_map(src, tgt, flip)
+    assert lcp > 0.95 and cost < cost_f and lcp_f < lcp
+    assert 0 < rms < 0.1
+
+
+def test_refine_map_corrects_a_small_error(handle):
+    v, f, faces = handle
+    rng = np.random.default_rng(6)
+    src, tgt = segment_cloud(v, f, faces, rng), segment_cloud(v, f, faces, rng)
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.radians(8.0)]).as_matrix()
+    off[:3, 3] = 0.1 * src.size
+    fixed = refine_map(src, tgt, off)
+    pts = v[np.unique(f[faces])]
+    size = np.linalg.norm(np.ptp(pts, axis=0))
+    before = np.abs(pts @ off[:3, :3].T + off[:3, 3] - pts).max()
+    after = np.abs(pts @ fixed[:3, :3].T + fixed[:3, 3] - pts).max()
+    assert before > 0.1 * size and after < before / 5
+    np.testing.assert_allclose(np.linalg.det(fixed[:3, :3]), 1.0, atol=1e-9)
+
+
+def test_thin_segment_recovered_in_its_own_coordinates():
+    # A thin curved plate: whitening stretches its thickness 20-fold, so scoring
+    # and refining in whitened space would weigh noise across it like its length.
+    plate = trimesh.creation.box((0.4, 0.2, 0.01))
+    plate = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(plate.vertices, plate.faces, 0.02))
+    x = plate.vertices[:, 0]
+    plate.vertices[:, 2] += 0.5 * x**2 + 0.2 * x**3  # bend it asymmetrically
+    moved, _, _ = _moved(plate.vertices, 9)
+    rng = np.random.default_rng(9)
+    a = align_clouds(segment_cloud(plate.vertices, plate.faces, None, rng),
+                     segment_cloud(moved, plate.faces, None, rng))
+    size = np.linalg.norm(np.ptp(plate.vertices, axis=0))
+    err = np.linalg.norm(a.map_points(plate.vertices) - moved, axis=1).max()
+    assert a.ok and err < 0.01 * size
+
+
+def test_alignment_matrix_is_map_points_and_rejects_bad_params(handle):
+    v, f, faces = handle
+    rng = np.random.default_rng(4)
+    a = align_clouds(segment_cloud(v, f, faces, rng), segment_cloud(v, f, faces, rng))
+    pts = v[:7]
+    np.testing.assert_allclose(a.map_points(pts), pts @ a.matrix[:3, :3].T + a.matrix[:3, 3])
+    assert a.path in PATHS and not a.super4pcs_ran and 0 <= a.cost <= 1
+    for bad in ({"icp_type": "NDT"}, {"frame_preference": -0.1}, {"sweep_degrees": 0},
+                {"frame_path": False, "super4pcs": False}, {"icp_points": 0}):
+        with pytest.raises(ParameterError, match=next(iter(bad))):
+            AlignmentParams(**bad)
+
+
+def test_paper_variant_runs_super4pcs_on_every_pair(handle):
+    v, f, faces = handle
+    moved, _, _ = _moved(v, 3)
+    rng = np.random.default_rng(3)
+    a = align_clouds(segment_cloud(v, f, faces, rng), segment_cloud(moved, f, faces, rng),
+                     AlignmentParams.paper(), rng)
+    assert a.super4pcs_ran and a.path in ("super4pcs", "none")
+    params = AlignmentParams.paper(s4pcs_samples=50)
+    assert params.s4pcs_samples == 50 and not params.frame_path and params.always_super4pcs

@@ -11,10 +11,12 @@ All randomness is seeded.
 from __future__ import annotations
 
 import logging
+import warnings
 
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from segxfer.d2 import sample_surface
 from segxfer.errors import ParameterError
@@ -263,3 +265,27 @@ def test_rejects_bad_normals():
     with pytest.raises(ParameterError):
         super4pcs(cloud, cloud, normals_source=np.zeros((50, 3)), normals_target=np.ones((50, 3)),
                   max_normal_angle=0.3)
+
+
+def test_sets_without_a_frame_are_dropped_quietly(monkeypatch):
+    # Two parallel target segments give no rotation frame (NaN): such sets must be
+    # dropped before scoring, not cast to grid cells or propagated.
+    import segxfer.super4pcs as mod
+
+    real = mod._quad_motions
+
+    def half_nan(base, target_pts):
+        R, t = real(base, target_pts)
+        R, t = R.copy(), t.copy()
+        R[::2] = np.nan
+        return R, t
+
+    monkeypatch.setattr(mod, "_quad_motions", half_nan)
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(size=(400, 3)) * [3.0, 2.0, 1.0]
+    rot = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        res = super4pcs(cloud, cloud @ rot.T + 0.5, rng=0)
+    assert np.isfinite(res.R).all() and np.isfinite(res.t).all()
+    np.testing.assert_allclose(res.R, rot, atol=0.05)
