@@ -7,7 +7,9 @@ Offline verbs that need no server:
 * ``segxfer demo`` builds a synthetic category, segments it, scores it against
   its ground truth and saves everything to a folder;
 * ``segxfer transfer SEGDIR GRASPS.json --out OUT.json`` transfers grasps over a
-  segmented folder onto the matching segments of every other mesh.
+  segmented folder onto the matching segments of every other mesh;
+* ``segxfer experiment --psb DIR --out DIR`` runs the paper's evaluation (Section
+  VII) for the segment method and the whole-mesh baseline and writes its report.
 """
 
 from __future__ import annotations
@@ -393,6 +395,83 @@ def transfer(
     tmp.replace(out_file)
     n_ok = sum(r["ok"] for r in records)
     out.print(f"{n_ok} of {len(records)} transfers succeeded ({method}) -> {out_file}")
+
+
+@app.command()
+def experiment(
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder (results.json, report.md, figures).")],
+    psb: Annotated[
+        Path | None, typer.Option(help="PSB root (off/ and seg/); default $SEGXFER_PSB_DIR or ../shared/data/psb.")
+    ] = None,
+    categories: Annotated[str, typer.Option(help="Comma-separated PSB categories.")] = "cup,glasses,plier,bearing",
+    synthetic: Annotated[
+        str, typer.Option(help="Comma-separated synthetic categories (mug, pliers, table) instead of PSB.")
+    ] = "",
+    meshes: Annotated[int, typer.Option(help="Meshes per synthetic category.")] = 6,
+    sources: Annotated[int, typer.Option(help="Source meshes per category, drawn at random.")] = 5,
+    grasps: Annotated[int, typer.Option(help="Grasps sampled on each source mesh.")] = 50,
+    seed: Annotated[int, typer.Option(help="Seed of every random choice.")] = 0,
+    replan: Annotated[bool, typer.Option("--replan", help="Also re-plan every transferred grasp locally.")] = False,
+    longest: Annotated[float, typer.Option(help="Longest oriented-bounding-box extent, metres.")] = 0.15,
+    max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Processes for the segmentation.")] = 1,
+    resume: Annotated[bool, typer.Option("--resume", help="Keep categories an earlier run finished.")] = False,
+) -> None:
+    """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
+    from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
+    from segxfer.grasp import GripperSpec
+
+    try:
+        config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
+                                  longest_extent=longest, jobs=jobs, gripper=GripperSpec(max_opening=max_opening))
+        if synthetic:
+            from segxfer.datasets.synthetic import make_category
+
+            names = [c for c in synthetic.split(",") if c]
+
+            def loader(name: str) -> CategoryInput:
+                shapes = make_category(name, meshes, seed=seed)
+                return CategoryInput(name, [s.name for s in shapes], [s.vertices for s in shapes],
+                                     [s.faces for s in shapes])
+        else:
+            from segxfer.datasets.psb import find_psb_root, list_models
+
+            root = find_psb_root(psb)
+            if root is None:
+                raise SegxferError(f"PSB data not found at {psb or '$SEGXFER_PSB_DIR or ../shared/data/psb'}")
+            names = [c for c in categories.split(",") if c]
+
+            def loader(name: str) -> CategoryInput:
+                models = list_models(root, name)
+                loaded = [load_mesh(m.mesh_path) for m in models]
+                return CategoryInput(name, [str(m.model_id) for m in models], [m.vertices for m in loaded],
+                                     [m.faces for m in loaded])
+
+        with _progress(err.is_terminal) as bar:
+            tasks: dict[tuple[str, str], int] = {}
+
+            def progress(category: str, stage: str, done: int, total: int) -> None:
+                key = (category, stage)
+                if key not in tasks:
+                    tasks[key] = bar.add_task(f"{category}: {stage}", total=total)
+                bar.update(tasks[key], completed=done, total=total)
+
+            summary = run_experiment(loader, config, out_dir, names=names, resume=resume, progress=progress)
+    except SegxferError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        raise typer.Exit(1) from exc
+    table = Table(title="segxfer experiment")
+    for col in ("category", "method", "attempts", "success rate", "mean ΔR", "sd ΔR"):
+        table.add_column(col, justify="left" if col in ("category", "method") else "right")
+    for cat, row in summary.items():
+        for method in ("segment", "full"):
+            s = row[method]
+            rate = "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
+            mean = "—" if s["delta_r"]["mean"] is None else f"{s['delta_r']['mean']:.3f}"
+            sd = "—" if s["delta_r"]["sd"] is None else f"{s['delta_r']['sd']:.3f}"
+            table.add_row(cat, method, str(s["attempts"]), rate, mean, sd)
+    out.print(table)
+    out.print(f"report.md, results.json, delta_r.png and success.png in {out_dir}/")
 
 
 def run() -> None:  # pragma: no cover - console entry point alias

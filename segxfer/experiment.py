@@ -1,0 +1,461 @@
+"""The paper's grasp-transfer experiment (Section VII), both methods in one run.
+
+For every category: scale each mesh to a physical size (:mod:`segxfer.scale`),
+segment the category and cluster its segments, pick ``sources`` source meshes at
+random, sample ``grasps`` antipodal grasps on each (:mod:`segxfer.sampling`) and
+score their robustness R (:mod:`segxfer.robustness`). Then, for each method:
+
+* ``"full"`` (the baseline): transfer every grasp to each other mesh, aligning
+  whole meshes;
+* ``"segment"`` (the paper's method): transfer every grasp to every other segment
+  of its segment's cluster.
+
+A transfer *succeeds* when a transferred grasp was found; its ΔR = R(transferred)
+− R(original). With ``replan`` every successful transfer is also re-planned
+locally (:mod:`segxfer.replan`) and ΔR after re-planning recorded.
+
+:func:`run_experiment` writes into its output folder ``categories/<name>.json``
+(one per finished category, so an interrupted run resumes where it stopped),
+``results.json`` (every figure and per-transfer record), ``report.md`` (the
+paper's table: attempts, successes, success rate, mean and sd of ΔR per method,
+and the 95 % confidence interval of the difference in mean ΔR between the
+methods), ``delta_r.png`` (ΔR histograms per method, the paper's Fig. 7) and
+``success.png``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from segxfer.alignment import AlignmentParams
+from segxfer.errors import ParameterError
+from segxfer.grasp import GripperSpec
+from segxfer.replan import ReplanParams, replan_grasp
+from segxfer.robustness import RobustnessParams, grasp_robustness
+from segxfer.sampling import SamplerParams, sample_antipodal_grasps
+from segxfer.scale import DEFAULT_LONGEST_EXTENT, physical_scale
+from segxfer.segmentation import SegmentationParams, segment_category
+from segxfer.transfer import GraspTransferer, TransferMesh
+
+__all__ = [
+    "METHODS",
+    "CategoryInput",
+    "ExperimentConfig",
+    "run_category",
+    "run_experiment",
+    "summarize",
+    "write_report",
+]
+
+log = logging.getLogger(__name__)
+
+#: Methods compared, baseline last as in the paper's table.
+METHODS = ("segment", "full")
+
+#: Progress callback: (category, stage, done, total).
+Progress = Callable[[str, str, int, int], None]
+
+
+@dataclass(frozen=True)
+class CategoryInput:
+    """One category's meshes: ``names[i]`` with ``vertices[i] (n, 3) float64`` and ``faces[i] (m, 3) int64``."""
+
+    name: str
+    names: list[str]
+    vertices: list[np.ndarray]
+    faces: list[np.ndarray]
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that decides an experiment's figures (stored with its results).
+
+    Attributes
+    ----------
+    sources : int
+        Source meshes per category, drawn at random.
+    grasps : int
+        Grasps sampled on each source mesh.
+    seed : int
+    replan : bool
+        Also re-plan every successful transfer.
+    longest_extent : float
+        Metres; every mesh is scaled so its oriented bounding box's longest side is this.
+    jobs : int
+        Processes for the segmentation.
+    """
+
+    sources: int = 5
+    grasps: int = 50
+    seed: int = 0
+    replan: bool = False
+    longest_extent: float = DEFAULT_LONGEST_EXTENT
+    jobs: int = 1
+    gripper: GripperSpec = field(default_factory=GripperSpec)
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    alignment: AlignmentParams = field(default_factory=AlignmentParams)
+    sampler: SamplerParams = field(default_factory=SamplerParams)
+    robustness: RobustnessParams = field(default_factory=RobustnessParams)
+    replanning: ReplanParams = field(default_factory=ReplanParams)
+
+    def __post_init__(self) -> None:
+        for name in ("sources", "grasps", "jobs"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ParameterError(f"ExperimentConfig.{name} must be an integer >= 1, got {value!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ParameterError(f"ExperimentConfig.seed must be a non-negative integer, got {self.seed!r}")
+
+    def as_dict(self) -> dict:
+        """JSON-friendly; ``jobs`` omitted (results do not depend on it)."""
+        d = asdict(self)
+        d.pop("jobs")
+        return json.loads(json.dumps(d, default=float))
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _noop(category: str, stage: str, done: int, total: int) -> None:
+    return None
+
+
+def _seed(config: ExperimentConfig, *parts) -> np.random.Generator:
+    tag = [int(hashlib.sha256(str(p).encode()).hexdigest()[:8], 16) for p in parts]
+    return np.random.default_rng([config.seed, *tag])
+
+
+def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progress = _noop) -> dict:
+    """Run the protocol on one category; returns its JSON-friendly result (records included)."""
+    start = time.perf_counter()
+    n = len(cat.names)
+    if n < 2:
+        raise ParameterError(f"category {cat.name!r} needs at least 2 meshes, has {n}")
+    if config.sources > n:
+        raise ParameterError(f"category {cat.name!r} has {n} meshes, fewer than sources={config.sources}")
+    progress(cat.name, "segment", 0, 1)
+    scaled = [physical_scale(v, config.longest_extent)[0] for v in cat.vertices]
+    faces = [np.asarray(f, dtype=np.int64) for f in cat.faces]
+    seg = segment_category(list(zip(scaled, faces, strict=True)), config.segmentation, seed=config.seed,
+                           n_jobs=config.jobs)
+    from segxfer.clustering import cluster_segments, segment_vectors
+
+    X, mesh_index, _ = segment_vectors(seg)
+    clusters = np.asarray(cluster_segments(X, mesh_index=mesh_index, seed=config.seed).labels)
+    labels = [np.asarray(s.labels, dtype=np.int64) for s in seg.meshes]
+    meshes = {
+        cat.names[i]: TransferMesh(scaled[i], faces[i], labels[i], clusters[mesh_index == i]) for i in range(n)
+    }
+    tms = {k: trimesh.Trimesh(m.vertices, m.faces, process=False) for k, m in meshes.items()}
+    progress(cat.name, "segment", 1, 1)
+    t_seg = time.perf_counter() - start
+
+    # Sources and their grasps.
+    rng = _seed(config, cat.name, "sources")
+    source_names = [cat.names[i] for i in sorted(rng.choice(n, config.sources, replace=False))]
+    grasps, r_source, shortfall = {}, {}, 0
+    for k, name in enumerate(source_names):
+        progress(cat.name, "sample", k, len(source_names))
+        res = sample_antipodal_grasps(tms[name], config.grasps, config.gripper, config.sampler,
+                                      seed=_seed(config, cat.name, name, "grasps"))
+        shortfall += res.requested - res.found
+        grasps[name] = res.grasps
+        r_source[name] = grasp_robustness(tms[name], res.grasps, config.gripper, config.robustness,
+                                          seed=_seed(config, cat.name, name, "R"))
+    progress(cat.name, "sample", len(source_names), len(source_names))
+
+    records = []
+    timing = {"segmentation": t_seg}
+    for method in METHODS:
+        t0 = time.perf_counter()
+        tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed)
+        results = []
+        for k, name in enumerate(source_names):
+            progress(cat.name, f"transfer ({method})", k, len(source_names))
+            for gi, res in _transfer_indexed(tr, grasps[name], name, method):
+                results.append((name, gi, res))
+        progress(cat.name, f"transfer ({method})", len(source_names), len(source_names))
+        timing[f"transfer_{method}"] = time.perf_counter() - t0
+        # Robustness of the successes, batched per target mesh.
+        t0 = time.perf_counter()
+        r_new = np.full(len(results), np.nan)
+        by_target: dict[str, list[int]] = {}
+        for j, (_, _, res) in enumerate(results):
+            if res.ok:
+                by_target.setdefault(res.target_mesh, []).append(j)
+        for k, (target, idx) in enumerate(sorted(by_target.items())):
+            progress(cat.name, f"robustness ({method})", k, len(by_target))
+            r_new[idx] = grasp_robustness(tms[target], [results[j][2].grasp for j in idx], config.gripper,
+                                          config.robustness, seed=_seed(config, cat.name, method, target, "R"))
+        timing[f"robustness_{method}"] = time.perf_counter() - t0
+        r_replan = np.full(len(results), np.nan)
+        if config.replan:
+            t0 = time.perf_counter()
+            ok_idx = [j for j, (_, _, res) in enumerate(results) if res.ok]
+            for c, j in enumerate(ok_idx):
+                if c % 50 == 0:
+                    progress(cat.name, f"replan ({method})", c, len(ok_idx))
+                res = results[j][2]
+                target = meshes[res.target_mesh]
+                seg_id = res.target_segment if res.target_segment is not None else int(target.labels[res.grasp.c1.face])
+                rp = replan_grasp(tms[res.target_mesh], res.grasp, config.gripper, target.segment_faces(seg_id),
+                                  config.replanning, config.robustness,
+                                  seed=_seed(config, cat.name, method, "replan", j))
+                r_replan[j] = rp.robustness_after
+            progress(cat.name, f"replan ({method})", len(ok_idx), len(ok_idx))
+            timing[f"replan_{method}"] = time.perf_counter() - t0
+        for j, (name, gi, res) in enumerate(results):
+            r0 = float(r_source[name][gi])
+            rec = {
+                "category": cat.name, "method": method, "source": name, "grasp": gi,
+                "target": res.target_mesh, "source_segment": res.source_segment,
+                "target_segment": res.target_segment, "ok": res.ok, "reason": res.reason,
+                "r_source": r0, "r_transfer": None, "delta_r": None,
+                "lcp": None if not np.isfinite(res.lcp) else float(res.lcp), "path": res.path,
+                "seconds": float(res.seconds),
+            }
+            if res.ok:
+                rec["r_transfer"] = float(r_new[j])
+                rec["delta_r"] = float(r_new[j]) - r0
+                if config.replan:
+                    rec["r_replanned"] = float(r_replan[j])
+                    rec["delta_r_replanned"] = float(r_replan[j]) - r0
+            records.append(rec)
+    timing["total"] = time.perf_counter() - start
+    return {
+        "category": cat.name, "config": config.fingerprint(), "meshes": list(cat.names),
+        "sources": source_names, "grasps_per_source": {k: len(v) for k, v in grasps.items()},
+        "grasp_shortfall": shortfall,
+        "segments_per_mesh": float(np.mean([len(s.segments) for s in seg.meshes])),
+        "clusters": int(clusters.max() + 1), "seconds": timing, "records": records,
+    }
+
+
+def _transfer_indexed(tr: GraspTransferer, grasps: Sequence, source: str, method: str):
+    """(grasp index, TransferResult) pairs for all grasps of one source mesh."""
+    results = tr.transfer(list(grasps), source, method=method)
+    ids = {id(g): i for i, g in enumerate(grasps)}
+    return [(ids[id(r.source_grasp)], r) for r in results]
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    if len(v) == 0:
+        return {"n": 0, "mean": None, "sd": None}
+    return {"n": len(v), "mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+
+
+def _diff_ci(a: dict, b: dict, level: float = 0.95) -> list[float] | None:
+    """Welch confidence interval of mean(a) - mean(b) from their summary statistics."""
+    from scipy import stats
+
+    if a["n"] < 2 or b["n"] < 2:
+        return None
+    va, vb = a["sd"] ** 2 / a["n"], b["sd"] ** 2 / b["n"]
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return [a["mean"] - b["mean"]] * 2
+    df = (va + vb) ** 2 / (va**2 / (a["n"] - 1) + vb**2 / (b["n"] - 1))
+    h = float(stats.t.ppf(0.5 + level / 2, df)) * se
+    d = a["mean"] - b["mean"]
+    return [d - h, d + h]
+
+
+def summarize(records: list[dict], replan: bool) -> dict:
+    """Per category and overall, per method: attempts, successes, rate, ΔR statistics, CI of the difference."""
+    cats = sorted({r["category"] for r in records})
+    out = {}
+    for cat in [*cats, "all"]:
+        sel = [r for r in records if cat == "all" or r["category"] == cat]
+        row = {}
+        for method in METHODS:
+            m = [r for r in sel if r["method"] == method]
+            ok = [r for r in m if r["ok"]]
+            reasons: dict[str, int] = {}
+            for r in m:
+                if not r["ok"]:
+                    reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+            row[method] = {
+                "attempts": len(m), "successes": len(ok), "success_rate": len(ok) / len(m) if m else None,
+                "delta_r": _stats([r["delta_r"] for r in ok]), "failures": reasons,
+            }
+            if replan:
+                row[method]["delta_r_replanned"] = _stats([r.get("delta_r_replanned") for r in ok])
+        row["delta_r_difference_ci95"] = _diff_ci(row["segment"]["delta_r"], row["full"]["delta_r"])
+        if replan:
+            row["delta_r_replanned_difference_ci95"] = _diff_ci(row["segment"]["delta_r_replanned"],
+                                                                row["full"]["delta_r_replanned"])
+        out[cat] = row
+    return out
+
+
+def _f(x, digits=3) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
+    lines = [
+        "# segxfer experiment (CASE 2017, Section VII protocol)",
+        "",
+        f"{meta.get('date', '')} · seed {config.seed} · {config.sources} source meshes per category, "
+        f"{config.grasps} grasps each · meshes scaled to a {config.longest_extent} m longest extent · "
+        f"gripper max opening {config.gripper.max_opening} m · R: {config.robustness.n_samples} samples, "
+        f"friction mean {config.robustness.friction_mean} (sd {config.robustness.friction_sigma}) · "
+        f"{meta.get('seconds', 0):.0f} s",
+        "",
+        "ΔR = R(transferred) − R(original) over successful transfers; CI = 95 % Welch confidence "
+        "interval of mean ΔR(segment) − mean ΔR(full).",
+        "",
+    ]
+    head = "| category | method | attempts | successes | success rate | mean ΔR | sd ΔR |"
+    sep = "|---|---|---|---|---|---|---|"
+    if config.replan:
+        head += " mean ΔR re-planned | sd |"
+        sep += "---|---|"
+    head += " CI of difference |"
+    sep += "---|"
+    lines += [head, sep]
+    for cat, row in summary.items():
+        for method in METHODS:
+            s = row[method]
+            cells = [f"**{cat}**" if cat == "all" else cat, method, str(s["attempts"]), str(s["successes"]),
+                     "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
+                     _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"])]
+            if config.replan:
+                cells += [_f(s["delta_r_replanned"]["mean"]), _f(s["delta_r_replanned"]["sd"])]
+            ci = row["delta_r_difference_ci95"]
+            cells.append(("[" + ", ".join(_f(x) for x in ci) + "]") if (ci and method == "segment") else "")
+            lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Failure reasons (all categories):", ""]
+    for method in METHODS:
+        fails = summary["all"][method]["failures"]
+        lines.append(f"- {method}: " + (", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none"))
+    return "\n".join(lines) + "\n"
+
+
+def plot_figures(records: list[dict], summary: dict, out_dir: Path, replan: bool) -> list[Path]:
+    """``delta_r.png`` (Fig. 7: ΔR histograms per method) and ``success.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    bins = np.linspace(-1, 1, 41)
+    cols = 2 if replan else 1
+    fig, axes = plt.subplots(1, cols, figsize=(6 * cols, 4), squeeze=False)
+    for c, key in enumerate(["delta_r", "delta_r_replanned"][:cols]):
+        ax = axes[0, c]
+        for method in METHODS:
+            v = [r[key] for r in records if r["method"] == method and r["ok"] and r.get(key) is not None]
+            if v:
+                ax.hist(v, bins=bins, alpha=0.55, density=True,
+                        label=f"{method} (n={len(v)}, mean {np.mean(v):.3f})")
+        ax.set_xlabel("ΔR" + (" after re-planning" if key.endswith("replanned") else ""))
+        ax.set_ylabel("density")
+        ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "delta_r.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    cats = [c for c in summary if c != "all"] + ["all"]
+    fig, ax = plt.subplots(figsize=(1.6 * len(cats) + 2, 4))
+    x = np.arange(len(cats))
+    for k, method in enumerate(METHODS):
+        rates = [100 * (summary[c][method]["success_rate"] or 0.0) for c in cats]
+        ax.bar(x + (k - 0.5) * 0.4, rates, 0.4, label=method)
+    ax.set_xticks(x, cats)
+    ax.set_ylabel("success rate, %")
+    ax.set_ylim(0, 100)
+    ax.legend()
+    fig.tight_layout()
+    paths.append(out_dir / "success.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float) + "\n")
+    tmp.replace(path)
+
+
+def write_report(out_dir: Path, categories: list[dict], config: ExperimentConfig, seconds: float) -> dict:
+    """Write ``results.json``, ``report.md`` and the figures from finished categories; returns the summary."""
+    records = [r for c in categories for r in c["records"]]
+    summary = summarize(records, config.replan)
+    meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seconds": seconds}
+    _write_json(out_dir / "results.json", {
+        "config": config.as_dict(), "meta": meta, "summary": summary,
+        "categories": [{k: v for k, v in c.items() if k != "records"} for c in categories],
+        "records": records,
+    })
+    (out_dir / "report.md").write_text(report_markdown(summary, config, meta))
+    plot_figures(records, summary, out_dir, config.replan)
+    return summary
+
+
+def run_experiment(
+    categories: Sequence[CategoryInput] | Callable[[str], CategoryInput],
+    config: ExperimentConfig,
+    out_dir: str | Path,
+    names: Sequence[str] | None = None,
+    resume: bool = False,
+    progress: Progress = _noop,
+) -> dict:
+    """Run every category (or resume), then write the outputs; returns the summary.
+
+    Parameters
+    ----------
+    categories : sequence of CategoryInput, or a loader ``name -> CategoryInput``
+        With a loader, ``names`` lists the categories; a category is loaded only
+        when it has to run.
+    config : ExperimentConfig
+    out_dir : path
+    names : sequence of str, optional
+    resume : bool
+        Reuse ``categories/<name>.json`` written by an earlier run with the same
+        configuration (a different one is an error, not silently mixed).
+    progress : callable, optional
+    """
+    out_dir = Path(out_dir)
+    (out_dir / "categories").mkdir(parents=True, exist_ok=True)
+    if callable(categories):
+        if names is None:
+            raise ParameterError("run_experiment: names are needed with a category loader")
+        loader, order = categories, list(names)
+    else:
+        by_name = {c.name: c for c in categories}
+        loader, order = by_name.__getitem__, list(names or by_name)
+    start = time.perf_counter()
+    done = []
+    for name in order:
+        path = out_dir / "categories" / f"{name}.json"
+        if resume and path.is_file():
+            data = json.loads(path.read_text())
+            if data.get("config") != config.fingerprint():
+                raise ParameterError(
+                    f"{path}: written with another configuration ({data.get('config')} != "
+                    f"{config.fingerprint()}); use another --out or drop --resume"
+                )
+            log.info("experiment: %s resumed from %s", name, path)
+            done.append(data)
+            continue
+        data = run_category(loader(name), config, progress)
+        _write_json(path, data)
+        done.append(data)
+    return write_report(out_dir, done, config, time.perf_counter() - start)

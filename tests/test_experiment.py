@@ -1,0 +1,88 @@
+"""The paper's experiment end to end on two small synthetic categories."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from segxfer.cli import app
+from segxfer.errors import ParameterError
+from segxfer.experiment import ExperimentConfig, _diff_ci, summarize
+
+runner = CliRunner()
+ARGS = ["experiment", "--synthetic", "mug,table", "--meshes", "3", "--sources", "2", "--grasps", "3",
+        "--seed", "1", "--replan"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("exp")
+    res = runner.invoke(app, [*ARGS, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    return out, res
+
+
+def test_outputs_and_the_papers_columns(run):
+    out, res = run
+    for name in ("results.json", "report.md", "delta_r.png", "success.png", "categories/mug.json",
+                 "categories/table.json"):
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    for col in ("attempts", "successes", "success rate", "mean ΔR", "sd ΔR", "CI of difference",
+                "mean ΔR re-planned"):
+        assert col in report
+    data = json.loads((out / "results.json").read_text())
+    recs = data["records"]
+    assert {r["method"] for r in recs} == {"segment", "full"}
+    assert {r["category"] for r in recs} == {"mug", "table"}
+    # Baseline: every grasp to each of the other 2 meshes.
+    full = [r for r in recs if r["method"] == "full" and r["category"] == "mug"]
+    n_grasps = sum(data["categories"][0]["grasps_per_source"].values())
+    assert len(full) == 2 * n_grasps
+    for r in recs:
+        if r["ok"]:
+            assert 0 <= r["r_transfer"] <= 1 and 0 <= r["r_source"] <= 1
+            assert r["delta_r"] == pytest.approx(r["r_transfer"] - r["r_source"])
+            assert r["r_replanned"] >= 0
+        else:
+            assert r["reason"] and r["delta_r"] is None
+    s = data["summary"]["all"]["segment"]
+    assert s["attempts"] == sum(r["method"] == "segment" for r in recs)
+    assert s["successes"] == sum(r["method"] == "segment" and r["ok"] for r in recs)
+    assert "segment" in res.output and "full" in res.output
+
+
+def test_resume_reuses_finished_categories_and_refuses_another_config(run):
+    out, _ = run
+    before = (out / "categories" / "mug.json").read_text()
+    res = runner.invoke(app, [*ARGS, "--out", str(out), "--resume"])
+    assert res.exit_code == 0, res.output
+    assert (out / "categories" / "mug.json").read_text() == before
+    other = [a if a != "1" else "2" for a in ARGS]  # another seed
+    res = runner.invoke(app, [*other, "--out", str(out), "--resume"])
+    assert res.exit_code == 1 and "another configuration" in res.output
+
+
+def test_summary_statistics_and_ci():
+    recs = [{"category": "c", "method": m, "ok": ok, "reason": None if ok else "too_wide", "delta_r": d}
+            for m, ok, d in (("segment", True, -0.1), ("segment", True, 0.1), ("segment", False, None),
+                             ("full", True, -0.3), ("full", True, -0.1))]
+    s = summarize(recs, replan=False)
+    assert s["c"]["segment"]["attempts"] == 3 and s["c"]["segment"]["successes"] == 2
+    assert s["c"]["segment"]["delta_r"]["mean"] == pytest.approx(0.0)
+    assert s["c"]["segment"]["failures"] == {"too_wide": 1}
+    lo, hi = s["c"]["delta_r_difference_ci95"]
+    assert lo < 0.2 < hi  # difference of means 0.2, symmetric interval
+    assert (lo + hi) / 2 == pytest.approx(0.2)
+    a = {"n": 1000, "mean": 0.0, "sd": 0.1}
+    b = {"n": 1000, "mean": -0.05, "sd": 0.1}
+    lo, hi = _diff_ci(a, b)
+    assert lo > 0 and hi - lo == pytest.approx(2 * 1.96 * 0.1 * np.sqrt(2 / 1000), rel=0.01)
+
+
+def test_config_is_validated():
+    with pytest.raises(ParameterError, match="sources"):
+        ExperimentConfig(sources=0)
