@@ -16,6 +16,17 @@ For a grasp with contacts ``c1, c2`` on source segment S and a target segment S'
    triangle and re-applied to the original target triangle; the width must fit
    the gripper (``too_wide`` / ``too_narrow``).
 
+That is ``contacts="segment"`` (the default, the paper's rule). With
+``contacts="jaws"`` steps 2–3 are what a gripper does instead: its jaws close
+along the mapped line on the *whole* target mesh (:func:`segxfer.jaws.close_jaws`),
+centred on the material the line crosses nearest the mapped contacts (the
+entering/leaving crossing pair of step 3, on the whole mesh; the mapped
+midpoint when there is none); the grasp counts when they close
+(else ``no_intersection`` / ``too_wide``) and at least one contact touches the
+target segment (else ``missed_segment``). A segment whose boundary runs across
+the grasp (a rim split from the body on one mesh, not on another) then still
+gets a grasp, which the segment-only rule refuses.
+
 ``method="segment"`` aligns segments (the paper's method); ``method="full"``
 aligns whole meshes (the paper's non-segmenting baseline) with the same steps.
 Every result records its provenance: source grasp, meshes, segments, the
@@ -43,8 +54,10 @@ from segxfer.grasp import (
     barycentric_of,
     contacts_from_barycentric,
 )
+from segxfer.jaws import JAW_FAILURES, close_jaws
 
 __all__ = [
+    "CONTACT_RULES",
     "FAILURE_REASONS",
     "METHODS",
     "GraspTransferer",
@@ -56,6 +69,9 @@ log = logging.getLogger(__name__)
 
 METHODS = ("segment", "full")
 
+#: How target contacts are chosen (``GraspTransferer(contacts=...)``).
+CONTACT_RULES = ("segment", "jaws")
+
 #: Why a transfer can fail.
 FAILURE_REASONS = {
     "no_alignment": "no alignment of the source onto the target reached the minimum LCP score",
@@ -63,6 +79,7 @@ FAILURE_REASONS = {
     "too_wide": "the transferred grasp is wider than the gripper opens",
     "too_narrow": "the transferred grasp is narrower than the gripper's minimum opening",
     "off_segment": "the source grasp's contacts are not on the source segment",
+    "missed_segment": "the jaws closed on the target mesh, but neither contact is on the target segment",
     "no_segment": "the source mesh has no segmentation (needed for method='segment')",
 }
 
@@ -178,6 +195,11 @@ class GraspTransferer:
         Surface samples per segment cloud.
     seed : int
         Seeds sampling and Super4PCS; results depend only on it.
+    contacts : {"segment", "jaws"}
+        How the target contacts are chosen on the mapped line (see the module
+        notes): ``"segment"`` intersects it with the target segment alone,
+        ``"jaws"`` closes the gripper's jaws along it on the whole target mesh
+        and asks that at least one contact touch the target segment.
     """
 
     def __init__(
@@ -187,12 +209,17 @@ class GraspTransferer:
         params: AlignmentParams | None = None,
         n_points: int = 2000,
         seed: int = 0,
+        contacts: str = "segment",
     ):
+        if contacts not in CONTACT_RULES:
+            raise ParameterError(f"contacts must be one of {CONTACT_RULES}, got {contacts!r}")
         self.meshes = dict(meshes)
         self.gripper = gripper or GripperSpec()
         self.params = params or AlignmentParams()
         self.n_points = n_points
         self.seed = seed
+        self.contacts = contacts
+        self._whole: dict[Hashable, trimesh.Trimesh] = {}
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._targets: dict[tuple, _Target] = {}
         self._alignments: dict[tuple, Alignment] = {}
@@ -343,41 +370,39 @@ class GraspTransferer:
         bary = np.array([[g.c1.barycentric, g.c2.barycentric] for g in grasps], dtype=np.float64)
         points = contacts_from_barycentric(src.vertices, src.faces, faces.ravel(), bary.reshape(-1, 3))
         mapped = alignment.map_points(points).reshape(n, 2, 3)
-        tgt = self._target(*target)
-        hits = _line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])
+        if self.contacts == "jaws":
+            picks = self._jaw_contacts(mapped, target)
+        else:
+            picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
         out = []
-        for k, g in enumerate(grasps):
-            pick = _choose_contacts(*hits[k], mapped[k, 0], mapped[k, 1])
+        for g, (reason, pick) in zip(grasps, picks, strict=True):
             secs = (time.perf_counter() - start) / n
-            if pick is None:
-                out.append(self._failure(g, "no_intersection", method, source_mesh, source_segment, target, alignment, secs))
-                continue
-            (p1, t1), (p2, t2) = pick
-            local = np.array([t1, t2])
-            glob = tgt.faces[local]
-            b = barycentric_of(tgt.surface.vertices, tgt.surface.faces, local, np.array([p1, p2]))
-            q = contacts_from_barycentric(tmesh.vertices, tmesh.faces, glob, b)
-            width = float(np.linalg.norm(q[1] - q[0]))
-            reason, new = None, None
-            if width > self.gripper.max_opening:
-                reason = "too_wide"
-            elif width <= self.gripper.min_opening:
-                reason = "too_narrow"
-            else:
-                try:
-                    # on_face snaps float32 ray hits back onto their triangles.
-                    new = Grasp(
-                        Contact.on_face(tmesh.vertices, tmesh.faces, int(glob[0]), q[0]),
-                        Contact.on_face(tmesh.vertices, tmesh.faces, int(glob[1]), q[1]),
-                    )
-                except GraspError:
+            new = None
+            if reason is None:
+                (f1, q1), (f2, q2) = pick
+                width = float(np.linalg.norm(q2 - q1))
+                if width > self.gripper.max_opening:
+                    reason = "too_wide"
+                elif width <= self.gripper.min_opening:
                     reason = "too_narrow"
+                else:
+                    try:
+                        # on_face snaps float32 ray hits back onto their triangles.
+                        new = Grasp(
+                            Contact.on_face(tmesh.vertices, tmesh.faces, int(f1), q1),
+                            Contact.on_face(tmesh.vertices, tmesh.faces, int(f2), q2),
+                        )
+                    except GraspError:
+                        reason = "too_narrow"
+            if new is None:
+                out.append(self._failure(g, reason, method, source_mesh, source_segment, target, alignment, secs))
+                continue
             out.append(
                 TransferResult(
                     source_grasp=g,
                     grasp=new,
-                    reason=reason,
+                    reason=None,
                     method=method,
                     source_mesh=source_mesh,
                     target_mesh=target[0],
@@ -390,6 +415,55 @@ class GraspTransferer:
                     seconds=secs,
                 )
             )
+        return out
+
+    def _segment_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
+        """Per line ``mapped (n, 2, 3)``: (reason, ((face, point), (face, point))) on the target segment."""
+        tgt = self._target(*target)
+        tmesh = self.meshes[target[0]]
+        out = []
+        for k, (s, pts, tris, entering) in enumerate(_line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])):
+            pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
+            if pick is None:
+                out.append(("no_intersection", None))
+                continue
+            (p1, t1), (p2, t2) = pick
+            local = np.array([t1, t2])
+            b = barycentric_of(tgt.surface.vertices, tgt.surface.faces, local, np.array([p1, p2]))
+            glob = tgt.faces[local]
+            q = contacts_from_barycentric(tmesh.vertices, tmesh.faces, glob, b)
+            out.append((None, ((glob[0], q[0]), (glob[1], q[1]))))
+        return out
+
+    def _jaw_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
+        """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``)."""
+        mesh_key, segment = target
+        if mesh_key not in self._whole:
+            m = self.meshes[mesh_key]
+            self._whole[mesh_key] = trimesh.Trimesh(m.vertices, m.faces, process=False)
+        whole = self._whole[mesh_key]
+        d = mapped[:, 1] - mapped[:, 0]
+        # Centre the jaws on the material the line crosses nearest the mapped contacts
+        # (the entering and leaving crossings of the whole mesh, as for "segment"),
+        # falling back to the mapped midpoint when it crosses none.
+        centers = mapped.mean(axis=1)
+        for k, (s, pts, tris, entering) in enumerate(_line_crossings(whole, mapped[:, 0], mapped[:, 1])):
+            pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
+            if pick is not None:
+                centers[k] = 0.5 * (pick[0][0] + pick[1][0])
+        jaws = close_jaws(whole, centers, d, self.gripper.max_opening, self.gripper.min_opening)
+        labels = self.meshes[mesh_key].labels
+        out = []
+        for k in range(len(mapped)):
+            code = JAW_FAILURES[int(jaws.failure[k])]
+            if code != "ok":
+                out.append(({"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(code, code), None))
+                continue
+            f = jaws.faces[k]
+            if segment is not None and labels is not None and not (labels[f] == segment).any():
+                out.append(("missed_segment", None))
+                continue
+            out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1]))))
         return out
 
 

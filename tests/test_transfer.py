@@ -153,3 +153,29 @@ def test_results_serialize(mugs, transferer):
     back = json.loads(text)
     assert back[0]["alignment"]["path"] in {"frame", "super4pcs", "none"}
     assert len(back[0]["transform"]) == 4
+
+
+def test_jaws_rule_closes_on_the_whole_target_and_needs_the_segment(mugs):
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    grasps = _handle_grasps(mugs[0], 6)
+    seg = GraspTransferer(meshes, params=FAST, seed=0)
+    jaws = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
+    a = seg.transfer(grasps, mugs[0].name)
+    b = jaws.transfer(grasps, mugs[0].name)
+    assert len(a) == len(b)
+    assert sum(r.ok for r in b) >= 0.8 * len(b)
+    for r in b:
+        if r.ok:
+            labels = meshes[r.target_mesh].labels
+            assert 1 in (labels[r.grasp.c1.face], labels[r.grasp.c2.face])
+            assert r.grasp.width <= GripperSpec().max_opening
+    # A line through a handle grasp of mesh 1 itself: on the handle segment it closes,
+    # aimed at the body segment it touches no body face.
+    own = _handle_grasps(mugs[1], 1)[0]
+    line = np.array([[own.c1.point, own.c2.point]])
+    (reason, pick), = jaws._jaw_contacts(line, (mugs[1].name, 1))
+    assert reason is None and {pick[0][0], pick[1][0]} == {own.c1.face, own.c2.face}
+    (reason, pick), = jaws._jaw_contacts(line, (mugs[1].name, 0))
+    assert reason == "missed_segment" and pick is None
+    with pytest.raises(ParameterError, match="contacts"):
+        GraspTransferer(meshes, contacts="nearest")
