@@ -416,6 +416,9 @@ def experiment(
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Processes for the segmentation.")] = 1,
     resume: Annotated[bool, typer.Option("--resume", help="Keep categories an earlier run finished.")] = False,
+    contacts: Annotated[
+        str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")
+    ] = "jaws",
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -423,7 +426,8 @@ def experiment(
 
     try:
         config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
-                                  longest_extent=longest, jobs=jobs, gripper=GripperSpec(max_opening=max_opening))
+                                  longest_extent=longest, jobs=jobs, contacts=contacts,
+                                  gripper=GripperSpec(max_opening=max_opening))
         if synthetic:
             from segxfer.datasets.synthetic import make_category
 

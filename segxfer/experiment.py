@@ -93,6 +93,10 @@ class ExperimentConfig:
         Metres; every mesh is scaled so its oriented bounding box's longest side is this.
     jobs : int
         Processes for the segmentation.
+    contacts : {"jaws", "segment"}
+        How target contacts are chosen (:class:`segxfer.transfer.GraspTransferer`):
+        by closing the jaws along the mapped line on the target mesh (at least one
+        contact on the target segment), or on the target segment alone.
     """
 
     sources: int = 5
@@ -101,6 +105,7 @@ class ExperimentConfig:
     replan: bool = False
     longest_extent: float = DEFAULT_LONGEST_EXTENT
     jobs: int = 1
+    contacts: str = "jaws"
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -113,6 +118,10 @@ class ExperimentConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ParameterError(f"ExperimentConfig.{name} must be an integer >= 1, got {value!r}")
+        from segxfer.transfer import CONTACT_RULES
+
+        if self.contacts not in CONTACT_RULES:
+            raise ParameterError(f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ParameterError(f"ExperimentConfig.seed must be a non-negative integer, got {self.seed!r}")
 
@@ -178,7 +187,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     timing = {"segmentation": t_seg}
     for method in METHODS:
         t0 = time.perf_counter()
-        tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed)
+        tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed,
+                             contacts=config.contacts)
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))
@@ -225,6 +235,10 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                 "seconds": float(res.seconds),
             }
             if res.ok:
+                if res.target_segment is not None:
+                    lab = meshes[res.target_mesh].labels
+                    rec["both_on_segment"] = bool(lab[res.grasp.c1.face] == res.target_segment
+                                                  and lab[res.grasp.c2.face] == res.target_segment)
                 rec["r_transfer"] = float(r_new[j])
                 rec["delta_r"] = float(r_new[j]) - r0
                 if config.replan:
@@ -288,8 +302,10 @@ def summarize(records: list[dict], replan: bool) -> dict:
             for r in m:
                 if not r["ok"]:
                     reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+            both = [r["both_on_segment"] for r in ok if r.get("both_on_segment") is not None]
             row[method] = {
                 "attempts": len(m), "successes": len(ok), "success_rate": len(ok) / len(m) if m else None,
+                "both_contacts_on_segment": (sum(both) / len(both)) if both else None,
                 "delta_r": _stats([r["delta_r"] for r in ok]), "failures": reasons,
             }
             if replan:
@@ -317,11 +333,14 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         f"{meta.get('seconds', 0):.0f} s",
         "",
         "ΔR = R(transferred) − R(original) over successful transfers; CI = 95 % Welch confidence "
-        "interval of mean ΔR(segment) − mean ΔR(full).",
+        "interval of mean ΔR(segment) − mean ΔR(full). Target contacts: "
+        + ("jaws closed along the mapped line on the target mesh, at least one contact on the target "
+           "segment; 'both on segment' is the share of successes with both there."
+           if config.contacts == "jaws" else "on the target segment alone (both contacts there)."),
         "",
     ]
-    head = "| category | method | attempts | successes | success rate | mean ΔR | sd ΔR |"
-    sep = "|---|---|---|---|---|---|---|"
+    head = "| category | method | attempts | successes | success rate | both on segment | mean ΔR | sd ΔR |"
+    sep = "|---|---|---|---|---|---|---|---|"
     if config.replan:
         head += " mean ΔR re-planned | sd |"
         sep += "---|---|"
@@ -333,6 +352,7 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             s = row[method]
             cells = [f"**{cat}**" if cat == "all" else cat, method, str(s["attempts"]), str(s["successes"]),
                      "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
+                     "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
                      _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"])]
             if config.replan:
                 cells += [_f(s["delta_r_replanned"]["mean"]), _f(s["delta_r_replanned"]["sd"])]
