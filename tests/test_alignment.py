@@ -222,3 +222,17 @@ def test_paper_variant_runs_super4pcs_on_every_pair(handle):
     assert a.super4pcs_ran and a.path in ("super4pcs", "none")
     params = AlignmentParams.paper(s4pcs_samples=50)
     assert params.s4pcs_samples == 50 and not params.frame_path and params.always_super4pcs
+
+
+def test_alignment_with_the_super4pcs_fallback_is_deterministic(handle):
+    v, f, faces = handle
+    moved, _, _ = _moved(v, 8)
+    params = AlignmentParams(always_super4pcs=True)
+    runs = []
+    for _ in range(2):
+        rng = np.random.default_rng(8)
+        src, tgt = segment_cloud(v, f, faces, rng), segment_cloud(moved, f, faces, rng)
+        runs.append(align_clouds(src, tgt, params, np.random.default_rng(1)))
+    assert runs[0].super4pcs_ran and runs[1].super4pcs_ran
+    np.testing.assert_array_equal(runs[0].matrix, runs[1].matrix)
+    assert runs[0].cost == runs[1].cost and runs[0].path == runs[1].path
