@@ -419,6 +419,7 @@ def experiment(
     contacts: Annotated[
         str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")
     ] = "jaws",
+    repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 16,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -427,6 +428,7 @@ def experiment(
     try:
         config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
                                   longest_extent=longest, jobs=jobs, contacts=contacts,
+                                  repair=repair if contacts == "jaws" else 0,
                                   gripper=GripperSpec(max_opening=max_opening))
         if synthetic:
             from segxfer.datasets.synthetic import make_category

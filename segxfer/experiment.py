@@ -93,6 +93,9 @@ class ExperimentConfig:
         Metres; every mesh is scaled so its oriented bounding box's longest side is this.
     jobs : int
         Processes for the segmentation.
+    repair : int
+        Nearby lines tried when a mapped line fails (``contacts="jaws"`` only;
+        0 = off). Success rates are reported with and without the repaired ones.
     contacts : {"jaws", "segment"}
         How target contacts are chosen (:class:`segxfer.transfer.GraspTransferer`):
         by closing the jaws along the mapped line on the target mesh (at least one
@@ -106,6 +109,7 @@ class ExperimentConfig:
     longest_extent: float = DEFAULT_LONGEST_EXTENT
     jobs: int = 1
     contacts: str = "jaws"
+    repair: int = 16
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -122,6 +126,8 @@ class ExperimentConfig:
 
         if self.contacts not in CONTACT_RULES:
             raise ParameterError(f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}")
+        if self.repair and self.contacts != "jaws":
+            raise ParameterError("ExperimentConfig.repair needs contacts='jaws'")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ParameterError(f"ExperimentConfig.seed must be a non-negative integer, got {self.seed!r}")
 
@@ -188,7 +194,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     for method in METHODS:
         t0 = time.perf_counter()
         tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed,
-                             contacts=config.contacts)
+                             contacts=config.contacts, repair=config.repair)
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))
@@ -232,7 +238,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                 "target_segment": res.target_segment, "ok": res.ok, "reason": res.reason,
                 "r_source": r0, "r_transfer": None, "delta_r": None,
                 "lcp": None if not np.isfinite(res.lcp) else float(res.lcp), "path": res.path,
-                "seconds": float(res.seconds),
+                "seconds": float(res.seconds), "repaired": bool(res.repaired),
             }
             if res.ok:
                 if res.target_segment is not None:
@@ -303,8 +309,11 @@ def summarize(records: list[dict], replan: bool) -> dict:
                 if not r["ok"]:
                     reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
             both = [r["both_on_segment"] for r in ok if r.get("both_on_segment") is not None]
+            direct = [r for r in ok if not r.get("repaired")]
             row[method] = {
                 "attempts": len(m), "successes": len(ok), "success_rate": len(ok) / len(m) if m else None,
+                "successes_unrepaired": len(direct),
+                "success_rate_unrepaired": len(direct) / len(m) if m else None,
                 "both_contacts_on_segment": (sum(both) / len(both)) if both else None,
                 "delta_r": _stats([r["delta_r"] for r in ok]), "failures": reasons,
             }
@@ -336,11 +345,15 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         "interval of mean ΔR(segment) − mean ΔR(full). Target contacts: "
         + ("jaws closed along the mapped line on the target mesh, at least one contact on the target "
            "segment; 'both on segment' is the share of successes with both there."
-           if config.contacts == "jaws" else "on the target segment alone (both contacts there)."),
+           if config.contacts == "jaws" else "on the target segment alone (both contacts there).")
+        + (f" Repair: when the mapped line fails, the nearest of {config.repair} lines within "
+           "0.15 target-segment radii and 20° that works; 'without repair' counts the mapped lines only."
+           if config.repair else ""),
         "",
     ]
-    head = "| category | method | attempts | successes | success rate | both on segment | mean ΔR | sd ΔR |"
-    sep = "|---|---|---|---|---|---|---|---|"
+    head = ("| category | method | attempts | successes | success rate | without repair | both on segment "
+            "| mean ΔR | sd ΔR |")
+    sep = "|---|---|---|---|---|---|---|---|---|"
     if config.replan:
         head += " mean ΔR re-planned | sd |"
         sep += "---|---|"
@@ -352,6 +365,7 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             s = row[method]
             cells = [f"**{cat}**" if cat == "all" else cat, method, str(s["attempts"]), str(s["successes"]),
                      "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
+                     "—" if s["success_rate_unrepaired"] is None else f"{100 * s['success_rate_unrepaired']:.1f} %",
                      "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
                      _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"])]
             if config.replan:

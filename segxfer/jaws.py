@@ -24,7 +24,7 @@ import trimesh
 
 from segxfer.errors import ParameterError
 
-__all__ = ["JAW_FAILURES", "JawContacts", "close_jaws"]
+__all__ = ["JAW_FAILURES", "JawContacts", "close_jaws", "lines_near"]
 
 #: Codes of :attr:`JawContacts.failure` (0 = closed on the object).
 JAW_FAILURES = {
@@ -160,3 +160,28 @@ def close_jaws(
     failure[inside.reshape(2, n).T.any(axis=1)] = 3
     failure[~valid] = 1
     return JawContacts(f2.copy(), p2.copy(), n2.copy(), failure)
+
+
+def lines_near(
+    center: np.ndarray, axis: np.ndarray, radius: float, max_angle: float, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` grasp lines near one: centers uniform in the ball of ``radius`` about
+    ``center (3,)``, unit axes uniform on the spherical cap of half-angle
+    ``max_angle`` (radians) about the unit ``axis (3,)``.
+
+    Returns
+    -------
+    centers, axes : (n, 3) float64
+    """
+    d = rng.normal(size=(n, 3))
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+    centers = center + d * (radius * rng.random(n) ** (1.0 / 3.0))[:, None]
+    cos_t = 1.0 - rng.random(n) * (1.0 - np.cos(max_angle))
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t**2))
+    phi = rng.random(n) * 2 * np.pi
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    w = np.cross(axis, u)
+    axes = cos_t[:, None] * axis + sin_t[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+    return centers, axes

@@ -26,7 +26,7 @@ import trimesh
 
 from segxfer.errors import ParameterError
 from segxfer.grasp import Contact, Grasp, GraspError, GripperSpec
-from segxfer.jaws import close_jaws
+from segxfer.jaws import close_jaws, lines_near
 from segxfer.robustness import RobustnessParams, robustness
 
 __all__ = ["ReplanParams", "ReplanResult", "replan_grasp"]
@@ -86,25 +86,6 @@ class ReplanResult:
         return self.robustness_after > self.robustness_before
 
 
-def _perturbed_axes(axis: np.ndarray, max_angle: float, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) unit axes uniform on the spherical cap of half-angle ``max_angle`` about ``axis (3,)``."""
-    cos_t = 1.0 - rng.random(n) * (1.0 - np.cos(max_angle))
-    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t**2))
-    phi = rng.random(n) * 2 * np.pi
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(axis, helper)
-    u /= np.linalg.norm(u)
-    w = np.cross(axis, u)
-    return cos_t[:, None] * axis + sin_t[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
-
-
-def _ball(radius: float, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) points uniform in a ball of ``radius``."""
-    d = rng.normal(size=(n, 3))
-    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
-    return d * (radius * rng.random(n) ** (1.0 / 3.0))[:, None]
-
-
 def replan_grasp(
     mesh: trimesh.Trimesh,
     grasp: Grasp,
@@ -137,8 +118,9 @@ def replan_grasp(
     rng = np.random.default_rng(seed)
     center, axis = np.asarray(grasp.center, dtype=np.float64), np.asarray(grasp.axis, dtype=np.float64)
     k = params.n_candidates
-    centers = np.vstack([center, center + _ball(params.radius, k, rng)])
-    axes = np.vstack([axis, _perturbed_axes(axis, params.max_angle, k, rng)])
+    near_c, near_a = lines_near(center, axis, params.radius, params.max_angle, k, rng)
+    centers = np.vstack([center, near_c])
+    axes = np.vstack([axis, near_a])
     jaws = close_jaws(mesh, centers, axes, gripper.max_opening, gripper.min_opening)
     keep = jaws.ok.copy()
     keep[0] = True  # the original is always a candidate

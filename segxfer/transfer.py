@@ -54,7 +54,7 @@ from segxfer.grasp import (
     barycentric_of,
     contacts_from_barycentric,
 )
-from segxfer.jaws import JAW_FAILURES, close_jaws
+from segxfer.jaws import JAW_FAILURES, close_jaws, lines_near
 
 __all__ = [
     "CONTACT_RULES",
@@ -135,6 +135,9 @@ class TransferResult:
         Which alignment path found it: ``"frame"``, ``"super4pcs"`` or ``"none"``.
     seconds : float
         Time of this transfer, the pair's alignment included when it was computed for it.
+    repaired : bool
+        The mapped line itself failed and the grasp is the nearest working line
+        found by the repair search (``GraspTransferer(repair=...)``).
     """
 
     source_grasp: Grasp
@@ -150,6 +153,7 @@ class TransferResult:
     rms: float
     path: str
     seconds: float
+    repaired: bool = False
 
     @property
     def ok(self) -> bool:
@@ -169,6 +173,7 @@ class TransferResult:
             "transform": self.transform.tolist(),
             "alignment": {"lcp": self.lcp, "rms": self.rms, "path": self.path},
             "seconds": self.seconds,
+            "repaired": self.repaired,
         }
 
 
@@ -200,6 +205,11 @@ class GraspTransferer:
         notes): ``"segment"`` intersects it with the target segment alone,
         ``"jaws"`` closes the gripper's jaws along it on the whole target mesh
         and asks that at least one contact touch the target segment.
+    repair : int
+        With ``"jaws"``: when the mapped line fails, try this many lines near it
+        (center within ``repair_radius`` times the target segment's RMS radius,
+        axis within ``repair_angle`` radians; seeded) and keep the nearest that
+        works (``TransferResult.repaired``). 0 = off.
     """
 
     def __init__(
@@ -210,9 +220,20 @@ class GraspTransferer:
         n_points: int = 2000,
         seed: int = 0,
         contacts: str = "segment",
+        repair: int = 0,
+        repair_radius: float = 0.15,
+        repair_angle: float = float(np.radians(20.0)),
     ):
         if contacts not in CONTACT_RULES:
             raise ParameterError(f"contacts must be one of {CONTACT_RULES}, got {contacts!r}")
+        if not (isinstance(repair, (int, np.integer)) and repair >= 0):
+            raise ParameterError(f"repair must be an integer >= 0, got {repair!r}")
+        if repair and contacts != "jaws":
+            raise ParameterError("repair needs contacts='jaws' (it re-closes the jaws on nearby lines)")
+        if not (repair_radius >= 0 and 0 <= repair_angle <= np.pi / 2):
+            raise ParameterError(f"need repair_radius >= 0 and 0 <= repair_angle <= pi/2, got "
+                                 f"{repair_radius!r}, {repair_angle!r}")
+        self.repair, self.repair_radius, self.repair_angle = int(repair), float(repair_radius), float(repair_angle)
         self.meshes = dict(meshes)
         self.gripper = gripper or GripperSpec()
         self.params = params or AlignmentParams()
@@ -376,7 +397,7 @@ class GraspTransferer:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
         out = []
-        for g, (reason, pick) in zip(grasps, picks, strict=True):
+        for g, (reason, pick, repaired) in zip(grasps, picks, strict=True):
             secs = (time.perf_counter() - start) / n
             new = None
             if reason is None:
@@ -413,6 +434,7 @@ class GraspTransferer:
                     rms=alignment.rms,
                     path=alignment.path,
                     seconds=secs,
+                    repaired=repaired,
                 )
             )
         return out
@@ -425,14 +447,14 @@ class GraspTransferer:
         for k, (s, pts, tris, entering) in enumerate(_line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])):
             pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
             if pick is None:
-                out.append(("no_intersection", None))
+                out.append(("no_intersection", None, False))
                 continue
             (p1, t1), (p2, t2) = pick
             local = np.array([t1, t2])
             b = barycentric_of(tgt.surface.vertices, tgt.surface.faces, local, np.array([p1, p2]))
             glob = tgt.faces[local]
             q = contacts_from_barycentric(tmesh.vertices, tmesh.faces, glob, b)
-            out.append((None, ((glob[0], q[0]), (glob[1], q[1]))))
+            out.append((None, ((glob[0], q[0]), (glob[1], q[1])), False))
         return out
 
     def _jaw_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
@@ -453,18 +475,52 @@ class GraspTransferer:
                 centers[k] = 0.5 * (pick[0][0] + pick[1][0])
         jaws = close_jaws(whole, centers, d, self.gripper.max_opening, self.gripper.min_opening)
         labels = self.meshes[mesh_key].labels
+        on = None
+        if segment is not None and labels is not None:
+            on = labels == segment
         out = []
         for k in range(len(mapped)):
             code = JAW_FAILURES[int(jaws.failure[k])]
-            if code != "ok":
-                out.append(({"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(code, code), None))
-                continue
             f = jaws.faces[k]
-            if segment is not None and labels is not None and not (labels[f] == segment).any():
-                out.append(("missed_segment", None))
-                continue
-            out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1]))))
+            if code != "ok":
+                out.append(({"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(code, code), None, False))
+            elif on is not None and not on[f].any():
+                out.append(("missed_segment", None, False))
+            else:
+                out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1])), False))
+        failed = [k for k, o in enumerate(out) if o[0] is not None]
+        if self.repair and failed:
+            self._repair(out, failed, whole, centers, d, on, target, mapped)
         return out
+
+    def _repair(self, out, failed, whole, centers, d, on, target, mapped) -> None:
+        """Replace failed entries of ``out`` by the nearest working line, when one is found."""
+        m = self.repair
+        rng = np.random.default_rng(_stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes()))
+        radius = self.repair_radius * self.cloud(*target).size
+        unit = d[failed] / np.maximum(np.linalg.norm(d[failed], axis=1, keepdims=True), 1e-300)
+        cand_c, cand_a, cost = [], [], []
+        for i, k in enumerate(failed):
+            c, a = lines_near(centers[k], unit[i], radius, self.repair_angle, m, rng)
+            cand_c.append(c)
+            cand_a.append(a)
+            # Nearest first: centre displacement and axis angle, each relative to its bound.
+            shift = np.linalg.norm(c - centers[k], axis=1) / max(radius, 1e-300)
+            angle = np.arccos(np.clip(a @ unit[i], -1.0, 1.0)) / max(self.repair_angle, 1e-300)
+            cost.append(shift + angle)
+        jaws = close_jaws(whole, np.concatenate(cand_c), np.concatenate(cand_a), self.gripper.max_opening,
+                          self.gripper.min_opening)
+        good = jaws.ok.reshape(len(failed), m)
+        faces = jaws.faces.reshape(len(failed), m, 2)
+        points = jaws.points.reshape(len(failed), m, 2, 3)
+        if on is not None:
+            good &= on[np.maximum(faces, 0)].any(axis=2)
+        for i, k in enumerate(failed):
+            if not good[i].any():
+                continue
+            j = int(np.flatnonzero(good[i])[np.argmin(cost[i][good[i]])])
+            f, p = faces[i, j], points[i, j]
+            out[k] = (None, ((f[0], p[0]), (f[1], p[1])), True)
 
 
 def _line_crossings(mesh: trimesh.Trimesh, a: np.ndarray, b: np.ndarray):

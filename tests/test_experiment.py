@@ -31,8 +31,8 @@ def test_outputs_and_the_papers_columns(run):
                  "categories/table.json"):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
-    for col in ("attempts", "successes", "success rate", "mean ΔR", "sd ΔR", "CI of difference",
-                "mean ΔR re-planned"):
+    for col in ("attempts", "successes", "success rate", "without repair", "mean ΔR", "sd ΔR",
+                "CI of difference", "mean ΔR re-planned"):
         assert col in report
     data = json.loads((out / "results.json").read_text())
     recs = data["records"]
@@ -52,6 +52,8 @@ def test_outputs_and_the_papers_columns(run):
     s = data["summary"]["all"]["segment"]
     assert s["attempts"] == sum(r["method"] == "segment" for r in recs)
     assert s["successes"] == sum(r["method"] == "segment" and r["ok"] for r in recs)
+    assert s["successes_unrepaired"] == sum(r["method"] == "segment" and r["ok"] and not r["repaired"]
+                                            for r in recs)
     assert "segment" in res.output and "full" in res.output
 
 

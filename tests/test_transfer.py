@@ -173,9 +173,29 @@ def test_jaws_rule_closes_on_the_whole_target_and_needs_the_segment(mugs):
     # aimed at the body segment it touches no body face.
     own = _handle_grasps(mugs[1], 1)[0]
     line = np.array([[own.c1.point, own.c2.point]])
-    (reason, pick), = jaws._jaw_contacts(line, (mugs[1].name, 1))
-    assert reason is None and {pick[0][0], pick[1][0]} == {own.c1.face, own.c2.face}
-    (reason, pick), = jaws._jaw_contacts(line, (mugs[1].name, 0))
+    (reason, pick, repaired), = jaws._jaw_contacts(line, (mugs[1].name, 1))
+    assert reason is None and not repaired and {pick[0][0], pick[1][0]} == {own.c1.face, own.c2.face}
+    (reason, pick, _), = jaws._jaw_contacts(line, (mugs[1].name, 0))
     assert reason == "missed_segment" and pick is None
+
+
+def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
+    box = trimesh.creation.box((0.04, 0.06, 0.2))
+    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
+                                  np.array([0]))}
+    # A line across x passing 2 mm beside the box (|y| = 0.032 > 0.03): the jaws meet nothing.
+    line = np.array([[[-0.02, 0.032, 0.0], [0.02, 0.032, 0.0]]])
+    plain = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
+    (reason, _, _), = plain._jaw_contacts(line, ("box", 0))
+    assert reason == "no_intersection"
+    tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", repair=32)
+    (fixed, pick, repaired), = tr._jaw_contacts(line, ("box", 0))
+    assert fixed is None and repaired
+    p1, p2 = pick[0][1], pick[1][1]
+    assert abs(p1[1]) <= 0.03 + 1e-9 and np.linalg.norm(p2 - p1) <= GripperSpec().max_opening
+    # Nearest working line: its centre within the repair radius of the mapped one.
+    assert np.linalg.norm(0.5 * (p1 + p2) - [0.0, 0.032, 0.0]) < 0.15 * tr.cloud("box", 0).size + 0.03
+    with pytest.raises(ParameterError, match="repair"):
+        GraspTransferer(meshes, contacts="segment", repair=4)
     with pytest.raises(ParameterError, match="contacts"):
         GraspTransferer(meshes, contacts="nearest")
