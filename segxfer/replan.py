@@ -50,7 +50,7 @@ class ReplanParams:
 
     radius: float = 0.01
     max_angle: float = np.radians(20.0)
-    n_candidates: int = 24
+    n_candidates: int = 48
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.radius) and self.radius >= 0):
