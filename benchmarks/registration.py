@@ -36,6 +36,7 @@ Measures, on real segments of the four PSB categories of the paper:
 
     python benchmarks/registration.py
     python benchmarks/registration.py --categories cup,bearing --meshes-per-category 2 --trials 3
+    python benchmarks/registration.py --align-params '{"super4pcs": false}' --no-super4pcs
 
 Segments are segxfer's own (``segment_category`` on each category's 20 meshes,
 ``--jobs`` processes, before the timing starts; per-face labels cached under
@@ -669,6 +670,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="stop a category's cross-mesh pairs after this many seconds (default 45)")
     parser.add_argument("--no-cross", action="store_true", help="skip the cross-mesh pairs")
     parser.add_argument("--no-super4pcs", action="store_true", help="skip Super4PCS alone")
+    parser.add_argument("--align-params", default="{}",
+                        help='AlignmentParams overrides as JSON, e.g. \'{"super4pcs": false}\'')
     parser.add_argument("--json", default=None, help="write all figures to this file")
     args = parser.parse_args(argv)
     command = "python benchmarks/registration.py" + "".join(
@@ -686,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cats = [c for c in args.categories.split(",") if c]
     cache_dir = Path(args.cache_dir) if args.cache_dir else None
-    params = AlignmentParams(**json.loads(os.environ.get('SEGXFER_ALIGN_PARAMS', '{}')))
+    params = AlignmentParams(**json.loads(args.align_params))
     load = {"start": os.getloadavg()}
 
     # ---- segment (several processes), before pinning to one core
