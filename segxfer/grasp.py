@@ -70,6 +70,7 @@ import numpy as np
 import trimesh
 
 from segxfer.errors import ParameterError, SegxferError
+from segxfer.jaws import first_hits
 
 __all__ = [
     "AXIS_ATOL",
@@ -1056,26 +1057,9 @@ def _first_hits(
     location : (n, 3) float64
         Hit point (on the hit face's plane, float64), NaN where nothing is hit.
     """
-    n = len(origins)
-    face = np.full(n, -1, dtype=np.int64)
-    location = np.full((n, 3), np.nan)
-    index_tri, index_ray, hits = mesh.ray.intersects_id(
-        ray_origins=origins,
-        ray_directions=directions,
-        multiple_hits=False,
-        return_locations=True,
-    )
-    index_tri = np.asarray(index_tri, dtype=np.int64)
-    index_ray = np.asarray(index_ray, dtype=np.int64)
-    hits = np.asarray(hits, dtype=np.float64).reshape(-1, 3)
-    if len(index_ray) == 0:
-        return face, location
-    t = np.einsum("ij,ij->i", hits - origins[index_ray], directions[index_ray])
-    keep = t <= max_distance
-    index_tri, index_ray, hits, t = index_tri[keep], index_ray[keep], hits[keep], t[keep]
-    # one hit per ray: the nearest (intersectors may report ties on shared edges)
-    order = np.lexsort((t, index_ray))
-    first = order[np.r_[True, np.diff(index_ray[order]) != 0]] if len(order) else order
-    face[index_ray[first]] = index_tri[first]
-    location[index_ray[first]] = hits[first]
+    face, location = first_hits(mesh, origins, directions)
+    t = np.einsum("ij,ij->i", location - origins, directions)
+    far = (face >= 0) & ~(t <= max_distance)
+    face[far] = -1
+    location[far] = np.nan
     return face, location

@@ -24,7 +24,7 @@ import trimesh
 
 from segxfer.errors import ParameterError
 
-__all__ = ["JAW_FAILURES", "JawContacts", "close_jaws", "lines_near"]
+__all__ = ["JAW_FAILURES", "JawContacts", "close_jaws", "first_hits", "lines_near"]
 
 #: Codes of :attr:`JawContacts.failure` (0 = closed on the object).
 JAW_FAILURES = {
@@ -68,8 +68,21 @@ class JawContacts:
         return np.linalg.norm(self.points[:, 1] - self.points[:, 0], axis=1)
 
 
-def _rays(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First hit (face, point) of each ray; -1 / NaN where none."""
+def first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First surface hit of each ray (``mesh.ray``: embreex when available).
+
+    Parameters
+    ----------
+    origins, directions : (n, 3) float64
+        Ray origins and unit directions.
+
+    Returns
+    -------
+    face : (n,) int64
+        Face hit first, -1 where none.
+    point : (n, 3) float64
+        Hit point, recomputed in float64 on the hit face's plane; NaN where none.
+    """
     n = len(origins)
     face = np.full(n, -1, dtype=np.int64)
     point = np.full((n, 3), np.nan)
@@ -138,7 +151,7 @@ def close_jaws(
     tol = 1e-6 * float(np.linalg.norm(mesh.extents))
     origins = np.concatenate([centers - half * unit, centers + half * unit])
     directions = np.concatenate([unit, -unit])
-    face, point = _rays(mesh, origins, directions)
+    face, point = first_hits(mesh, origins, directions)
     t = np.einsum("ij,ij->i", point - origins, directions)
     # A jaw that starts inside the solid first meets a face from behind, near or far.
     met = face >= 0

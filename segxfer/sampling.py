@@ -42,7 +42,7 @@ import trimesh
 
 from segxfer.errors import ParameterError
 from segxfer.grasp import Grasp, GraspError, GripperSpec
-from segxfer.jaws import close_jaws
+from segxfer.jaws import close_jaws, first_hits
 
 __all__ = ["SampleResult", "SamplerParams", "in_friction_cone", "sample_antipodal_grasps"]
 
@@ -250,30 +250,6 @@ def _sample_points(
     return pick, points
 
 
-def _first_hits(
-    mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(n,) bool`` hit mask and ``(n, 3) float64`` first hit point of each ray (NaN if none)."""
-    n = len(origins)
-    point = np.full((n, 3), np.nan)
-    hit = np.zeros(n, dtype=bool)
-    if n == 0:
-        return hit, point
-    _, ray, loc = mesh.ray.intersects_id(
-        ray_origins=origins, ray_directions=directions, multiple_hits=False, return_locations=True
-    )
-    ray = np.asarray(ray, dtype=np.int64)
-    loc = np.asarray(loc, dtype=np.float64).reshape(-1, 3)
-    if len(ray) == 0:
-        return hit, point
-    t = np.einsum("ij,ij->i", loc - origins[ray], directions[ray])
-    order = np.lexsort((t, ray))
-    first = order[np.r_[True, np.diff(ray[order]) != 0]]
-    hit[ray[first]] = True
-    point[ray[first]] = loc[first]
-    return hit, point
-
-
 def _axis_angle_close(
     centers: np.ndarray,
     axes: np.ndarray,
@@ -411,7 +387,8 @@ def sample_antipodal_grasps(
         candidates += k
         local, points = _sample_points(triangles, cdf, k, rng)
         axes = _cone_directions(-face_normals[subset[local]], half_angle, rng)
-        hit, opposite = _first_hits(mesh, points + eps * axes, axes)
+        face, opposite = first_hits(mesh, points + eps * axes, axes)
+        hit = face >= 0
         if not hit.any():
             continue
         points, axes, opposite = points[hit], axes[hit], opposite[hit]
