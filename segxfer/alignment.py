@@ -292,7 +292,7 @@ class AlignmentParams:
         ``s4pcs_max_time`` bounds its search in seconds, None = no bound, and
         makes results depend on the machine's speed). The fallback searches one
         base: on 160 PSB cross-mesh pairs it found a better pose as often as an
-        unbounded search (30 vs 28 pairs gaining > 0.05 LCP), in a quarter of the time.
+        unbounded search (30 vs 29 of 160 pairs gaining > 0.05 LCP), in a fraction of the time.
     """
 
     delta: float = 2.5
