@@ -1,0 +1,135 @@
+"""Engines, sessions and schema upgrades.
+
+SQLite engines get ``journal_mode=WAL``, ``foreign_keys=ON`` and a ``busy_timeout`` on
+every connection, and real transactions (``BEGIN`` emitted by SQLAlchemy rather than
+by the sqlite3 module, so DDL and SAVEPOINTs are transactional). ``postgresql://``
+URLs use psycopg 3.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import URL, Connection, Engine, create_engine, event, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxferd.store.settings import StoreSettings
+
+__all__ = [
+    "SQLITE_BUSY_TIMEOUT_MS",
+    "alembic_config",
+    "downgrade",
+    "make_engine",
+    "make_sessionmaker",
+    "normalize_url",
+    "session_scope",
+    "upgrade",
+]
+
+log = logging.getLogger(__name__)
+
+#: How long a SQLite connection waits for a lock before failing (milliseconds).
+SQLITE_BUSY_TIMEOUT_MS = 10_000
+
+#: Where the packaged Alembic environment lives (``package:directory``).
+SCRIPT_LOCATION = "segxferd:migrations"
+
+
+def normalize_url(url: str | URL | None = None) -> URL:
+    """``url`` (default :class:`StoreSettings`' URL) with ``postgresql`` → psycopg 3."""
+    u = make_url(url if url is not None else StoreSettings().database_url)
+    if u.drivername in ("postgresql", "postgres"):
+        u = u.set(drivername="postgresql+psycopg")
+    return u
+
+
+def _sqlite_setup(engine: Engine) -> None:
+    memory = engine.url.database in (None, "", ":memory:")
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+        dbapi_conn.isolation_level = None  # SQLAlchemy emits BEGIN itself (see below)
+        cur = dbapi_conn.cursor()
+        try:
+            if not memory:
+                cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+        finally:
+            cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Connection) -> None:
+        conn.exec_driver_sql("BEGIN")
+
+
+def make_engine(url: str | URL | None = None, **kwargs: Any) -> Engine:
+    """An engine for ``url`` (default from :class:`StoreSettings`).
+
+    For a SQLite file the parent directory is created. ``kwargs`` go to
+    :func:`sqlalchemy.create_engine`.
+    """
+    u = normalize_url(url)
+    if u.get_backend_name() == "sqlite":
+        if u.database and u.database != ":memory:" and not u.database.startswith("file:"):
+            Path(u.database).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(u, **kwargs)
+        _sqlite_setup(engine)
+        return engine
+    kwargs.setdefault("pool_pre_ping", True)
+    return create_engine(u, **kwargs)
+
+
+def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    """A session factory on ``engine`` (objects stay usable after commit)."""
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+@contextmanager
+def session_scope(factory: sessionmaker[Session] | Engine) -> Iterator[Session]:
+    """One transaction: commit on success, roll back on error, always close."""
+    if isinstance(factory, Engine):
+        factory = make_sessionmaker(factory)
+    with factory() as session, session.begin():
+        yield session
+
+
+def alembic_config(url: str | URL | None = None, connection: Connection | None = None) -> Config:
+    """An Alembic config for the packaged migrations, without an ini file.
+
+    ``connection`` (if given) is used as is; else ``url`` (default from settings).
+    """
+    cfg = Config()
+    cfg.set_main_option("script_location", SCRIPT_LOCATION)
+    if connection is not None:
+        cfg.attributes["connection"] = connection
+    else:
+        cfg.attributes["url"] = normalize_url(url)
+    return cfg
+
+
+def _run(fn: Any, target: str | URL | Engine | None, revision: str) -> None:
+    if isinstance(target, Engine):
+        with target.connect() as conn:
+            fn(alembic_config(connection=conn), revision)
+            conn.commit()
+    else:
+        fn(alembic_config(url=target), revision)
+
+
+def upgrade(target: str | URL | Engine | None = None, revision: str = "head") -> None:
+    """Run ``alembic upgrade <revision>`` on a URL (default from settings) or an engine."""
+    log.info("upgrading database schema to %s", revision)
+    _run(command.upgrade, target, revision)
+
+
+def downgrade(target: str | URL | Engine | None = None, revision: str = "base") -> None:
+    """Run ``alembic downgrade <revision>`` on a URL (default from settings) or an engine."""
+    log.info("downgrading database schema to %s", revision)
+    _run(command.downgrade, target, revision)
