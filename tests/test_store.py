@@ -7,20 +7,17 @@ server at 127.0.0.1:5432); those cases are skipped when the server is unreachabl
 from __future__ import annotations
 
 import hashlib
-import os
-import secrets
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import Engine, func, inspect, literal, select, text
-from sqlalchemy.exc import IntegrityError, OperationalError, StatementError
+from sqlalchemy.exc import IntegrityError, StatementError
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.store import NumpyArchive, NumpyArray
-from segxferd.store.db import downgrade, make_engine, make_sessionmaker, session_scope, upgrade
+from segxferd.store.db import downgrade, make_engine, session_scope, upgrade
 from segxferd.store.models import (
     Category,
     Cluster,
@@ -37,42 +34,8 @@ from segxferd.store.models import (
     metadata,
 )
 
-PG_URL = os.environ.get("SEGXFER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def engine(request: pytest.FixtureRequest, tmp_path) -> Iterator[Engine]:
-    """An engine on an empty database: a SQLite file, or a fresh Postgres schema."""
-    if request.param == "sqlite":
-        eng = make_engine(f"sqlite:///{tmp_path / 'store.db'}")
-        yield eng
-        eng.dispose()
-        return
-    admin = make_engine(PG_URL, connect_args={"connect_timeout": 3})
-    try:
-        with admin.connect():
-            pass
-    except OperationalError as exc:
-        admin.dispose()
-        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
-    schema = f"segxfer_test_{secrets.token_hex(6)}"
-    with admin.begin() as conn:
-        conn.exec_driver_sql(f'CREATE SCHEMA "{schema}"')
-    eng = make_engine(PG_URL, connect_args={"options": f"-csearch_path={schema}"})
-    try:
-        yield eng
-    finally:
-        eng.dispose()
-        with admin.begin() as conn:
-            conn.exec_driver_sql(f'DROP SCHEMA "{schema}" CASCADE')
-        admin.dispose()
-
-
-@pytest.fixture
-def factory(engine: Engine) -> sessionmaker[Session]:
-    """A session factory on the engine's database migrated to head."""
-    upgrade(engine)
-    return make_sessionmaker(engine)
+#: The shared ``engine``/``factory`` fixtures (SQLite file and fresh Postgres schema).
+pytest_plugins = ["_db"]
 
 
 def _tables(engine: Engine) -> set[str]:
