@@ -1,0 +1,201 @@
+"""Job handlers: one function per job kind, bound to a session factory by
+:func:`make_handlers` for :class:`~segxferd.workers.queue.Worker`.
+
+Handlers are idempotent (jobs are delivered at least once): each replaces its own
+previous output in one transaction, so a re-run leaves the same rows, not more, and a
+failure leaves nothing partial. Geometry runs outside any database transaction; only
+the final write holds one.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from functools import partial
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer.clustering import SegmentClusters, cluster_segments, segment_vectors
+from segxfer.segmentation import CategorySegmentation, SegmentationParams
+from segxfer.segmentation import segment_category as _segment_meshes
+from segxferd.store.db import session_scope
+from segxferd.store.models import (
+    Category,
+    CategoryStatus,
+    Cluster,
+    ClusterModel,
+    Mesh,
+    Segment,
+    Segmentation,
+)
+from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
+from segxferd.workers.queue import JobContext
+
+__all__ = ["make_handlers", "segment_category"]
+
+log = logging.getLogger(__name__)
+
+#: Share of the progress bar for the per-mesh candidate step (the slow part).
+_CANDIDATES_SHARE = 0.8
+
+
+def make_handlers(factory: sessionmaker[Session]) -> dict[str, Callable[[JobContext], Any]]:
+    """Every job kind's handler, bound to ``factory``: ``{"segment_category": ...}``."""
+    return {"segment_category": partial(segment_category, factory=factory)}
+
+
+def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[str, int]:
+    """Segment and cluster every mesh of a category (payload ``{"category_id": int}``).
+
+    Runs :func:`segxfer.segmentation.segment_category` (parameters from
+    ``category.params["segmentation"]``, seed ``category.params["seed"]``, default 0)
+    and :func:`segxfer.clustering.cluster_segments` (keyword overrides from
+    ``category.params["clustering"]``), then, in one transaction, replaces the
+    category's segmentations, segments, clusters and cluster model and sets its status
+    to ``ready``.
+
+    Returns ``{"meshes": n, "segments": total, "clusters": g}``.
+
+    Raises
+    ------
+    CategoryNotFoundError
+        The category does not exist (the message names the id).
+    ValueError
+        Bad payload, no meshes, or the category's meshes changed while it ran.
+    """
+    category_id = _category_id(ctx.payload)
+
+    # Read, then release the connection: the geometry below holds no transaction.
+    with factory() as session:
+        category = get_category(session, category_id)
+        params: dict[str, Any] = dict(category.params or {})
+        rows = load_category_meshes(session, category_id)
+        mesh_ids = [m.id for m in rows]
+        arrays = [(m.vertices, m.faces) for m in rows]
+    if not arrays:
+        raise ValueError(f"category {category_id} has no meshes to segment")
+
+    seg_params = SegmentationParams(**params.get("segmentation", {}))
+    seed = int(params.get("seed", 0))
+    cluster_kwargs = dict(params.get("clustering", {}))
+    n = len(arrays)
+    done = 0
+
+    def on_mesh(count: int) -> None:
+        nonlocal done
+        done += count
+        ctx.progress(_CANDIDATES_SHARE * done / n, f"segment candidates: {done}/{n} meshes")
+
+    ctx.progress(0.0, f"segmenting {n} meshes")
+    seg = _segment_meshes(arrays, seg_params, seed=seed, n_jobs=1, progress=on_mesh)
+    ctx.progress(_CANDIDATES_SHARE + 0.05, "clustering segments")
+    X, mesh_index, _ = segment_vectors(seg)
+    clusters = cluster_segments(X, mesh_index=mesh_index, seed=seed, **cluster_kwargs)
+    ctx.progress(0.95, "writing results")  # also: stop here if cancelled or lease lost
+
+    with session_scope(factory) as session:
+        _replace_results(
+            session,
+            category_id,
+            mesh_ids,
+            seg,
+            clusters,
+            seg_params={"segmentation": seg_params.as_dict(), "seed": seed},
+            cluster_params={"seed": seed, **cluster_kwargs},
+        )
+    result = {"meshes": n, "segments": len(X), "clusters": clusters.n_clusters}
+    log.info("category %d segmented: %s", category_id, result)
+    return result
+
+
+def _category_id(payload: Mapping[str, Any]) -> int:
+    value = payload.get("category_id")
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"payload needs an integer 'category_id', got {value!r}")
+    return value
+
+
+def _replace_results(
+    session: Session,
+    category_id: int,
+    mesh_ids: list[int],
+    seg: CategorySegmentation,
+    clusters: SegmentClusters,
+    seg_params: dict[str, Any],
+    cluster_params: dict[str, Any],
+) -> None:
+    """Delete the category's previous results and write the new ones (caller's txn)."""
+    # Lock the category row (Postgres) so concurrent runs of this job serialise here.
+    category = session.scalars(
+        select(Category).where(Category.id == category_id).with_for_update()
+    ).one_or_none()
+    if category is None:
+        raise CategoryNotFoundError(category_id)
+    current = list(
+        session.scalars(select(Mesh.id).where(Mesh.category_id == category_id).order_by(Mesh.id))
+    )
+    if current != mesh_ids:
+        raise ValueError(
+            f"category {category_id}: meshes changed while segmenting "
+            f"({len(mesh_ids)} then {len(current)}); run the job again"
+        )
+
+    # Previous results. Segments go with their segmentations (ON DELETE CASCADE);
+    # grasps keep their rows with segment_id NULL (ON DELETE SET NULL).
+    no_sync = {"synchronize_session": False}
+    session.execute(
+        delete(Segmentation).where(Segmentation.mesh_id.in_(mesh_ids)), execution_options=no_sync
+    )
+    session.execute(
+        delete(Cluster).where(Cluster.category_id == category_id), execution_options=no_sync
+    )
+    session.execute(
+        delete(ClusterModel).where(ClusterModel.category_id == category_id),
+        execution_options=no_sync,
+    )
+
+    cluster_rows = [Cluster(category_id=category_id, index=i) for i in range(clusters.n_clusters)]
+    session.add_all(cluster_rows)
+    row = 0
+    for mesh_id, mesh_seg in zip(mesh_ids, seg.meshes, strict=True):
+        segments = []
+        for j, s in enumerate(mesh_seg.segments):
+            segments.append(
+                Segment(
+                    index=j,
+                    area=s.area,
+                    perimeter=s.perimeter,
+                    cut_cost=s.cut_cost,
+                    eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
+                    descriptor=np.asarray(s.descriptor, dtype=np.float64),
+                    cluster=cluster_rows[int(clusters.labels[row])],
+                )
+            )
+            row += 1
+        session.add(
+            Segmentation(
+                mesh_id=mesh_id,
+                labels=np.asarray(mesh_seg.labels, dtype=np.int64),
+                params=seg_params,
+                segments=segments,
+            )
+        )
+    session.add(
+        ClusterModel(
+            category_id=category_id,
+            n_components=clusters.n_clusters,
+            arrays=clusters.to_arrays(),
+            params={
+                **cluster_params,
+                "covariance_type": clusters.covariance_type,
+                "transform": clusters.transform,
+                "reg_covar": clusters.reg_covar,
+                "converged": clusters.converged,
+            },
+        )
+    )
+    category.status = CategoryStatus.READY
+    session.flush()
