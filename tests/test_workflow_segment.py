@@ -178,8 +178,16 @@ def test_failed_rewrite_leaves_previous_results(factory: SM, mug_files, monkeypa
     assert _counts(factory) == (3, 6, 2, 1)
 
 
-def test_missing_category_fails_naming_it(factory: SM) -> None:
-    job = _run_job(factory, {"category_id": 424242}, max_attempts=1)
-    assert job.status == JobStatus.FAILED
+def test_missing_category_fails_naming_it_without_retries(factory: SM) -> None:
+    # max_attempts 3, yet one run fails it for good: retrying cannot create the row.
+    job = _run_job(factory, {"category_id": 424242}, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
     assert "category 424242 not found" in job.error
     assert _counts(factory) == (0, 0, 0, 0)
+
+
+@pytest.mark.parametrize("payload", [{}, {"category_id": "7"}, {"category_id": True}])
+def test_bad_payload_fails_without_retries(factory: SM, payload: dict) -> None:
+    job = _run_job(factory, payload, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
+    assert "category_id" in job.error

@@ -32,7 +32,7 @@ from segxferd.store.models import (
     Segmentation,
 )
 from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
-from segxferd.workers.queue import JobContext
+from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = ["make_handlers", "segment_category"]
 
@@ -61,22 +61,26 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
 
     Raises
     ------
-    CategoryNotFoundError
-        The category does not exist (the message names the id).
+    PermanentJobError
+        The category does not exist (the message names the id), the payload is
+        bad or the category has no meshes: failed at once, not retried.
     ValueError
-        Bad payload, no meshes, or the category's meshes changed while it ran.
+        The category's meshes changed while it ran (retried: the rerun recomputes).
     """
     category_id = _category_id(ctx.payload)
 
     # Read, then release the connection: the geometry below holds no transaction.
     with factory() as session:
-        category = get_category(session, category_id)
+        try:
+            category = get_category(session, category_id)
+        except CategoryNotFoundError as exc:
+            raise PermanentJobError(str(exc)) from exc
         params: dict[str, Any] = dict(category.params or {})
         rows = load_category_meshes(session, category_id)
         mesh_ids = [m.id for m in rows]
         arrays = [(m.vertices, m.faces) for m in rows]
     if not arrays:
-        raise ValueError(f"category {category_id} has no meshes to segment")
+        raise PermanentJobError(f"category {category_id} has no meshes to segment")
 
     seg_params = SegmentationParams(**params.get("segmentation", {}))
     seed = int(params.get("seed", 0))
@@ -114,7 +118,7 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
 def _category_id(payload: Mapping[str, Any]) -> int:
     value = payload.get("category_id")
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"payload needs an integer 'category_id', got {value!r}")
+        raise PermanentJobError(f"payload needs an integer 'category_id', got {value!r}")
     return value
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "JobContext",
     "JobInterrupted",
     "LeaseLost",
+    "PermanentJobError",
     "Worker",
     "backoff_seconds",
     "cancel",
@@ -425,6 +426,11 @@ def fail(
 # --------------------------------------------------------------------------- Worker
 
 
+class PermanentJobError(Exception):
+    """Raised by a handler for an error that retrying cannot fix (bad payload, missing
+    row): the worker fails the job at once, without retries, with this message."""
+
+
 class JobInterrupted(BaseException):
     """The handler must stop: raised by :meth:`JobContext.progress` / :meth:`JobContext.check`.
 
@@ -580,13 +586,17 @@ class Worker:
             log.info("job %d stopped: %s", job.id, exc)
             return True
         except Exception as exc:
-            log.exception("job %d (%s) attempt %d raised", job.id, job.kind, job.attempts)
+            permanent = isinstance(exc, PermanentJobError)
+            if permanent:
+                log.warning("job %d (%s) failed for good: %s", job.id, job.kind, exc)
+            else:
+                log.exception("job %d (%s) attempt %d raised", job.id, job.kind, job.attempts)
             fail(
                 self.factory,
                 job.id,
                 self.worker_id,
                 f"{type(exc).__name__}: {exc}",
-                retry=True,
+                retry=not permanent,
                 backoff_base=self.backoff_base,
                 backoff_cap=self.backoff_cap,
             )
