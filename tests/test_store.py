@@ -7,6 +7,7 @@ server at 127.0.0.1:5432); those cases are skipped when the server is unreachabl
 from __future__ import annotations
 
 import hashlib
+import io
 
 import numpy as np
 import pytest
@@ -46,13 +47,42 @@ def _tables(engine: Engine) -> set[str]:
 # --------------------------------------------------------------------------- migrations
 
 
+def _npy(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
 def test_upgrade_creates_exactly_the_models_tables(engine: Engine) -> None:
     upgrade(engine)
     assert _tables(engine) == set(metadata.tables) | {"alembic_version"}
     with engine.connect() as conn:
         mc = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(mc, metadata) == []
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0002"
+
+
+def test_0002_adds_the_input_faces_and_keeps_older_rows(engine: Engine) -> None:
+    upgrade(engine, "0001")
+    assert "input_face_index" not in {c["name"] for c in inspect(engine).get_columns("meshes")}
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO categories (name, params, status) VALUES ('c', '{}', 'pending')"))
+        cat = conn.execute(text("SELECT id FROM categories")).scalar()
+        blob = _npy(np.zeros(3))
+        conn.execute(
+            text("INSERT INTO meshes (category_id, name, sha256, format, n_vertices, n_faces, "
+                 "bbox_min, bbox_max, scale, units, data, vertices, faces) VALUES "
+                 "(:c, 'm', 'x', 'off', 0, 0, :b, :b, 1.0, 'm', :d, :b, :b)"),
+            {"c": cat, "b": blob, "d": b"OFF"},
+        )
+    upgrade(engine)
+    cols = {c["name"] for c in inspect(engine).get_columns("meshes")}
+    assert {"input_face_index", "n_input_faces"} <= cols
+    with engine.connect() as conn:
+        row = conn.execute(text("SELECT name, n_input_faces, input_face_index FROM meshes")).one()
+    assert row == ("m", None, None)  # the older row survives the batch rebuild
+    downgrade(engine, "0001")
+    assert "input_face_index" not in {c["name"] for c in inspect(engine).get_columns("meshes")}
 
 
 def test_downgrade_base_drops_every_table(engine: Engine) -> None:

@@ -84,6 +84,9 @@ def test_add_mesh_validates_and_is_idempotent(factory: SM, mug_files) -> None:
         assert first.faces.shape == (first.n_faces, 3) and first.faces.dtype == np.int64
         np.testing.assert_array_equal(first.bbox_min, first.vertices.min(axis=0))
         np.testing.assert_array_equal(first.bbox_max, first.vertices.max(axis=0))
+        # Triangle files: every stored face is its own input face.
+        assert first.n_input_faces == first.n_faces
+        np.testing.assert_array_equal(first.input_face_index, np.arange(first.n_faces))
 
         again = add_mesh(s, cat, "renamed copy", mug_files[0][1], "off")
         assert again.id == first.id and again.name == mug_files[0][0]

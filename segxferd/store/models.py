@@ -205,7 +205,9 @@ class Mesh(Base):
 
     ``data`` is the original file (``format`` e.g. ``"obj"``, ``"ply"``, ``"off"``);
     ``vertices`` ``(n, 3) float64`` in ``units`` before ``scale``; ``faces``
-    ``(m, 3) int64``; ``bbox_min``/``bbox_max`` ``(3,) float64``.
+    ``(m, 3) int64``, the cleaned triangles; ``input_face_index`` ``(m,) int64`` the
+    file's face each came from, of ``n_input_faces`` (NULL for rows stored before
+    migration 0002); ``bbox_min``/``bbox_max`` ``(3,) float64``.
     """
 
     __tablename__ = "meshes"
@@ -225,6 +227,10 @@ class Mesh(Base):
     data: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
     vertices: Mapped[np.ndarray] = mapped_column(NumpyArray(), deferred=True)
     faces: Mapped[np.ndarray] = mapped_column(NumpyArray(), deferred=True)
+    n_input_faces: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    input_face_index: Mapped[np.ndarray | None] = mapped_column(
+        NumpyArray(), nullable=True, deferred=True
+    )
     created_at: Mapped[datetime] = _created_at()
 
     category: Mapped[Category] = relationship(back_populates="meshes")

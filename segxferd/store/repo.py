@@ -101,6 +101,8 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
         data=data,
         vertices=vertices,
         faces=faces,
+        n_input_faces=int(mesh.n_input_faces),
+        input_face_index=np.asarray(mesh.input_face_index, dtype=np.int64),
     )
     try:
         with session.begin_nested():
