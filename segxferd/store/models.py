@@ -184,6 +184,7 @@ class Category(Base):
         default=CategoryStatus.PENDING,
         server_default=CategoryStatus.PENDING.value,
     )
+    error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = _created_at()
     updated_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, onupdate=utcnow, server_default=func.now()
@@ -243,7 +244,13 @@ class Mesh(Base):
 
 
 class Segmentation(Base):
-    """The segmentation of one mesh: ``labels`` ``(n_faces,) int64``, segment per face."""
+    """The segmentation of one mesh: ``labels`` ``(n_faces,) int64``, segment per face.
+
+    ``candidates`` keeps what a later mesh is segmented against (Eq. 7-10): ``d2``
+    ``(c, 3, b) float64``, ``eigenvalues`` ``(c, 3) float64`` and ``concavity`` ``(c,)
+    float64`` of this mesh's candidates; ``eta_r``/``sigma_d`` are the category's
+    (NULL for rows written before migration 0003).
+    """
 
     __tablename__ = "segmentations"
 
@@ -251,6 +258,11 @@ class Segmentation(Base):
     mesh_id: Mapped[int] = mapped_column(_fk("meshes.id"), unique=True)
     labels: Mapped[np.ndarray] = mapped_column(NumpyArray())
     params: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
+    candidates: Mapped[dict[str, np.ndarray] | None] = mapped_column(
+        NumpyArchive(), nullable=True, deferred=True
+    )
+    eta_r: Mapped[float | None] = mapped_column(Float)
+    sigma_d: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = _created_at()
 
     mesh: Mapped[Mesh] = relationship(back_populates="segmentation")
@@ -356,6 +368,7 @@ class Grasp(Base):
     axis: Mapped[np.ndarray] = mapped_column(NumpyArray())
     width: Mapped[float] = mapped_column(Float)
     robustness: Mapped[float | None] = mapped_column(Float)
+    job_id: Mapped[int | None] = mapped_column(_fk("jobs.id", "SET NULL"), index=True)
     created_at: Mapped[datetime] = _created_at()
 
     mesh: Mapped[Mesh] = relationship(back_populates="grasps")
@@ -478,12 +491,14 @@ class Job(Base):
     """A unit of background work, claimed by a worker under a lease.
 
     ``payload``/``result`` JSON; ``run_after`` delays (retries with backoff);
-    ``progress`` in [0, 1].
+    ``progress`` in [0, 1]; ``started_at`` the last claim, ``finished_at`` when it
+    succeeded, failed or was cancelled.
     """
 
     __tablename__ = "jobs"
     __table_args__ = (
         Index(None, "status", "run_after"),
+        Index(None, "status", "created_at"),
         CheckConstraint("progress >= 0 AND progress <= 1", name="progress_range"),
         CheckConstraint("attempts >= 0 AND max_attempts >= 1", name="attempts_range"),
     )
@@ -507,6 +522,8 @@ class Job(Base):
     )
     progress: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     progress_message: Mapped[str | None] = mapped_column(Text)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     created_at: Mapped[datetime] = _created_at()
     updated_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, onupdate=utcnow, server_default=func.now()

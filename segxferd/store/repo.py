@@ -17,14 +17,19 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, undefer
 
 from segxfer.mesh import load_mesh
+from segxfer.scale import oriented_extents
 from segxferd.store.models import Category, Mesh
 
 __all__ = [
     "CategoryNotFoundError",
+    "MeshNotFoundError",
     "add_mesh",
     "create_category",
     "get_category",
+    "get_mesh",
     "load_category_meshes",
+    "mesh_geometry",
+    "mesh_scale",
 ]
 
 
@@ -34,6 +39,38 @@ class CategoryNotFoundError(LookupError):
     def __init__(self, category_id: int):
         self.category_id = category_id
         super().__init__(f"category {category_id} not found")
+
+
+class MeshNotFoundError(LookupError):
+    """No mesh has the given id; the message names it."""
+
+    def __init__(self, mesh_id: int):
+        self.mesh_id = mesh_id
+        super().__init__(f"mesh {mesh_id} not found")
+
+
+def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any]) -> float:
+    """Metres per file unit of a mesh of a category with ``params``.
+
+    ``params["physical_size"]`` (metres): scale every mesh so the longest extent of its
+    oriented bounding box is that long (the paper's experiment uses 0.15 m); else
+    ``params["scale"]`` (metres per unit, default 1: the files are in metres).
+    ``vertices`` ``(n, 3) float64`` in file units.
+    """
+    size = params.get("physical_size")
+    if size is not None:
+        return float(size) / float(oriented_extents(vertices)[0])
+    return float(params.get("scale", 1.0))
+
+
+def mesh_geometry(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (n, 3) float64 in metres, faces (m, 3) int64)`` of a stored mesh.
+
+    Every grasp, robustness and transfer of the service is computed on these
+    coordinates (file coordinates times ``mesh.scale``).
+    """
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) * float(mesh.scale)
+    return vertices, np.asarray(mesh.faces, dtype=np.int64)
 
 
 def create_category(
@@ -59,6 +96,14 @@ def get_category(session: Session, category_id: int) -> Category:
     return category
 
 
+def get_mesh(session: Session, mesh_id: int) -> Mesh:
+    """The mesh with ``mesh_id``; raises :class:`MeshNotFoundError`."""
+    mesh = session.get(Mesh, mesh_id)
+    if mesh is None:
+        raise MeshNotFoundError(mesh_id)
+    return mesh
+
+
 def _find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:
     return session.scalars(
         select(Mesh).where(Mesh.category_id == category_id, Mesh.sha256 == sha256)
@@ -77,7 +122,8 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
     Stored: the original bytes and ``format``; the cleaned ``vertices`` ``(n, 3)
     float64`` (duplicates merged) and ``faces`` ``(m, 3) int64`` (degenerate
     triangles dropped, polygons fanned) that segmentation labels refer to; counts and
-    bounding box of the cleaned vertices. Units ``"m"``, scale 1.
+    bounding box of the cleaned vertices (file units). ``scale`` (metres per file
+    unit) from the category's parameters, see :func:`mesh_scale`; ``units`` ``"m"``.
     """
     data = bytes(data)
     mesh = load_mesh(data, file_type=file_type, name=name)  # MeshError: nothing stored
@@ -96,7 +142,7 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
         n_faces=len(faces),
         bbox_min=vertices.min(axis=0),
         bbox_max=vertices.max(axis=0),
-        scale=1.0,
+        scale=mesh_scale(vertices, category.params or {}),
         units="m",
         data=data,
         vertices=vertices,

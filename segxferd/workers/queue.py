@@ -157,7 +157,7 @@ def cancel(session: Session, job_id: int) -> bool:
     res = session.execute(
         update(Job)
         .where(Job.id == job_id, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]))
-        .values(status=JobStatus.CANCELLED, lease_expires_at=None),
+        .values(status=JobStatus.CANCELLED, lease_expires_at=None, finished_at=utcnow()),
         execution_options={"synchronize_session": "fetch"},
     )
     return res.rowcount == 1
@@ -226,6 +226,8 @@ def claim(
                 lease_owner=worker_id,
                 lease_expires_at=now + timedelta(seconds=lease_seconds),
                 attempts=Job.attempts + 1,
+                started_at=now,
+                finished_at=None,
                 updated_at=now,
             )
             .returning(Job),
@@ -281,7 +283,13 @@ def _expire_exhausted(session: Session, now: datetime) -> None:
     rows = session.execute(
         update(Job)
         .where(Job.id.in_(ids), exhausted(Job))
-        .values(status=JobStatus.FAILED, error=error, lease_expires_at=None, updated_at=now)
+        .values(
+            status=JobStatus.FAILED,
+            error=error,
+            lease_expires_at=None,
+            finished_at=now,
+            updated_at=now,
+        )
         .returning(Job.id, Job.lease_owner),
         execution_options={"synchronize_session": False},
     ).all()
@@ -346,6 +354,7 @@ def complete(
                 error=None,
                 progress=1.0,
                 lease_expires_at=None,
+                finished_at=utcnow(),
                 updated_at=utcnow(),
             ),
             execution_options={"synchronize_session": False},
@@ -399,6 +408,7 @@ def fail(
             )
         else:
             values["status"] = JobStatus.FAILED
+            values["finished_at"] = now
         with session.begin():
             res = session.execute(
                 update(Job)

@@ -1,0 +1,44 @@
+"""Service configuration from the environment (``SEGXFER_*`` variables, pydantic-settings).
+
+One :class:`Settings` object configures the store, the API and the workers, so a
+docker-compose file or a shell sets everything the same way::
+
+    SEGXFER_DATABASE_URL=postgresql+psycopg://postgres@db/segxfer
+    SEGXFER_DASK_SCHEDULER=tcp://scheduler:8786
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from segxferd.store.settings import StoreSettings
+
+__all__ = ["Settings"]
+
+
+class Settings(StoreSettings):
+    """Everything the service reads from its environment.
+
+    Store: ``SEGXFER_DATA_DIR``, ``SEGXFER_DATABASE_URL`` (see
+    :class:`~segxferd.store.settings.StoreSettings`).
+
+    API limits: ``SEGXFER_MAX_UPLOAD_BYTES`` (whole request body, a zip included),
+    ``SEGXFER_MAX_FILE_BYTES`` (one mesh file, after unzipping), ``SEGXFER_MAX_FACES``
+    (per mesh), ``SEGXFER_MAX_FILES`` (per upload), ``SEGXFER_PAGE_LIMIT`` (largest
+    ``limit`` of a paged list).
+
+    Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
+    empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
+    -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS``.
+    """
+
+    max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
+    max_file_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
+    max_faces: int = Field(default=200_000, gt=0)
+    max_files: int = Field(default=200, gt=0)
+    page_limit: int = Field(default=500, gt=0)
+
+    dask_scheduler: str = ""
+    n_jobs: int = 1
+    lease_seconds: float = Field(default=60.0, gt=0)
+    poll_seconds: float = Field(default=0.5, gt=0)
