@@ -4,6 +4,11 @@
 (independent, fanned out with joblib), weights computed jointly over the
 category, then one LP and rounding per mesh.
 
+``segment_mesh_against`` segments one more mesh of an already-segmented category
+without changing the others: its candidates are weighted (Eq. 7) against the
+category's stored candidates (:meth:`CategorySegmentation.reference`), with the
+category's ``eta_r`` (Eq. 8) and ``sigma_d`` (Eq. 9).
+
 Example
 -------
 >>> from segxfer.datasets.synthetic import make_category
@@ -11,6 +16,10 @@ Example
 >>> mugs = make_category("mug", 4, seed=0)
 >>> result = segment_category([(m.vertices, m.faces) for m in mugs], seed=0)
 >>> result.meshes[0].labels.shape == (len(mugs[0].faces),)
+True
+>>> extra = make_category("mug", 5, seed=0)[4]
+>>> seg = segment_mesh_against((extra.vertices, extra.faces), result.reference(), seed=0)
+>>> seg.labels.shape == (len(extra.faces),)
 True
 """
 
@@ -27,7 +36,14 @@ from joblib import Parallel, delayed
 from segxfer.candidates import Candidates, generate_candidates, union_d2
 from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError
-from segxfer.selection import category_weights, merge_flat_boundaries, select_segments
+from segxfer.selection import (
+    CategoryReference,
+    category_weights,
+    concavity_of,
+    merge_flat_boundaries,
+    reference_weights,
+    select_segments,
+)
 
 __all__ = [
     "CategorySegmentation",
@@ -36,6 +52,7 @@ __all__ = [
     "SegmentationParams",
     "mesh_candidates",
     "segment_category",
+    "segment_mesh_against",
 ]
 
 log = logging.getLogger(__name__)
@@ -163,8 +180,12 @@ class MeshSegmentation:
     candidates : Candidates
     lp_solution : (c,) float64
     weights : (c,) float64
+        Eq. 7 weight of each candidate.
     seconds : float
         Wall time spent on this mesh's candidates.
+    concavity : (c,) float64 or None
+        Eq. 8's ``H`` of each candidate, with the category's ``eta_r`` (``None``
+        only when built by hand; :meth:`CategorySegmentation.reference` needs it).
     """
 
     labels: np.ndarray
@@ -173,6 +194,7 @@ class MeshSegmentation:
     lp_solution: np.ndarray
     weights: np.ndarray
     seconds: float
+    concavity: np.ndarray | None = None
 
     @property
     def n_segments(self) -> int:
@@ -193,6 +215,29 @@ class CategorySegmentation:
     @property
     def mean_segments(self) -> float:
         return float(np.mean([m.n_segments for m in self.meshes]))
+
+    def reference(self) -> CategoryReference:
+        """Every mesh's candidates as a :class:`~segxfer.selection.CategoryReference`.
+
+        Reference mesh ``k`` is ``meshes[k]``: its candidates' D2 histograms
+        ``(c_k, 3, b)``, eigenvalues ``(c_k, 3)`` and Eq. 8 ``H`` ``(c_k,)``, with
+        this category's ``eta_r`` and ``sigma_d`` (NaN for one mesh).
+
+        Raises
+        ------
+        ParameterError
+            A mesh has no ``concavity`` (a hand-built :class:`MeshSegmentation`).
+        """
+        missing = [k for k, m in enumerate(self.meshes) if m.concavity is None]
+        if missing:
+            raise ParameterError(f"meshes {missing} have no concavity: cannot build a reference")
+        return CategoryReference(
+            d2=[m.candidates.d2 for m in self.meshes],
+            eigenvalues=[m.candidates.eigenvalues for m in self.meshes],
+            concavity=[m.concavity for m in self.meshes],
+            eta_r=self.eta_r,
+            sigma_d=self.sigma_d,
+        )
 
 
 def mesh_candidates(
@@ -232,6 +277,11 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
 
 
+def _mesh_seeds(seed: int, n: int) -> list[list[np.random.SeedSequence]]:
+    """Per mesh ``i``, two seeds (candidates' D2, merged segments' D2) spawned from ``seed``."""
+    return [ms.spawn(2) for ms in np.random.SeedSequence(seed).spawn(n)]
+
+
 def _labels_of_groups(base_labels: np.ndarray, groups: np.ndarray) -> np.ndarray:
     """Per-face labels of an exact cover of base segments; ``groups[i]`` gets label ``i``."""
     owner = np.argmax(groups, axis=0)
@@ -254,6 +304,7 @@ def _finish_mesh(
     params: SegmentationParams,
     seed: np.random.SeedSequence,
     seconds: float,
+    concavity: np.ndarray | None = None,
 ) -> MeshSegmentation:
     """LP, rounding, the optional flat-boundary merge and the final segments of one mesh."""
     selected, x = select_segments(cands, weights)
@@ -300,7 +351,7 @@ def _finish_mesh(
         )
         for i in range(len(groups))
     ]
-    return MeshSegmentation(labels, segments, cands, x, weights, seconds)
+    return MeshSegmentation(labels, segments, cands, x, weights, seconds, concavity)
 
 
 def segment_category(
@@ -337,7 +388,7 @@ def segment_category(
         raise ParameterError("segment_category needs at least one mesh")
     start = time.perf_counter()
     arrays = [_mesh_arrays(m) for m in meshes]
-    mesh_seeds = [ms.spawn(2) for ms in np.random.SeedSequence(seed).spawn(len(arrays))]
+    mesh_seeds = _mesh_seeds(seed, len(arrays))
     final_seeds = [ms[1] for ms in mesh_seeds]
     jobs = (
         delayed(mesh_candidates)(v, f, params, ms[0])
@@ -360,9 +411,9 @@ def segment_category(
     cands = [r[0] for r in results]
     cw = category_weights(cands, lam=params.lam, gamma=params.gamma, eta_floor=params.eta_floor)
     out = [
-        _finish_mesh(v, f, c, w, params, fs, secs)
-        for (v, f), c, w, (_, secs), fs in zip(
-            arrays, cands, cw.weights, results, final_seeds, strict=True
+        _finish_mesh(v, f, c, w, params, fs, secs, h)
+        for (v, f), c, w, h, (_, secs), fs in zip(
+            arrays, cands, cw.weights, cw.concavity, results, final_seeds, strict=True
         )
     ]
     total = time.perf_counter() - start
@@ -381,3 +432,71 @@ def segment_category(
         seconds=total,
         timings={"candidates": t_cand, "selection": total - t_cand},
     )
+
+
+def segment_mesh_against(
+    mesh,
+    reference: CategoryReference,
+    params: SegmentationParams | None = None,
+    seed: int = 0,
+) -> MeshSegmentation:
+    """Segment one new mesh against an already-segmented category (Section IV, Eqs. 7-13).
+
+    The mesh's candidates (Section IV.A) are weighted by Eq. 7 against the
+    reference's stored candidates (:func:`segxfer.selection.reference_weights`):
+    ``H`` (Eq. 8) with the category's ``eta_r``, ``D`` (Eq. 9) with its
+    ``sigma_d``, ``S_k*`` (Eq. 10) the closest candidate of each reference mesh.
+    Then the mesh's own LP and rounding (Eqs. 11-13) and, unless
+    ``params.flat_merge`` is ``None``, the flat-boundary merge, exactly as in
+    :func:`segment_category`. The reference meshes' segmentations do not change.
+
+    A reference with ``sigma_d`` NaN (a category of one mesh) has no scale for
+    Eq. 9: the new mesh then gets the one-mesh rule of
+    :func:`segxfer.selection.category_weights`, ``w = H**2 sqrt(A(S) / A(M))``.
+
+    Parameters
+    ----------
+    mesh : Mesh, object with ``vertices``/``faces``, or ``(vertices, faces)`` tuple
+        ``vertices`` (n, 3) float64, ``faces`` (m, 3) int64: one edge-connected,
+        consistently wound triangle surface, as :func:`segment_category` takes.
+    reference : CategoryReference
+        E.g. :meth:`CategorySegmentation.reference`, or read back from a store
+        with :meth:`~segxfer.selection.CategoryReference.from_mesh_arrays`.
+    params : SegmentationParams, optional
+        Should be the category's (``d2_bins`` must match the reference's
+        histograms; ``eta_floor`` is unused, ``eta_r`` comes from the reference).
+        Paper defaults when omitted.
+    seed : int
+        Seeds the D2 sampling exactly as :func:`segment_category` seeds its first
+        mesh (``SeedSequence(seed).spawn(1)[0].spawn(2)``).
+
+    Returns
+    -------
+    MeshSegmentation
+        With ``weights`` the Eq. 7 weights against the reference and
+        ``concavity`` the candidates' ``H`` (with the reference's ``eta_r``).
+
+    Raises
+    ------
+    ParameterError
+        The reference's D2 bins differ from ``params.d2_bins``.
+    """
+    params = params or SegmentationParams()
+    if reference.n_bins != params.d2_bins:
+        raise ParameterError(
+            f"d2_bins={params.d2_bins} but the reference's histograms have {reference.n_bins} bins"
+        )
+    start = time.perf_counter()
+    vertices, faces = _mesh_arrays(mesh)
+    cand_seed, final_seed = _mesh_seeds(seed, 1)[0]
+    cands, secs = mesh_candidates(vertices, faces, params, cand_seed)
+    weights = reference_weights(cands, reference, lam=params.lam, gamma=params.gamma)
+    H = concavity_of(cands.cut_cost, cands.perimeter, params.gamma, reference.eta_r)
+    out = _finish_mesh(vertices, faces, cands, weights, params, final_seed, secs, H)
+    log.info(
+        "segmented one mesh against %d reference meshes in %.2f s: %d segments",
+        reference.n_meshes,
+        time.perf_counter() - start,
+        out.n_segments,
+    )
+    return out

@@ -11,12 +11,16 @@ Each mesh's segmentation is then the linear relaxation of the exact-cover
 program ``max w.x  s.t. A x = 1, 0 <= x <= 1`` solved with HiGHS, rounded
 iteratively (Eq. 13): snap the largest remaining indicator to 1 and zero every
 candidate overlapping it, until none remain.
+
+A mesh added to an already-segmented category is weighted against the category's
+stored candidates instead (:class:`CategoryReference`, :func:`reference_weights`):
+same Eq. 7, with the category's ``eta_r`` and ``sigma_d`` kept fixed.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,11 +31,17 @@ from segxfer.d2 import d2_distance_matrix
 from segxfer.errors import ParameterError, SegxferError
 
 __all__ = [
+    "REFERENCE_ARRAYS",
+    "CategoryReference",
     "CategoryWeights",
     "category_weights",
+    "closest_match_distances",
+    "concavity_eta",
+    "concavity_of",
     "concavity_weights",
     "distinct_cover_rows",
     "merge_flat_boundaries",
+    "reference_weights",
     "round_selection",
     "select_segments",
     "solve_cover_lp",
@@ -42,6 +52,56 @@ log = logging.getLogger(__name__)
 #: Floor on eta_r of Eq. 8, so a category whose candidates all have the same
 #: perimeter-normalized cut cost does not divide by zero.
 _ETA_FLOOR = 1e-3
+
+
+def _cut_ratio(cut_cost: np.ndarray, perimeter: np.ndarray) -> np.ndarray:
+    """(n,) float64: perimeter-normalized cut cost ``c / p`` of Eq. 8."""
+    return cut_cost / np.maximum(perimeter, np.finfo(float).tiny)
+
+
+def concavity_eta(
+    cut_cost: np.ndarray,
+    perimeter: np.ndarray,
+    gamma: float = float(np.log(4.0)),
+    eta_floor: float = _ETA_FLOOR,
+) -> float:
+    """Eq. 8's ``eta_r = gamma (mu_r - sigma_r)`` of a set of candidates, floored.
+
+    Parameters
+    ----------
+    cut_cost, perimeter : (n,) float64
+        Of every candidate of the category (``mu_r`` and ``sigma_r`` are the mean
+        and standard deviation of ``cut_cost / perimeter`` over all of them).
+    gamma : float
+    eta_floor : float
+        Lower bound on ``eta_r`` (logged when it applies).
+    """
+    ratio = _cut_ratio(cut_cost, perimeter)
+    eta = gamma * (float(ratio.mean()) - float(ratio.std()))
+    if eta < eta_floor:
+        log.info("eta_r = %.3g below its floor %.3g; using the floor", eta, eta_floor)
+        eta = eta_floor
+    return eta
+
+
+def concavity_of(
+    cut_cost: np.ndarray, perimeter: np.ndarray, gamma: float, eta: float
+) -> np.ndarray:
+    """Eq. 8 with a given ``eta_r``: ``H = exp(-gamma * (c / p) / eta_r**2)``.
+
+    Parameters
+    ----------
+    cut_cost, perimeter : (n,) float64
+        Eq. 2 cut cost and boundary length of each candidate.
+    gamma : float
+    eta : float
+        ``eta_r``, e.g. from :func:`concavity_eta` or a stored category.
+
+    Returns
+    -------
+    H : (n,) float64
+    """
+    return np.exp(-gamma * _cut_ratio(cut_cost, perimeter) / eta**2)
 
 
 def concavity_weights(
@@ -67,12 +127,8 @@ def concavity_weights(
     eta_r : float
         After flooring (logged when the floor applies).
     """
-    ratio = cut_cost / np.maximum(perimeter, np.finfo(float).tiny)
-    eta = gamma * (float(ratio.mean()) - float(ratio.std()))
-    if eta < eta_floor:
-        log.info("eta_r = %.3g below its floor %.3g; using the floor", eta, eta_floor)
-        eta = eta_floor
-    return np.exp(-gamma * ratio / eta**2), eta
+    eta = concavity_eta(cut_cost, perimeter, gamma, eta_floor)
+    return concavity_of(cut_cost, perimeter, gamma, eta), eta
 
 
 @dataclass(frozen=True)
@@ -151,6 +207,229 @@ def category_weights(
     weights = H * np.sqrt(area_frac) * match
     split = np.cumsum(sizes)[:-1]
     return CategoryWeights(np.split(weights, split), np.split(H, split), eta, sigma_d)
+
+
+#: The arrays :class:`CategoryReference` keeps per mesh (keys of :meth:`~CategoryReference.mesh_arrays`).
+REFERENCE_ARRAYS = ("d2", "eigenvalues", "concavity")
+
+
+def _reference_array(value, field: str, k: int, ndim: int) -> np.ndarray:
+    """``value`` as a float64 array of ``ndim`` dimensions with finite entries, else ParameterError."""
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim != ndim or len(a) == 0:
+        raise ParameterError(
+            f"CategoryReference.{field}[{k}] must be a non-empty {ndim}-d array, "
+            f"got shape {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"CategoryReference.{field}[{k}] has non-finite entries")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class CategoryReference:
+    """What a later mesh is weighted against (Eqs. 7-10): a segmented category's candidates.
+
+    Attributes
+    ----------
+    d2 : list of (c_k, 3, b) float64
+        Per reference mesh ``k``, the three D2 histograms of each of its candidates
+        (every mesh the same ``b``).
+    eigenvalues : list of (c_k, 3) float64
+        Per mesh, the unscaled principal eigenvalues of each candidate.
+    concavity : list of (c_k,) float64
+        Per mesh, Eq. 8's ``H`` of each candidate (computed with ``eta_r``).
+    eta_r : float
+        The category's Eq. 8 ``eta_r`` (after flooring), positive.
+    sigma_d : float
+        The category's Eq. 9 ``sigma_d``, positive; NaN for a category of one mesh
+        (no between-mesh match was measured), see :func:`reference_weights`.
+
+    Raises
+    ------
+    ParameterError
+        On construction, naming the field: shapes that disagree, no meshes, a
+        mesh without candidates, non-finite entries or a bad ``eta_r``/``sigma_d``.
+    """
+
+    d2: list[np.ndarray]
+    eigenvalues: list[np.ndarray]
+    concavity: list[np.ndarray]
+    eta_r: float
+    sigma_d: float
+
+    def __post_init__(self) -> None:
+        n = len(self.d2)
+        if n == 0:
+            raise ParameterError("CategoryReference.d2: a reference needs at least one mesh")
+        for name in ("eigenvalues", "concavity"):
+            if len(getattr(self, name)) != n:
+                raise ParameterError(
+                    f"CategoryReference.{name} has {len(getattr(self, name))} meshes, d2 has {n}"
+                )
+        d2 = [_reference_array(a, "d2", k, 3) for k, a in enumerate(self.d2)]
+        eig = [_reference_array(a, "eigenvalues", k, 2) for k, a in enumerate(self.eigenvalues)]
+        conc = [_reference_array(a, "concavity", k, 1) for k, a in enumerate(self.concavity)]
+        bins = d2[0].shape[2]
+        for k in range(n):
+            c = len(d2[k])
+            if d2[k].shape[1:] != (3, bins):
+                raise ParameterError(
+                    f"CategoryReference.d2[{k}] must be (c, 3, {bins}), got {d2[k].shape}"
+                )
+            if eig[k].shape != (c, 3):
+                raise ParameterError(
+                    f"CategoryReference.eigenvalues[{k}] must be ({c}, 3), got {eig[k].shape}"
+                )
+            if conc[k].shape != (c,):
+                raise ParameterError(
+                    f"CategoryReference.concavity[{k}] must be ({c},), got {conc[k].shape}"
+                )
+        eta_r, sigma_d = float(self.eta_r), float(self.sigma_d)
+        if not (np.isfinite(eta_r) and eta_r > 0):
+            raise ParameterError(f"CategoryReference.eta_r must be finite and > 0, got {eta_r!r}")
+        if not (np.isnan(sigma_d) or (np.isfinite(sigma_d) and sigma_d > 0)):
+            raise ParameterError(
+                f"CategoryReference.sigma_d must be finite and > 0 or NaN, got {sigma_d!r}"
+            )
+        object.__setattr__(self, "d2", d2)
+        object.__setattr__(self, "eigenvalues", eig)
+        object.__setattr__(self, "concavity", conc)
+        object.__setattr__(self, "eta_r", eta_r)
+        object.__setattr__(self, "sigma_d", sigma_d)
+
+    @property
+    def n_meshes(self) -> int:
+        return len(self.d2)
+
+    @property
+    def n_bins(self) -> int:
+        """``b``, the bins of every D2 histogram."""
+        return self.d2[0].shape[2]
+
+    def mesh_arrays(self, k: int) -> dict[str, np.ndarray]:
+        """Mesh ``k``'s arrays: ``{"d2": (c_k, 3, b), "eigenvalues": (c_k, 3), "concavity": (c_k,)}``.
+
+        All float64; what the service stores per mesh (``segmentations.candidates``).
+        """
+        return {
+            "d2": self.d2[k],
+            "eigenvalues": self.eigenvalues[k],
+            "concavity": self.concavity[k],
+        }
+
+    @classmethod
+    def from_mesh_arrays(
+        cls, arrays: Sequence[Mapping[str, np.ndarray]], eta_r: float, sigma_d: float
+    ) -> CategoryReference:
+        """The reference of meshes given by their :meth:`mesh_arrays` (e.g. read back from a store).
+
+        Parameters
+        ----------
+        arrays : sequence of mapping
+            One per mesh, with the keys ``"d2"``, ``"eigenvalues"``, ``"concavity"``
+            (shapes as in :meth:`mesh_arrays`; extra keys are ignored).
+        eta_r, sigma_d : float
+            The category's (``sigma_d`` NaN for a one-mesh category).
+        """
+        for k, mesh in enumerate(arrays):
+            missing = [name for name in REFERENCE_ARRAYS if name not in mesh]
+            if missing:
+                raise ParameterError(f"reference mesh {k} lacks the array(s) {', '.join(missing)}")
+        return cls(
+            d2=[m["d2"] for m in arrays],
+            eigenvalues=[m["eigenvalues"] for m in arrays],
+            concavity=[m["concavity"] for m in arrays],
+            eta_r=eta_r,
+            sigma_d=sigma_d,
+        )
+
+
+def closest_match_distances(
+    hist: np.ndarray, eig: np.ndarray, reference: CategoryReference, lam: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 10 against a reference: per segment and reference mesh, the closest candidate.
+
+    Parameters
+    ----------
+    hist : (n, 3, b) float64
+        D2 histograms of the segments to match.
+    eig : (n, 3) float64
+        Their principal eigenvalues.
+    reference : CategoryReference
+    lam : float
+        Eigenvalue weight of the D2 distance.
+
+    Returns
+    -------
+    best_d : (n, n_meshes) float64
+        Distance to ``S_k*``, the closest candidate of reference mesh ``k``.
+    best_h : (n, n_meshes) float64
+        Its Eq. 8 ``H``.
+    """
+    dist = d2_distance_matrix(
+        hist, eig, np.concatenate(reference.d2), np.concatenate(reference.eigenvalues), lam
+    )
+    sizes = np.array([len(h) for h in reference.concavity])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    best = np.stack(
+        [
+            starts[k] + np.argmin(dist[:, starts[k] : starts[k] + sizes[k]], axis=1)
+            for k in range(len(sizes))
+        ],
+        axis=1,
+    )
+    return np.take_along_axis(dist, best, axis=1), np.concatenate(reference.concavity)[best]
+
+
+def reference_weights(
+    candidates: Candidates,
+    reference: CategoryReference,
+    lam: float = 0.1,
+    gamma: float = float(np.log(4.0)),
+) -> np.ndarray:
+    """Eq. 7 weights of a new mesh's candidates against an already-segmented category::
+
+        w(S_i) = H(S_i) * sqrt(A(S_i) / A(M)) * sum_k D(S_i, S_k*) H(S_k*)
+
+    ``H(S_i)`` is Eq. 8 with the reference's ``eta_r``; the sum runs over every
+    reference mesh ``k`` (the new mesh is not one of them), ``S_k*`` its candidate
+    closest by :func:`segxfer.d2.d2_distance_matrix` (Eq. 10) and ``D`` Eq. 9 with
+    the reference's ``sigma_d``; ``H(S_k*)`` is the stored concavity. For the same
+    set of meshes this equals what :func:`category_weights` gives the new mesh.
+
+    When ``reference.sigma_d`` is NaN (the category had one mesh, so no
+    between-mesh distance was measured) no ``D`` can be formed and the one-mesh
+    rule of :func:`category_weights` applies: the sum is replaced by ``H(S_i)``
+    (``S_i`` matched with itself, ``D = 1``), i.e. ``w = H**2 sqrt(A / A(M))``.
+
+    Parameters
+    ----------
+    candidates : Candidates
+        Of the new mesh (their D2 histograms must have the reference's bins).
+    reference : CategoryReference
+    lam : float
+        Eigenvalue weight of the D2 distance (the category's; paper: 0.1).
+    gamma : float
+        Concavity strength of Eq. 8 (the category's; paper: log 4).
+
+    Returns
+    -------
+    weights : (c,) float64
+    """
+    if candidates.d2.shape[1:] != (3, reference.n_bins):
+        raise ParameterError(
+            f"candidates.d2 must be (c, 3, {reference.n_bins}) like the reference's, "
+            f"got {candidates.d2.shape}"
+        )
+    H = concavity_of(candidates.cut_cost, candidates.perimeter, gamma, reference.eta_r)
+    local = H * np.sqrt(candidates.area / candidates.mesh_area)
+    if np.isnan(reference.sigma_d):
+        log.info("reference sigma_d is NaN (one-mesh category): one-mesh rule of Eq. 7")
+        return local * H
+    best_d, best_h = closest_match_distances(candidates.d2, candidates.eigenvalues, reference, lam)
+    D = np.exp(-(best_d**2) / (2.0 * reference.sigma_d**2))
+    return local * (D * best_h).sum(axis=1)
 
 
 def distinct_cover_rows(face_membership: np.ndarray) -> np.ndarray:

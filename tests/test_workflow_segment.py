@@ -15,6 +15,8 @@ from sqlalchemy.orm import Session, selectinload, sessionmaker
 from segxfer.clustering import SegmentClusters
 from segxfer.datasets.synthetic import make_category
 from segxfer.errors import MeshError
+from segxfer.segmentation import SegmentationParams, segment_mesh_against
+from segxfer.selection import REFERENCE_ARRAYS
 from segxferd.store.db import session_scope
 from segxferd.store.models import (
     Category,
@@ -27,7 +29,15 @@ from segxferd.store.models import (
     Segment,
     Segmentation,
 )
-from segxferd.store.repo import add_mesh, create_category, load_category_meshes
+from segxferd.store.repo import (
+    CategoryNotFoundError,
+    ReferenceMismatchError,
+    ReferenceNotFoundError,
+    add_mesh,
+    create_category,
+    load_category_meshes,
+    load_category_reference,
+)
 from segxferd.workers import Worker, enqueue
 from segxferd.workers.handlers import make_handlers
 
@@ -160,6 +170,58 @@ def test_segment_category_job(factory: SM, mug_files) -> None:
     assert again.status == JobStatus.SUCCEEDED, again.error
     assert again.result == job.result
     assert _counts(factory) == counts
+
+
+def test_stored_candidates_round_trip_into_a_reference(factory: SM, mug_files) -> None:
+    cat_id = _upload(factory, mug_files)
+    with factory() as s:
+        with pytest.raises(ReferenceNotFoundError, match=f"category {cat_id}"):
+            load_category_reference(s, cat_id)  # not segmented yet
+        with pytest.raises(CategoryNotFoundError):
+            load_category_reference(s, 424242)
+    assert _run_job(factory, {"category_id": cat_id}).status == JobStatus.SUCCEEDED
+
+    with factory() as s:
+        meshes = load_category_meshes(s, cat_id)
+        ids = [m.id for m in meshes]
+        ref, mesh_ids = load_category_reference(s, cat_id)
+        assert mesh_ids == ids and ref.n_meshes == 3
+        rows = s.scalars(
+            select(Segmentation).where(Segmentation.mesh_id.in_(ids)).order_by(Segmentation.mesh_id)
+        ).all()
+        for k, row in enumerate(rows):
+            assert set(row.candidates) == set(REFERENCE_ARRAYS)
+            assert row.eta_r == ref.eta_r > 0 and row.sigma_d == ref.sigma_d > 0
+            c = len(row.candidates["concavity"])
+            assert ref.mesh_arrays(k)["d2"].shape == (c, 3, 128)
+            assert ref.mesh_arrays(k)["eigenvalues"].shape == (c, 3)
+        others, other_ids = load_category_reference(s, cat_id, exclude_mesh_id=ids[0])
+        assert other_ids == ids[1:] and (others.eta_r, others.sigma_d) == (ref.eta_r, ref.sigma_d)
+        first = (meshes[0].vertices, meshes[0].faces)
+        stored_labels = rows[0].labels
+
+    # The first mesh segmented against the others' stored candidates, with the job's
+    # parameters and seed, reproduces the job's segmentation of it.
+    seg = segment_mesh_against(first, others, SegmentationParams(), seed=0)
+    np.testing.assert_array_equal(seg.labels, stored_labels)
+
+    with session_scope(factory) as s:
+        s.get(Segmentation, rows[1].id).eta_r = 2 * ref.eta_r
+    with factory() as s, pytest.raises(ReferenceMismatchError, match="eta_r"):
+        load_category_reference(s, cat_id)
+
+
+def test_one_mesh_category_stores_sigma_d_null(factory: SM, mug_files) -> None:
+    """sigma_d is NaN for one mesh: NULL in the row (SQLite has no NaN), NaN read back."""
+    cat_id = _upload(factory, mug_files[:1])
+    job = _run_job(factory, {"category_id": cat_id})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    with factory() as s:
+        assert s.scalars(select(Segmentation.sigma_d)).one() is None
+        ref, mesh_ids = load_category_reference(s, cat_id)
+        assert ref.n_meshes == 1 and np.isnan(ref.sigma_d) and len(mesh_ids) == 1
+        with pytest.raises(ReferenceNotFoundError, match=f"other than mesh {mesh_ids[0]}"):
+            load_category_reference(s, cat_id, exclude_mesh_id=mesh_ids[0])
 
 
 def test_failed_rewrite_leaves_previous_results(factory: SM, mug_files, monkeypatch) -> None:

@@ -18,16 +18,20 @@ from sqlalchemy.orm import Session, undefer
 
 from segxfer.mesh import load_mesh
 from segxfer.scale import oriented_extents
-from segxferd.store.models import Category, Mesh
+from segxfer.selection import CategoryReference
+from segxferd.store.models import Category, Mesh, Segmentation
 
 __all__ = [
     "CategoryNotFoundError",
     "MeshNotFoundError",
+    "ReferenceMismatchError",
+    "ReferenceNotFoundError",
     "add_mesh",
     "create_category",
     "get_category",
     "get_mesh",
     "load_category_meshes",
+    "load_category_reference",
     "mesh_geometry",
     "mesh_scale",
 ]
@@ -47,6 +51,23 @@ class MeshNotFoundError(LookupError):
     def __init__(self, mesh_id: int):
         self.mesh_id = mesh_id
         super().__init__(f"mesh {mesh_id} not found")
+
+
+class ReferenceNotFoundError(LookupError):
+    """A category has no segmentation with stored candidates to segment against."""
+
+    def __init__(self, category_id: int, exclude_mesh_id: int | None = None):
+        self.category_id = category_id
+        self.exclude_mesh_id = exclude_mesh_id
+        but = "" if exclude_mesh_id is None else f" other than mesh {exclude_mesh_id}'s"
+        super().__init__(
+            f"category {category_id} has no segmentation with stored candidates{but}: "
+            "run its segment_category job first"
+        )
+
+
+class ReferenceMismatchError(ValueError):
+    """A category's stored segmentations disagree on ``eta_r``/``sigma_d`` (or lack them)."""
 
 
 def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any]) -> float:
@@ -174,3 +195,70 @@ def load_category_meshes(session: Session, category_id: int) -> list[Mesh]:
             .order_by(Mesh.id)
         )
     )
+
+
+def _same_value(a: float, b: float) -> bool:
+    return a == b or (np.isnan(a) and np.isnan(b))
+
+
+def load_category_reference(
+    session: Session, category_id: int, exclude_mesh_id: int | None = None
+) -> tuple[CategoryReference, list[int]]:
+    """The stored candidates of a category's segmentations, to segment a new mesh against.
+
+    Every segmentation of the category's meshes with stored ``candidates``
+    (written by the ``segment_category`` job; rows from before migration 0003 have
+    none and are skipped), in mesh id order, except ``exclude_mesh_id``'s (e.g. the
+    mesh being re-segmented). ``eta_r`` and ``sigma_d`` are the rows' (one value per
+    category; a NULL ``sigma_d`` reads as NaN, the one-mesh category).
+
+    Returns
+    -------
+    reference : segxfer.selection.CategoryReference
+        Reference mesh ``k`` is ``mesh_ids[k]``.
+    mesh_ids : list of int
+
+    Raises
+    ------
+    CategoryNotFoundError
+        No category has ``category_id``.
+    ReferenceNotFoundError
+        No segmentation of the category (other than the excluded mesh's) has candidates.
+    ReferenceMismatchError
+        The rows disagree on ``eta_r`` or ``sigma_d``, or one lacks ``eta_r``.
+    segxfer.errors.ParameterError
+        The stored arrays are malformed (the message names the array).
+    """
+    get_category(session, category_id)
+    query = (
+        select(
+            Segmentation.mesh_id, Segmentation.candidates, Segmentation.eta_r, Segmentation.sigma_d
+        )
+        .join(Mesh, Mesh.id == Segmentation.mesh_id)
+        .where(Mesh.category_id == category_id, Segmentation.candidates.is_not(None))
+        .order_by(Mesh.id)
+    )
+    if exclude_mesh_id is not None:
+        query = query.where(Mesh.id != exclude_mesh_id)
+    rows = session.execute(query).all()
+    if not rows:
+        raise ReferenceNotFoundError(category_id, exclude_mesh_id)
+    if any(r.eta_r is None for r in rows):
+        bad = [r.mesh_id for r in rows if r.eta_r is None]
+        raise ReferenceMismatchError(
+            f"category {category_id}: segmentations of meshes {bad} have candidates but no eta_r"
+        )
+    eta_r = float(rows[0].eta_r)
+    sigma_d = float("nan") if rows[0].sigma_d is None else float(rows[0].sigma_d)
+    for r in rows[1:]:
+        sigma = float("nan") if r.sigma_d is None else float(r.sigma_d)
+        if not (_same_value(float(r.eta_r), eta_r) and _same_value(sigma, sigma_d)):
+            raise ReferenceMismatchError(
+                f"category {category_id}: mesh {r.mesh_id}'s segmentation has eta_r={r.eta_r!r}, "
+                f"sigma_d={r.sigma_d!r}, mesh {rows[0].mesh_id}'s eta_r={eta_r!r}, "
+                f"sigma_d={sigma_d!r}; run the segment_category job again"
+            )
+    reference = CategoryReference.from_mesh_arrays(
+        [r.candidates for r in rows], eta_r=eta_r, sigma_d=sigma_d
+    )
+    return reference, [int(r.mesh_id) for r in rows]

@@ -131,7 +131,14 @@ def _replace_results(
     seg_params: dict[str, Any],
     cluster_params: dict[str, Any],
 ) -> None:
-    """Delete the category's previous results and write the new ones (caller's txn)."""
+    """Delete the category's previous results and write the new ones (caller's txn).
+
+    Each segmentation row also keeps what a later mesh is segmented against
+    (:meth:`segxfer.segmentation.CategorySegmentation.reference`): ``candidates`` =
+    ``{"d2": (c, 3, b), "eigenvalues": (c, 3), "concavity": (c,)}`` float64 of its
+    mesh, and the category's ``eta_r`` and ``sigma_d``. A NaN ``sigma_d`` (a category
+    of one mesh) is stored as NULL on every backend (SQLite cannot hold NaN).
+    """
     # Lock the category row (Postgres) so concurrent runs of this job serialise here.
     category = session.scalars(
         select(Category).where(Category.id == category_id).with_for_update()
@@ -161,10 +168,12 @@ def _replace_results(
         execution_options=no_sync,
     )
 
+    reference = seg.reference()
+    sigma_d = reference.sigma_d if np.isfinite(reference.sigma_d) else None
     cluster_rows = [Cluster(category_id=category_id, index=i) for i in range(clusters.n_clusters)]
     session.add_all(cluster_rows)
     row = 0
-    for mesh_id, mesh_seg in zip(mesh_ids, seg.meshes, strict=True):
+    for i, (mesh_id, mesh_seg) in enumerate(zip(mesh_ids, seg.meshes, strict=True)):
         segments = []
         for j, s in enumerate(mesh_seg.segments):
             segments.append(
@@ -185,6 +194,9 @@ def _replace_results(
                 labels=np.asarray(mesh_seg.labels, dtype=np.int64),
                 params=seg_params,
                 segments=segments,
+                candidates=reference.mesh_arrays(i),
+                eta_r=reference.eta_r,
+                sigma_d=sigma_d,
             )
         )
     session.add(
