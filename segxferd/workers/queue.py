@@ -37,6 +37,7 @@ from typing import Any
 from sqlalchemy import String, and_, cast, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
+from segxferd.store.jobs import cancel, enqueue
 from segxferd.store.models import Job, JobStatus, utcnow
 
 __all__ = [
@@ -104,63 +105,6 @@ def backoff_seconds(
     if exponent > 60:  # 2**60 * base overflows any sane cap; avoid float overflow
         return float(cap)
     return float(min(cap, base * 2.0**exponent))
-
-
-# --------------------------------------------------------------------------- producer side
-
-
-def enqueue(
-    session: Session,
-    kind: str,
-    payload: Mapping[str, Any],
-    *,
-    max_attempts: int = 3,
-    run_after: datetime | None = None,
-) -> Job:
-    """Add a queued job in the caller's transaction and flush it (so ``job.id`` is set).
-
-    Nothing is committed: the job becomes visible to workers when the caller commits,
-    together with whatever else the transaction wrote (and disappears on rollback).
-    ``payload`` must be JSON-serialisable; ``run_after`` (timezone-aware, default now)
-    delays the first claim.
-    """
-    if not kind or len(kind) > _KIND_MAX:
-        raise ValueError(f"kind must be 1..{_KIND_MAX} characters, got {kind!r}")
-    if max_attempts < 1:
-        raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
-    now = utcnow()
-    job = Job(
-        kind=kind,
-        payload=dict(payload),
-        status=JobStatus.QUEUED,
-        attempts=0,
-        max_attempts=max_attempts,
-        run_after=_now(run_after) if run_after is not None else now,
-        progress=0.0,
-        created_at=now,
-        updated_at=now,
-    )
-    session.add(job)
-    session.flush()
-    return job
-
-
-def cancel(session: Session, job_id: int) -> bool:
-    """Cancel a job in the caller's transaction (flushed, not committed).
-
-    A queued job is cancelled at once and will never be claimed. A running job is
-    marked cancelled; its worker finds out at its next heartbeat (``heartbeat`` returns
-    ``False``, :meth:`JobContext.progress` raises :class:`JobCancelled`) and stops, and
-    its ``complete``/``fail`` change nothing. Returns ``False`` for a job that is
-    already finished (succeeded, failed, cancelled) or does not exist.
-    """
-    res = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]))
-        .values(status=JobStatus.CANCELLED, lease_expires_at=None, finished_at=utcnow()),
-        execution_options={"synchronize_session": "fetch"},
-    )
-    return res.rowcount == 1
 
 
 # --------------------------------------------------------------------------- worker side
