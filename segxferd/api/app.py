@@ -1,0 +1,113 @@
+"""The FastAPI application: :func:`create_app`.
+
+The API writes rows and enqueues jobs in one transaction and answers ``202`` with the
+job; it never runs geometry in a request. On start it runs the Alembic migrations
+(``upgrade head``). The API imports no worker code: a composition root
+(:mod:`segxferd.service`) passes ``background`` to run an in-process worker next to it
+— what ``segxfer serve`` does on SQLite, so one command is a whole service.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from sqlalchemy import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer import __version__
+from segxferd.api.limits import BodyLimitMiddleware
+from segxferd.api.problems import install_problem_handlers
+from segxferd.api.routes import categories, grasps, health, jobs, labels, meshes
+from segxferd.settings import Settings
+from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+
+__all__ = ["create_app"]
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = """\
+segxfer segments categories of similar meshes into functional parts, clusters the
+parts across the category and transfers parallel-jaw grasps between matching parts
+(CASE 2017), keeping the provenance of every transferred grasp.
+
+Lengths are metres. Long work (segmentation, sampling, propagation) answers
+**202 Accepted** with a job: poll `GET /v1/jobs/{id}`. Errors are RFC 9457
+`application/problem+json`. Lists are paged with an opaque `cursor`.
+"""
+
+
+def create_app(
+    settings: Settings | None = None,
+    *,
+    engine: Engine | None = None,
+    background: Callable[[sessionmaker[Session], Settings, threading.Event], Any] | None = None,
+    on_startup: Callable[[sessionmaker[Session], Settings], Any] | None = None,
+    migrate: bool = True,
+) -> FastAPI:
+    """The API v1 application.
+
+    Parameters
+    ----------
+    settings : Settings, optional
+        Default: from the environment (``SEGXFER_*``).
+    engine : sqlalchemy.Engine, optional
+        Default: :func:`~segxferd.store.db.make_engine` on ``settings.database_url``.
+    background : callable, optional
+        Called with ``(session factory, settings, stop event)`` after start-up; may
+        return a :class:`threading.Thread`, joined (after the event is set) on shutdown.
+    on_startup : callable, optional
+        Called with ``(session factory, settings)`` after the migrations, e.g. to load
+        the demo category.
+    migrate : bool
+        Run ``alembic upgrade head`` on start (default).
+    """
+    settings = settings or Settings()
+    owned_engine = engine is None
+    engine = engine if engine is not None else make_engine(settings.database_url)
+    factory = make_sessionmaker(engine)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if migrate:
+            upgrade(engine)
+        if on_startup is not None:
+            on_startup(factory, settings)
+        stop = threading.Event()
+        thread = background(factory, settings, stop) if background is not None else None
+        try:
+            yield
+        finally:
+            stop.set()
+            if thread is not None:
+                thread.join(timeout=settings.lease_seconds)
+            if owned_engine:
+                engine.dispose()
+
+    app = FastAPI(
+        title="segxfer",
+        version=__version__,
+        summary="A grasp database with part-based grasp transfer",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        openapi_tags=[
+            {"name": "categories", "description": "Categories of similar meshes."},
+            {"name": "meshes", "description": "Upload, download, segmentation, segments."},
+            {"name": "grasps", "description": "Add, sample, transfer, query, provenance."},
+            {"name": "labels", "description": "Task labels on grasps, affordances on clusters."},
+            {"name": "jobs", "description": "Background work: progress and cancellation."},
+            {"name": "health", "description": "Liveness and readiness."},
+        ],
+    )
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.factory = factory
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    install_problem_handlers(app)
+    for module in (health, categories, meshes, grasps, labels, jobs):
+        app.include_router(module.router)
+    return app

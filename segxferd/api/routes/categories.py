@@ -1,0 +1,98 @@
+"""Categories: create, list, get (with counts and status); their clusters."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from segxferd.api.convert import category_out, label_out
+from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.problems import Problem
+from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
+from segxferd.store.models import Cluster, Label, Segment
+from segxferd.store.queries import category_counts, category_rows
+from segxferd.store.repo import create_category, get_category
+
+router = APIRouter(prefix="/v1/categories", tags=["categories"])
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=CategoryOut,
+    summary="Create a category",
+    responses={409: {"description": "a category with that name exists"}},
+)
+def create(body: CategoryCreate, session: SessionDep) -> CategoryOut:
+    try:
+        with session.begin():
+            category = create_category(session, body.name, body.params)
+            out = category_out(category, category_counts(session, category.id))
+    except IntegrityError as exc:
+        raise Problem(
+            409, "conflict", f"a category named {body.name!r} already exists", field="name"
+        ) from exc
+    return out
+
+
+@router.get("", response_model=Page[CategoryOut], summary="List categories")
+def list_categories(
+    session: SessionDep,
+    settings: SettingsDep,
+    limit: Annotated[int, Query(ge=1)] = 50,
+    cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
+) -> Page[CategoryOut]:
+    rows, after = category_rows(session, limit=min(limit, settings.page_limit), after_id=cursor)
+    return Page(
+        items=[category_out(c, category_counts(session, c.id)) for c in rows],
+        next_cursor=None if after is None else str(after),
+    )
+
+
+@router.get(
+    "/{category_id}",
+    response_model=CategoryOut,
+    summary="Get a category with its status and counts",
+    responses={404: {"description": "no such category"}},
+)
+def get(category_id: int, session: SessionDep) -> CategoryOut:
+    category = get_category(session, category_id)
+    return category_out(category, category_counts(session, category_id))
+
+
+@router.get(
+    "/{category_id}/clusters",
+    response_model=list[ClusterOut],
+    summary="Clusters of a category: their segments and affordance labels",
+)
+def clusters(category_id: int, session: SessionDep) -> list[ClusterOut]:
+    get_category(session, category_id)
+    rows = list(
+        session.scalars(
+            select(Cluster).where(Cluster.category_id == category_id).order_by(Cluster.index)
+        )
+    )
+    ids = [c.id for c in rows]
+    members: dict[int, list[int]] = {i: [] for i in ids}
+    for seg_id, cluster_id in session.execute(
+        select(Segment.id, Segment.cluster_id)
+        .where(Segment.cluster_id.in_(ids))
+        .order_by(Segment.id)
+    ):
+        members[cluster_id].append(seg_id)
+    labels: dict[int, list] = {i: [] for i in ids}
+    for label in session.scalars(select(Label).where(Label.cluster_id.in_(ids)).order_by(Label.id)):
+        labels[label.cluster_id].append(label_out(label))
+    return [
+        ClusterOut(
+            id=c.id,
+            category_id=c.category_id,
+            index=c.index,
+            segment_ids=members[c.id],
+            labels=labels[c.id],
+        )
+        for c in rows
+    ]

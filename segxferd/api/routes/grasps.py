@@ -1,0 +1,302 @@
+"""Grasps: add (→ propagation job), sample (→ job), transfer (→ job), get one with its
+provenance up and down, and query per mesh or per category, best first."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Query, status
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from segxferd.api.convert import job_out
+from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.problems import Problem
+from segxferd.api.schemas import (
+    GraspDetail,
+    GraspOut,
+    GraspsCreate,
+    GraspsCreated,
+    Page,
+    SampleRequest,
+    TransferOut,
+    TransferRequest,
+)
+from segxferd.store.grasps import GraspInputError, add_grasps
+from segxferd.store.jobs import enqueue
+from segxferd.store.labels import GraspNotFoundError, add_grasp_label
+from segxferd.store.models import CategoryStatus, Grasp, GraspKind, Label, Transfer
+from segxferd.store.queries import (
+    GraspFilter,
+    get_grasp_dict,
+    lineage_descendants,
+    list_grasps,
+    provenance_up,
+    transfer_dict,
+)
+from segxferd.store.repo import get_category, get_mesh
+
+router = APIRouter(tags=["grasps"])
+
+Kind = Literal["human", "sampled", "imported", "transferred"]
+
+
+def _check_ready(session: Session, category_id: int, what: str) -> None:
+    category = get_category(session, category_id)
+    if category.status != CategoryStatus.READY:
+        raise Problem(
+            409,
+            "not-ready",
+            f"{what}: category {category_id} is {category.status.value}, not ready "
+            "(wait for its segment_category job)",
+        )
+
+
+def _job_response(body: Any) -> JSONResponse:
+    return JSONResponse(body.model_dump(mode="json"), status_code=status.HTTP_202_ACCEPTED)
+
+
+@router.post(
+    "/v1/meshes/{mesh_id}/grasps",
+    response_model=GraspsCreated,
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="Add grasps (contacts or center+axis); propagate them with a job",
+    responses={
+        201: {"description": "stored, no propagation requested"},
+        404: {"description": "no such mesh"},
+        409: {"description": "propagation asked for before the category is processed"},
+        422: {"description": "an invalid grasp (the index, field and reason named)"},
+    },
+)
+def add(mesh_id: int, body: GraspsCreate, session: SessionDep) -> JSONResponse:
+    with session.begin():
+        mesh = get_mesh(session, mesh_id)
+        if body.propagate:
+            _check_ready(session, mesh.category_id, f"propagating grasps of mesh {mesh_id}")
+        specs = [g.model_dump() for g in body.grasps]
+        try:
+            rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
+        except GraspInputError as exc:
+            raise Problem(
+                422,
+                "invalid-grasp",
+                str(exc),
+                index=exc.index,
+                field=exc.field,
+                reason=exc.reason,
+            ) from exc
+        for row in rows:
+            for name in body.labels:
+                add_grasp_label(session, row.id, name)
+        job = None
+        if body.propagate:
+            job = enqueue(
+                session,
+                "propagate_grasps",
+                {
+                    "grasp_ids": [r.id for r in rows],
+                    "replan": body.replan,
+                    "category_id": mesh.category_id,
+                },
+            )
+        ids = [r.id for r in rows]
+    with session.begin():
+        grasps = [GraspOut(**get_grasp_dict(session, i)) for i in ids]
+        out = GraspsCreated(grasps=grasps, job=job_out(job) if job is not None else None)
+    code = status.HTTP_202_ACCEPTED if job is not None else status.HTTP_201_CREATED
+    return JSONResponse(out.model_dump(mode="json"), status_code=code)
+
+
+@router.post(
+    "/v1/meshes/{mesh_id}/grasps/sample",
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="Sample antipodal grasps on a mesh (a job), then propagate them",
+    responses={404: {"description": "no such mesh"}, 409: {"description": "not processed"}},
+)
+def sample(mesh_id: int, body: SampleRequest, session: SessionDep) -> JSONResponse:
+    with session.begin():
+        mesh = get_mesh(session, mesh_id)
+        _check_ready(session, mesh.category_id, f"sampling grasps on mesh {mesh_id}")
+        job = enqueue(
+            session,
+            "sample_grasps",
+            {
+                "mesh_id": mesh_id,
+                "n": body.n,
+                "seed": body.seed,
+                "propagate": body.propagate,
+                "replan": body.replan,
+                "category_id": mesh.category_id,
+            },
+        )
+        out = job_out(job)
+    return _job_response(out)
+
+
+@router.post(
+    "/v1/grasps/{grasp_id}/transfer",
+    status_code=status.HTTP_202_ACCEPTED,
+    summary="(Re-)transfer an original grasp to every matching segment (a job)",
+    responses={404: {"description": "no such grasp"}, 422: {"description": "a transferred grasp"}},
+)
+def transfer(grasp_id: int, body: TransferRequest, session: SessionDep) -> JSONResponse:
+    with session.begin():
+        grasp = _grasp_row(session, grasp_id)
+        if grasp.kind == GraspKind.TRANSFERRED:
+            raise Problem(
+                422,
+                "transferred-grasp",
+                f"grasp {grasp_id} was itself transferred from grasp {grasp.parent_id}; "
+                f"transfer its original, grasp {grasp.root_id}",
+            )
+        mesh = get_mesh(session, grasp.mesh_id)
+        _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
+        job = enqueue(
+            session,
+            "propagate_grasps",
+            {"grasp_ids": [grasp_id], "replan": body.replan, "category_id": mesh.category_id},
+        )
+        out = job_out(job)
+    return _job_response(out)
+
+
+def _grasp_row(session: Session, grasp_id: int) -> Grasp:
+    grasp = session.get(Grasp, grasp_id)
+    if grasp is None:
+        raise GraspNotFoundError(grasp_id)
+    return grasp
+
+
+def _with_labels(session: Session, items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    ids = [d["id"] for d in items]
+    names: dict[int, set[str]] = {i: set() for i in ids}
+    if ids:
+        for gid, name in session.execute(
+            select(Label.grasp_id, Label.name).where(Label.grasp_id.in_(ids))
+        ):
+            names[gid].add(name)
+    for d in items:
+        d["labels"] = sorted(names[d["id"]])
+    return items
+
+
+@router.get(
+    "/v1/grasps/{grasp_id}",
+    response_model=GraspDetail,
+    summary="Get a grasp, with its provenance chain up (to the original) and down",
+)
+def get(
+    grasp_id: int,
+    session: SessionDep,
+    provenance: Annotated[bool, Query(description="include the provenance chains")] = True,
+) -> GraspDetail:
+    d = get_grasp_dict(session, grasp_id)
+    if d is None:
+        raise GraspNotFoundError(grasp_id)
+    _with_labels(session, [d])
+    if provenance:
+        up = provenance_up(session, grasp_id)
+        down = lineage_descendants(session, grasp_id)
+        _with_labels(session, [s["grasp"] for s in up] + [s["grasp"] for s in down])
+        d["provenance"] = {"up": up, "down": down}
+    return GraspDetail(**d)
+
+
+@router.get(
+    "/v1/grasps/{grasp_id}/transfers",
+    response_model=list[TransferOut],
+    summary="Every transfer attempted from this grasp, failures included",
+)
+def transfers(grasp_id: int, session: SessionDep) -> list[TransferOut]:
+    _grasp_row(session, grasp_id)
+    rows = session.scalars(
+        select(Transfer).where(Transfer.source_grasp_id == grasp_id).order_by(Transfer.id)
+    )
+    return [TransferOut(**transfer_dict(t)) for t in rows]
+
+
+def _page(session: Session, settings: Any, with_labels: bool, **kwargs: Any) -> Page[GraspOut]:
+    page = list_grasps(session, **kwargs)
+    items = _with_labels(session, page.items) if with_labels else page.items
+    return Page(items=[GraspOut(**d) for d in items], next_cursor=page.next_cursor)
+
+
+def _filters(
+    label: str | None, min_robustness: float | None, kind: Kind | None, cluster: int | None
+) -> GraspFilter:
+    return GraspFilter(
+        label=label,
+        min_robustness=min_robustness,
+        kind=GraspKind(kind) if kind else None,
+        cluster_id=cluster,
+    )
+
+
+LabelQ = Annotated[
+    str | None, Query(description="only grasps carrying this label", examples=["pour"])
+]
+MinRQ = Annotated[float | None, Query(ge=0.0, le=1.0, description="robustness at least this")]
+KindQ = Annotated[Kind | None, Query(description="only grasps of this kind")]
+ClusterQ = Annotated[int | None, Query(description="only grasps on segments of this cluster")]
+LimitQ = Annotated[int, Query(ge=1, description="page size (capped by SEGXFER_PAGE_LIMIT)")]
+CursorQ = Annotated[str | None, Query(description="next_cursor of the previous page")]
+LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
+
+
+@router.get(
+    "/v1/meshes/{mesh_id}/grasps",
+    response_model=Page[GraspOut],
+    summary="Grasps of a mesh, most robust first, with filters",
+)
+def mesh_grasps(
+    mesh_id: int,
+    session: SessionDep,
+    settings: SettingsDep,
+    label: LabelQ = None,
+    min_robustness: MinRQ = None,
+    kind: KindQ = None,
+    cluster: ClusterQ = None,
+    limit: LimitQ = 50,
+    cursor: CursorQ = None,
+    labels: LabelsQ = False,
+) -> Page[GraspOut]:
+    get_mesh(session, mesh_id)
+    return _page(
+        session,
+        settings,
+        labels,
+        mesh_id=mesh_id,
+        filters=_filters(label, min_robustness, kind, cluster),
+        limit=min(limit, settings.page_limit),
+        cursor=cursor,
+    )
+
+
+@router.get(
+    "/v1/categories/{category_id}/grasps",
+    response_model=Page[GraspOut],
+    summary="Grasps of every mesh of a category, most robust first, with filters",
+)
+def category_grasps(
+    category_id: int,
+    session: SessionDep,
+    settings: SettingsDep,
+    label: LabelQ = None,
+    min_robustness: MinRQ = None,
+    kind: KindQ = None,
+    cluster: ClusterQ = None,
+    limit: LimitQ = 50,
+    cursor: CursorQ = None,
+    labels: LabelsQ = False,
+) -> Page[GraspOut]:
+    get_category(session, category_id)
+    return _page(
+        session,
+        settings,
+        labels,
+        category_id=category_id,
+        filters=_filters(label, min_robustness, kind, cluster),
+        limit=min(limit, settings.page_limit),
+        cursor=cursor,
+    )

@@ -1,0 +1,77 @@
+"""Jobs: get one (progress, result or error), list, cancel."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query
+from sqlalchemy import select
+
+from segxferd.api.convert import job_out
+from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.problems import Problem
+from segxferd.api.schemas import JobOut, Page
+from segxferd.store.jobs import cancel as cancel_job
+from segxferd.store.models import Job, JobStatus
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+class JobNotFound(LookupError):
+    def __init__(self, job_id: int):
+        super().__init__(f"job {job_id} not found")
+
+
+@router.get("", response_model=Page[JobOut], summary="List jobs, newest first")
+def list_jobs(
+    session: SessionDep,
+    settings: SettingsDep,
+    status: Annotated[
+        Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()
+    ] = None,
+    kind: Annotated[str | None, Query(max_length=64)] = None,
+    category: Annotated[int | None, Query(description="jobs of this category")] = None,
+    limit: Annotated[int, Query(ge=1)] = 50,
+    cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
+) -> Page[JobOut]:
+    q = select(Job).order_by(Job.id.desc())
+    if status is not None:
+        q = q.where(Job.status == JobStatus(status))
+    if kind is not None:
+        q = q.where(Job.kind == kind)
+    if category is not None:
+        q = q.where(Job.payload["category_id"].as_integer() == category)
+    if cursor is not None:
+        q = q.where(Job.id < cursor)
+    limit = min(limit, settings.page_limit)
+    rows = list(session.scalars(q.limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return Page(items=[job_out(j) for j in rows], next_cursor=str(rows[-1].id) if more else None)
+
+
+@router.get("/{job_id}", response_model=JobOut, summary="Get a job")
+def get(job_id: int, session: SessionDep) -> JobOut:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise JobNotFound(job_id)
+    return job_out(job)
+
+
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobOut,
+    summary="Cancel a queued or running job",
+    responses={409: {"description": "the job already finished"}},
+)
+def cancel(job_id: int, session: SessionDep) -> JobOut:
+    with session.begin():
+        job = session.get(Job, job_id)
+        if job is None:
+            raise JobNotFound(job_id)
+        if not cancel_job(session, job_id):
+            raise Problem(
+                409, "job-finished", f"job {job_id} already {job.status.value}; nothing to cancel"
+            )
+        session.refresh(job)
+        return job_out(job)

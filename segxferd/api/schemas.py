@@ -1,0 +1,307 @@
+"""Pydantic v2 request and response bodies of API v1 (they make the OpenAPI document).
+
+Conventions: lengths in metres; arrays as JSON lists; times ISO 8601 UTC; a grasp's
+contacts are ``(face, barycentric)`` on the mesh's stored (cleaned) triangles; lists
+are paged with an opaque ``next_cursor`` (``null`` on the last page).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+T = TypeVar("T")
+
+_LABEL_NAME = Field(min_length=1, max_length=100, examples=["pour"])
+
+
+class Page(BaseModel, Generic[T]):
+    """One page of a list; pass ``next_cursor`` as ``cursor`` for the next one."""
+
+    items: list[T]
+    next_cursor: str | None = None
+
+
+# --------------------------------------------------------------------------- categories
+
+
+class CategoryCreate(BaseModel):
+    """A new category. ``params`` override the library defaults for its meshes."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [{"name": "mugs", "params": {"seed": 0, "physical_size": 0.12}}]
+        },
+    )
+
+    name: str = Field(min_length=1, max_length=200)
+    params: dict[str, Any] = Field(
+        default_factory=dict,
+        description=(
+            "Optional: seed, physical_size (m, longest extent every mesh is scaled to) or "
+            "scale (m per file unit), segmentation, clustering, gripper, robustness, "
+            "transfer, replan, sampler."
+        ),
+    )
+
+    @field_validator("name")
+    @classmethod
+    def _strip(cls, v: str) -> str:
+        v = v.strip()
+        if not v:
+            raise ValueError("must not be blank")
+        return v
+
+
+class CategoryCounts(BaseModel):
+    meshes: int
+    segmented_meshes: int
+    segments: int
+    clusters: int
+    grasps: int
+    transferred_grasps: int
+    active_jobs: int
+
+
+class CategoryOut(BaseModel):
+    id: int
+    name: str
+    params: dict[str, Any]
+    status: Literal["pending", "processing", "ready", "failed"]
+    error: str | None = None
+    counts: CategoryCounts | None = None
+    created_at: datetime
+    updated_at: datetime
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+class MeshOut(BaseModel):
+    id: int
+    category_id: int
+    name: str
+    sha256: str
+    format: str
+    n_vertices: int
+    n_faces: int
+    n_input_faces: int | None = None
+    bbox_min: Vec3
+    bbox_max: Vec3
+    scale: float = Field(description="metres per file unit")
+    units: str
+    segmented: bool
+    created_at: datetime
+
+
+class UploadedMesh(MeshOut):
+    created: bool = Field(description="false when the same file was already in the category")
+
+
+class JobOut(BaseModel):
+    id: int
+    kind: str
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    payload: dict[str, Any]
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    attempts: int
+    max_attempts: int
+    progress: float
+    progress_message: str | None = None
+    lease_owner: str | None = None
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    updated_at: datetime
+
+
+class UploadOut(BaseModel):
+    meshes: list[UploadedMesh]
+    jobs: list[JobOut]
+
+
+class SegmentationOut(BaseModel):
+    mesh_id: int
+    n_segments: int
+    labels: list[int] = Field(description="segment index of each stored (cleaned) face")
+    input_labels: list[int] | None = Field(
+        default=None,
+        description="segment index of each face of the uploaded file (-1: dropped as degenerate)",
+    )
+
+
+class SegmentOut(BaseModel):
+    id: int
+    mesh_id: int
+    index: int
+    n_faces: int
+    area: float
+    perimeter: float
+    cut_cost: float
+    eigenvalues: Vec3
+    cluster_id: int | None
+
+
+class LabelOut(BaseModel):
+    id: int
+    target: Literal["grasp", "cluster"]
+    grasp_id: int | None = None
+    cluster_id: int | None = None
+    name: str
+    kind: Literal["task", "affordance"]
+    origin_label_id: int | None = Field(
+        default=None, description="the direct label this one was propagated from"
+    )
+    direct: bool
+    created_at: datetime
+
+
+class ClusterOut(BaseModel):
+    id: int
+    category_id: int
+    index: int
+    segment_ids: list[int]
+    labels: list[LabelOut]
+
+
+# --------------------------------------------------------------------------- grasps
+
+
+class FaceContact(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    face: int = Field(ge=0)
+    barycentric: Vec3
+
+
+class PointContact(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    point: Vec3
+
+
+class ContactsGrasp(BaseModel):
+    """Two contacts, each a (face, barycentric) or a surface point (metres)."""
+
+    model_config = ConfigDict(extra="forbid")
+    contacts: Annotated[list[FaceContact | PointContact], Field(min_length=2, max_length=2)]
+
+
+class CenterAxisGrasp(BaseModel):
+    """A jaw line: the jaws close along the unit ``axis`` through ``center`` (metres)."""
+
+    model_config = ConfigDict(extra="forbid")
+    center: Vec3
+    axis: Vec3
+
+
+class GraspsCreate(BaseModel):
+    """Grasps to add to a mesh; with ``propagate`` a job transfers them across the category."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "grasps": [{"center": [0.0, 0.0, 0.05], "axis": [1.0, 0.0, 0.0]}],
+                    "kind": "human",
+                    "propagate": True,
+                    "labels": ["pour"],
+                }
+            ]
+        },
+    )
+    grasps: Annotated[list[ContactsGrasp | CenterAxisGrasp], Field(min_length=1, max_length=1000)]
+    kind: Literal["human", "imported"] = "human"
+    propagate: bool = True
+    replan: bool = False
+    labels: list[Annotated[str, _LABEL_NAME]] = Field(
+        default_factory=list, description="task labels given to every new grasp"
+    )
+
+
+class SampleRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    n: int = Field(default=20, ge=1, le=1000)
+    seed: int = 0
+    propagate: bool = True
+    replan: bool = False
+
+
+class TransferRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    replan: bool = False
+
+
+class ContactOut(BaseModel):
+    face: int
+    barycentric: Vec3
+
+
+class GraspOut(BaseModel):
+    id: int
+    mesh_id: int
+    segment_id: int | None
+    cluster_id: int | None
+    kind: Literal["human", "sampled", "imported", "transferred"]
+    parent_id: int | None
+    root_id: int | None
+    contacts: list[ContactOut]
+    center: Vec3
+    axis: Vec3
+    width: float
+    robustness: float | None
+    created_at: datetime
+    labels: list[str] | None = Field(default=None, description="label names it carries")
+
+
+class TransferOut(BaseModel):
+    id: int
+    source_grasp_id: int
+    result_grasp_id: int | None
+    target_mesh_id: int
+    source_segment_id: int | None
+    target_segment_id: int | None
+    method: str
+    contacts: str
+    transform: list[list[float]] | None = Field(description="4x4, source mesh -> target mesh")
+    lcp: float | None
+    rms: float | None
+    path: str
+    status: Literal["succeeded", "failed"]
+    reason: str | None
+    repaired: bool
+    seconds: float | None
+    created_at: datetime
+
+
+class ProvenanceStep(BaseModel):
+    grasp: GraspOut
+    transfer: TransferOut
+    depth: int | None = None
+
+
+class Provenance(BaseModel):
+    up: list[ProvenanceStep] = Field(description="parent, grandparent, ... to the original")
+    down: list[ProvenanceStep] = Field(description="every grasp transferred from this one")
+
+
+class GraspDetail(GraspOut):
+    provenance: Provenance | None = None
+
+
+class GraspsCreated(BaseModel):
+    grasps: list[GraspOut]
+    job: JobOut | None = None
+
+
+class LabelCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = _LABEL_NAME
+
+
+class LabelCreated(LabelOut):
+    propagated: int = Field(description="grasps that now carry it through propagation")

@@ -1,0 +1,324 @@
+"""The read side of the store: grasp queries with filters and keyset pagination,
+provenance chains, and per-category counts.
+
+Every function takes a :class:`~sqlalchemy.orm.Session` and only reads. Grasp queries
+return plain dicts built from selected columns (no ORM objects): the grasp query is
+the service's hot path.
+
+Order of grasp lists: best first — robustness descending (grasps not evaluated yet,
+``NULL``, last), then id ascending. A cursor is the opaque, URL-safe encoding of the
+last row's ``(robustness, id)``; the next page starts strictly after it, so a page is
+stable while rows are added.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import and_, exists, func, or_, select
+from sqlalchemy.orm import Session
+
+from segxferd.store.models import (
+    Category,
+    Cluster,
+    Grasp,
+    GraspKind,
+    Job,
+    JobStatus,
+    Label,
+    Mesh,
+    Segment,
+    Segmentation,
+    Transfer,
+)
+
+__all__ = [
+    "CursorError",
+    "GraspFilter",
+    "GraspPage",
+    "category_counts",
+    "decode_cursor",
+    "encode_cursor",
+    "grasp_dicts",
+    "lineage_descendants",
+    "list_grasps",
+    "provenance_up",
+    "transfer_dict",
+]
+
+#: Sort key standing in for NULL robustness: below every real value in [0, 1].
+_NULL_ROBUSTNESS = -1.0
+
+
+class CursorError(ValueError):
+    """A pagination cursor that this service did not produce (or for another list)."""
+
+
+def encode_cursor(robustness: float | None, grasp_id: int) -> str:
+    """The opaque cursor after a row with ``robustness`` (None for NULL) and ``grasp_id``."""
+    key = _NULL_ROBUSTNESS if robustness is None else float(robustness)
+    raw = json.dumps([key, int(grasp_id)], separators=(",", ":")).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> tuple[float, int]:
+    """``(sort key, id)`` of a cursor from :func:`encode_cursor`; :class:`CursorError`."""
+    try:
+        raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
+        key, grasp_id = json.loads(raw)
+        key, grasp_id = float(key), int(grasp_id)
+    except (binascii.Error, ValueError, TypeError) as exc:
+        raise CursorError(f"cursor {cursor!r} is not a cursor of this list") from exc
+    if not np.isfinite(key):
+        raise CursorError(f"cursor {cursor!r} is not a cursor of this list")
+    return key, grasp_id
+
+
+@dataclass(frozen=True)
+class GraspFilter:
+    """Filters of a grasp query; ``None`` = no filter.
+
+    ``label``: carries a label of that name (task or affordance, direct or
+    propagated); ``min_robustness``: robustness ≥ it (excludes unevaluated grasps);
+    ``kind``: one of :class:`GraspKind`; ``cluster_id``: on a segment of that cluster.
+    """
+
+    label: str | None = None
+    min_robustness: float | None = None
+    kind: GraspKind | None = None
+    cluster_id: int | None = None
+
+
+@dataclass(frozen=True)
+class GraspPage:
+    """One page: ``items`` (grasp dicts, best first) and the cursor of the next page."""
+
+    items: list[dict[str, Any]]
+    next_cursor: str | None
+
+
+_GRASP_COLUMNS = (
+    Grasp.id,
+    Grasp.mesh_id,
+    Grasp.segment_id,
+    Segment.cluster_id,
+    Grasp.kind,
+    Grasp.parent_id,
+    Grasp.root_id,
+    Grasp.c1_face,
+    Grasp.c2_face,
+    Grasp.barycentrics,
+    Grasp.center,
+    Grasp.axis,
+    Grasp.width,
+    Grasp.robustness,
+    Grasp.created_at,
+)
+
+
+def _sort_key() -> Any:
+    return func.coalesce(Grasp.robustness, _NULL_ROBUSTNESS)
+
+
+def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
+    """Rows of :data:`_GRASP_COLUMNS` as JSON-ready dicts (arrays as nested lists)."""
+    out = []
+    for r in rows:
+        bary = np.asarray(r.barycentrics, dtype=np.float64)
+        out.append(
+            {
+                "id": r.id,
+                "mesh_id": r.mesh_id,
+                "segment_id": r.segment_id,
+                "cluster_id": r.cluster_id,
+                "kind": r.kind.value if isinstance(r.kind, GraspKind) else r.kind,
+                "parent_id": r.parent_id,
+                "root_id": r.root_id,
+                "contacts": [
+                    {"face": int(r.c1_face), "barycentric": bary[0].tolist()},
+                    {"face": int(r.c2_face), "barycentric": bary[1].tolist()},
+                ],
+                "center": np.asarray(r.center, dtype=np.float64).tolist(),
+                "axis": np.asarray(r.axis, dtype=np.float64).tolist(),
+                "width": float(r.width),
+                "robustness": None if r.robustness is None else float(r.robustness),
+                "created_at": r.created_at,
+            }
+        )
+    return out
+
+
+def _grasp_select() -> Any:
+    return select(*_GRASP_COLUMNS).outerjoin(Segment, Segment.id == Grasp.segment_id)
+
+
+def list_grasps(
+    session: Session,
+    *,
+    mesh_id: int | None = None,
+    category_id: int | None = None,
+    filters: GraspFilter = GraspFilter(),
+    limit: int = 50,
+    cursor: str | None = None,
+) -> GraspPage:
+    """Grasps of one mesh (``mesh_id``) or of a whole category, best first, paged.
+
+    ``limit`` ≥ 1 rows per page (the caller caps it); ``cursor`` from a previous page's
+    ``next_cursor``. Raises :class:`CursorError` for a cursor it cannot read.
+    """
+    if (mesh_id is None) == (category_id is None):
+        raise ValueError("give exactly one of mesh_id and category_id")
+    if limit < 1:
+        raise ValueError(f"limit must be >= 1, got {limit}")
+    q = _grasp_select()
+    if mesh_id is not None:
+        q = q.where(Grasp.mesh_id == mesh_id)
+    else:
+        q = q.where(Grasp.mesh_id.in_(select(Mesh.id).where(Mesh.category_id == category_id)))
+    if filters.kind is not None:
+        q = q.where(Grasp.kind == filters.kind)
+    if filters.min_robustness is not None:
+        q = q.where(Grasp.robustness >= filters.min_robustness)
+    if filters.cluster_id is not None:
+        q = q.where(Segment.cluster_id == filters.cluster_id)
+    if filters.label is not None:
+        q = q.where(exists().where(and_(Label.grasp_id == Grasp.id, Label.name == filters.label)))
+    key = _sort_key()
+    if cursor is not None:
+        after_key, after_id = decode_cursor(cursor)
+        q = q.where(or_(key < after_key, and_(key == after_key, Grasp.id > after_id)))
+    rows = session.execute(q.order_by(key.desc(), Grasp.id).limit(limit + 1)).all()
+    more = len(rows) > limit
+    rows = rows[:limit]
+    next_cursor = encode_cursor(rows[-1].robustness, rows[-1].id) if more else None
+    return GraspPage(grasp_dicts(rows), next_cursor)
+
+
+def get_grasp_dict(session: Session, grasp_id: int) -> dict[str, Any] | None:
+    """One grasp as a dict (see :func:`grasp_dicts`), or ``None``."""
+    row = session.execute(_grasp_select().where(Grasp.id == grasp_id)).one_or_none()
+    return None if row is None else grasp_dicts([row])[0]
+
+
+def transfer_dict(t: Transfer) -> dict[str, Any]:
+    """A transfer row as a JSON-ready dict (``transform`` as a 4×4 nested list)."""
+    return {
+        "id": t.id,
+        "source_grasp_id": t.source_grasp_id,
+        "result_grasp_id": t.result_grasp_id,
+        "target_mesh_id": t.target_mesh_id,
+        "source_segment_id": t.source_segment_id,
+        "target_segment_id": t.target_segment_id,
+        "method": t.method,
+        "contacts": t.contacts,
+        "transform": None if t.transform is None else np.asarray(t.transform).tolist(),
+        "lcp": t.lcp,
+        "rms": t.rms,
+        "path": t.path,
+        "status": "succeeded" if t.reason is None else "failed",
+        "reason": t.reason,
+        "repaired": bool(t.repaired),
+        "seconds": t.seconds,
+        "created_at": t.created_at,
+    }
+
+
+def provenance_up(session: Session, grasp_id: int, max_depth: int = 64) -> list[dict[str, Any]]:
+    """The chain from a grasp to the original of its lineage, nearest first.
+
+    Each step is ``{"grasp": <the parent grasp dict>, "transfer": <the transfer that
+    made the child from it>}``; empty for an original grasp.
+    """
+    chain: list[dict[str, Any]] = []
+    current = grasp_id
+    for _ in range(max_depth):
+        t = session.scalars(select(Transfer).where(Transfer.result_grasp_id == current)).first()
+        if t is None:
+            break
+        parent = get_grasp_dict(session, t.source_grasp_id)
+        chain.append({"grasp": parent, "transfer": transfer_dict(t)})
+        current = t.source_grasp_id
+    return chain
+
+
+def lineage_descendants(
+    session: Session, grasp_id: int, max_depth: int = 64
+) -> list[dict[str, Any]]:
+    """Every grasp transferred from this one, directly or through others (breadth first).
+
+    Each item is ``{"grasp": <dict>, "transfer": <dict>, "depth": 1, 2, ...}``.
+    """
+    out: list[dict[str, Any]] = []
+    frontier = [grasp_id]
+    for depth in range(1, max_depth + 1):
+        if not frontier:
+            break
+        transfers = list(
+            session.scalars(
+                select(Transfer)
+                .where(
+                    Transfer.source_grasp_id.in_(frontier), Transfer.result_grasp_id.is_not(None)
+                )
+                .order_by(Transfer.id)
+            )
+        )
+        ids = [t.result_grasp_id for t in transfers]
+        rows = session.execute(_grasp_select().where(Grasp.id.in_(ids))).all()
+        by_id = {d["id"]: d for d in grasp_dicts(rows)}
+        for t in transfers:
+            out.append(
+                {"grasp": by_id[t.result_grasp_id], "transfer": transfer_dict(t), "depth": depth}
+            )
+        frontier = [i for i in ids if i is not None]
+    return out
+
+
+def category_counts(session: Session, category_id: int) -> dict[str, int]:
+    """``{"meshes", "segmented_meshes", "segments", "clusters", "grasps", "transferred_grasps",
+    "active_jobs"}`` of a category."""
+    mesh_ids = select(Mesh.id).where(Mesh.category_id == category_id)
+    seg_ids = select(Segmentation.id).where(Segmentation.mesh_id.in_(mesh_ids))
+
+    def count(q: Any) -> int:
+        return int(session.scalar(q) or 0)
+
+    active = count(
+        select(func.count(Job.id)).where(
+            Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
+            Job.payload["category_id"].as_integer() == category_id,
+        )
+    )
+    return {
+        "meshes": count(select(func.count()).select_from(mesh_ids.subquery())),
+        "segmented_meshes": count(select(func.count()).select_from(seg_ids.subquery())),
+        "segments": count(
+            select(func.count(Segment.id)).where(Segment.segmentation_id.in_(seg_ids))
+        ),
+        "clusters": count(select(func.count(Cluster.id)).where(Cluster.category_id == category_id)),
+        "grasps": count(select(func.count(Grasp.id)).where(Grasp.mesh_id.in_(mesh_ids))),
+        "transferred_grasps": count(
+            select(func.count(Grasp.id)).where(
+                Grasp.mesh_id.in_(mesh_ids), Grasp.kind == GraspKind.TRANSFERRED
+            )
+        ),
+        "active_jobs": active,
+    }
+
+
+def category_rows(
+    session: Session, *, limit: int, after_id: int | None = None
+) -> tuple[list[Category], int | None]:
+    """Categories in id order after ``after_id``; and the next ``after_id`` or None."""
+    q = select(Category).order_by(Category.id).limit(limit + 1)
+    if after_id is not None:
+        q = q.where(Category.id > after_id)
+    rows = list(session.scalars(q))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return rows, (rows[-1].id if more else None)

@@ -1,0 +1,39 @@
+"""Helpers for the API tests (plain functions; the fixtures are in ``_api``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import trimesh
+from fastapi.testclient import TestClient
+
+from segxfer.datasets.synthetic import make_category
+from segxferd.service import make_worker
+from segxferd.settings import Settings
+
+__all__ = ["make_settings", "mug_off", "run_jobs"]
+
+
+def mug_off(n: int = 3, target_faces: int = 1200, seed: int = 0) -> list[tuple[str, bytes]]:
+    """``(name.off, bytes)`` of ``n`` synthetic mugs (metres)."""
+    out = []
+    for m in make_category("mug", n, seed=seed, target_faces=target_faces):
+        text = trimesh.Trimesh(m.vertices, m.faces, process=False).export(file_type="off")
+        out.append((f"{m.name}.off", text.encode() if isinstance(text, str) else text))
+    return out
+
+
+def make_settings(tmp_path: Path, **overrides) -> Settings:
+    return Settings(
+        data_dir=tmp_path, database_url=f"sqlite:///{tmp_path / 'unused.db'}", **overrides
+    )
+
+
+def run_jobs(client: TestClient, max_jobs: int = 50) -> int:
+    """Run queued jobs in this thread with a real Worker until none is left."""
+    app = client.app
+    worker = make_worker(app.state.factory, app.state.settings, poll_interval=0.01)
+    done = 0
+    while done < max_jobs and worker.run_once():
+        done += 1
+    return done
