@@ -352,7 +352,13 @@ class Grasp(Base):
             "kind <> 'transferred' OR (parent_id IS NOT NULL AND root_id IS NOT NULL)",
             name="transferred_has_lineage",
         ),
-        Index(None, "mesh_id", "robustness"),
+        # The API's "best grasps of a mesh" order (migration 0004; see store.queries).
+        Index(
+            "ix_grasps_mesh_rank",
+            "mesh_id",
+            text("coalesce(robustness, -1.0) DESC"),
+            text("id DESC"),
+        ),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

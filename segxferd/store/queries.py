@@ -6,7 +6,8 @@ return plain dicts built from selected columns (no ORM objects): the grasp query
 the service's hot path.
 
 Order of grasp lists: best first — robustness descending (grasps not evaluated yet,
-``NULL``, last), then id ascending. A cursor is the opaque, URL-safe encoding of the
+``NULL``, last), then newest (id descending) among equals; the expression index
+``ix_grasps_mesh_rank`` (migration 0004) holds a mesh's grasps in exactly this order. A cursor is the opaque, URL-safe encoding of the
 last row's ``(robustness, id)``; the next page starts strictly after it, so a page is
 stable while rows are added.
 """
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import and_, exists, func, or_, select
+from sqlalchemy import and_, exists, func, literal, literal_column, select, tuple_
 from sqlalchemy.orm import Session
 
 from segxferd.store.models import (
@@ -123,7 +124,9 @@ _GRASP_COLUMNS = (
 
 
 def _sort_key() -> Any:
-    return func.coalesce(Grasp.robustness, _NULL_ROBUSTNESS)
+    # Rendered as a literal, not a bound parameter: the expression must match the
+    # index's text for Postgres to use it.
+    return func.coalesce(Grasp.robustness, literal_column("-1.0"))
 
 
 def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
@@ -192,8 +195,8 @@ def list_grasps(
     key = _sort_key()
     if cursor is not None:
         after_key, after_id = decode_cursor(cursor)
-        q = q.where(or_(key < after_key, and_(key == after_key, Grasp.id > after_id)))
-    rows = session.execute(q.order_by(key.desc(), Grasp.id).limit(limit + 1)).all()
+        q = q.where(tuple_(key, Grasp.id) < tuple_(literal(after_key), literal(after_id)))
+    rows = session.execute(q.order_by(key.desc(), Grasp.id.desc()).limit(limit + 1)).all()
     more = len(rows) > limit
     rows = rows[:limit]
     next_cursor = encode_cursor(rows[-1].robustness, rows[-1].id) if more else None
