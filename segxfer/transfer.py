@@ -38,11 +38,12 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
-from collections.abc import Hashable, Iterable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+from joblib import Parallel, delayed
 
 from segxfer.alignment import Alignment, AlignmentParams, SegmentCloud, align_clouds, segment_cloud
 from segxfer.errors import ParameterError
@@ -254,6 +255,11 @@ class GraspTransferer:
             self._clouds[key] = segment_cloud(m.vertices, m.faces, m.segment_faces(segment), rng, self.n_points)
         return self._clouds[key]
 
+    def _triangles(self, mesh: Hashable, segment: int | None) -> np.ndarray:
+        """(f, 3, 3) float64 triangles of a segment (all faces for None)."""
+        m = self.meshes[mesh]
+        return np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)[m.segment_faces(segment)]]
+
     def _target(self, mesh: Hashable, segment: int | None) -> _Target:
         key = (mesh, segment)
         if key not in self._targets:
@@ -272,6 +278,63 @@ class GraspTransferer:
             rng = np.random.default_rng(_stable_seed(self.seed, "align", pair))
             self._alignments[pair] = align_clouds(self.cloud(*source), self.cloud(*target), self.params, rng)
         return self._alignments[pair]
+
+    def prefetch(
+        self,
+        pairs: Iterable[tuple[tuple, tuple]],
+        n_jobs: int = 1,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> int:
+        """Compute the missing alignments of ``(source, target)`` pairs and cache them.
+
+        Parameters
+        ----------
+        pairs : iterable of ((mesh, segment), (mesh, segment))
+            The pairs :meth:`transfer` will need; already cached ones are skipped.
+        n_jobs : int
+            joblib workers (``Parallel(n_jobs)``, within whatever backend is active,
+            e.g. a Dask cluster's); 1 = serial :meth:`alignment` calls. A worker gets
+            the two segments' triangles, samples their clouds with the seeds
+            :meth:`cloud` uses and aligns them with the generator :meth:`alignment`
+            uses, so the cache holds exactly what serial calls would compute, for any
+            ``n_jobs`` (seeds come from ``repr`` of the keys: use ints or strings).
+        progress : callable, optional
+            Called with ``(done, total)`` after each alignment.
+
+        Returns
+        -------
+        int
+            Alignments computed.
+        """
+        todo = list(dict.fromkeys(p for p in pairs if (p[0], p[1]) not in self._alignments))
+        total = len(todo)
+        if n_jobs == 1 or total <= 1:
+            for done, (src, tgt) in enumerate(todo, 1):
+                self.alignment(src, tgt)
+                if progress:
+                    progress(done, total)
+            return total
+        # small_gicp's clouds do not pickle: each worker re-samples the two clouds from
+        # the segments' triangles with the same seeds (same values as self.cloud's).
+        jobs = [
+            delayed(_align_segments)(
+                self._triangles(*src),
+                self._triangles(*tgt),
+                self.n_points,
+                _stable_seed(self.seed, "cloud", *src),
+                _stable_seed(self.seed, "cloud", *tgt),
+                self.params,
+                _stable_seed(self.seed, "align", (src, tgt)),
+            )
+            for src, tgt in todo
+        ]
+        results = Parallel(n_jobs=n_jobs, return_as="generator")(jobs)
+        for done, (pair, alignment) in enumerate(zip(todo, results, strict=True), 1):
+            self._alignments[pair] = alignment
+            if progress:
+                progress(done, total)
+        log.debug("prefetched %d alignments with n_jobs=%d", total, n_jobs)
+        return total
 
     @property
     def n_alignments(self) -> int:
@@ -521,6 +584,29 @@ class GraspTransferer:
             j = int(np.flatnonzero(good[i])[np.argmin(cost[i][good[i]])])
             f, p = faces[i, j], points[i, j]
             out[k] = (None, ((f[0], p[0]), (f[1], p[1])), True)
+
+
+def _align_segments(
+    source: np.ndarray,
+    target: np.ndarray,
+    n_points: int,
+    source_seed: int,
+    target_seed: int,
+    params: AlignmentParams,
+    align_seed: int,
+) -> Alignment:
+    """:func:`align_clouds` of two segments given as ``(f, 3, 3) float64`` triangles.
+
+    The clouds are sampled as :meth:`GraspTransferer.cloud` samples them (same seeds,
+    same triangles in the same order), so the result equals the serial one; runs in a
+    joblib worker (:meth:`GraspTransferer.prefetch`).
+    """
+    clouds = []
+    for tri, seed in ((source, source_seed), (target, target_seed)):
+        vertices = tri.reshape(-1, 3)
+        faces = np.arange(len(vertices), dtype=np.int64).reshape(-1, 3)
+        clouds.append(segment_cloud(vertices, faces, None, np.random.default_rng(seed), n_points))
+    return align_clouds(clouds[0], clouds[1], params, np.random.default_rng(align_seed))
 
 
 def _line_crossings(mesh: trimesh.Trimesh, a: np.ndarray, b: np.ndarray):

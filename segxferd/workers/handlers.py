@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from segxfer.clustering import SegmentClusters, cluster_segments, segment_vectors
 from segxfer.segmentation import CategorySegmentation, SegmentationParams
 from segxfer.segmentation import segment_category as _segment_meshes
+from segxferd.settings import Settings
 from segxferd.store.db import session_scope
 from segxferd.store.models import (
     Category,
@@ -32,7 +33,10 @@ from segxferd.store.models import (
     Segmentation,
 )
 from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
+from segxferd.workers.add_mesh import add_mesh
+from segxferd.workers.propagate import propagate_grasps
 from segxferd.workers.queue import JobContext, PermanentJobError
+from segxferd.workers.sample import sample_grasps
 
 __all__ = ["make_handlers", "segment_category"]
 
@@ -42,9 +46,22 @@ log = logging.getLogger(__name__)
 _CANDIDATES_SHARE = 0.8
 
 
-def make_handlers(factory: sessionmaker[Session]) -> dict[str, Callable[[JobContext], Any]]:
-    """Every job kind's handler, bound to ``factory``: ``{"segment_category": ...}``."""
-    return {"segment_category": partial(segment_category, factory=factory)}
+def make_handlers(
+    factory: sessionmaker[Session], *, settings: Settings | None = None
+) -> dict[str, Callable[[JobContext], Any]]:
+    """Every job kind's handler, bound to ``factory`` (and ``settings``, for fan-out).
+
+    ``segment_category``, ``propagate_grasps`` (:mod:`segxferd.workers.propagate`),
+    ``sample_grasps`` (:mod:`segxferd.workers.sample`) and ``add_mesh``
+    (:mod:`segxferd.workers.add_mesh`). ``settings`` default: from the environment,
+    read when a job fans out.
+    """
+    return {
+        "segment_category": partial(segment_category, factory=factory),
+        "propagate_grasps": partial(propagate_grasps, factory=factory, settings=settings),
+        "sample_grasps": partial(sample_grasps, factory=factory, settings=settings),
+        "add_mesh": partial(add_mesh, factory=factory, settings=settings),
+    }
 
 
 def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[str, int]:

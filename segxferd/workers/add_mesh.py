@@ -1,0 +1,332 @@
+"""The ``add_mesh`` job: a mesh uploaded to an already processed category.
+
+Payload ``{"mesh_id": int}`` (optional ``"replan": bool``, default false; a
+``category_id`` key, as the API sends, is checked against the mesh's). The category
+must be ``ready`` — segmented and clustered by a ``segment_category`` job — else the
+job fails for good (the API queues ``segment_category`` instead for a pending one).
+
+a. Segment the mesh against the category
+   (:func:`segxfer.segmentation.segment_mesh_against`, the category's stored
+   candidates from :func:`segxferd.store.repo.load_category_reference`, with the
+   segmentation parameters and seed the category was segmented with), on the mesh's
+   stored (file-unit) coordinates as ``segment_category`` does;
+b. classify its segments with the category's stored mixture
+   (:meth:`segxfer.clustering.SegmentClusters.predict` on their 384-float D2
+   descriptors, no refit), and write the ``Segmentation`` (with its own candidates'
+   ``d2``/``eigenvalues``/``concavity`` and the category's ``eta_r``/``sigma_d``, so
+   it can serve as a reference later) and its ``Segment`` rows in one transaction.
+   Original grasps already on the mesh get their segment. A mesh that already has a
+   segmentation (a re-run) keeps it;
+c. transfer every original grasp of the category's other meshes whose segment's
+   cluster matches a segment of this mesh onto this mesh's segments (only), and the
+   original grasps on this mesh to every matching segment of the category, with
+   :func:`segxferd.workers.propagate.propagate` (idempotent, labels inherited).
+
+Returns ``{"mesh_id", "segmented", "segments", "clusters", "propagation"}``:
+``segmented`` false when the segmentation existed already, ``clusters`` the cluster
+index of each segment, ``propagation`` the counts of step c (None when nothing
+matched).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from typing import Any
+
+import numpy as np
+from sqlalchemy import or_, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer.clustering import SegmentClusters
+from segxfer.errors import ParameterError
+from segxfer.segmentation import SegmentationParams, segment_mesh_against
+from segxfer.selection import CategoryReference
+from segxferd.settings import Settings
+from segxferd.store.db import session_scope
+from segxferd.store.models import (
+    CategoryStatus,
+    Cluster,
+    ClusterModel,
+    Grasp,
+    GraspKind,
+    Mesh,
+    Segment,
+    Segmentation,
+)
+from segxferd.store.repo import (
+    MeshNotFoundError,
+    ReferenceMismatchError,
+    ReferenceNotFoundError,
+    get_mesh,
+    load_category_reference,
+)
+from segxferd.workers.propagate import propagate
+from segxferd.workers.queue import JobContext, PermanentJobError
+
+__all__ = ["KIND", "add_mesh"]
+
+log = logging.getLogger(__name__)
+
+#: The job kind.
+KIND = "add_mesh"
+
+
+def _payload(payload: dict[str, Any]) -> tuple[int, bool, int | None]:
+    mesh_id = payload.get("mesh_id")
+    if isinstance(mesh_id, bool) or not isinstance(mesh_id, int):
+        raise PermanentJobError(f"payload needs an integer 'mesh_id', got {mesh_id!r}")
+    replan = payload.get("replan", False)
+    if not isinstance(replan, bool):
+        raise PermanentJobError(f"payload 'replan' must be a boolean, got {replan!r}")
+    category_id = payload.get("category_id")
+    if category_id is not None and (
+        isinstance(category_id, bool) or not isinstance(category_id, int)
+    ):
+        raise PermanentJobError(f"payload 'category_id' must be an integer, got {category_id!r}")
+    return mesh_id, replan, category_id
+
+
+def _segmentation_params(
+    stored: dict[str, Any], category_params: dict[str, Any]
+) -> tuple[SegmentationParams, int]:
+    """The parameters and seed the category's meshes were segmented with."""
+    values = stored.get("segmentation", category_params.get("segmentation", {}))
+    seed = stored.get("seed", category_params.get("seed", 0))
+    try:
+        return SegmentationParams(**dict(values or {})), int(seed)
+    except (ParameterError, TypeError, ValueError) as exc:
+        raise PermanentJobError(f"segmentation parameters: {exc}") from exc
+
+
+def add_mesh(
+    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+) -> dict[str, Any]:
+    """The ``add_mesh`` handler (see the module notes).
+
+    Raises
+    ------
+    PermanentJobError
+        Bad payload, unknown mesh, a category that is not ready (a
+        ``segment_category`` job must run first), no stored candidates or mixture to
+        classify against, bad segmentation parameters.
+    ValueError
+        The category's clusters changed while the job ran (retried).
+    """
+    mesh_id, replan, payload_category = _payload(dict(ctx.payload))
+    ctx.progress(0.0, f"adding mesh {mesh_id}")
+
+    # Read what the geometry needs; no transaction is held while it runs.
+    with factory() as session:
+        try:
+            mesh = get_mesh(session, mesh_id)
+        except MeshNotFoundError as exc:
+            raise PermanentJobError(str(exc)) from exc
+        category = mesh.category
+        if payload_category is not None and payload_category != category.id:
+            raise PermanentJobError(
+                f"payload category_id {payload_category} is not mesh {mesh_id}'s "
+                f"category {category.id}"
+            )
+        if category.status != CategoryStatus.READY:
+            raise PermanentJobError(
+                f"category {category.id} is {CategoryStatus(category.status).value}, not "
+                f"ready: a segment_category job must run first (it segments mesh {mesh_id} "
+                "with the others)"
+            )
+        category_id = category.id
+        existing = session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id))
+        if existing is None:
+            try:
+                reference, reference_ids = load_category_reference(
+                    session, category_id, exclude_mesh_id=mesh_id
+                )
+            except (ReferenceNotFoundError, ReferenceMismatchError, ParameterError) as exc:
+                raise PermanentJobError(str(exc)) from exc
+            model = session.scalars(
+                select(ClusterModel).where(ClusterModel.category_id == category_id)
+            ).one_or_none()
+            if model is None:
+                raise PermanentJobError(
+                    f"category {category_id} has no cluster model: run its segment_category job"
+                )
+            model_arrays = dict(model.arrays)
+            stored = session.scalar(
+                select(Segmentation.params).where(Segmentation.mesh_id == reference_ids[0])
+            )
+            seg_params, seed = _segmentation_params(dict(stored or {}), dict(category.params or {}))
+            vertices = np.asarray(mesh.vertices, dtype=np.float64)
+            faces = np.asarray(mesh.faces, dtype=np.int64)
+
+    segmented = existing is None
+    if segmented:
+        ctx.progress(0.05, f"segmenting mesh {mesh_id} against {reference.n_meshes} meshes")
+        mseg = segment_mesh_against((vertices, faces), reference, seg_params, seed=seed)
+        clusters = SegmentClusters.from_arrays(model_arrays)
+        X = np.stack([np.asarray(s.descriptor, dtype=np.float64) for s in mseg.segments])
+        predicted = clusters.predict(X)
+        candidates = CategoryReference(
+            d2=[mseg.candidates.d2],
+            eigenvalues=[mseg.candidates.eigenvalues],
+            concavity=[mseg.concavity],
+            eta_r=reference.eta_r,
+            sigma_d=reference.sigma_d,
+        ).mesh_arrays(0)
+        ctx.progress(0.4, f"writing the segmentation of mesh {mesh_id}")
+        with session_scope(factory) as session:
+            _write_segmentation(
+                session,
+                mesh_id,
+                category_id,
+                mseg,
+                predicted,
+                candidates,
+                reference,
+                params={
+                    "segmentation": seg_params.as_dict(),
+                    "seed": seed,
+                    "reference_mesh_ids": list(reference_ids),
+                },
+            )
+
+    # (c) the category's grasps onto this mesh, and this mesh's grasps onto the category.
+    with factory() as session:
+        segs = session.execute(
+            select(Segment.index, Segment.cluster_id)
+            .join(Segmentation, Segmentation.id == Segment.segmentation_id)
+            .where(Segmentation.mesh_id == mesh_id)
+            .order_by(Segment.index)
+        ).all()
+        cluster_ids = {c for _, c in segs if c is not None}
+        cluster_index = dict(
+            session.execute(
+                select(Cluster.id, Cluster.index).where(Cluster.id.in_(cluster_ids))
+            ).all()
+        )
+        originals = (
+            select(Grasp.id)
+            .join(Mesh, Mesh.id == Grasp.mesh_id)
+            .outerjoin(Segment, Segment.id == Grasp.segment_id)
+            .where(
+                Mesh.category_id == category_id,
+                Grasp.kind != GraspKind.TRANSFERRED,
+                or_(Segment.cluster_id.in_(cluster_ids), Grasp.segment_id.is_(None)),
+            )
+            .order_by(Grasp.id)
+        )
+        onto_this = list(session.scalars(originals.where(Grasp.mesh_id != mesh_id)))
+        own = list(
+            session.scalars(
+                select(Grasp.id)
+                .where(Grasp.mesh_id == mesh_id, Grasp.kind != GraspKind.TRANSFERRED)
+                .order_by(Grasp.id)
+            )
+        )
+
+    propagation = None
+    if cluster_ids and (onto_this or own):
+        parts = []
+        if onto_this:
+
+            def first(fraction: float, message: str) -> None:
+                ctx.progress(0.45 + 0.45 * fraction, message)
+
+            parts.append(
+                propagate(
+                    factory, onto_this, replan, settings, progress=first, target_mesh_id=mesh_id
+                )
+            )
+        if own:
+
+            def second(fraction: float, message: str) -> None:
+                ctx.progress(0.9 + 0.1 * fraction, message)
+
+            parts.append(propagate(factory, own, replan, settings, progress=second))
+        propagation = _merge(parts)
+    result = {
+        "mesh_id": mesh_id,
+        "segmented": segmented,
+        "segments": len(segs),
+        "clusters": [cluster_index.get(c, -1) if c is not None else -1 for _, c in segs],
+        "propagation": propagation,
+    }
+    log.info("add_mesh %d: %s", mesh_id, result)
+    return result
+
+
+def _merge(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Sum the counts of several :func:`propagate` results."""
+    out: dict[str, Any] = {}
+    failed: Counter = Counter()
+    for part in parts:
+        for key, value in part.items():
+            if key == "failed_by_reason":
+                failed.update(value)
+            else:
+                out[key] = out.get(key, 0) + value
+    out["failed_by_reason"] = dict(sorted(failed.items()))
+    return out
+
+
+def _write_segmentation(
+    session: Session,
+    mesh_id: int,
+    category_id: int,
+    mseg: Any,
+    predicted: np.ndarray,
+    candidates: dict[str, np.ndarray],
+    reference: CategoryReference,
+    params: dict[str, Any],
+) -> None:
+    """Step b's rows, in the caller's transaction; nothing if a segmentation exists."""
+    # Lock the mesh row (Postgres) so concurrent runs serialise, then re-check.
+    session.execute(select(Mesh.id).where(Mesh.id == mesh_id).with_for_update()).one_or_none()
+    if session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id)) is not None:
+        log.info("mesh %d was segmented meanwhile; keeping that segmentation", mesh_id)
+        return
+    clusters = dict(
+        session.execute(
+            select(Cluster.index, Cluster.id).where(Cluster.category_id == category_id)
+        ).all()
+    )
+    missing = sorted({int(c) for c in predicted} - set(clusters))
+    if missing:
+        raise ValueError(
+            f"category {category_id}: clusters {missing} vanished while mesh {mesh_id} was "
+            "classified (the category was re-segmented); run the job again"
+        )
+    segments = [
+        Segment(
+            index=j,
+            area=s.area,
+            perimeter=s.perimeter,
+            cut_cost=s.cut_cost,
+            eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
+            descriptor=np.asarray(s.descriptor, dtype=np.float64),
+            cluster_id=clusters[int(predicted[j])],
+        )
+        for j, s in enumerate(mseg.segments)
+    ]
+    labels = np.asarray(mseg.labels, dtype=np.int64)
+    row = Segmentation(
+        mesh_id=mesh_id,
+        labels=labels,
+        params=params,
+        segments=segments,
+        candidates=candidates,
+        eta_r=reference.eta_r,
+        sigma_d=reference.sigma_d if np.isfinite(reference.sigma_d) else None,
+    )
+    session.add(row)
+    session.flush()
+    # Original grasps added before the mesh was segmented get their segment (c1's face).
+    ids = [s.id for s in row.segments]
+    for grasp in session.scalars(
+        select(Grasp).where(
+            Grasp.mesh_id == mesh_id,
+            Grasp.kind != GraspKind.TRANSFERRED,
+            Grasp.segment_id.is_(None),
+        )
+    ):
+        grasp.segment_id = ids[int(labels[grasp.c1_face])]
+    session.flush()

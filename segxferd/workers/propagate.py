@@ -1,0 +1,612 @@
+"""The ``propagate_grasps`` job: transfer original grasps to every matching segment.
+
+Payload ``{"grasp_ids": [int, ...], "replan": bool}`` (``replan`` optional, default
+false; a ``category_id`` key, as the API sends, is checked against the grasps'). For
+the original grasps (kind ``human``/``sampled``/``imported``), in their categories:
+
+a. robustness of those whose robustness is NULL (:func:`segxfer.robustness.grasp_robustness`
+   on :func:`~segxferd.store.repo.mesh_geometry`, seeded by the category seed and the
+   grasp id);
+b. transfer of each to every other segment of its segment's cluster
+   (:class:`segxfer.transfer.GraspTransferer`, ``method="segment"``, the category's
+   ``transfer`` parameters, by default the experiment's ``contacts="jaws"``,
+   ``repair=16``). One transferer per category and job: each (source segment,
+   target segment) alignment is computed once (fanned out with
+   :meth:`~segxfer.transfer.GraspTransferer.prefetch` through
+   :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
+c. robustness of each transferred grasp (seeded by the category seed, the source
+   grasp id and the target segment id);
+d. with ``replan``, :func:`segxfer.replan.replan_grasp` of each, keeping the
+   re-planned grasp when it scores higher on fresh samples (as the experiment does);
+e. one write transaction: a ``transfers`` row per attempt and a ``transferred``
+   grasp per success (:func:`segxferd.store.grasps.write_transfers`), the robustness
+   and missing segment of the sources, and the labels the new grasps inherit
+   (:func:`segxferd.store.labels.inherit_labels`).
+
+Idempotent: only the targets without a ``transfers`` row for (source grasp, target
+mesh, target segment, ``"segment"``) are computed, so a re-run adds no rows; the
+seeds depend only on ids, so a partial earlier run and a full run agree.
+
+Returns ``{"grasps": n, "transfers": attempted, "succeeded": k, "failed_by_reason":
+{reason: count}, "existing": already stored, "replanned": improved by re-planning}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import trimesh
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker, undefer
+
+from segxfer.grasp import Grasp as LibraryGrasp
+from segxfer.replan import replan_grasp
+from segxfer.robustness import grasp_robustness
+from segxfer.transfer import GraspTransferer, TransferMesh, TransferResult
+from segxferd.settings import Settings
+from segxferd.store.db import session_scope
+from segxferd.store.grasps import (
+    CategoryParamsError,
+    GraspParams,
+    TransferRecord,
+    existing_transfer_keys,
+    grasp_params,
+    grasp_row_to_library,
+    write_transfers,
+)
+from segxferd.store.labels import inherit_labels
+from segxferd.store.models import (
+    Category,
+    CategoryStatus,
+    Grasp,
+    GraspKind,
+    Mesh,
+    Segment,
+    Segmentation,
+)
+from segxferd.store.repo import mesh_geometry
+from segxferd.workers.fanout import fanout
+from segxferd.workers.queue import JobContext, PermanentJobError
+
+__all__ = [
+    "KIND",
+    "METHOD",
+    "CategoryNotReadyError",
+    "Progress",
+    "check_category_ready",
+    "propagate",
+    "propagate_grasps",
+    "seeded",
+]
+
+log = logging.getLogger(__name__)
+
+#: The job kind.
+KIND = "propagate_grasps"
+#: Transfers are between matching segments (the paper's method).
+METHOD = "segment"
+
+#: ``progress(fraction in [0, 1], message)``; :meth:`JobContext.progress` fits.
+Progress = Callable[[float, str], None]
+
+# Seed tags: one stream per random step, so no two steps share samples.
+_SOURCE_R, _TRANSFER_R, _REPLAN = 1, 2, 3
+
+
+class CategoryNotReadyError(RuntimeError):
+    """The category is still being segmented (pending/processing): retried later."""
+
+
+def seeded(seed: int, *parts: int) -> np.random.Generator:
+    """A generator seeded by the category ``seed`` and integer ``parts`` (tag, row ids)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), *(int(p) for p in parts)]))
+
+
+def check_category_ready(category: Category, doing: str) -> None:
+    """Raise unless ``category`` is ``ready`` (segmented and clustered).
+
+    ``failed``: :class:`PermanentJobError`; ``pending``/``processing``:
+    :class:`CategoryNotReadyError` (retried with backoff, e.g. while a queued
+    ``segment_category`` job runs).
+    """
+    status = CategoryStatus(category.status)
+    if status == CategoryStatus.READY:
+        return
+    message = (
+        f"category {category.id} is {status.value}, not ready: {doing} needs a "
+        "segment_category job to finish first"
+    )
+    if status == CategoryStatus.FAILED:
+        raise PermanentJobError(f"{message} (its last one failed: {category.error})")
+    raise CategoryNotReadyError(message)
+
+
+def _noop(fraction: float, message: str) -> None:
+    return None
+
+
+# --------------------------------------------------------------------------- job
+
+
+def propagate_grasps(
+    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+) -> dict[str, Any]:
+    """The ``propagate_grasps`` handler: validate the payload, run :func:`propagate`."""
+    payload = ctx.payload
+    ids = payload.get("grasp_ids")
+    if (
+        not isinstance(ids, list)
+        or not ids
+        or any(isinstance(i, bool) or not isinstance(i, int) for i in ids)
+    ):
+        raise PermanentJobError(
+            f"payload needs 'grasp_ids', a non-empty list of integers, got {ids!r}"
+        )
+    replan = payload.get("replan", False)
+    if not isinstance(replan, bool):
+        raise PermanentJobError(f"payload 'replan' must be a boolean, got {replan!r}")
+    category_id = payload.get("category_id")
+    if category_id is not None and (
+        isinstance(category_id, bool) or not isinstance(category_id, int)
+    ):
+        raise PermanentJobError(f"payload 'category_id' must be an integer, got {category_id!r}")
+    return propagate(factory, ids, replan, settings, progress=ctx.progress, category_id=category_id)
+
+
+# --------------------------------------------------------------------------- snapshot
+
+
+@dataclass(eq=False)
+class _Source:
+    """An original grasp as read: its row's values and its library grasp."""
+
+    id: int
+    root_id: int
+    mesh_id: int
+    grasp: LibraryGrasp
+    robustness: float | None
+    segment_index: int | None = None
+    segment_id: int | None = None
+    stored_segment_id: int | None = None
+
+
+@dataclass(eq=False)
+class _MeshData:
+    """A segmented mesh: metres, labels, and per segment index its row and cluster ids."""
+
+    vertices: np.ndarray  # (n, 3) float64, metres
+    faces: np.ndarray  # (m, 3) int64
+    labels: np.ndarray  # (m,) int64
+    segment_ids: np.ndarray  # (s,) int64 row id per segment index (-1: none)
+    cluster_ids: np.ndarray  # (s,) int64 cluster row id per segment index (-1: unclustered)
+    _trimesh: trimesh.Trimesh | None = field(default=None, repr=False)
+
+    @property
+    def trimesh(self) -> trimesh.Trimesh:
+        if self._trimesh is None:
+            self._trimesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
+        return self._trimesh
+
+
+@dataclass(eq=False)
+class _Plan:
+    """One category's share of the job."""
+
+    category_id: int
+    params: GraspParams
+    sources: list[_Source]
+    meshes: dict[int, _MeshData]
+    existing: set[tuple[int, int, int | None, str]]
+    source_meshes: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def _load(
+    session: Session,
+    grasp_ids: Sequence[int],
+    target_mesh_id: int | None,
+    category_id: int | None,
+) -> list[_Plan]:
+    ids = list(dict.fromkeys(int(i) for i in grasp_ids))
+    rows = list(session.scalars(select(Grasp).where(Grasp.id.in_(ids)).order_by(Grasp.id)))
+    found = {r.id for r in rows}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise PermanentJobError(f"grasps {missing} not found")
+    transferred = [r.id for r in rows if r.kind == GraspKind.TRANSFERRED]
+    if transferred:
+        raise PermanentJobError(
+            f"grasps {transferred} were transferred themselves; propagate their originals"
+        )
+    mesh_category = dict(
+        session.execute(
+            select(Mesh.id, Mesh.category_id).where(Mesh.id.in_({r.mesh_id for r in rows}))
+        ).all()
+    )
+    by_category: dict[int, list[Grasp]] = {}
+    for r in rows:
+        by_category.setdefault(int(mesh_category[r.mesh_id]), []).append(r)
+    if category_id is not None and set(by_category) != {category_id}:
+        raise PermanentJobError(
+            f"payload category_id {category_id} does not match the grasps' categories "
+            f"{sorted(by_category)}"
+        )
+    plans = []
+    for cat_id, cat_rows in sorted(by_category.items()):
+        category = session.get(Category, cat_id)
+        check_category_ready(category, "propagating grasps")
+        try:
+            params = grasp_params(category.params)
+        except CategoryParamsError as exc:
+            raise PermanentJobError(f"category {cat_id}: {exc}") from exc
+        plans.append(_load_category(session, cat_id, params, cat_rows, target_mesh_id))
+    return plans
+
+
+def _segments_by_mesh(session: Session, category_id: int) -> dict[int, list[tuple[int, int, int]]]:
+    """Per segmented mesh of the category: ``(segment index, segment id, cluster id or -1)``."""
+    out: dict[int, list[tuple[int, int, int]]] = {}
+    for mesh_id, index, segment_id, cluster_id in session.execute(
+        select(Segmentation.mesh_id, Segment.index, Segment.id, Segment.cluster_id)
+        .join(Segment, Segment.segmentation_id == Segmentation.id)
+        .join(Mesh, Mesh.id == Segmentation.mesh_id)
+        .where(Mesh.category_id == category_id)
+    ):
+        out.setdefault(int(mesh_id), []).append(
+            (int(index), int(segment_id), -1 if cluster_id is None else int(cluster_id))
+        )
+    return out
+
+
+def _load_category(
+    session: Session,
+    category_id: int,
+    params: GraspParams,
+    rows: list[Grasp],
+    target_mesh_id: int | None,
+) -> _Plan:
+    segments = _segments_by_mesh(session, category_id)
+    labels_of = dict(
+        session.execute(
+            select(Segmentation.mesh_id, Segmentation.labels).where(
+                Segmentation.mesh_id.in_({r.mesh_id for r in rows})
+            )
+        ).all()
+    )
+    # Which clusters the sources touch, so only the meshes holding them are loaded.
+    clusters: set[int] = set()
+    for r in rows:
+        labels = labels_of.get(r.mesh_id)
+        if labels is None:
+            continue
+        index = int(np.asarray(labels)[r.c1_face])
+        for i, _, c in segments.get(r.mesh_id, []):
+            if i == index and c >= 0:
+                clusters.add(c)
+    involved = {r.mesh_id for r in rows}
+    for mesh_id, segs in segments.items():
+        if target_mesh_id is not None and mesh_id != target_mesh_id:
+            continue
+        if any(c in clusters for _, _, c in segs):
+            involved.add(mesh_id)
+    mesh_rows = session.scalars(
+        select(Mesh)
+        .where(Mesh.id.in_(involved))
+        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
+        .order_by(Mesh.id)
+    ).all()
+    all_labels = dict(
+        session.execute(
+            select(Segmentation.mesh_id, Segmentation.labels).where(
+                Segmentation.mesh_id.in_(involved)
+            )
+        ).all()
+    )
+    meshes: dict[int, _MeshData] = {}
+    geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for m in mesh_rows:
+        vertices, faces = mesh_geometry(m)
+        geometry[m.id] = (vertices, faces)
+        if m.id not in all_labels or m.id not in segments:
+            continue
+        labels = np.asarray(all_labels[m.id], dtype=np.int64)
+        n = max(int(labels.max()) + 1, max(i for i, _, _ in segments[m.id]) + 1)
+        segment_ids = np.full(n, -1, dtype=np.int64)
+        cluster_ids = np.full(n, -1, dtype=np.int64)
+        for i, s, c in segments[m.id]:
+            segment_ids[i], cluster_ids[i] = s, c
+        meshes[m.id] = _MeshData(vertices, faces, labels, segment_ids, cluster_ids)
+    sources = []
+    for r in rows:
+        vertices, faces = geometry[r.mesh_id]
+        src = _Source(
+            id=r.id,
+            root_id=r.root_id if r.root_id is not None else r.id,
+            mesh_id=r.mesh_id,
+            grasp=grasp_row_to_library(r, vertices, faces),
+            robustness=r.robustness,
+            stored_segment_id=r.segment_id,
+        )
+        data = meshes.get(r.mesh_id)
+        if data is not None:
+            src.segment_index = int(data.labels[r.c1_face])
+            sid = int(data.segment_ids[src.segment_index])
+            src.segment_id = sid if sid >= 0 else None
+        sources.append(src)
+    existing = existing_transfer_keys(session, [s.id for s in sources])
+    return _Plan(category_id, params, sources, meshes, existing, geometry)
+
+
+# --------------------------------------------------------------------------- compute
+
+
+@dataclass
+class _Outcome:
+    records: list[TransferRecord] = field(default_factory=list)
+    robustness: dict[int, float] = field(default_factory=dict)  # source id -> R
+    segments: dict[int, int] = field(default_factory=dict)  # source id -> segment id
+    unattempted: Counter = field(default_factory=Counter)  # reason -> grasps
+    existing: int = 0
+    replanned: int = 0
+
+
+def _record(src: _Source, res: TransferResult, plan: _Plan, contacts: str) -> TransferRecord:
+    target = plan.meshes[int(res.target_mesh)]
+    source = plan.meshes[src.mesh_id]
+    return TransferRecord(
+        source_grasp_id=src.id,
+        source_root_id=src.root_id,
+        target_mesh_id=int(res.target_mesh),
+        source_segment_id=int(source.segment_ids[res.source_segment]),
+        target_segment_id=int(target.segment_ids[res.target_segment]),
+        method=res.method,
+        contacts=contacts,
+        reason=res.reason,
+        transform=res.transform,
+        lcp=res.lcp,
+        rms=res.rms,
+        path=res.path,
+        repaired=bool(res.repaired),
+        seconds=float(res.seconds),
+        grasp=res.grasp,
+    )
+
+
+def _compute(
+    plan: _Plan,
+    replan: bool,
+    settings: Settings | None,
+    target_mesh_id: int | None,
+    progress: Progress,
+    span: tuple[float, float],
+) -> _Outcome:
+    p = plan.params
+    out = _Outcome()
+    lo, hi = span
+
+    def report(fraction: float, message: str) -> None:
+        progress(lo + (hi - lo) * fraction, f"category {plan.category_id}: {message}")
+
+    # (a) robustness of the sources that have none yet.
+    unsegmented: dict[int, trimesh.Trimesh] = {}
+    for src in plan.sources:
+        if src.robustness is None:
+            if src.mesh_id in plan.meshes:
+                tm = plan.meshes[src.mesh_id].trimesh
+            else:
+                if src.mesh_id not in unsegmented:
+                    v, f = plan.source_meshes[src.mesh_id]
+                    unsegmented[src.mesh_id] = trimesh.Trimesh(v, f, process=False)
+                tm = unsegmented[src.mesh_id]
+            r = grasp_robustness(
+                tm, [src.grasp], p.gripper, p.robustness, seed=seeded(p.seed, _SOURCE_R, src.id)
+            )
+            out.robustness[src.id] = float(r[0])
+        if src.segment_id is not None and src.stored_segment_id != src.segment_id:
+            out.segments[src.id] = src.segment_id
+    report(0.05, "source robustness done")
+
+    # (b) targets still missing, and their alignments.
+    transferer: GraspTransferer = p.transferer(
+        {
+            k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids)
+            for k, m in plan.meshes.items()
+        }
+    )
+    groups: dict[tuple[int, int, tuple], list[_Source]] = {}
+    for src in plan.sources:
+        if src.segment_index is None or src.segment_id is None:
+            out.unattempted["no_segment"] += 1
+            continue
+        if plan.meshes[src.mesh_id].cluster_ids[src.segment_index] < 0:
+            out.unattempted["no_cluster"] += 1
+            continue
+        targets = []
+        for tmesh, tseg in transferer.targets_for(src.mesh_id, src.segment_index, METHOD):
+            if target_mesh_id is not None and tmesh != target_mesh_id:
+                continue
+            key = (src.id, int(tmesh), int(plan.meshes[tmesh].segment_ids[tseg]), METHOD)
+            if key in plan.existing:
+                out.existing += 1
+                continue
+            targets.append((int(tmesh), int(tseg)))
+        if targets:
+            groups.setdefault((src.mesh_id, src.segment_index, tuple(targets)), []).append(src)
+    pairs = [((m, s), t) for (m, s, targets) in groups for t in targets]
+
+    def on_alignment(done: int, total: int) -> None:
+        report(0.05 + 0.55 * done / max(total, 1), f"alignments {done}/{total}")
+
+    start = time.perf_counter()
+    with fanout(settings) as n_jobs:
+        computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
+    log.info(
+        "category %d: %d alignments (%d pairs) in %.2f s",
+        plan.category_id,
+        computed,
+        len(set(pairs)),
+        time.perf_counter() - start,
+    )
+
+    results: list[tuple[_Source, TransferResult]] = []
+    for (mesh_id, segment, targets), members in groups.items():
+        by_identity = {id(s.grasp): s for s in members}
+        for res in transferer.transfer(
+            [s.grasp for s in members],
+            mesh_id,
+            method=METHOD,
+            targets=list(targets),
+            source_segment=segment,
+        ):
+            src = by_identity[id(res.source_grasp)]
+            if res.target_mesh is None or res.target_segment is None:
+                out.unattempted[res.reason or "unknown"] += 1  # off_segment: no target row
+                continue
+            results.append((src, res))
+    report(0.7, f"{len(results)} transfers")
+
+    # (c) robustness and (d) re-planning of the successes.
+    n_ok = sum(res.ok for _, res in results)
+    done = 0
+    for src, res in results:
+        record = _record(src, res, plan, p.contacts)
+        if res.ok:
+            target = plan.meshes[int(res.target_mesh)]
+            tseg_id = record.target_segment_id
+            grasp = res.grasp
+            r = float(
+                grasp_robustness(
+                    target.trimesh,
+                    [grasp],
+                    p.gripper,
+                    p.robustness,
+                    seed=seeded(p.seed, _TRANSFER_R, src.id, tseg_id),
+                )[0]
+            )
+            if replan:
+                rp = replan_grasp(
+                    target.trimesh,
+                    grasp,
+                    p.gripper,
+                    np.flatnonzero(target.labels == res.target_segment),
+                    p.replan,
+                    p.robustness,
+                    seed=seeded(p.seed, _REPLAN, src.id, tseg_id),
+                )
+                if rp.improved:
+                    grasp, r = rp.grasp, float(rp.robustness_after)
+                    out.replanned += 1
+            record = dataclasses.replace(record, grasp=grasp, robustness=r)
+            done += 1
+            if done % 25 == 0:
+                report(0.7 + 0.25 * done / max(n_ok, 1), f"robustness {done}/{n_ok}")
+        out.records.append(record)
+    report(1.0, "computed")
+    return out
+
+
+# --------------------------------------------------------------------------- propagate
+
+
+def propagate(
+    factory: sessionmaker[Session],
+    grasp_ids: Sequence[int],
+    replan: bool = False,
+    settings: Settings | None = None,
+    progress: Progress | None = None,
+    *,
+    target_mesh_id: int | None = None,
+    category_id: int | None = None,
+) -> dict[str, Any]:
+    """Propagate original grasps (steps a–e of the module notes); the job's work.
+
+    Parameters
+    ----------
+    factory : sessionmaker
+        Reads run in one short session, the geometry in none, the writes in one
+        transaction.
+    grasp_ids : sequence of int
+        Original grasps (not ``transferred``), of any categories (each must be ready).
+    replan : bool
+        Re-plan every successful transfer locally.
+    settings : Settings, optional
+        Fan-out configuration (:func:`segxferd.workers.fanout.fanout`); default from
+        the environment.
+    progress : callable, optional
+        ``progress(fraction, message)``; may raise to stop (a job's cancellation).
+    target_mesh_id : int, optional
+        Transfer only onto this mesh's segments (the ``add_mesh`` job).
+    category_id : int, optional
+        When given, the grasps must all be of this category.
+
+    Returns
+    -------
+    dict
+        ``{"grasps", "transfers", "succeeded", "failed_by_reason", "existing",
+        "replanned"}``: ``transfers`` counts the rows added by this run (attempts),
+        ``succeeded`` the transferred grasps added, ``failed_by_reason`` the failed
+        attempts by reason (plus grasps that could not be attempted: ``no_segment``,
+        ``no_cluster``), ``existing`` the attempts skipped because already stored.
+
+    Raises
+    ------
+    PermanentJobError
+        Unknown or transferred grasps, a failed category, bad category parameters.
+    CategoryNotReadyError
+        A category is still pending or processing (a retry may succeed).
+    """
+    progress = progress or _noop
+    progress(0.0, f"propagating {len(grasp_ids)} grasps")
+    with factory() as session:
+        plans = _load(session, grasp_ids, target_mesh_id, category_id)
+    outcomes = []
+    share = 0.9 / max(len(plans), 1)
+    for k, plan in enumerate(plans):
+        span = (0.02 + k * share, 0.02 + (k + 1) * share)
+        outcomes.append(_compute(plan, replan, settings, target_mesh_id, progress, span))
+    progress(0.95, "writing results")
+
+    with session_scope(factory) as session:
+        transfers, grasps = _write(session, outcomes)
+    failed = Counter()
+    for outcome in outcomes:
+        failed.update(outcome.unattempted)
+    failed.update(t.reason for t in transfers if t.reason is not None)
+    result = {
+        "grasps": sum(len(p.sources) for p in plans),
+        "transfers": len(transfers),
+        "succeeded": len(grasps),
+        "failed_by_reason": dict(sorted(failed.items())),
+        "existing": sum(o.existing for o in outcomes),
+        "replanned": sum(o.replanned for o in outcomes),
+    }
+    log.info("propagated grasps %s: %s", list(grasp_ids)[:10], result)
+    return result
+
+
+def _write(session: Session, outcomes: Sequence[_Outcome]) -> tuple[list, list]:
+    """Step e, in the caller's transaction."""
+    for outcome in outcomes:
+        for grasp_id, r in outcome.robustness.items():
+            session.execute(
+                update(Grasp)
+                .where(Grasp.id == grasp_id, Grasp.robustness.is_(None))
+                .values(robustness=r),
+                execution_options={"synchronize_session": False},
+            )
+        for grasp_id, segment_id in outcome.segments.items():
+            session.execute(
+                update(Grasp).where(Grasp.id == grasp_id).values(segment_id=segment_id),
+                execution_options={"synchronize_session": False},
+            )
+    records = [r for o in outcomes for r in o.records]
+    transfers, grasps = write_transfers(session, records)
+    if grasps:
+        inherit_labels(session, [g.id for g in grasps])
+    return transfers, grasps

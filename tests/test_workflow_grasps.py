@@ -1,0 +1,348 @@
+"""The grasp workflows: propagate_grasps, sample_grasps and add_mesh through the real Worker.
+
+Each test runs on SQLite and on a fresh Postgres schema (the shared ``_db`` fixtures).
+Three synthetic mugs (~1600 faces each, metres) are uploaded as OFF and segmented by
+the real ``segment_category`` job (body and handle: two clusters); a fourth mug comes
+later for ``add_mesh``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer.datasets.synthetic import make_category
+from segxfer.grasp import GripperSpec
+from segxfer.transfer import GraspTransferer, TransferMesh
+from segxferd.settings import Settings
+from segxferd.store.db import session_scope
+from segxferd.store.grasps import add_grasps
+from segxferd.store.labels import add_grasp_label
+from segxferd.store.models import (
+    Category,
+    Grasp,
+    GraspKind,
+    Job,
+    JobStatus,
+    Label,
+    Mesh,
+    Segment,
+    Segmentation,
+    Transfer,
+)
+from segxferd.store.repo import add_mesh, create_category, load_category_meshes
+from segxferd.workers import Worker, enqueue
+from segxferd.workers.handlers import make_handlers
+
+pytest_plugins = ["_db"]
+
+SM = sessionmaker[Session]
+
+#: Category params: few robustness samples keep the tests fast.
+PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
+
+
+def _off(m) -> tuple[str, bytes]:
+    text = trimesh.Trimesh(m.vertices, m.faces, process=False).export(file_type="off")
+    return m.name, text.encode() if isinstance(text, str) else text
+
+
+@pytest.fixture(scope="module")
+def mugs():
+    """Four synthetic mugs (the first three are make_category('mug', 3, ...))."""
+    return make_category("mug", 4, seed=0, target_faces=1500)
+
+
+@pytest.fixture(scope="module")
+def mug_files(mugs) -> list[tuple[str, bytes]]:
+    return [_off(m) for m in mugs]
+
+
+def _run(factory: SM, kind: str, payload: dict, settings: Settings | None = None, **kw) -> Job:
+    with session_scope(factory) as s:
+        job_id = enqueue(s, kind, payload, **kw).id
+    return _run_id(factory, job_id, settings)
+
+
+def _run_id(factory: SM, job_id: int, settings: Settings | None = None) -> Job:
+    handlers = make_handlers(factory, settings=settings)
+    assert Worker(factory, handlers, lease_seconds=30).run(max_jobs=1) == 1
+    with factory() as s:
+        job = s.get(Job, job_id)
+        assert job is not None
+        return job
+
+
+def _rerun(factory: SM, job_id: int) -> Job:
+    """Deliver a finished job again (at-least-once delivery), same id and payload."""
+    with session_scope(factory) as s:
+        job = s.get(Job, job_id)
+        job.status, job.attempts, job.lease_owner = JobStatus.QUEUED, 0, None
+    return _run_id(factory, job_id)
+
+
+def _processed(factory: SM, mug_files) -> tuple[int, list[int]]:
+    """Three mugs uploaded and segmented; (category id, mesh ids)."""
+    with session_scope(factory) as s:
+        cat = create_category(s, "mugs", PARAMS)
+        for name, data in mug_files[:3]:
+            add_mesh(s, cat, name, data, "off")
+        cat_id = cat.id
+    job = _run(factory, "segment_category", {"category_id": cat_id})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    with factory() as s:
+        return cat_id, [m.id for m in load_category_meshes(s, cat_id)]
+
+
+def _handle_spec(factory: SM, mesh_id: int) -> dict:
+    """A center+axis line across the handle of a mug: the jaws squeeze its thickness."""
+    with factory() as s:
+        mesh = s.get(Mesh, mesh_id)
+        seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one()
+        v = mesh.vertices * mesh.scale
+        centres = v[mesh.faces].mean(axis=1)
+        # The handle is the segment farther out along +x.
+        handle = max(range(len(seg.segments)), key=lambda j: centres[seg.labels == j, 0].mean())
+        pts = centres[seg.labels == handle]
+    x = pts[:, 0].max() - 0.002
+    z = pts[pts[:, 0] > x - 0.004, 2].mean()
+    return {"center": [float(x), 0.0, float(z)], "axis": [0.0, 1.0, 0.0]}
+
+
+def _add_human(factory: SM, mesh_id: int, label: str | None = None) -> int:
+    spec = _handle_spec(factory, mesh_id)
+    with session_scope(factory) as s:
+        (row,) = add_grasps(s, s.get(Mesh, mesh_id), [spec], GraspKind.HUMAN)
+        if label:
+            add_grasp_label(s, row.id, label)
+        return row.id
+
+
+def _count(factory: SM, model) -> int:
+    with factory() as s:
+        return s.scalar(select(func.count()).select_from(model))
+
+
+def test_propagate_grasps_job(factory: SM, mug_files) -> None:
+    _, mesh_ids = _processed(factory, mug_files)
+    gid = _add_human(factory, mesh_ids[0], label="hand-over")
+    with factory() as s:
+        src = s.get(Grasp, gid)
+        # The line closes on the handle: both contacts on one segment, a narrow grasp.
+        seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_ids[0])).one()
+        assert seg.labels[src.c1_face] == seg.labels[src.c2_face]
+        assert src.segment_id is not None and 0.005 < src.width < 0.03
+        assert src.robustness is None
+        source_segment = s.get(Segment, src.segment_id)
+        cluster_id = source_segment.cluster_id
+        targets = s.scalars(
+            select(Segment)
+            .where(Segment.cluster_id == cluster_id, Segment.id != source_segment.id)
+            .order_by(Segment.id)
+        ).all()
+        target_meshes = {t.segmentation.mesh_id for t in targets}
+    assert len(targets) == 2 and target_meshes == set(mesh_ids[1:])
+
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [gid], "replan": True})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["grasps"] == 1 and job.result["transfers"] == 2
+    assert job.result["succeeded"] == 2, job.result
+
+    with factory() as s:
+        src = s.get(Grasp, gid)
+        assert 0.0 <= src.robustness <= 1.0
+        transfers = s.scalars(select(Transfer).order_by(Transfer.target_mesh_id)).all()
+        assert {t.target_segment_id for t in transfers} == {t.id for t in targets}
+        for t in transfers:
+            assert t.source_grasp_id == gid and t.source_segment_id == src.segment_id
+            assert t.method == "segment" and t.contacts == "jaws" and t.reason is None
+            assert (
+                t.transform.shape == (4, 4) and 0 < t.lcp <= 1 and t.path in ("frame", "super4pcs")
+            )
+            res = t.result_grasp
+            assert res.kind == GraspKind.TRANSFERRED
+            assert res.parent_id == gid and res.root_id == gid
+            assert res.mesh_id == t.target_mesh_id and res.segment_id == t.target_segment_id
+            assert s.get(Segment, res.segment_id).cluster_id == cluster_id
+            assert 0.0 <= res.robustness <= 1.0
+            # Its contacts lie on the target mesh (re-applied barycentrics = the points).
+            mesh = s.get(Mesh, res.mesh_id)
+            v = mesh.vertices * mesh.scale
+            p1 = res.barycentrics[0] @ v[mesh.faces[res.c1_face]]
+            p2 = res.barycentrics[1] @ v[mesh.faces[res.c2_face]]
+            np.testing.assert_allclose((p1 + p2) / 2, res.center, atol=1e-9)
+            assert res.width == pytest.approx(np.linalg.norm(p2 - p1))
+        # The task label reached the transferred grasps, recording its origin.
+        copies = s.scalars(select(Label).where(Label.origin_label_id.is_not(None))).all()
+        assert {c.grasp_id for c in copies} == {t.result_grasp_id for t in transfers}
+    counts = (_count(factory, Grasp), _count(factory, Transfer), _count(factory, Label))
+    assert counts == (3, 2, 3)
+
+    # The same job delivered again, and a new job with the same payload: no new rows.
+    again = _rerun(factory, job.id)
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["transfers"] == 0 and again.result["existing"] == 2
+    other = _run(factory, "propagate_grasps", {"grasp_ids": [gid], "replan": True})
+    assert other.status == JobStatus.SUCCEEDED and other.result["transfers"] == 0
+    assert (_count(factory, Grasp), _count(factory, Transfer), _count(factory, Label)) == counts
+
+
+@pytest.mark.parametrize(
+    ("payload", "needle"),
+    [
+        ({}, "grasp_ids"),
+        ({"grasp_ids": []}, "grasp_ids"),
+        ({"grasp_ids": ["1"]}, "grasp_ids"),
+        ({"grasp_ids": [1], "replan": "yes"}, "replan"),
+        ({"grasp_ids": [424242]}, "grasps [424242] not found"),
+    ],
+)
+def test_propagate_bad_payload_fails_without_retries(factory: SM, payload, needle) -> None:
+    job = _run(factory, "propagate_grasps", payload, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
+    assert needle in job.error
+
+
+def test_propagating_a_transferred_grasp_fails(factory: SM, mug_files) -> None:
+    _, mesh_ids = _processed(factory, mug_files)
+    gid = _add_human(factory, mesh_ids[0])
+    assert _run(factory, "propagate_grasps", {"grasp_ids": [gid]}).status == JobStatus.SUCCEEDED
+    with factory() as s:
+        child = s.scalars(select(Grasp.id).where(Grasp.parent_id == gid)).first()
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [child]}, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
+    assert "transferred themselves" in job.error
+
+
+def test_sample_grasps_job(factory: SM, mug_files) -> None:
+    _, mesh_ids = _processed(factory, mug_files)
+    payload = {"mesh_id": mesh_ids[0], "n": 5, "seed": 3, "propagate": True, "replan": False}
+    # Two processes for the per-pair alignments (results as serial: see the last test).
+    job = _run(factory, "sample_grasps", payload, settings=Settings(n_jobs=2))
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert 1 <= job.result["sampled"] <= 5 and job.result["replaced"] == 0
+    with factory() as s:
+        rows = s.scalars(select(Grasp).where(Grasp.kind == GraspKind.SAMPLED)).all()
+        assert len(rows) == job.result["sampled"]
+        assert all(r.job_id == job.id and r.mesh_id == mesh_ids[0] for r in rows)
+        assert all(r.segment_id is not None and 0.0 <= r.robustness <= 1.0 for r in rows)
+        first = sorted((r.c1_face, r.c2_face, round(r.robustness, 9)) for r in rows)
+        transfers = s.scalars(select(Transfer)).all()
+        assert len(transfers) == job.result["propagation"]["transfers"] == 2 * len(rows)
+        outcome = sorted((t.lcp, t.reason or "", t.target_segment_id) for t in transfers)
+    counts = (_count(factory, Grasp), _count(factory, Transfer))
+
+    again = _rerun(factory, job.id)
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["replaced"] == job.result["sampled"]
+    assert (_count(factory, Grasp), _count(factory, Transfer)) == counts
+    with factory() as s:
+        rows = s.scalars(select(Grasp).where(Grasp.kind == GraspKind.SAMPLED)).all()
+        assert sorted((r.c1_face, r.c2_face, round(r.robustness, 9)) for r in rows) == first
+        # No transfer or transferred grasp of the replaced samples is left behind.
+        ids = {r.id for r in rows}
+        assert {t.source_grasp_id for t in s.scalars(select(Transfer))} <= ids
+        roots = s.scalars(select(Grasp.root_id).where(Grasp.kind == GraspKind.TRANSFERRED))
+        assert set(roots) <= ids
+        # Serial alignments this time (default settings): the same transfers.
+        transfers = s.scalars(select(Transfer)).all()
+        assert sorted((t.lcp, t.reason or "", t.target_segment_id) for t in transfers) == outcome
+
+
+@pytest.mark.parametrize(
+    ("payload", "needle"),
+    [({"mesh_id": 1, "n": 0}, "'n'"), ({"mesh_id": 1, "n": 1001}, "'n'"), ({"n": 3}, "mesh_id")],
+)
+def test_sample_bad_payload(factory: SM, payload, needle) -> None:
+    job = _run(factory, "sample_grasps", payload, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1 and needle in job.error
+
+
+def test_add_mesh_job(factory: SM, mug_files) -> None:
+    cat_id, mesh_ids = _processed(factory, mug_files)
+    gid = _add_human(factory, mesh_ids[0], label="pour")
+    assert _run(factory, "propagate_grasps", {"grasp_ids": [gid]}).status == JobStatus.SUCCEEDED
+    with session_scope(factory) as s:
+        new = add_mesh(s, s.get(Category, cat_id), *mug_files[3], "off")
+        new_id = new.id
+        n_faces = new.n_faces
+
+    job = _run(factory, "add_mesh", {"mesh_id": new_id, "category_id": cat_id})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["segmented"] is True and job.result["segments"] == 2
+    assert sorted(job.result["clusters"]) == [0, 1]
+    with factory() as s:
+        seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == new_id)).one()
+        assert seg.labels.shape == (n_faces,)
+        assert sorted(np.unique(seg.labels)) == [x.index for x in seg.segments]
+        assert all(x.cluster_id is not None and x.descriptor.shape == (384,) for x in seg.segments)
+        assert set(seg.candidates) >= {"d2", "eigenvalues", "concavity"}
+        assert seg.eta_r is not None
+        src = s.get(Grasp, gid)
+        cluster_id = s.get(Segment, src.segment_id).cluster_id
+        t = s.scalars(select(Transfer).where(Transfer.target_mesh_id == new_id)).one()
+        assert t.source_grasp_id == gid
+        assert s.get(Segment, t.target_segment_id).cluster_id == cluster_id
+        assert t.reason is None, t.reason
+        res = t.result_grasp
+        assert res.mesh_id == new_id and res.root_id == gid and res.kind == GraspKind.TRANSFERRED
+        labels = s.scalars(select(Label.name).where(Label.grasp_id == res.id)).all()
+        assert labels == ["pour"]
+    counts = (_count(factory, Segmentation), _count(factory, Grasp), _count(factory, Transfer))
+    assert counts == (4, 4, 3)
+
+    again = _rerun(factory, job.id)
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["segmented"] is False
+    assert (
+        _count(factory, Segmentation),
+        _count(factory, Grasp),
+        _count(factory, Transfer),
+    ) == counts
+
+
+def test_add_mesh_needs_a_processed_category(factory: SM, mug_files) -> None:
+    with session_scope(factory) as s:
+        cat = create_category(s, "mugs", PARAMS)
+        mesh_id = add_mesh(s, cat, *mug_files[0], "off").id
+    job = _run(factory, "add_mesh", {"mesh_id": mesh_id}, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
+    assert "segment_category job must run first" in job.error
+
+
+def test_prefetch_matches_serial_alignments(mugs) -> None:
+    """GraspTransferer.prefetch fills the cache with what serial calls compute."""
+    meshes = {
+        m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs[:3]
+    }
+    pairs = [((mugs[0].name, 1), (m.name, 1)) for m in mugs[1:3]]
+    serial = GraspTransferer(meshes, GripperSpec(), seed=0)
+    expected = [serial.alignment(*p) for p in pairs]
+    parallel = GraspTransferer(meshes, GripperSpec(), seed=0)
+    seen = []
+    assert parallel.prefetch(pairs, n_jobs=2, progress=lambda d, t: seen.append((d, t))) == 2
+    assert seen[-1] == (2, 2) and parallel.prefetch(pairs, n_jobs=2) == 0
+    for p, a in zip(pairs, expected, strict=True):
+        b = parallel.alignment(*p)
+        np.testing.assert_array_equal(a.matrix, b.matrix)
+        assert (a.lcp, a.path) == (b.lcp, b.path)
+
+
+def test_sample_waits_for_segmentation_and_rejects_bad_params(factory: SM, mug_files) -> None:
+    with session_scope(factory) as s:
+        cat = create_category(s, "pending mugs", PARAMS)
+        pending = add_mesh(s, cat, *mug_files[0], "off").id
+        bad = create_category(s, "bad mugs", {"robustness": {"n_samples": 0}})
+        bad_mesh = add_mesh(s, bad, *mug_files[1], "off").id
+    # Propagating needs the segmentation: retried (with backoff), nothing stored meanwhile.
+    job = _run(factory, "sample_grasps", {"mesh_id": pending, "n": 2, "propagate": True})
+    assert job.status == JobStatus.QUEUED and job.attempts == 1
+    assert "not ready" in job.error and "segment_category" in job.error
+    # A bad category parameter cannot be fixed by retrying.
+    job = _run(factory, "sample_grasps", {"mesh_id": bad_mesh, "n": 2}, max_attempts=3)
+    assert job.status == JobStatus.FAILED and job.attempts == 1
+    assert "params.robustness" in job.error
+    assert _count(factory, Grasp) == 0
