@@ -19,17 +19,18 @@ __all__ = ["Settings"]
 class Settings(StoreSettings):
     """Everything the service reads from its environment.
 
-    Store: ``SEGXFER_DATA_DIR``, ``SEGXFER_DATABASE_URL`` (see
-    :class:`~segxferd.store.settings.StoreSettings`).
+        Store: ``SEGXFER_DATA_DIR``, ``SEGXFER_DATABASE_URL`` (see
+        :class:`~segxferd.store.settings.StoreSettings`).
 
-    API limits: ``SEGXFER_MAX_UPLOAD_BYTES`` (whole request body, a zip included),
-    ``SEGXFER_MAX_FILE_BYTES`` (one mesh file, after unzipping), ``SEGXFER_MAX_FACES``
-    (per mesh), ``SEGXFER_MAX_FILES`` (per upload), ``SEGXFER_PAGE_LIMIT`` (largest
-    ``limit`` of a paged list).
+        API limits: ``SEGXFER_MAX_UPLOAD_BYTES`` (whole request body, a zip included),
+        ``SEGXFER_MAX_FILE_BYTES`` (one mesh file, after unzipping), ``SEGXFER_MAX_FACES``
+        (per mesh), ``SEGXFER_MAX_FILES`` (per upload), ``SEGXFER_PAGE_LIMIT`` (largest
+        ``limit`` of a paged list), ``SEGXFER_THREADS`` (threads running requests' database
+    work; more only contend for the GIL, the database pool is sized to match).
 
-    Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
-    empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
-    -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS``.
+        Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
+        empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
+        -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS``.
     """
 
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
@@ -37,6 +38,7 @@ class Settings(StoreSettings):
     max_faces: int = Field(default=200_000, gt=0)
     max_files: int = Field(default=200, gt=0)
     page_limit: int = Field(default=500, gt=0)
+    threads: int = Field(default=4, gt=0)
 
     dask_scheduler: str = ""
     n_jobs: int = 1

@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
+import anyio.to_thread
 from fastapi import FastAPI
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
@@ -68,11 +69,20 @@ def create_app(
     """
     settings = settings or Settings()
     owned_engine = engine is None
-    engine = engine if engine is not None else make_engine(settings.database_url)
+    engine = (
+        engine
+        if engine is not None
+        else make_engine(
+            settings.database_url, pool_size=settings.threads + 2, max_overflow=settings.threads
+        )
+    )
     factory = make_sessionmaker(engine)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Sync routes run in anyio's thread pool (40 threads by default); with that many
+        # Python threads contending for the GIL a 2-core server got slower, not faster.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         if migrate:
             upgrade(engine)
         if on_startup is not None:

@@ -7,8 +7,11 @@ pickles: ``allow_pickle=False`` on write and read), over ``LargeBinary``
 
 from __future__ import annotations
 
+import ast
 import io
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -16,7 +19,15 @@ from sqlalchemy import LargeBinary
 from sqlalchemy.engine import Dialect
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["NumpyArchive", "NumpyArray", "dump_archive", "dump_array", "load_archive", "load_array"]
+__all__ = [
+    "NumpyArchive",
+    "NumpyArray",
+    "dump_archive",
+    "dump_array",
+    "load_archive",
+    "load_array",
+    "load_stacked",
+]
 
 
 def _check_dtype(a: np.ndarray, what: str) -> None:
@@ -36,9 +47,88 @@ def dump_array(value: Any) -> bytes:
     return buf.getvalue()
 
 
+_NPY_MAGIC = b"\x93NUMPY"
+
+
+@lru_cache(maxsize=1024)
+def _npy_header(header: bytes) -> tuple[np.dtype, tuple[int, ...], bool] | None:
+    """``(dtype, shape, fortran_order)`` of a ``.npy`` header dict, or None if unusual.
+
+    Parsed once per distinct header: rows of one column share a handful of headers,
+    and numpy's own header parsing (``ast.literal_eval``) costs ~50 µs per array,
+    which dominated reading a page of grasps.
+    """
+    try:
+        d = ast.literal_eval(header.decode("latin1"))
+        dtype = np.dtype(d["descr"])
+        shape = tuple(int(n) for n in d["shape"])
+        fortran = bool(d["fortran_order"])
+    except (ValueError, SyntaxError, KeyError, TypeError):
+        return None
+    if dtype.hasobject or set(d) != {"descr", "shape", "fortran_order"}:
+        return None
+    return dtype, shape, fortran
+
+
 def load_array(data: bytes) -> np.ndarray:
-    """The array stored by :func:`dump_array`."""
+    """The array stored by :func:`dump_array` (a writable copy).
+
+    Standard ``.npy`` bytes are decoded directly from the buffer with a cached header
+    parse; anything else (another format version, a header this does not recognise)
+    goes through :func:`numpy.load` with ``allow_pickle=False``.
+    """
+    view = memoryview(data)
+    if bytes(view[:6]) == _NPY_MAGIC and len(view) >= 10:
+        major = view[6]
+        if major == 1:
+            start, hlen = 10, int.from_bytes(view[8:10], "little")
+        elif major in (2, 3):
+            start, hlen = 12, int.from_bytes(view[8:12], "little")
+        else:
+            start, hlen = 0, 0
+        parsed = _npy_header(bytes(view[start : start + hlen])) if start else None
+        if parsed is not None:
+            dtype, shape, fortran = parsed
+            count = math.prod(shape)
+            if len(view) - start - hlen == count * dtype.itemsize:
+                flat = np.frombuffer(view, dtype=dtype, count=count, offset=start + hlen)
+                return flat.reshape(shape, order="F" if fortran else "C").copy(order="K")
     return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+@lru_cache(maxsize=64)
+def _npy_prefix(shape: tuple[int, ...], dtype: str) -> bytes:
+    """The ``.npy`` header :func:`dump_array` writes for arrays of ``shape``/``dtype``."""
+    return dump_array(np.zeros(shape, dtype=dtype))[
+        : -math.prod(shape) * np.dtype(dtype).itemsize or None
+    ]
+
+
+def load_stacked(blobs: Sequence[bytes], shape: tuple[int, ...], dtype: str = "<f8") -> np.ndarray:
+    """``(len(blobs), *shape)`` array of many stored arrays of one ``shape``/``dtype``.
+
+    When every blob is the standard header followed by its data (what
+    :func:`dump_array` writes) the data are joined and read in one
+    :func:`numpy.frombuffer`; otherwise each blob is read by :func:`load_array`.
+    Raises ValueError when a blob holds another shape.
+    """
+    prefix = _npy_prefix(tuple(shape), dtype)
+    size = math.prod(shape) * np.dtype(dtype).itemsize
+    n = len(blobs)
+    if all(len(b) == len(prefix) + size and b.startswith(prefix) for b in blobs):
+        joined = b"".join(memoryview(b)[len(prefix) :] for b in blobs)
+        return (
+            np.frombuffer(joined, dtype=dtype)
+            .reshape(n, *shape)
+            .astype(np.float64 if dtype == "<f8" else dtype)
+        )
+    out = np.empty((n, *shape), dtype=dtype)
+    for i, b in enumerate(blobs):
+        a = load_array(b)
+        if a.shape != tuple(shape):
+            raise ValueError(f"stored array {i} has shape {a.shape}, expected {tuple(shape)}")
+        out[i] = a
+    return out
 
 
 def dump_archive(arrays: Mapping[str, Any]) -> bytes:

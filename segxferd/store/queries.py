@@ -22,9 +22,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import and_, exists, func, literal, literal_column, select, tuple_
+from sqlalchemy import (
+    LargeBinary,
+    and_,
+    exists,
+    func,
+    literal,
+    literal_column,
+    select,
+    tuple_,
+    type_coerce,
+)
 from sqlalchemy.orm import Session
 
+from segxferd.store.arrays import load_stacked
 from segxferd.store.models import (
     Category,
     Cluster,
@@ -104,6 +115,8 @@ class GraspPage:
     next_cursor: str | None
 
 
+# The array columns are read as raw bytes and decoded for a whole page at once
+# (load_stacked): per-row decoding was most of the cost of a page of grasps.
 _GRASP_COLUMNS = (
     Grasp.id,
     Grasp.mesh_id,
@@ -114,9 +127,9 @@ _GRASP_COLUMNS = (
     Grasp.root_id,
     Grasp.c1_face,
     Grasp.c2_face,
-    Grasp.barycentrics,
-    Grasp.center,
-    Grasp.axis,
+    type_coerce(Grasp.barycentrics, LargeBinary).label("barycentrics"),
+    type_coerce(Grasp.center, LargeBinary).label("center"),
+    type_coerce(Grasp.axis, LargeBinary).label("axis"),
     Grasp.width,
     Grasp.robustness,
     Grasp.created_at,
@@ -131,30 +144,32 @@ def _sort_key() -> Any:
 
 def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
     """Rows of :data:`_GRASP_COLUMNS` as JSON-ready dicts (arrays as nested lists)."""
-    out = []
-    for r in rows:
-        bary = np.asarray(r.barycentrics, dtype=np.float64)
-        out.append(
-            {
-                "id": r.id,
-                "mesh_id": r.mesh_id,
-                "segment_id": r.segment_id,
-                "cluster_id": r.cluster_id,
-                "kind": r.kind.value if isinstance(r.kind, GraspKind) else r.kind,
-                "parent_id": r.parent_id,
-                "root_id": r.root_id,
-                "contacts": [
-                    {"face": int(r.c1_face), "barycentric": bary[0].tolist()},
-                    {"face": int(r.c2_face), "barycentric": bary[1].tolist()},
-                ],
-                "center": np.asarray(r.center, dtype=np.float64).tolist(),
-                "axis": np.asarray(r.axis, dtype=np.float64).tolist(),
-                "width": float(r.width),
-                "robustness": None if r.robustness is None else float(r.robustness),
-                "created_at": r.created_at,
-            }
-        )
-    return out
+    if not rows:
+        return []
+    bary = load_stacked([r.barycentrics for r in rows], (2, 3)).tolist()
+    center = load_stacked([r.center for r in rows], (3,)).tolist()
+    axis = load_stacked([r.axis for r in rows], (3,)).tolist()
+    return [
+        {
+            "id": r.id,
+            "mesh_id": r.mesh_id,
+            "segment_id": r.segment_id,
+            "cluster_id": r.cluster_id,
+            "kind": r.kind.value if isinstance(r.kind, GraspKind) else r.kind,
+            "parent_id": r.parent_id,
+            "root_id": r.root_id,
+            "contacts": [
+                {"face": r.c1_face, "barycentric": bary[i][0]},
+                {"face": r.c2_face, "barycentric": bary[i][1]},
+            ],
+            "center": center[i],
+            "axis": axis[i],
+            "width": r.width,
+            "robustness": r.robustness,
+            "created_at": r.created_at,
+        }
+        for i, r in enumerate(rows)
+    ]
 
 
 def _grasp_select() -> Any:

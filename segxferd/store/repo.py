@@ -27,6 +27,7 @@ __all__ = [
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
     "add_mesh",
+    "check_mesh",
     "create_category",
     "get_category",
     "get_mesh",
@@ -123,6 +124,12 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh:
     if mesh is None:
         raise MeshNotFoundError(mesh_id)
     return mesh
+
+
+def check_mesh(session: Session, mesh_id: int) -> None:
+    """Raise :class:`MeshNotFoundError` unless the mesh exists (reads only its id)."""
+    if session.scalar(select(Mesh.id).where(Mesh.id == mesh_id)) is None:
+        raise MeshNotFoundError(mesh_id)
 
 
 def _find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:

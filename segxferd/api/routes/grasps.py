@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+import orjson
 from fastapi import APIRouter, Query, status
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -35,7 +36,7 @@ from segxferd.store.queries import (
     provenance_up,
     transfer_dict,
 )
-from segxferd.store.repo import get_category, get_mesh
+from segxferd.store.repo import check_mesh, get_category, get_mesh
 
 router = APIRouter(tags=["grasps"])
 
@@ -216,10 +217,14 @@ def transfers(grasp_id: int, session: SessionDep) -> list[TransferOut]:
     return [TransferOut(**transfer_dict(t)) for t in rows]
 
 
-def _page(session: Session, settings: Any, with_labels: bool, **kwargs: Any) -> Page[GraspOut]:
+def _page(session: Session, settings: Any, with_labels: bool, **kwargs: Any) -> Response:
+    """The page as JSON, serialised directly: the rows are built by the store in the
+    response schema's shape (``GraspOut``, checked by the tests), and validating 50
+    pydantic models per request was most of this hot route's time."""
     page = list_grasps(session, **kwargs)
     items = _with_labels(session, page.items) if with_labels else page.items
-    return Page(items=[GraspOut(**d) for d in items], next_cursor=page.next_cursor)
+    body = orjson.dumps({"items": items, "next_cursor": page.next_cursor}, option=orjson.OPT_UTC_Z)
+    return Response(body, media_type="application/json")
 
 
 def _filters(
@@ -260,8 +265,8 @@ def mesh_grasps(
     limit: LimitQ = 50,
     cursor: CursorQ = None,
     labels: LabelsQ = False,
-) -> Page[GraspOut]:
-    get_mesh(session, mesh_id)
+) -> Response:
+    check_mesh(session, mesh_id)
     return _page(
         session,
         settings,
@@ -289,7 +294,7 @@ def category_grasps(
     limit: LimitQ = 50,
     cursor: CursorQ = None,
     labels: LabelsQ = False,
-) -> Page[GraspOut]:
+) -> Response:
     get_category(session, category_id)
     return _page(
         session,

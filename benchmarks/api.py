@@ -1,0 +1,516 @@
+"""The service's targets over real HTTP: grasp queries under load, a category upload
+until clustered, and the propagation of one new grasp.
+
+1. **Query** (``--part query``): a store with ``--grasps`` grasps (default 100,000) on
+   20 meshes, a third labelled ``pour``, is served by a real uvicorn process (one
+   worker process, no access log). Requests are ``GET /v1/meshes/{random}/grasps?
+   label=pour&limit=50`` over ``--clients`` keep-alive connections (default 50) from
+   an asyncio load generator in this process:
+
+   - *closed loop*: every connection sends its next request as soon as the last one
+     answered, for ``--seconds``: the throughput, and the latencies at saturation;
+   - *open loop* at ``--rate`` requests/s (default 300, the target): requests are
+     scheduled at fixed intervals and handed to a free connection; latency is from
+     the *scheduled* time to the last byte, so queueing counts (no coordinated
+     omission). This is the target's p50/p99.
+
+   On SQLite (a file, WAL) and on Postgres (a fresh database on
+   ``--pg-url``; skipped with the reason when unreachable).
+2. **Upload** (``--part upload``): ``segxfer``'s API with its in-process worker
+   (SQLite, ``SEGXFER_N_JOBS=2``) in a uvicorn process; the 20 PSB cups (``--psb``,
+   ``$SEGXFER_PSB_DIR`` or ``../shared/data/psb``; skipped when absent) uploaded in
+   one multipart request to a new category (``physical_size`` 0.15 m); timed until
+   its ``segment_category`` job has succeeded (segmented and clustered).
+3. **Propagation** (same server, after 2): one grasp sampled offline on the first
+   cup is added with ``propagate=true``; timed from the POST until its
+   ``propagate_grasps`` job has succeeded, with the job's own run time.
+
+    python benchmarks/api.py
+    python benchmarks/api.py --part query --grasps 20000 --seconds 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import random
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+N_MESHES = 20
+
+
+# --------------------------------------------------------------------------- server
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def server(env: dict[str, str], worker: bool, processes: int = 1):
+    """uvicorn serving segxferd.service:create_service on ``env`` (``processes`` workers)."""
+    port = _free_port()
+    full = {**os.environ, **env}
+    full.setdefault("SEGXFER_POLL_SECONDS", "0.2")
+    cmd = [
+        sys.executable,
+        "-m",
+        "uvicorn",
+        "benchmarks.api:_app" if not worker else "segxferd.service:create_service",
+        "--factory",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--log-level",
+        "warning",
+        "--no-access-log",
+        "--workers",
+        str(processes),
+    ]
+    proc = subprocess.Popen(cmd, env=full, cwd=Path(__file__).resolve().parents[1])
+    url = f"http://127.0.0.1:{port}"
+    try:
+        import httpx
+
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"server did not start (exit {proc.poll()})")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _app():
+    """The API without a worker (what the query benchmark serves)."""
+    from segxferd.service import create_service
+
+    return create_service(worker=False)
+
+
+# --------------------------------------------------------------------------- store
+
+
+def populate(url: str, n_grasps: int, seed: int = 0) -> list[int]:
+    """Migrate ``url`` and fill it with 20 meshes and ``n_grasps`` grasps; mesh ids."""
+    from sqlalchemy import insert
+
+    from segxferd.store.db import make_engine, session_scope, upgrade
+    from segxferd.store.models import Category, Grasp, Label, Mesh
+
+    rng = np.random.default_rng(seed)
+    engine = make_engine(url)
+    upgrade(engine)
+    box_v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
+    box_f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int64)
+    with session_scope(engine) as s:
+        cat = Category(name="bench", params={})
+        s.add(cat)
+        s.flush()
+        meshes = []
+        for i in range(N_MESHES):
+            m = Mesh(
+                category_id=cat.id,
+                name=f"mesh_{i:02d}.off",
+                sha256=f"{i:064x}",
+                format="off",
+                n_vertices=4,
+                n_faces=4,
+                bbox_min=box_v.min(0),
+                bbox_max=box_v.max(0),
+                data=b"",
+                vertices=box_v,
+                faces=box_f,
+            )
+            s.add(m)
+            meshes.append(m)
+        s.flush()
+        mesh_ids = [m.id for m in meshes]
+    batch = 5000
+    next_id = 1
+    for start in range(0, n_grasps, batch):
+        n = min(batch, n_grasps - start)
+        axes = rng.normal(size=(n, 3))
+        axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+        rows = [
+            {
+                "id": next_id + k,
+                "mesh_id": mesh_ids[(start + k) % N_MESHES],
+                "kind": "sampled",
+                "c1_face": 0,
+                "c2_face": 1,
+                "barycentrics": np.full((2, 3), 1 / 3),
+                "center": rng.random(3),
+                "axis": axes[k],
+                "width": 0.05,
+                "robustness": float(rng.random()),
+            }
+            for k in range(n)
+        ]
+        labels = [
+            {
+                "target": "grasp",
+                "grasp_id": r["id"],
+                "name": "pour" if r["id"] % 3 == 0 else "handover",
+                "kind": "task",
+            }
+            for r in rows
+        ]
+        with engine.begin() as conn:
+            conn.execute(insert(Grasp), rows)
+            conn.execute(insert(Label), labels)
+        next_id += n
+    if engine.dialect.name == "postgresql":
+        with engine.connect() as conn:
+            conn.exec_driver_sql("ANALYZE")
+            conn.commit()
+    engine.dispose()
+    return mesh_ids
+
+
+# --------------------------------------------------------------------------- load
+
+
+class Conn:
+    """One keep-alive HTTP/1.1 connection (a minimal client: the generator must cost
+    far less CPU than the server it measures)."""
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader = self.writer = None
+
+    async def open(self) -> None:
+        self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+
+    async def get(self, path: str) -> int:
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n\r\n".encode())
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        length = 0
+        for line in head.split(b"\r\n"):
+            if line[:15].lower() == b"content-length:":
+                length = int(line[15:])
+        await self.reader.readexactly(length)
+        return status
+
+
+def _paths(mesh_ids: list[int], n: int, seed: int) -> list[str]:
+    r = random.Random(seed)
+    return [f"/v1/meshes/{r.choice(mesh_ids)}/grasps?label=pour&limit=50" for _ in range(n)]
+
+
+async def closed_loop(url: str, mesh_ids, clients: int, seconds: float) -> dict:
+    host, port = url.split("//")[1].split(":")
+    conns = [Conn(host, int(port)) for _ in range(clients)]
+    await asyncio.gather(*(c.open() for c in conns))
+    latencies: list[float] = []
+    errors = 0
+    all_paths = [_paths(mesh_ids, 1000, k) for k in range(clients)]
+    stop = time.perf_counter() + seconds
+
+    async def run(c: Conn, k: int) -> None:
+        nonlocal errors
+        paths = all_paths[k]
+        i = 0
+        while time.perf_counter() < stop:
+            t0 = time.perf_counter()
+            if await c.get(paths[i % len(paths)]) != 200:
+                errors += 1
+            latencies.append(time.perf_counter() - t0)
+            i += 1
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(run(c, k) for k, c in enumerate(conns)))
+    wall = time.perf_counter() - t0
+    for c in conns:
+        c.writer.close()
+    return _summary(latencies, wall, errors)
+
+
+async def open_loop(url: str, mesh_ids, clients: int, rate: float, seconds: float) -> dict:
+    host, port = url.split("//")[1].split(":")
+    conns = [Conn(host, int(port)) for _ in range(clients)]
+    await asyncio.gather(*(c.open() for c in conns))
+    free: asyncio.Queue[Conn] = asyncio.Queue()
+    for c in conns:
+        free.put_nowait(c)
+    n = int(rate * seconds)
+    paths = _paths(mesh_ids, n, 1)
+    latencies: list[float] = []
+    errors = 0
+    start = time.perf_counter() + 0.1
+
+    async def one(i: int) -> None:
+        nonlocal errors
+        scheduled = start + i / rate
+        c = await free.get()
+        try:
+            if await c.get(paths[i]) != 200:
+                errors += 1
+        finally:
+            free.put_nowait(c)
+        latencies.append(time.perf_counter() - scheduled)
+
+    tasks = []
+    for i in range(n):
+        delay = start + i / rate - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one(i)))
+    await asyncio.gather(*tasks)
+    wall = time.perf_counter() - start
+    for c in conns:
+        c.writer.close()
+    return _summary(latencies, wall, errors)
+
+
+def _summary(latencies: list[float], wall: float, errors: int) -> dict:
+    a = np.asarray(latencies) * 1000.0
+    return {
+        "requests": len(a),
+        "errors": errors,
+        "rps": len(a) / wall,
+        "p50_ms": float(np.percentile(a, 50)),
+        "p90_ms": float(np.percentile(a, 90)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
+
+
+def bench_query(args, backend: str) -> dict | None:
+    with tempfile.TemporaryDirectory() as tmp:
+        if backend == "sqlite":
+            url = f"sqlite:///{Path(tmp) / 'bench.db'}"
+            cleanup = None
+        else:
+            from sqlalchemy.exc import OperationalError
+
+            from segxferd.store.db import make_engine
+
+            admin = make_engine(
+                args.pg_url, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3}
+            )
+            name = f"segxfer_bench_{secrets.token_hex(4)}"
+            try:
+                with admin.connect() as conn:
+                    conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+            except OperationalError as exc:
+                print(f"postgres: skipped, not reachable at {args.pg_url}: {exc.orig}")
+                return None
+            url = args.pg_url.rsplit("/", 1)[0] + f"/{name}"
+
+            def cleanup() -> None:
+                with admin.connect() as conn:
+                    conn.exec_driver_sql(f'DROP DATABASE "{name}" WITH (FORCE)')
+                admin.dispose()
+
+        try:
+            t0 = time.perf_counter()
+            mesh_ids = populate(url, args.grasps)
+            print(f"{backend}: {args.grasps} grasps stored in {time.perf_counter() - t0:.1f} s")
+            with server(
+                {"SEGXFER_DATABASE_URL": url, "SEGXFER_DATA_DIR": tmp}, worker=False
+            ) as base:
+                # Warm up (connections, caches), then measure.
+                asyncio.run(closed_loop(base, mesh_ids, args.clients, 1.0))
+                closed = asyncio.run(closed_loop(base, mesh_ids, args.clients, args.seconds))
+                opened = asyncio.run(
+                    open_loop(base, mesh_ids, args.clients, args.rate, args.seconds)
+                )
+        finally:
+            if cleanup is not None:
+                cleanup()
+    return {"backend": backend, "closed": closed, "open": opened}
+
+
+# --------------------------------------------------------------------------- upload
+
+
+def _wait_job(client, job_id: int, timeout: float) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("succeeded", "failed", "cancelled"):
+            return job
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"job {job_id} still {job['status']} after {timeout} s")
+        time.sleep(0.05)
+
+
+def bench_upload(args) -> dict | None:
+    import httpx
+
+    from segxfer.datasets.psb import find_psb_root, list_models
+
+    root = find_psb_root(args.psb)
+    if root is None:
+        print("upload: skipped, PSB not found (--psb, $SEGXFER_PSB_DIR or ../shared/data/psb)")
+        return None
+    models = list_models(root, "cup")
+    files = [
+        ("files", (Path(m.mesh_path).name, Path(m.mesh_path).read_bytes(), "text/plain"))
+        for m in models
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {
+            "SEGXFER_DATABASE_URL": f"sqlite:///{Path(tmp) / 'upload.db'}",
+            "SEGXFER_DATA_DIR": tmp,
+            "SEGXFER_N_JOBS": str(args.n_jobs),
+            "SEGXFER_MAX_UPLOAD_BYTES": str(1 << 30),
+        }
+        with server(env, worker=True) as base, httpx.Client(base_url=base, timeout=600) as client:
+            cat = client.post(
+                "/v1/categories",
+                json={"name": "cups", "params": {"seed": 0, "physical_size": 0.15}},
+            ).json()
+            t0 = time.perf_counter()
+            resp = client.post(f"/v1/categories/{cat['id']}/meshes", files=files)
+            resp.raise_for_status()
+            t_upload = time.perf_counter() - t0
+            job = _wait_job(client, resp.json()["jobs"][0]["id"], 900)
+            t_total = time.perf_counter() - t0
+            if job["status"] != "succeeded":
+                raise RuntimeError(f"segment_category {job['status']}: {job['error']}")
+            counts = client.get(f"/v1/categories/{cat['id']}").json()["counts"]
+            out = {
+                "meshes": len(files),
+                "upload_s": t_upload,
+                "until_clustered_s": t_total,
+                "job_run_s": _run_seconds(job),
+                "counts": counts,
+            }
+            out["propagation"] = bench_propagation(client, resp.json()["meshes"][0]["id"])
+    return out
+
+
+def _run_seconds(job: dict) -> float | None:
+    from datetime import datetime
+
+    if not job.get("started_at") or not job.get("finished_at"):
+        return None
+    return (
+        datetime.fromisoformat(job["finished_at"]) - datetime.fromisoformat(job["started_at"])
+    ).total_seconds()
+
+
+def bench_propagation(client, mesh_id: int) -> dict:
+    """Sample one grasp offline on the mesh (metres, as stored), add it, time its job."""
+    from segxfer.grasp import GripperSpec
+    from segxfer.mesh import load_mesh
+    from segxfer.sampling import SamplerParams, sample_antipodal_grasps
+
+    mesh = client.get(f"/v1/meshes/{mesh_id}").json()
+    data = client.get(f"/v1/meshes/{mesh_id}/file").content
+    m = load_mesh(data, file_type=mesh["format"])
+    vertices = np.asarray(m.vertices) * mesh["scale"]
+    import trimesh
+
+    tm = trimesh.Trimesh(vertices, np.asarray(m.faces), process=False)
+    found = sample_antipodal_grasps(tm, 1, GripperSpec(), SamplerParams(), seed=0)
+    grasp = found.grasps[0]
+    center, axis, _ = grasp.center_axis
+    body = {"grasps": [{"center": center.tolist(), "axis": axis.tolist()}], "propagate": True}
+    t0 = time.perf_counter()
+    resp = client.post(f"/v1/meshes/{mesh_id}/grasps", json=body)
+    resp.raise_for_status()
+    job = _wait_job(client, resp.json()["job"]["id"], 300)
+    total = time.perf_counter() - t0
+    if job["status"] != "succeeded":
+        raise RuntimeError(f"propagate_grasps {job['status']}: {job['error']}")
+    return {"until_propagated_s": total, "job_run_s": _run_seconds(job), "result": job["result"]}
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--part", choices=["all", "query", "upload"], default="all")
+    p.add_argument("--grasps", type=int, default=100_000)
+    p.add_argument("--clients", type=int, default=50)
+    p.add_argument("--rate", type=float, default=300.0)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--backends", default="sqlite,postgresql")
+    p.add_argument(
+        "--pg-url",
+        default=os.environ.get(
+            "SEGXFER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+        ),
+    )
+    p.add_argument("--processes", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument("--psb", default=None)
+    p.add_argument("--n-jobs", type=int, default=2)
+    p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = p.parse_args(argv)
+
+    print(
+        f"# segxfer API benchmark — {time.strftime('%Y-%m-%d')}, {platform.platform()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    )
+    results: dict = {}
+    if args.part in ("all", "query"):
+        results["query"] = []
+        for backend in args.backends.split(","):
+            r = bench_query(args, backend)
+            if r is None:
+                continue
+            results["query"].append(r)
+        print(
+            f"\n## Grasp query: {args.grasps} grasps, {args.clients} connections, label filter, limit 50\n"
+        )
+        print("| backend | load | requests | rps | p50 ms | p90 ms | p99 ms | max ms | errors |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in results["query"]:
+            for mode, label in (("closed", "closed loop"), ("open", f"open loop {args.rate:g}/s")):
+                s = r[mode]
+                print(
+                    f"| {r['backend']} | {label} | {s['requests']} | {s['rps']:.0f} | {s['p50_ms']:.2f} | {s['p90_ms']:.2f} | {s['p99_ms']:.2f} | {s['max_ms']:.1f} | {s['errors']} |"
+                )
+    if args.part in ("all", "upload"):
+        r = bench_upload(args)
+        if r is not None:
+            results["upload"] = r
+            print("\n## PSB cup category over HTTP (SQLite, in-process worker)\n")
+            print("| step | seconds |")
+            print("|---|---|")
+            print(f"| upload of {r['meshes']} meshes (one request) | {r['upload_s']:.1f} |")
+            print(
+                f"| until segmented and clustered (from the upload) | {r['until_clustered_s']:.1f} |"
+            )
+            print(f"| of which the segment_category job ran | {r['job_run_s']:.1f} |")
+            pr = r["propagation"]
+            print(
+                f"| one new grasp until propagated (POST to job done) | {pr['until_propagated_s']:.2f} |"
+            )
+            print(f"| of which the propagate_grasps job ran | {pr['job_run_s']:.2f} |")
+            print(f"\ncounts: {json.dumps(r['counts'])}; propagation: {json.dumps(pr['result'])}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()
