@@ -166,10 +166,32 @@ def test_segment_category_job(factory: SM, mug_files) -> None:
 
     counts = _counts(factory)
     assert counts == (3, 6, 2, 1)
+    with factory() as s:
+        segment_ids = sorted(s.scalars(select(Segment.id)))
+    # A re-delivered job finds the category done and rewrites nothing (ids stay).
     again = _run_job(factory, {"category_id": cat_id})
     assert again.status == JobStatus.SUCCEEDED, again.error
-    assert again.result == job.result
+    assert again.result == {**job.result, "unchanged": True}
     assert _counts(factory) == counts
+    with factory() as s:
+        assert sorted(s.scalars(select(Segment.id))) == segment_ids
+    # ``force`` recomputes and replaces: the same counts, new rows.
+    forced = _run_job(factory, {"category_id": cat_id, "force": True})
+    assert forced.status == JobStatus.SUCCEEDED, forced.error
+    assert forced.result == job.result
+    assert _counts(factory) == counts
+    with factory() as s:
+        assert s.get(Category, cat_id).status == CategoryStatus.READY
+
+
+def test_a_failed_job_marks_the_category_failed(factory: SM) -> None:
+    with session_scope(factory) as s:
+        cat_id = create_category(s, "empty", {}).id
+    job = _run_job(factory, {"category_id": cat_id})
+    assert job.status == JobStatus.FAILED and "no meshes" in job.error
+    with factory() as s:
+        category = s.get(Category, cat_id)
+        assert category.status == CategoryStatus.FAILED and "no meshes" in category.error
 
 
 def test_stored_candidates_round_trip_into_a_reference(factory: SM, mug_files) -> None:
@@ -235,7 +257,7 @@ def test_failed_rewrite_leaves_previous_results(factory: SM, mug_files, monkeypa
 
     # Fails inside the write transaction, after the old rows were deleted.
     monkeypatch.setattr(SegmentClusters, "to_arrays", boom)
-    job = _run_job(factory, {"category_id": cat_id}, max_attempts=1)
+    job = _run_job(factory, {"category_id": cat_id, "force": True}, max_attempts=1)
     assert job.status == JobStatus.FAILED
     assert job.error == "RuntimeError: disk full"
     with factory() as s:

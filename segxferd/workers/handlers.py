@@ -15,7 +15,7 @@ from functools import partial
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.clustering import SegmentClusters, cluster_segments, segment_vectors
@@ -28,12 +28,16 @@ from segxferd.store.models import (
     CategoryStatus,
     Cluster,
     ClusterModel,
+    Grasp,
+    GraspKind,
     Mesh,
     Segment,
     Segmentation,
+    Transfer,
 )
 from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
 from segxferd.workers.add_mesh import add_mesh
+from segxferd.workers.fanout import fanout
 from segxferd.workers.propagate import propagate_grasps
 from segxferd.workers.queue import JobContext, PermanentJobError
 from segxferd.workers.sample import sample_grasps
@@ -57,24 +61,36 @@ def make_handlers(
     read when a job fans out.
     """
     return {
-        "segment_category": partial(segment_category, factory=factory),
+        "segment_category": partial(segment_category, factory=factory, settings=settings),
         "propagate_grasps": partial(propagate_grasps, factory=factory, settings=settings),
         "sample_grasps": partial(sample_grasps, factory=factory, settings=settings),
         "add_mesh": partial(add_mesh, factory=factory, settings=settings),
     }
 
 
-def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[str, int]:
-    """Segment and cluster every mesh of a category (payload ``{"category_id": int}``).
+def segment_category(
+    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+) -> dict[str, int]:
+    """Segment and cluster every mesh of a category (payload ``{"category_id": int}``,
+    optionally ``"force": true``).
 
     Runs :func:`segxfer.segmentation.segment_category` (parameters from
-    ``category.params["segmentation"]``, seed ``category.params["seed"]``, default 0)
-    and :func:`segxfer.clustering.cluster_segments` (keyword overrides from
+    ``category.params["segmentation"]``, seed ``category.params["seed"]``, default 0;
+    per-mesh candidates fanned out with :func:`segxferd.workers.fanout.fanout`) and
+    :func:`segxfer.clustering.cluster_segments` (keyword overrides from
     ``category.params["clustering"]``), then, in one transaction, replaces the
     category's segmentations, segments, clusters and cluster model and sets its status
-    to ``ready``.
+    to ``ready``. The category is ``processing`` while it runs and ``failed`` (with
+    ``error``) when the job fails for good.
 
-    Returns ``{"meshes": n, "segments": total, "clusters": g}``.
+    Idempotent: when the category is already ``ready`` with a segmentation of every
+    one of its meshes, a re-delivered job returns the stored counts and writes
+    nothing (replacing the segments would drop the transfers and cluster labels that
+    refer to them). ``force`` re-segments anyway and then also deletes the category's
+    transferred grasps, whose transfers went with the old segments.
+
+    Returns ``{"meshes": n, "segments": total, "clusters": g}`` (plus ``"unchanged":
+    true`` when nothing was rewritten).
 
     Raises
     ------
@@ -85,9 +101,53 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
         The category's meshes changed while it ran (retried: the rerun recomputes).
     """
     category_id = _category_id(ctx.payload)
+    force = bool(ctx.payload.get("force", False))
+    try:
+        return _segment_category(ctx, factory, settings, category_id, force)
+    except PermanentJobError as exc:
+        _mark_failed(factory, category_id, str(exc))
+        raise
+    except Exception as exc:
+        if ctx.attempt >= ctx.max_attempts:
+            _mark_failed(factory, category_id, f"{type(exc).__name__}: {exc}")
+        raise
 
+
+def _mark_failed(factory: sessionmaker[Session], category_id: int, error: str) -> None:
+    with session_scope(factory) as session:
+        category = session.get(Category, category_id)
+        if category is not None:
+            category.status = CategoryStatus.FAILED
+            category.error = error
+
+
+def _stored_counts(session: Session, category_id: int, mesh_ids: list[int]) -> dict | None:
+    """The stored result's counts when every mesh is segmented and clustered, else None."""
+    n_seg = session.scalar(
+        select(func.count(Segmentation.id)).where(Segmentation.mesh_id.in_(mesh_ids))
+    )
+    model = session.scalars(
+        select(ClusterModel).where(ClusterModel.category_id == category_id)
+    ).one_or_none()
+    if n_seg != len(mesh_ids) or model is None:
+        return None
+    n_segments = session.scalar(
+        select(func.count(Segment.id))
+        .join(Segmentation, Segmentation.id == Segment.segmentation_id)
+        .where(Segmentation.mesh_id.in_(mesh_ids))
+    )
+    return {"meshes": len(mesh_ids), "segments": int(n_segments), "clusters": model.n_components}
+
+
+def _segment_category(
+    ctx: JobContext,
+    factory: sessionmaker[Session],
+    settings: Settings | None,
+    category_id: int,
+    force: bool,
+) -> dict[str, int]:
     # Read, then release the connection: the geometry below holds no transaction.
-    with factory() as session:
+    with session_scope(factory) as session:
         try:
             category = get_category(session, category_id)
         except CategoryNotFoundError as exc:
@@ -96,8 +156,15 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
         rows = load_category_meshes(session, category_id)
         mesh_ids = [m.id for m in rows]
         arrays = [(m.vertices, m.faces) for m in rows]
-    if not arrays:
-        raise PermanentJobError(f"category {category_id} has no meshes to segment")
+        if not arrays:
+            raise PermanentJobError(f"category {category_id} has no meshes to segment")
+        if category.status == CategoryStatus.READY and not force:
+            stored = _stored_counts(session, category_id, mesh_ids)
+            if stored is not None:
+                log.info("category %d already segmented; nothing to do", category_id)
+                return {**stored, "unchanged": True}
+        category.status = CategoryStatus.PROCESSING
+        category.error = None
 
     seg_params = SegmentationParams(**params.get("segmentation", {}))
     seed = int(params.get("seed", 0))
@@ -111,13 +178,16 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
         ctx.progress(_CANDIDATES_SHARE * done / n, f"segment candidates: {done}/{n} meshes")
 
     ctx.progress(0.0, f"segmenting {n} meshes")
-    seg = _segment_meshes(arrays, seg_params, seed=seed, n_jobs=1, progress=on_mesh)
+    with fanout(settings) as n_jobs:
+        seg = _segment_meshes(arrays, seg_params, seed=seed, n_jobs=n_jobs, progress=on_mesh)
     ctx.progress(_CANDIDATES_SHARE + 0.05, "clustering segments")
     X, mesh_index, _ = segment_vectors(seg)
     clusters = cluster_segments(X, mesh_index=mesh_index, seed=seed, **cluster_kwargs)
     ctx.progress(0.95, "writing results")  # also: stop here if cancelled or lease lost
 
     with session_scope(factory) as session:
+        if force:
+            _delete_transferred(session, mesh_ids)
         _replace_results(
             session,
             category_id,
@@ -130,6 +200,23 @@ def segment_category(ctx: JobContext, factory: sessionmaker[Session]) -> dict[st
     result = {"meshes": n, "segments": len(X), "clusters": clusters.n_clusters}
     log.info("category %d segmented: %s", category_id, result)
     return result
+
+
+def _delete_transferred(session: Session, mesh_ids: list[int]) -> None:
+    """Delete the transferred grasps on these meshes (children first: parent FKs)."""
+    while True:
+        leaves = select(Grasp.id).where(
+            Grasp.mesh_id.in_(mesh_ids),
+            Grasp.kind == GraspKind.TRANSFERRED,
+            ~Grasp.id.in_(select(Grasp.parent_id).where(Grasp.parent_id.is_not(None))),
+        )
+        ids = list(session.scalars(leaves))
+        if not ids:
+            return
+        session.execute(delete(Transfer).where(Transfer.result_grasp_id.in_(ids)))
+        session.execute(
+            delete(Grasp).where(Grasp.id.in_(ids)), execution_options={"synchronize_session": False}
+        )
 
 
 def _category_id(payload: Mapping[str, Any]) -> int:
