@@ -1,0 +1,42 @@
+# segxfer: the grasp-database service (API, worker and, with the dask extra, Dask).
+#
+#   docker build -t segxfer .
+#   docker run -p 8000:8000 segxfer            # SQLite in /data, in-process worker
+#   docker compose up --scale worker=3         # Postgres + API + workers (docker-compose.yml)
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# OpenMP runtime for wheels that link it without vendoring it.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgomp1 \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+
+# Only what the package needs (see .dockerignore); tests and benchmarks stay out.
+COPY pyproject.toml README.md ./
+COPY segxfer ./segxfer
+COPY segxferd ./segxferd
+RUN pip install ".[dask]"
+
+# Run as an unprivileged user; the default SQLite database lives in /data.
+RUN useradd --create-home --uid 10001 segxfer \
+    && mkdir -p /data \
+    && chown segxfer:segxfer /data
+USER segxfer
+WORKDIR /data
+ENV SEGXFER_DATA_DIR=/data
+VOLUME ["/data"]
+
+EXPOSE 8000
+
+# Liveness of the API (no curl in the slim image: Python's urllib). Services of the
+# same image that serve no HTTP (worker, dask) switch this off in docker-compose.yml.
+HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status != 200)"]
+
+CMD ["segxfer", "serve", "--host", "0.0.0.0", "--port", "8000"]

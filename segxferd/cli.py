@@ -1,0 +1,744 @@
+"""The ``segxfer`` command line: the library's offline verbs plus the service's.
+
+The library (:mod:`segxfer.cli`) may not import the service, so the console script
+lives here and registers the library's commands (``segment``, ``demo``, ``transfer``,
+``experiment``, with its ``--version``/``--verbose`` callback) beside these:
+
+* ``segxfer serve`` runs the HTTP API (uvicorn) — on SQLite with an in-process worker
+  by default, so one command is a whole service; ``--demo`` loads four synthetic mugs;
+* ``segxfer worker`` runs a job worker on ``SEGXFER_DATABASE_URL`` (scale out by
+  starting more);
+* ``segxfer db upgrade`` migrates the database to the current schema;
+* client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
+  ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
+  ``grasp``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``.
+  ``--json`` prints the API's JSON instead of a table. An error answer prints the
+  problem's detail and exits 1.
+
+Server-side modules (FastAPI, SQLAlchemy, the workers, uvicorn) are imported only by
+the verbs that need them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import httpx
+import typer
+from pydantic import BaseModel
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from rich.text import Text
+
+import segxfer.cli as library
+from segxferd.client import FINAL_STATES, ApiError, Client, JobFailed, NotFound
+
+__all__ = ["app", "main", "make_client"]
+
+log = logging.getLogger(__name__)
+
+app = typer.Typer(
+    name="segxfer",
+    help=(
+        "Segment categories of meshes into functional parts and transfer grasps between "
+        "them (CASE 2017): offline verbs, and the grasp-database service and its client."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+)
+# The library's callback (--version, --verbose) and its offline verbs, unchanged.
+app.registered_callback = library.app.registered_callback
+app.registered_commands += library.app.registered_commands
+
+db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+err = Console(stderr=True, soft_wrap=True)
+
+
+class _Out:
+    """stdout as a rich console made when printing (so it follows redirection), 120
+    columns wide when stdout is not a terminal."""
+
+    def print(self, *objects: Any, **kwargs: Any) -> None:
+        tty = sys.stdout.isatty()
+        Console(width=None if tty else 120).print(*objects, **kwargs)
+
+
+out = _Out()
+
+MESH_SUFFIXES = (".off", ".obj", ".stl", ".ply", ".glb", ".zip")
+
+UrlOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--url",
+        envvar="SEGXFER_URL",
+        help="The service's URL [default: http://127.0.0.1:8000].",
+        show_envvar=True,
+    ),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of a table.")]
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    """The ``segxfer`` console script."""
+    app()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def make_client(url: str | None) -> Client:
+    """The client the verbs use (tests replace this function)."""
+    return Client(url)
+
+
+def _note(message: str) -> None:
+    """A plain line on stderr."""
+    typer.echo(message, err=True)
+
+
+def _fail(message: str) -> typer.Exit:
+    err.print("[red]error:[/] " + escape(message), highlight=False)
+    return typer.Exit(1)
+
+
+@contextmanager
+def _client(url: str | None) -> Iterator[Client]:
+    """A client; API errors, unreachable servers and failed jobs exit 1 with a message."""
+    client = make_client(url)
+    try:
+        yield client
+    except ApiError as exc:
+        extra = ""
+        if isinstance(exc.body.get("file"), str) and exc.body["file"] not in exc.detail:
+            extra = f" ({exc.body['file']})"
+        raise _fail(f"{exc.detail}{extra} [{exc.status} {exc.slug}]") from exc
+    except httpx.TransportError as exc:
+        raise _fail(f"cannot reach the service at {client.base_url}: {exc}") from exc
+    except JobFailed as exc:
+        raise _fail(str(exc)) from exc
+    except TimeoutError as exc:
+        raise _fail(str(exc)) from exc
+    finally:
+        client.close()
+
+
+def _dump(value: Any) -> Any:
+    if isinstance(value, BaseModel):
+        return value.model_dump(mode="json")
+    if isinstance(value, (list, tuple)):
+        return [_dump(v) for v in value]
+    return value
+
+
+def _print_json(value: Any) -> None:
+    typer.echo(json.dumps(_dump(value), indent=2))
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "—" if x is None else f"{x:.{digits}f}"
+
+
+def _vec(v: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{x:.4f}" for x in v) + ")"
+
+
+def _table(title: str | None, columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> Table:
+    table = Table(title=title)
+    for c in columns:
+        table.add_column(c, overflow="fold")
+    for row in rows:
+        table.add_row(*(Text("—" if v is None else str(v)) for v in row))
+    return table
+
+
+def _job_rows(jobs: Sequence[Any]) -> list[list[Any]]:
+    return [
+        [
+            j.id,
+            j.kind,
+            j.status,
+            f"{100 * j.progress:.0f} %",
+            (j.progress_message or "") if j.status in ("queued", "running") else "",
+            j.attempts,
+            j.error or "",
+        ]
+        for j in jobs
+    ]
+
+
+JOB_COLUMNS = ("id", "kind", "status", "progress", "message", "attempts", "error")
+
+
+def _follow(client: Client, job_ids: Sequence[int], poll: float = 0.5) -> list[Any]:
+    """Poll jobs until every one ends, with a progress bar each (on a terminal).
+    Returns their final states."""
+    final: dict[int, Any] = {}
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f} %"),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[message]}"),
+        console=err,
+        disable=not err.is_terminal,
+    ) as bar:
+        tasks: dict[int, TaskID] = {}
+        while True:
+            for job_id in job_ids:
+                if job_id in final:
+                    continue
+                job = client.job(job_id)
+                if job_id not in tasks:
+                    tasks[job_id] = bar.add_task(f"job {job_id} {job.kind}", total=1.0, message="")
+                message = job.progress_message or job.status
+                if job.status == "queued" and job.error:
+                    message = f"retrying after: {job.error}"
+                bar.update(tasks[job_id], completed=job.progress, message=message)
+                if job.status in FINAL_STATES:
+                    final[job_id] = job
+                    bar.update(
+                        tasks[job_id],
+                        completed=1.0 if job.status == "succeeded" else job.progress,
+                        message=job.status if not job.error else f"{job.status}: {job.error}",
+                    )
+            if len(final) == len(job_ids):
+                break
+            time.sleep(poll)
+    return [final[i] for i in job_ids]
+
+
+def _report_jobs(jobs: Sequence[Any], as_json: bool) -> None:
+    if as_json:
+        return
+    for j in jobs:
+        colour = "green" if j.status == "succeeded" else "red"
+        tail = f": {j.error}" if j.error and j.status != "succeeded" else ""
+        err.print(f"job {j.id} ({j.kind}) [{colour}]{j.status}[/]" + escape(tail), highlight=False)
+
+
+def _db_where(url: str) -> str:
+    from sqlalchemy import make_url
+
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite":
+        return f"SQLite file {Path(u.database or ':memory:').resolve()}"
+    return u.render_as_string(hide_password=True)
+
+
+# --------------------------------------------------------------------------- server verbs
+
+
+@app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
+    demo: Annotated[bool, typer.Option("--demo", help="Load the demo category (4 mugs).")] = False,
+    worker: Annotated[
+        bool | None,
+        typer.Option(
+            "--worker/--no-worker",
+            help="Run a job worker in the process [default: on for SQLite, off for Postgres].",
+            show_default=False,
+        ),
+    ] = None,
+    log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
+) -> None:
+    """Run the HTTP API (docs at /docs); on SQLite with an in-process worker by default."""
+    import uvicorn
+
+    from segxferd.service import create_service
+    from segxferd.settings import Settings
+
+    settings = Settings()
+    if worker is None:
+        worker = settings.database_url.startswith("sqlite")
+    _note(
+        f"segxfer: database {_db_where(settings.database_url)}; "
+        f"in-process worker {'on' if worker else 'off'}"
+        + ("; demo category on start" if demo else "")
+    )
+    if not worker:
+        _note("segxfer: jobs wait for a `segxfer worker` on the same database")
+    application = create_service(settings, worker=worker, demo=demo)
+    uvicorn.run(application, host=host, port=port, log_level=log_level)
+
+
+@app.command("worker")
+def worker_cmd(
+    max_jobs: Annotated[
+        int | None, typer.Option("--max-jobs", help="Stop after this many jobs [default: never].")
+    ] = None,
+    kinds: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--kinds",
+            help="Only these job kinds (repeat, or comma-separate) [default: every kind].",
+        ),
+    ] = None,
+) -> None:
+    """Run a job worker on SEGXFER_DATABASE_URL until SIGINT/SIGTERM (or --max-jobs).
+
+    Migrates the database first. The first signal lets the current job finish, then
+    stops; a second one exits at once (the job's lease lapses and another worker
+    claims it again).
+    """
+    import threading
+
+    from segxferd.service import make_worker
+    from segxferd.settings import Settings
+    from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+
+    settings = Settings()
+    engine = make_engine(settings.database_url)
+    try:
+        upgrade(engine)
+        selected = [k.strip() for item in kinds or [] for k in item.split(",") if k.strip()]
+        extra: dict[str, Any] = {"kinds": selected} if selected else {}
+        w = make_worker(make_sessionmaker(engine), settings, **extra)
+        stop = threading.Event()
+
+        def _on_signal(signum: int, _frame: Any) -> None:
+            # no rich (or logging) in a signal handler: it may interrupt them mid-call
+            name = signal.Signals(signum).name
+            if stop.is_set():
+                os.write(2, f"segxfer worker: {name} again, exiting now\n".encode())
+                raise SystemExit(130)
+            stop.set()
+            os.write(
+                2,
+                f"segxfer worker: {name}, stopping after the current job "
+                "(again to exit at once)\n".encode(),
+            )
+
+        previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            _note(
+                f"segxfer worker {w.worker_id}: database {_db_where(settings.database_url)}"
+                + (f"; dask scheduler {settings.dask_scheduler}" if settings.dask_scheduler else "")
+                + (f"; kinds {', '.join(selected)}" if selected else "")
+            )
+            done = w.run(stop_event=stop, max_jobs=max_jobs)
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        _note(f"segxfer worker {w.worker_id}: {done} job(s) processed")
+    finally:
+        engine.dispose()
+
+
+@db_app.command("upgrade")
+def db_upgrade() -> None:
+    """Migrate SEGXFER_DATABASE_URL (or the SQLite file) to the current schema (alembic head)."""
+    from segxferd.settings import Settings
+    from segxferd.store.db import make_engine, upgrade
+
+    settings = Settings()
+    engine = make_engine(settings.database_url)
+    try:
+        upgrade(engine)
+    finally:
+        engine.dispose()
+    out.print(f"database {_db_where(settings.database_url)} is at the current schema")
+
+
+# --------------------------------------------------------------------------- client verbs
+
+
+def _expand(paths: Sequence[Path]) -> list[Path]:
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(
+                q for q in p.iterdir() if q.is_file() and q.suffix.lower() in MESH_SUFFIXES
+            )
+            if not found:
+                raise _fail(f"{p}: folder holds no mesh files or zips")
+            files.extend(found)
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise _fail(f"{p}: no such file or folder")
+    return files
+
+
+def _resolve_category(client: Client, ref: str, create: bool, params: dict[str, Any] | None) -> Any:
+    if ref.isdigit():
+        try:
+            return client.category(int(ref))
+        except NotFound:
+            pass
+    for c in client.iter_categories():
+        if c.name == ref:
+            if params:
+                _note(
+                    f"note: category {c.name!r} exists; --params ignored (they are set at creation)"
+                )
+            return c
+    if not create:
+        raise _fail(f"no category {ref!r} (pass --create to create it)")
+    category = client.create_category(ref, params)
+    _note(f"created category {category.name!r} (id {category.id})")
+    return category
+
+
+@app.command()
+def upload(
+    category: Annotated[str, typer.Argument(help="Category name or id.")],
+    files: Annotated[list[Path], typer.Argument(help="Mesh files, zips of them, or folders.")],
+    create: Annotated[
+        bool, typer.Option("--create/--no-create", help="Create the category when missing.")
+    ] = True,
+    params: Annotated[
+        str | None,
+        typer.Option(help="Parameters of a new category, JSON (e.g. '{\"physical_size\": 0.12}')."),
+    ] = None,
+    wait: Annotated[
+        bool, typer.Option("--wait", help="Follow the jobs until they finish.")
+    ] = False,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Upload meshes into a category (created when missing); --wait follows the processing."""
+    parsed = None
+    if params is not None:
+        try:
+            parsed = json.loads(params)
+        except json.JSONDecodeError as exc:
+            raise _fail(f"--params is not JSON: {exc}") from exc
+        if not isinstance(parsed, dict):
+            raise _fail("--params must be a JSON object")
+    paths = _expand(files)
+    with _client(url) as client:
+        cat = _resolve_category(client, category, create, parsed)
+        result = client.upload(cat.id, paths)
+        finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
+    if as_json:
+        body = result.model_dump(mode="json")
+        if wait:
+            body["jobs"] = [j.model_dump(mode="json") for j in finals] or body["jobs"]
+        _print_json(body)
+    else:
+        out.print(
+            _table(
+                f"category {cat.name} (id {cat.id})",
+                ("mesh", "name", "faces", "vertices", "new"),
+                [
+                    [m.id, m.name, m.n_faces, m.n_vertices, "yes" if m.created else "no"]
+                    for m in result.meshes
+                ],
+            )
+        )
+        if result.jobs and not wait:
+            typer.echo(
+                "queued: "
+                + ", ".join(f"job {j.id} ({j.kind})" for j in result.jobs)
+                + f" — follow with `segxfer job {result.jobs[0].id} --wait`"
+            )
+        elif not result.jobs:
+            typer.echo("every file was already in the category: nothing to do")
+        _report_jobs(finals, as_json)
+    if any(j.status != "succeeded" for j in finals):
+        raise typer.Exit(1)
+
+
+@app.command()
+def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+    """List the categories with their status and counts."""
+    with _client(url) as client:
+        rows = client.categories()
+    if as_json:
+        _print_json(rows)
+        return
+    cols = (
+        "id",
+        "name",
+        "status",
+        "meshes",
+        "segmented",
+        "clusters",
+        "grasps",
+        "transferred",
+        "jobs",
+    )
+    data = []
+    for c in rows:
+        n = c.counts
+        data.append(
+            [c.id, c.name, c.status + (f" ({c.error})" if c.error else "")]
+            + (
+                [
+                    n.meshes,
+                    n.segmented_meshes,
+                    n.clusters,
+                    n.grasps,
+                    n.transferred_grasps,
+                    n.active_jobs,
+                ]
+                if n is not None
+                else [None] * 6
+            )
+        )
+    out.print(_table("categories", cols, data))
+
+
+@app.command()
+def meshes(
+    category: Annotated[int, typer.Argument(help="Category id.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List the meshes of a category."""
+    with _client(url) as client:
+        rows = client.meshes(category)
+    if as_json:
+        _print_json(rows)
+        return
+    out.print(
+        _table(
+            f"meshes of category {category}",
+            ("id", "name", "format", "faces", "scale (m/unit)", "segmented"),
+            [
+                [m.id, m.name, m.format, m.n_faces, f"{m.scale:g}", "yes" if m.segmented else "no"]
+                for m in rows
+            ],
+        )
+    )
+
+
+def _grasp_rows(grasps: Sequence[Any]) -> list[list[Any]]:
+    return [
+        [
+            g.id,
+            g.mesh_id,
+            g.kind,
+            _fmt(g.robustness),
+            _fmt(g.width, 4),
+            g.segment_id,
+            g.cluster_id,
+            g.parent_id,
+            ", ".join(g.labels or []),
+        ]
+        for g in grasps
+    ]
+
+
+GRASP_COLUMNS = (
+    "id",
+    "mesh",
+    "kind",
+    "robustness",
+    "width (m)",
+    "segment",
+    "cluster",
+    "from",
+    "labels",
+)
+
+
+@app.command()
+def grasps(
+    mesh: Annotated[int, typer.Argument(help="Mesh id.")],
+    label: Annotated[str | None, typer.Option(help="Only grasps carrying this label.")] = None,
+    min_robustness: Annotated[
+        float | None, typer.Option("--min-robustness", help="Robustness at least this (0-1).")
+    ] = None,
+    kind: Annotated[
+        str | None, typer.Option(help="human, sampled, imported or transferred.")
+    ] = None,
+    cluster: Annotated[
+        int | None, typer.Option(help="Only grasps on this cluster's segments.")
+    ] = None,
+    limit: Annotated[int, typer.Option(help="At most this many.")] = 50,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Grasps of a mesh, most robust first."""
+    with _client(url) as client:
+        page = client.grasps(
+            mesh,
+            label=label,
+            min_robustness=min_robustness,
+            kind=kind,
+            cluster=cluster,
+            limit=limit,
+            labels=True,
+        )
+    if as_json:
+        _print_json(page)
+        return
+    out.print(_table(f"grasps of mesh {mesh}", GRASP_COLUMNS, _grasp_rows(page.items)))
+    if page.next_cursor:
+        typer.echo(f"(more than {len(page.items)}; raise --limit)")
+
+
+@app.command()
+def grasp(
+    grasp_id: Annotated[int, typer.Argument(metavar="ID", help="Grasp id.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """One grasp with its provenance: where it came from, and where it went."""
+    with _client(url) as client:
+        g = client.grasp(grasp_id, provenance=True)
+    if as_json:
+        _print_json(g)
+        return
+    out.print(_table(f"grasp {g.id}", GRASP_COLUMNS, _grasp_rows([g])))
+    contacts = "; ".join(f"face {c.face} {_vec(c.barycentric)}" for c in g.contacts)
+    typer.echo(f"center {_vec(g.center)} m, axis {_vec(g.axis)}, contacts {contacts}")
+    prov = g.provenance
+    if prov is None:
+        return
+    for title, steps in (
+        ("provenance up (to the original)", prov.up),
+        ("transferred to", prov.down),
+    ):
+        if not steps:
+            continue
+        out.print(
+            _table(
+                title,
+                ("grasp", "mesh", "kind", "robustness", "method", "segments", "lcp", "status"),
+                [
+                    [
+                        s.grasp.id,
+                        s.grasp.mesh_id,
+                        s.grasp.kind,
+                        _fmt(s.grasp.robustness),
+                        s.transfer.method,
+                        f"{s.transfer.source_segment_id} → {s.transfer.target_segment_id}",
+                        _fmt(s.transfer.lcp),
+                        s.transfer.status
+                        + (f" ({s.transfer.reason})" if s.transfer.reason else ""),
+                    ]
+                    for s in steps
+                ],
+            )
+        )
+    if not prov.up:
+        typer.echo("an original grasp")
+
+
+def _label_out(label: Any, as_json: bool) -> None:
+    if as_json:
+        _print_json(label)
+        return
+    where = f"grasp {label.grasp_id}" if label.target == "grasp" else f"cluster {label.cluster_id}"
+    typer.echo(
+        f"label {label.id} {label.kind} {label.name!r} on {where}; "
+        f"propagated to {label.propagated} grasp(s)"
+    )
+
+
+@app.command()
+def label(
+    grasp_id: Annotated[int, typer.Argument(metavar="GRASP", help="Grasp id.")],
+    task: Annotated[str, typer.Argument(help="Task label, e.g. pour.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Label a grasp with a task; every grasp of its lineage carries it."""
+    with _client(url) as client:
+        created = client.label_grasp(grasp_id, task)
+    _label_out(created, as_json)
+
+
+@app.command("label-cluster")
+def label_cluster(
+    cluster_id: Annotated[int, typer.Argument(metavar="CLUSTER", help="Cluster id.")],
+    affordance: Annotated[str, typer.Argument(help="Affordance label, e.g. handle.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Label a cluster with an affordance; the grasps on its segments carry it."""
+    with _client(url) as client:
+        created = client.label_cluster(cluster_id, affordance)
+    _label_out(created, as_json)
+
+
+@app.command()
+def unlabel(
+    label_id: Annotated[int, typer.Argument(metavar="LABEL_ID", help="Label id.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Remove a direct label and everything it propagated."""
+    with _client(url) as client:
+        client.remove_label(label_id)
+    if as_json:
+        _print_json({"removed": label_id})
+    else:
+        typer.echo(f"label {label_id} removed")
+
+
+@app.command()
+def jobs(
+    status: Annotated[
+        str | None, typer.Option(help="queued, running, succeeded, failed or cancelled.")
+    ] = None,
+    kind: Annotated[str | None, typer.Option(help="Only this job kind.")] = None,
+    category: Annotated[int | None, typer.Option(help="Only this category's jobs.")] = None,
+    limit: Annotated[int, typer.Option(help="At most this many, newest first.")] = 50,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List jobs, newest first."""
+    with _client(url) as client:
+        page = client.jobs(status=status, kind=kind, category=category, limit=limit)
+    if as_json:
+        _print_json(page)
+        return
+    out.print(_table("jobs", JOB_COLUMNS, _job_rows(page.items)))
+
+
+@app.command()
+def job(
+    job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
+    wait: Annotated[bool, typer.Option("--wait", help="Follow it until it finishes.")] = False,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """A job's status, progress and result; --wait follows it (exit 1 if it fails)."""
+    with _client(url) as client:
+        state = _follow(client, [job_id])[0] if wait else client.job(job_id)
+    if as_json:
+        _print_json(state)
+    else:
+        out.print(_table(f"job {state.id}", JOB_COLUMNS, _job_rows([state])))
+        if state.result:
+            typer.echo("result: " + json.dumps(state.result))
+    if wait and state.status != "succeeded":
+        raise typer.Exit(1)
+
+
+@app.command()
+def cancel(
+    job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Cancel a queued or running job."""
+    with _client(url) as client:
+        state = client.cancel_job(job_id)
+    if as_json:
+        _print_json(state)
+    else:
+        typer.echo(f"job {state.id} ({state.kind}) {state.status}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
