@@ -38,7 +38,7 @@ class Settings(StoreSettings):
     max_faces: int = Field(default=200_000, gt=0)
     max_files: int = Field(default=200, gt=0)
     page_limit: int = Field(default=500, gt=0)
-    threads: int = Field(default=4, gt=0)
+    threads: int = Field(default=2, gt=0)
 
     dask_scheduler: str = ""
     n_jobs: int = 1

@@ -1,27 +1,37 @@
-"""Request dependencies: a database session per request and the settings."""
+"""Request dependencies: the session factory and the settings.
+
+Routes open their database session themselves, inside the route::
+
+    def get(mesh_id: int, db: SessionFactoryDep) -> MeshOut:
+        with db() as session:
+            ...
+
+A sync route always runs to its end in its worker thread, so its ``with`` block
+returns the connection to the pool even when the client went away mid-request. (A
+``yield`` dependency's teardown is skipped when the request is cancelled, which leaked
+a pooled connection per dropped request; it also cost two thread-pool round trips.)
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, Request
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.settings import Settings
 
-__all__ = ["SessionDep", "SettingsDep", "get_session", "get_settings"]
+__all__ = ["SessionFactoryDep", "SettingsDep", "get_session_factory", "get_settings"]
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    """A session on the app's database; routes open their own transaction with it."""
-    with request.app.state.factory() as session:
-        yield session
+async def get_session_factory(request: Request) -> sessionmaker[Session]:
+    """The app's session factory (no I/O, so no thread-pool hop)."""
+    return request.app.state.factory
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_session_factory)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]

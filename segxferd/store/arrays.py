@@ -108,25 +108,23 @@ def load_stacked(blobs: Sequence[bytes], shape: tuple[int, ...], dtype: str = "<
     """``(len(blobs), *shape)`` array of many stored arrays of one ``shape``/``dtype``.
 
     When every blob is the standard header followed by its data (what
-    :func:`dump_array` writes) the data are joined and read in one
-    :func:`numpy.frombuffer`; otherwise each blob is read by :func:`load_array`.
-    Raises ValueError when a blob holds another shape.
+    :func:`dump_array` writes) the blobs are joined, checked and read as one buffer;
+    otherwise each blob is read by :func:`load_array`. Raises ValueError when a blob
+    holds another shape.
     """
-    prefix = _npy_prefix(tuple(shape), dtype)
-    size = math.prod(shape) * np.dtype(dtype).itemsize
-    n = len(blobs)
-    if all(len(b) == len(prefix) + size and b.startswith(prefix) for b in blobs):
-        joined = b"".join(memoryview(b)[len(prefix) :] for b in blobs)
-        return (
-            np.frombuffer(joined, dtype=dtype)
-            .reshape(n, *shape)
-            .astype(np.float64 if dtype == "<f8" else dtype)
-        )
+    shape = tuple(shape)
+    prefix = _npy_prefix(shape, dtype)
+    n, width = len(blobs), len(prefix) + math.prod(shape) * np.dtype(dtype).itemsize
+    joined = b"".join(blobs)
+    if len(joined) == n * width:
+        table = np.frombuffer(joined, dtype=np.uint8).reshape(n, width)
+        if (table[:, : len(prefix)] == np.frombuffer(prefix, dtype=np.uint8)).all():
+            return table[:, len(prefix) :].copy().view(dtype).reshape(n, *shape)
     out = np.empty((n, *shape), dtype=dtype)
     for i, b in enumerate(blobs):
         a = load_array(b)
-        if a.shape != tuple(shape):
-            raise ValueError(f"stored array {i} has shape {a.shape}, expected {tuple(shape)}")
+        if a.shape != shape:
+            raise ValueError(f"stored array {i} has shape {a.shape}, expected {shape}")
         out[i] = a
     return out
 

@@ -19,15 +19,18 @@ import binascii
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 from sqlalchemy import (
+    Float,
+    Integer,
     LargeBinary,
     and_,
+    bindparam,
     exists,
     func,
-    literal,
     literal_column,
     select,
     tuple_,
@@ -176,6 +179,41 @@ def _grasp_select() -> Any:
     return select(*_GRASP_COLUMNS).outerjoin(Segment, Segment.id == Grasp.segment_id)
 
 
+@lru_cache(maxsize=128)
+def _list_statement(
+    by_mesh: bool, label: bool, min_robustness: bool, kind: bool, cluster: bool, cursor: bool
+) -> Any:
+    """The grasp-list SELECT for one combination of filters, with bound parameters.
+
+    Built once per combination and reused: constructing the statement (and its cache
+    key) cost about as much as running it.
+    """
+    q = _grasp_select()
+    if by_mesh:
+        q = q.where(Grasp.mesh_id == bindparam("mesh_id"))
+    else:
+        q = q.where(
+            Grasp.mesh_id.in_(select(Mesh.id).where(Mesh.category_id == bindparam("category_id")))
+        )
+    if kind:
+        q = q.where(Grasp.kind == bindparam("kind"))
+    if min_robustness:
+        q = q.where(Grasp.robustness >= bindparam("min_robustness"))
+    if cluster:
+        q = q.where(Segment.cluster_id == bindparam("cluster_id"))
+    if label:
+        q = q.where(
+            exists().where(and_(Label.grasp_id == Grasp.id, Label.name == bindparam("label")))
+        )
+    key = _sort_key()
+    if cursor:
+        q = q.where(
+            tuple_(key, Grasp.id)
+            < tuple_(bindparam("after_key", type_=Float), bindparam("after_id", type_=Integer))
+        )
+    return q.order_by(key.desc(), Grasp.id.desc()).limit(bindparam("n", type_=Integer))
+
+
 def list_grasps(
     session: Session,
     *,
@@ -194,24 +232,30 @@ def list_grasps(
         raise ValueError("give exactly one of mesh_id and category_id")
     if limit < 1:
         raise ValueError(f"limit must be >= 1, got {limit}")
-    q = _grasp_select()
+    params: dict[str, Any] = {"n": limit + 1}
     if mesh_id is not None:
-        q = q.where(Grasp.mesh_id == mesh_id)
+        params["mesh_id"] = mesh_id
     else:
-        q = q.where(Grasp.mesh_id.in_(select(Mesh.id).where(Mesh.category_id == category_id)))
+        params["category_id"] = category_id
     if filters.kind is not None:
-        q = q.where(Grasp.kind == filters.kind)
+        params["kind"] = GraspKind(filters.kind).value
     if filters.min_robustness is not None:
-        q = q.where(Grasp.robustness >= filters.min_robustness)
+        params["min_robustness"] = float(filters.min_robustness)
     if filters.cluster_id is not None:
-        q = q.where(Segment.cluster_id == filters.cluster_id)
+        params["cluster_id"] = filters.cluster_id
     if filters.label is not None:
-        q = q.where(exists().where(and_(Label.grasp_id == Grasp.id, Label.name == filters.label)))
-    key = _sort_key()
+        params["label"] = filters.label
     if cursor is not None:
-        after_key, after_id = decode_cursor(cursor)
-        q = q.where(tuple_(key, Grasp.id) < tuple_(literal(after_key), literal(after_id)))
-    rows = session.execute(q.order_by(key.desc(), Grasp.id.desc()).limit(limit + 1)).all()
+        params["after_key"], params["after_id"] = decode_cursor(cursor)
+    stmt = _list_statement(
+        mesh_id is not None,
+        filters.label is not None,
+        filters.min_robustness is not None,
+        filters.kind is not None,
+        filters.cluster_id is not None,
+        cursor is not None,
+    )
+    rows = session.execute(stmt, params).all()
     more = len(rows) > limit
     rows = rows[:limit]
     next_cursor = encode_cursor(rows[-1].robustness, rows[-1].id) if more else None

@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_out, label_out
-from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.store.models import Cluster, Label, Segment
@@ -26,30 +26,32 @@ router = APIRouter(prefix="/v1/categories", tags=["categories"])
     summary="Create a category",
     responses={409: {"description": "a category with that name exists"}},
 )
-def create(body: CategoryCreate, session: SessionDep) -> CategoryOut:
-    try:
-        with session.begin():
-            category = create_category(session, body.name, body.params)
-            out = category_out(category, category_counts(session, category.id))
-    except IntegrityError as exc:
-        raise Problem(
-            409, "conflict", f"a category named {body.name!r} already exists", field="name"
-        ) from exc
-    return out
+def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
+    with db() as session:
+        try:
+            with session.begin():
+                category = create_category(session, body.name, body.params)
+                out = category_out(category, category_counts(session, category.id))
+        except IntegrityError as exc:
+            raise Problem(
+                409, "conflict", f"a category named {body.name!r} already exists", field="name"
+            ) from exc
+        return out
 
 
 @router.get("", response_model=Page[CategoryOut], summary="List categories")
 def list_categories(
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[CategoryOut]:
-    rows, after = category_rows(session, limit=min(limit, settings.page_limit), after_id=cursor)
-    return Page(
-        items=[category_out(c, category_counts(session, c.id)) for c in rows],
-        next_cursor=None if after is None else str(after),
-    )
+    with db() as session:
+        rows, after = category_rows(session, limit=min(limit, settings.page_limit), after_id=cursor)
+        return Page(
+            items=[category_out(c, category_counts(session, c.id)) for c in rows],
+            next_cursor=None if after is None else str(after),
+        )
 
 
 @router.get(
@@ -58,9 +60,10 @@ def list_categories(
     summary="Get a category with its status and counts",
     responses={404: {"description": "no such category"}},
 )
-def get(category_id: int, session: SessionDep) -> CategoryOut:
-    category = get_category(session, category_id)
-    return category_out(category, category_counts(session, category_id))
+def get(category_id: int, db: SessionFactoryDep) -> CategoryOut:
+    with db() as session:
+        category = get_category(session, category_id)
+        return category_out(category, category_counts(session, category_id))
 
 
 @router.get(
@@ -68,31 +71,34 @@ def get(category_id: int, session: SessionDep) -> CategoryOut:
     response_model=list[ClusterOut],
     summary="Clusters of a category: their segments and affordance labels",
 )
-def clusters(category_id: int, session: SessionDep) -> list[ClusterOut]:
-    get_category(session, category_id)
-    rows = list(
-        session.scalars(
-            select(Cluster).where(Cluster.category_id == category_id).order_by(Cluster.index)
+def clusters(category_id: int, db: SessionFactoryDep) -> list[ClusterOut]:
+    with db() as session:
+        get_category(session, category_id)
+        rows = list(
+            session.scalars(
+                select(Cluster).where(Cluster.category_id == category_id).order_by(Cluster.index)
+            )
         )
-    )
-    ids = [c.id for c in rows]
-    members: dict[int, list[int]] = {i: [] for i in ids}
-    for seg_id, cluster_id in session.execute(
-        select(Segment.id, Segment.cluster_id)
-        .where(Segment.cluster_id.in_(ids))
-        .order_by(Segment.id)
-    ):
-        members[cluster_id].append(seg_id)
-    labels: dict[int, list] = {i: [] for i in ids}
-    for label in session.scalars(select(Label).where(Label.cluster_id.in_(ids)).order_by(Label.id)):
-        labels[label.cluster_id].append(label_out(label))
-    return [
-        ClusterOut(
-            id=c.id,
-            category_id=c.category_id,
-            index=c.index,
-            segment_ids=members[c.id],
-            labels=labels[c.id],
-        )
-        for c in rows
-    ]
+        ids = [c.id for c in rows]
+        members: dict[int, list[int]] = {i: [] for i in ids}
+        for seg_id, cluster_id in session.execute(
+            select(Segment.id, Segment.cluster_id)
+            .where(Segment.cluster_id.in_(ids))
+            .order_by(Segment.id)
+        ):
+            members[cluster_id].append(seg_id)
+        labels: dict[int, list] = {i: [] for i in ids}
+        for label in session.scalars(
+            select(Label).where(Label.cluster_id.in_(ids)).order_by(Label.id)
+        ):
+            labels[label.cluster_id].append(label_out(label))
+        return [
+            ClusterOut(
+                id=c.id,
+                category_id=c.category_id,
+                index=c.index,
+                segment_ids=members[c.id],
+                labels=labels[c.id],
+            )
+            for c in rows
+        ]

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
-from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     GraspDetail,
@@ -70,43 +70,44 @@ def _job_response(body: Any) -> JSONResponse:
         422: {"description": "an invalid grasp (the index, field and reason named)"},
     },
 )
-def add(mesh_id: int, body: GraspsCreate, session: SessionDep) -> JSONResponse:
-    with session.begin():
-        mesh = get_mesh(session, mesh_id)
-        if body.propagate:
-            _check_ready(session, mesh.category_id, f"propagating grasps of mesh {mesh_id}")
-        specs = [g.model_dump() for g in body.grasps]
-        try:
-            rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
-        except GraspInputError as exc:
-            raise Problem(
-                422,
-                "invalid-grasp",
-                str(exc),
-                index=exc.index,
-                field=exc.field,
-                reason=exc.reason,
-            ) from exc
-        for row in rows:
-            for name in body.labels:
-                add_grasp_label(session, row.id, name)
-        job = None
-        if body.propagate:
-            job = enqueue(
-                session,
-                "propagate_grasps",
-                {
-                    "grasp_ids": [r.id for r in rows],
-                    "replan": body.replan,
-                    "category_id": mesh.category_id,
-                },
-            )
-        ids = [r.id for r in rows]
-    with session.begin():
-        grasps = [GraspOut(**get_grasp_dict(session, i)) for i in ids]
-        out = GraspsCreated(grasps=grasps, job=job_out(job) if job is not None else None)
-    code = status.HTTP_202_ACCEPTED if job is not None else status.HTTP_201_CREATED
-    return JSONResponse(out.model_dump(mode="json"), status_code=code)
+def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse:
+    with db() as session:
+        with session.begin():
+            mesh = get_mesh(session, mesh_id)
+            if body.propagate:
+                _check_ready(session, mesh.category_id, f"propagating grasps of mesh {mesh_id}")
+            specs = [g.model_dump() for g in body.grasps]
+            try:
+                rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
+            except GraspInputError as exc:
+                raise Problem(
+                    422,
+                    "invalid-grasp",
+                    str(exc),
+                    index=exc.index,
+                    field=exc.field,
+                    reason=exc.reason,
+                ) from exc
+            for row in rows:
+                for name in body.labels:
+                    add_grasp_label(session, row.id, name)
+            job = None
+            if body.propagate:
+                job = enqueue(
+                    session,
+                    "propagate_grasps",
+                    {
+                        "grasp_ids": [r.id for r in rows],
+                        "replan": body.replan,
+                        "category_id": mesh.category_id,
+                    },
+                )
+            ids = [r.id for r in rows]
+        with session.begin():
+            grasps = [GraspOut(**get_grasp_dict(session, i)) for i in ids]
+            out = GraspsCreated(grasps=grasps, job=job_out(job) if job is not None else None)
+        code = status.HTTP_202_ACCEPTED if job is not None else status.HTTP_201_CREATED
+        return JSONResponse(out.model_dump(mode="json"), status_code=code)
 
 
 @router.post(
@@ -115,24 +116,25 @@ def add(mesh_id: int, body: GraspsCreate, session: SessionDep) -> JSONResponse:
     summary="Sample antipodal grasps on a mesh (a job), then propagate them",
     responses={404: {"description": "no such mesh"}, 409: {"description": "not processed"}},
 )
-def sample(mesh_id: int, body: SampleRequest, session: SessionDep) -> JSONResponse:
-    with session.begin():
-        mesh = get_mesh(session, mesh_id)
-        _check_ready(session, mesh.category_id, f"sampling grasps on mesh {mesh_id}")
-        job = enqueue(
-            session,
-            "sample_grasps",
-            {
-                "mesh_id": mesh_id,
-                "n": body.n,
-                "seed": body.seed,
-                "propagate": body.propagate,
-                "replan": body.replan,
-                "category_id": mesh.category_id,
-            },
-        )
-        out = job_out(job)
-    return _job_response(out)
+def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResponse:
+    with db() as session:
+        with session.begin():
+            mesh = get_mesh(session, mesh_id)
+            _check_ready(session, mesh.category_id, f"sampling grasps on mesh {mesh_id}")
+            job = enqueue(
+                session,
+                "sample_grasps",
+                {
+                    "mesh_id": mesh_id,
+                    "n": body.n,
+                    "seed": body.seed,
+                    "propagate": body.propagate,
+                    "replan": body.replan,
+                    "category_id": mesh.category_id,
+                },
+            )
+            out = job_out(job)
+        return _job_response(out)
 
 
 @router.post(
@@ -141,25 +143,26 @@ def sample(mesh_id: int, body: SampleRequest, session: SessionDep) -> JSONRespon
     summary="(Re-)transfer an original grasp to every matching segment (a job)",
     responses={404: {"description": "no such grasp"}, 422: {"description": "a transferred grasp"}},
 )
-def transfer(grasp_id: int, body: TransferRequest, session: SessionDep) -> JSONResponse:
-    with session.begin():
-        grasp = _grasp_row(session, grasp_id)
-        if grasp.kind == GraspKind.TRANSFERRED:
-            raise Problem(
-                422,
-                "transferred-grasp",
-                f"grasp {grasp_id} was itself transferred from grasp {grasp.parent_id}; "
-                f"transfer its original, grasp {grasp.root_id}",
+def transfer(grasp_id: int, body: TransferRequest, db: SessionFactoryDep) -> JSONResponse:
+    with db() as session:
+        with session.begin():
+            grasp = _grasp_row(session, grasp_id)
+            if grasp.kind == GraspKind.TRANSFERRED:
+                raise Problem(
+                    422,
+                    "transferred-grasp",
+                    f"grasp {grasp_id} was itself transferred from grasp {grasp.parent_id}; "
+                    f"transfer its original, grasp {grasp.root_id}",
+                )
+            mesh = get_mesh(session, grasp.mesh_id)
+            _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
+            job = enqueue(
+                session,
+                "propagate_grasps",
+                {"grasp_ids": [grasp_id], "replan": body.replan, "category_id": mesh.category_id},
             )
-        mesh = get_mesh(session, grasp.mesh_id)
-        _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
-        job = enqueue(
-            session,
-            "propagate_grasps",
-            {"grasp_ids": [grasp_id], "replan": body.replan, "category_id": mesh.category_id},
-        )
-        out = job_out(job)
-    return _job_response(out)
+            out = job_out(job)
+        return _job_response(out)
 
 
 def _grasp_row(session: Session, grasp_id: int) -> Grasp:
@@ -189,19 +192,20 @@ def _with_labels(session: Session, items: list[dict[str, Any]]) -> list[dict[str
 )
 def get(
     grasp_id: int,
-    session: SessionDep,
+    db: SessionFactoryDep,
     provenance: Annotated[bool, Query(description="include the provenance chains")] = True,
 ) -> GraspDetail:
-    d = get_grasp_dict(session, grasp_id)
-    if d is None:
-        raise GraspNotFoundError(grasp_id)
-    _with_labels(session, [d])
-    if provenance:
-        up = provenance_up(session, grasp_id)
-        down = lineage_descendants(session, grasp_id)
-        _with_labels(session, [s["grasp"] for s in up] + [s["grasp"] for s in down])
-        d["provenance"] = {"up": up, "down": down}
-    return GraspDetail(**d)
+    with db() as session:
+        d = get_grasp_dict(session, grasp_id)
+        if d is None:
+            raise GraspNotFoundError(grasp_id)
+        _with_labels(session, [d])
+        if provenance:
+            up = provenance_up(session, grasp_id)
+            down = lineage_descendants(session, grasp_id)
+            _with_labels(session, [s["grasp"] for s in up] + [s["grasp"] for s in down])
+            d["provenance"] = {"up": up, "down": down}
+        return GraspDetail(**d)
 
 
 @router.get(
@@ -209,12 +213,13 @@ def get(
     response_model=list[TransferOut],
     summary="Every transfer attempted from this grasp, failures included",
 )
-def transfers(grasp_id: int, session: SessionDep) -> list[TransferOut]:
-    _grasp_row(session, grasp_id)
-    rows = session.scalars(
-        select(Transfer).where(Transfer.source_grasp_id == grasp_id).order_by(Transfer.id)
-    )
-    return [TransferOut(**transfer_dict(t)) for t in rows]
+def transfers(grasp_id: int, db: SessionFactoryDep) -> list[TransferOut]:
+    with db() as session:
+        _grasp_row(session, grasp_id)
+        rows = session.scalars(
+            select(Transfer).where(Transfer.source_grasp_id == grasp_id).order_by(Transfer.id)
+        )
+        return [TransferOut(**transfer_dict(t)) for t in rows]
 
 
 def _page(session: Session, settings: Any, with_labels: bool, **kwargs: Any) -> Response:
@@ -256,7 +261,7 @@ LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
 )
 def mesh_grasps(
     mesh_id: int,
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     label: LabelQ = None,
     min_robustness: MinRQ = None,
@@ -266,16 +271,17 @@ def mesh_grasps(
     cursor: CursorQ = None,
     labels: LabelsQ = False,
 ) -> Response:
-    check_mesh(session, mesh_id)
-    return _page(
-        session,
-        settings,
-        labels,
-        mesh_id=mesh_id,
-        filters=_filters(label, min_robustness, kind, cluster),
-        limit=min(limit, settings.page_limit),
-        cursor=cursor,
-    )
+    with db() as session:
+        check_mesh(session, mesh_id)
+        return _page(
+            session,
+            settings,
+            labels,
+            mesh_id=mesh_id,
+            filters=_filters(label, min_robustness, kind, cluster),
+            limit=min(limit, settings.page_limit),
+            cursor=cursor,
+        )
 
 
 @router.get(
@@ -285,7 +291,7 @@ def mesh_grasps(
 )
 def category_grasps(
     category_id: int,
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     label: LabelQ = None,
     min_robustness: MinRQ = None,
@@ -295,13 +301,14 @@ def category_grasps(
     cursor: CursorQ = None,
     labels: LabelsQ = False,
 ) -> Response:
-    get_category(session, category_id)
-    return _page(
-        session,
-        settings,
-        labels,
-        category_id=category_id,
-        filters=_filters(label, min_robustness, kind, cluster),
-        limit=min(limit, settings.page_limit),
-        cursor=cursor,
-    )
+    with db() as session:
+        get_category(session, category_id)
+        return _page(
+            session,
+            settings,
+            labels,
+            category_id=category_id,
+            filters=_filters(label, min_robustness, kind, cluster),
+            limit=min(limit, settings.page_limit),
+            cursor=cursor,
+        )

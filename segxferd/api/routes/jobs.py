@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 
 from segxferd.api.convert import job_out
-from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import JobOut, Page
 from segxferd.store.jobs import cancel as cancel_job
@@ -24,7 +24,7 @@ class JobNotFound(LookupError):
 
 @router.get("", response_model=Page[JobOut], summary="List jobs, newest first")
 def list_jobs(
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     status: Annotated[
         Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()
@@ -34,28 +34,32 @@ def list_jobs(
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[JobOut]:
-    q = select(Job).order_by(Job.id.desc())
-    if status is not None:
-        q = q.where(Job.status == JobStatus(status))
-    if kind is not None:
-        q = q.where(Job.kind == kind)
-    if category is not None:
-        q = q.where(Job.payload["category_id"].as_integer() == category)
-    if cursor is not None:
-        q = q.where(Job.id < cursor)
-    limit = min(limit, settings.page_limit)
-    rows = list(session.scalars(q.limit(limit + 1)))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    return Page(items=[job_out(j) for j in rows], next_cursor=str(rows[-1].id) if more else None)
+    with db() as session:
+        q = select(Job).order_by(Job.id.desc())
+        if status is not None:
+            q = q.where(Job.status == JobStatus(status))
+        if kind is not None:
+            q = q.where(Job.kind == kind)
+        if category is not None:
+            q = q.where(Job.payload["category_id"].as_integer() == category)
+        if cursor is not None:
+            q = q.where(Job.id < cursor)
+        limit = min(limit, settings.page_limit)
+        rows = list(session.scalars(q.limit(limit + 1)))
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return Page(
+            items=[job_out(j) for j in rows], next_cursor=str(rows[-1].id) if more else None
+        )
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="Get a job")
-def get(job_id: int, session: SessionDep) -> JobOut:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise JobNotFound(job_id)
-    return job_out(job)
+def get(job_id: int, db: SessionFactoryDep) -> JobOut:
+    with db() as session:
+        job = session.get(Job, job_id)
+        if job is None:
+            raise JobNotFound(job_id)
+        return job_out(job)
 
 
 @router.post(
@@ -64,14 +68,17 @@ def get(job_id: int, session: SessionDep) -> JobOut:
     summary="Cancel a queued or running job",
     responses={409: {"description": "the job already finished"}},
 )
-def cancel(job_id: int, session: SessionDep) -> JobOut:
-    with session.begin():
-        job = session.get(Job, job_id)
-        if job is None:
-            raise JobNotFound(job_id)
-        if not cancel_job(session, job_id):
-            raise Problem(
-                409, "job-finished", f"job {job_id} already {job.status.value}; nothing to cancel"
-            )
-        session.refresh(job)
-        return job_out(job)
+def cancel(job_id: int, db: SessionFactoryDep) -> JobOut:
+    with db() as session:
+        with session.begin():
+            job = session.get(Job, job_id)
+            if job is None:
+                raise JobNotFound(job_id)
+            if not cancel_job(session, job_id):
+                raise Problem(
+                    409,
+                    "job-finished",
+                    f"job {job_id} already {job.status.value}; nothing to cancel",
+                )
+            session.refresh(job)
+            return job_out(job)

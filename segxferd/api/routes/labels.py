@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
-from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
 from segxferd.store import labels as store
@@ -34,13 +34,14 @@ def _label_problem(exc: Exception) -> Problem:
     status_code=status.HTTP_201_CREATED,
     summary="Label a grasp with a task; the label reaches every grasp of its lineage",
 )
-def label_grasp(grasp_id: int, body: LabelCreate, session: SessionDep) -> LabelCreated:
-    with session.begin():
-        try:
-            label = store.add_grasp_label(session, grasp_id, body.name)
-        except store.LabelError as exc:
-            raise _label_problem(exc) from exc
-        return _created(session, label)
+def label_grasp(grasp_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
+    with db() as session:
+        with session.begin():
+            try:
+                label = store.add_grasp_label(session, grasp_id, body.name)
+            except store.LabelError as exc:
+                raise _label_problem(exc) from exc
+            return _created(session, label)
 
 
 @router.get(
@@ -48,8 +49,9 @@ def label_grasp(grasp_id: int, body: LabelCreate, session: SessionDep) -> LabelC
     response_model=list[LabelOut],
     summary="Labels a grasp carries, direct and propagated (with their origin)",
 )
-def grasp_labels(grasp_id: int, session: SessionDep) -> list[LabelOut]:
-    return [label_out(x) for x in store.labels_of_grasp(session, grasp_id)]
+def grasp_labels(grasp_id: int, db: SessionFactoryDep) -> list[LabelOut]:
+    with db() as session:
+        return [label_out(x) for x in store.labels_of_grasp(session, grasp_id)]
 
 
 @router.post(
@@ -58,13 +60,14 @@ def grasp_labels(grasp_id: int, session: SessionDep) -> list[LabelOut]:
     status_code=status.HTTP_201_CREATED,
     summary="Label a cluster with an affordance; its segments' grasps carry it",
 )
-def label_cluster(cluster_id: int, body: LabelCreate, session: SessionDep) -> LabelCreated:
-    with session.begin():
-        try:
-            label = store.add_cluster_label(session, cluster_id, body.name)
-        except store.LabelError as exc:
-            raise _label_problem(exc) from exc
-        return _created(session, label)
+def label_cluster(cluster_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
+    with db() as session:
+        with session.begin():
+            try:
+                label = store.add_cluster_label(session, cluster_id, body.name)
+            except store.LabelError as exc:
+                raise _label_problem(exc) from exc
+            return _created(session, label)
 
 
 @router.get(
@@ -72,8 +75,9 @@ def label_cluster(cluster_id: int, body: LabelCreate, session: SessionDep) -> La
     response_model=list[LabelOut],
     summary="Affordance labels of a cluster",
 )
-def cluster_labels(cluster_id: int, session: SessionDep) -> list[LabelOut]:
-    return [label_out(x) for x in store.labels_of_cluster(session, cluster_id)]
+def cluster_labels(cluster_id: int, db: SessionFactoryDep) -> list[LabelOut]:
+    with db() as session:
+        return [label_out(x) for x in store.labels_of_cluster(session, cluster_id)]
 
 
 @router.delete(
@@ -83,18 +87,19 @@ def cluster_labels(cluster_id: int, session: SessionDep) -> list[LabelOut]:
     summary="Remove a direct label and everything it propagated",
     responses={409: {"description": "a propagated label: remove its origin instead"}},
 )
-def remove(label_id: int, session: SessionDep) -> Response:
-    with session.begin():
-        try:
-            store.remove_label(session, label_id)
-        except store.LabelError as exc:
-            raise Problem(409, "propagated-label", str(exc)) from exc
-    return Response(status_code=status.HTTP_204_NO_CONTENT)
+def remove(label_id: int, db: SessionFactoryDep) -> Response:
+    with db() as session:
+        with session.begin():
+            try:
+                store.remove_label(session, label_id)
+            except store.LabelError as exc:
+                raise Problem(409, "propagated-label", str(exc)) from exc
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.get("/v1/labels", response_model=Page[LabelOut], summary="List labels")
 def list_labels(
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     name: Annotated[str | None, Query(max_length=100)] = None,
     kind: Annotated[Literal["task", "affordance"] | None, Query()] = None,
@@ -103,16 +108,19 @@ def list_labels(
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[int | None, Query()] = None,
 ) -> Page[LabelOut]:
-    limit = min(limit, settings.page_limit)
-    rows = store.list_labels(
-        session,
-        name=name,
-        kind=LabelKind(kind) if kind else None,
-        target=LabelTarget(target) if target else None,
-        direct_only=direct_only,
-        limit=limit + 1,
-        after_id=cursor,
-    )
-    more = len(rows) > limit
-    rows = rows[:limit]
-    return Page(items=[label_out(x) for x in rows], next_cursor=str(rows[-1].id) if more else None)
+    with db() as session:
+        limit = min(limit, settings.page_limit)
+        rows = store.list_labels(
+            session,
+            name=name,
+            kind=LabelKind(kind) if kind else None,
+            target=LabelTarget(target) if target else None,
+            direct_only=direct_only,
+            limit=limit + 1,
+            after_id=cursor,
+        )
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return Page(
+            items=[label_out(x) for x in rows], next_cursor=str(rows[-1].id) if more else None
+        )

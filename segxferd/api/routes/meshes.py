@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, undefer
 
 from segxfer.errors import MeshError
 from segxferd.api.convert import job_out, mesh_out
-from segxferd.api.deps import SessionDep, SettingsDep
+from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     MeshOut,
@@ -98,44 +98,45 @@ def _jobs_for(session: Session, category: Category, new: list[Mesh]) -> list[Job
 )
 def upload(
     category_id: int,
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     files: Annotated[list[UploadFile], File(description="mesh files or zips")],
 ) -> JSONResponse:
-    mesh_files = collect_mesh_files(files, settings)
-    uploaded: list[UploadedMesh] = []
-    with session.begin():  # all or nothing: any bad file rolls every row back
-        category = get_category(session, category_id)
-        known = set(session.scalars(select(Mesh.id).where(Mesh.category_id == category_id)))
-        new: list[Mesh] = []
-        rows: list[Mesh] = []
-        for f in mesh_files:
-            try:
-                row = add_mesh(session, category, f.name, f.data, f.file_type)
-            except MeshError as exc:
-                raise Problem(422, "invalid-mesh", f"{f.name}: {exc}", file=f.name) from exc
-            if row.n_faces > settings.max_faces:
-                raise Problem(
-                    413,
-                    "too-many-faces",
-                    f"{f.name}: {row.n_faces} faces, over the limit of {settings.max_faces} "
-                    "(SEGXFER_MAX_FACES)",
-                    file=f.name,
-                )
-            rows.append(row)
-            if row.id not in known and all(row.id != m.id for m in new):
-                new.append(row)
-        jobs = _jobs_for(session, category, new)
-        segmented = _segmented_ids(session, [r.id for r in rows])
-        new_ids = {m.id for m in new}
-        seen: set[int] = set()
-        for row in rows:
-            created = row.id in new_ids and row.id not in seen
-            seen.add(row.id)
-            uploaded.append(mesh_out(row, row.id in segmented, UploadedMesh, created=created))
-        out = UploadOut(meshes=uploaded, jobs=[job_out(j) for j in jobs])
-    code = status.HTTP_202_ACCEPTED if out.jobs else status.HTTP_200_OK
-    return JSONResponse(out.model_dump(mode="json"), status_code=code)
+    with db() as session:
+        mesh_files = collect_mesh_files(files, settings)
+        uploaded: list[UploadedMesh] = []
+        with session.begin():  # all or nothing: any bad file rolls every row back
+            category = get_category(session, category_id)
+            known = set(session.scalars(select(Mesh.id).where(Mesh.category_id == category_id)))
+            new: list[Mesh] = []
+            rows: list[Mesh] = []
+            for f in mesh_files:
+                try:
+                    row = add_mesh(session, category, f.name, f.data, f.file_type)
+                except MeshError as exc:
+                    raise Problem(422, "invalid-mesh", f"{f.name}: {exc}", file=f.name) from exc
+                if row.n_faces > settings.max_faces:
+                    raise Problem(
+                        413,
+                        "too-many-faces",
+                        f"{f.name}: {row.n_faces} faces, over the limit of {settings.max_faces} "
+                        "(SEGXFER_MAX_FACES)",
+                        file=f.name,
+                    )
+                rows.append(row)
+                if row.id not in known and all(row.id != m.id for m in new):
+                    new.append(row)
+            jobs = _jobs_for(session, category, new)
+            segmented = _segmented_ids(session, [r.id for r in rows])
+            new_ids = {m.id for m in new}
+            seen: set[int] = set()
+            for row in rows:
+                created = row.id in new_ids and row.id not in seen
+                seen.add(row.id)
+                uploaded.append(mesh_out(row, row.id in segmented, UploadedMesh, created=created))
+            out = UploadOut(meshes=uploaded, jobs=[job_out(j) for j in jobs])
+        code = status.HTTP_202_ACCEPTED if out.jobs else status.HTTP_200_OK
+        return JSONResponse(out.model_dump(mode="json"), status_code=code)
 
 
 @router.get(
@@ -145,30 +146,32 @@ def upload(
 )
 def list_meshes(
     category_id: int,
-    session: SessionDep,
+    db: SessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 100,
     cursor: Annotated[int | None, Query()] = None,
 ) -> Page[MeshOut]:
-    get_category(session, category_id)
-    q = select(Mesh).where(Mesh.category_id == category_id).order_by(Mesh.id)
-    if cursor is not None:
-        q = q.where(Mesh.id > cursor)
-    limit = min(limit, settings.page_limit)
-    rows = list(session.scalars(q.limit(limit + 1)))
-    more = len(rows) > limit
-    rows = rows[:limit]
-    seg = _segmented_ids(session, [m.id for m in rows])
-    return Page(
-        items=[mesh_out(m, m.id in seg) for m in rows],
-        next_cursor=str(rows[-1].id) if more else None,
-    )
+    with db() as session:
+        get_category(session, category_id)
+        q = select(Mesh).where(Mesh.category_id == category_id).order_by(Mesh.id)
+        if cursor is not None:
+            q = q.where(Mesh.id > cursor)
+        limit = min(limit, settings.page_limit)
+        rows = list(session.scalars(q.limit(limit + 1)))
+        more = len(rows) > limit
+        rows = rows[:limit]
+        seg = _segmented_ids(session, [m.id for m in rows])
+        return Page(
+            items=[mesh_out(m, m.id in seg) for m in rows],
+            next_cursor=str(rows[-1].id) if more else None,
+        )
 
 
 @router.get("/v1/meshes/{mesh_id}", response_model=MeshOut, summary="Get a mesh")
-def get(mesh_id: int, session: SessionDep) -> MeshOut:
-    mesh = get_mesh(session, mesh_id)
-    return mesh_out(mesh, bool(_segmented_ids(session, [mesh_id])))
+def get(mesh_id: int, db: SessionFactoryDep) -> MeshOut:
+    with db() as session:
+        mesh = get_mesh(session, mesh_id)
+        return mesh_out(mesh, bool(_segmented_ids(session, [mesh_id])))
 
 
 @router.get(
@@ -177,23 +180,24 @@ def get(mesh_id: int, session: SessionDep) -> MeshOut:
     response_class=Response,
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
-def download(mesh_id: int, session: SessionDep) -> Response:
-    mesh = session.scalars(
-        select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.data))
-    ).one_or_none()
-    if mesh is None:
-        get_mesh(session, mesh_id)  # raises the 404
-    filename = mesh.name.rsplit("/", 1)[-1]
-    if not filename.lower().endswith("." + mesh.format):
-        filename = f"{filename}.{mesh.format}"
-    return Response(
-        mesh.data,
-        media_type=_MEDIA_TYPES.get(mesh.format, "application/octet-stream"),
-        headers={
-            "Content-Disposition": f'attachment; filename="{filename}"',
-            "ETag": f'"{mesh.sha256}"',
-        },
-    )
+def download(mesh_id: int, db: SessionFactoryDep) -> Response:
+    with db() as session:
+        mesh = session.scalars(
+            select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.data))
+        ).one_or_none()
+        if mesh is None:
+            get_mesh(session, mesh_id)  # raises the 404
+        filename = mesh.name.rsplit("/", 1)[-1]
+        if not filename.lower().endswith("." + mesh.format):
+            filename = f"{filename}.{mesh.format}"
+        return Response(
+            mesh.data,
+            media_type=_MEDIA_TYPES.get(mesh.format, "application/octet-stream"),
+            headers={
+                "Content-Disposition": f'attachment; filename="{filename}"',
+                "ETag": f'"{mesh.sha256}"',
+            },
+        )
 
 
 def _segmentation(session: Session, mesh_id: int) -> Segmentation:
@@ -212,23 +216,24 @@ def _segmentation(session: Session, mesh_id: int) -> Segmentation:
     summary="Per-face segment labels (stored faces and the file's own faces)",
     responses={409: {"description": "not segmented yet"}},
 )
-def segmentation(mesh_id: int, session: SessionDep) -> SegmentationOut:
-    seg = _segmentation(session, mesh_id)
-    mesh = session.scalars(
-        select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.input_face_index))
-    ).one()
-    labels = np.asarray(seg.labels, dtype=np.int64)
-    input_labels = None
-    if mesh.input_face_index is not None and mesh.n_input_faces is not None:
-        per_input = np.full(mesh.n_input_faces, -1, dtype=np.int64)
-        per_input[np.asarray(mesh.input_face_index, dtype=np.int64)] = labels
-        input_labels = per_input.tolist()
-    return SegmentationOut(
-        mesh_id=mesh_id,
-        n_segments=int(labels.max()) + 1 if len(labels) else 0,
-        labels=labels.tolist(),
-        input_labels=input_labels,
-    )
+def segmentation(mesh_id: int, db: SessionFactoryDep) -> SegmentationOut:
+    with db() as session:
+        seg = _segmentation(session, mesh_id)
+        mesh = session.scalars(
+            select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.input_face_index))
+        ).one()
+        labels = np.asarray(seg.labels, dtype=np.int64)
+        input_labels = None
+        if mesh.input_face_index is not None and mesh.n_input_faces is not None:
+            per_input = np.full(mesh.n_input_faces, -1, dtype=np.int64)
+            per_input[np.asarray(mesh.input_face_index, dtype=np.int64)] = labels
+            input_labels = per_input.tolist()
+        return SegmentationOut(
+            mesh_id=mesh_id,
+            n_segments=int(labels.max()) + 1 if len(labels) else 0,
+            labels=labels.tolist(),
+            input_labels=input_labels,
+        )
 
 
 @router.get(
@@ -237,23 +242,24 @@ def segmentation(mesh_id: int, session: SessionDep) -> SegmentationOut:
     summary="Segments of a mesh with their cluster",
     responses={409: {"description": "not segmented yet"}},
 )
-def segments(mesh_id: int, session: SessionDep) -> list[SegmentOut]:
-    seg = _segmentation(session, mesh_id)
-    counts = np.bincount(np.asarray(seg.labels, dtype=np.int64))
-    rows = session.scalars(
-        select(Segment).where(Segment.segmentation_id == seg.id).order_by(Segment.index)
-    )
-    return [
-        SegmentOut(
-            id=s.id,
-            mesh_id=mesh_id,
-            index=s.index,
-            n_faces=int(counts[s.index]) if s.index < len(counts) else 0,
-            area=s.area,
-            perimeter=s.perimeter,
-            cut_cost=s.cut_cost,
-            eigenvalues=[float(x) for x in s.eigenvalues],
-            cluster_id=s.cluster_id,
+def segments(mesh_id: int, db: SessionFactoryDep) -> list[SegmentOut]:
+    with db() as session:
+        seg = _segmentation(session, mesh_id)
+        counts = np.bincount(np.asarray(seg.labels, dtype=np.int64))
+        rows = session.scalars(
+            select(Segment).where(Segment.segmentation_id == seg.id).order_by(Segment.index)
         )
-        for s in rows
-    ]
+        return [
+            SegmentOut(
+                id=s.id,
+                mesh_id=mesh_id,
+                index=s.index,
+                n_faces=int(counts[s.index]) if s.index < len(counts) else 0,
+                area=s.area,
+                perimeter=s.perimeter,
+                cut_cost=s.cut_cost,
+                eigenvalues=[float(x) for x in s.eigenvalues],
+                cluster_id=s.cluster_id,
+            )
+            for s in rows
+        ]
