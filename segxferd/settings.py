@@ -26,7 +26,11 @@ class Settings(StoreSettings):
         ``SEGXFER_MAX_FILE_BYTES`` (one mesh file, after unzipping), ``SEGXFER_MAX_FACES``
         (per mesh), ``SEGXFER_MAX_FILES`` (per upload), ``SEGXFER_PAGE_LIMIT`` (largest
         ``limit`` of a paged list), ``SEGXFER_THREADS`` (threads running requests' database
-    work; more only contend for the GIL, the database pool is sized to match).
+    work; more only contend for the GIL, the database pool is sized to match),
+    ``SEGXFER_POOL_PRE_PING`` (test each pooled connection before use: survives a
+    database restart without one failed request per stale connection, at one more
+    round trip per request — about a fifth of a grasp query on Postgres; off by
+    default, a dropped connection is replaced when it fails).
 
         Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
         empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
@@ -39,6 +43,7 @@ class Settings(StoreSettings):
     max_files: int = Field(default=200, gt=0)
     page_limit: int = Field(default=500, gt=0)
     threads: int = Field(default=2, gt=0)
+    pool_pre_ping: bool = False
 
     dask_scheduler: str = ""
     n_jobs: int = 1

@@ -73,10 +73,20 @@ def create_app(
         engine
         if engine is not None
         else make_engine(
-            settings.database_url, pool_size=settings.threads + 2, max_overflow=settings.threads
+            settings.database_url,
+            pool_size=settings.threads + 2,
+            max_overflow=settings.threads,
+            pool_pre_ping=settings.pool_pre_ping,
         )
     )
     factory = make_sessionmaker(engine)
+    # Read-only routes on Postgres run without a transaction (psycopg autocommit is a
+    # client-side switch): one round trip per query instead of BEGIN, query, ROLLBACK.
+    read_engine = (
+        engine.execution_options(isolation_level="AUTOCOMMIT")
+        if engine.dialect.name == "postgresql"
+        else engine
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -116,6 +126,7 @@ def create_app(
     app.state.settings = settings
     app.state.engine = engine
     app.state.factory = factory
+    app.state.read_factory = make_sessionmaker(read_engine)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     install_problem_handlers(app)
     for module in (health, categories, meshes, grasps, labels, jobs):

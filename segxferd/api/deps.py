@@ -21,7 +21,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.settings import Settings
 
-__all__ = ["SessionFactoryDep", "SettingsDep", "get_session_factory", "get_settings"]
+__all__ = [
+    "ReadSessionFactoryDep",
+    "SessionFactoryDep",
+    "SettingsDep",
+    "get_read_session_factory",
+    "get_session_factory",
+    "get_settings",
+]
 
 
 async def get_session_factory(request: Request) -> sessionmaker[Session]:
@@ -29,9 +36,16 @@ async def get_session_factory(request: Request) -> sessionmaker[Session]:
     return request.app.state.factory
 
 
+async def get_read_session_factory(request: Request) -> sessionmaker[Session]:
+    """A session factory for routes that only read one consistent statement (no
+    transaction on Postgres; see :func:`segxferd.api.app.create_app`)."""
+    return request.app.state.read_factory
+
+
 async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
 SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_session_factory)]
+ReadSessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_read_session_factory)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
-from segxferd.api.deps import SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     GraspDetail,
@@ -222,14 +222,15 @@ def transfers(grasp_id: int, db: SessionFactoryDep) -> list[TransferOut]:
         return [TransferOut(**transfer_dict(t)) for t in rows]
 
 
-def _page(session: Session, settings: Any, with_labels: bool, **kwargs: Any) -> Response:
-    """The page as JSON, serialised directly: the rows are built by the store in the
-    response schema's shape (``GraspOut``, checked by the tests), and validating 50
-    pydantic models per request was most of this hot route's time."""
+def _page(session: Session, with_labels: bool, **kwargs: Any) -> tuple[Response, bool]:
+    """The page as JSON and whether it is empty, serialised directly: the rows are
+    built by the store in the response schema's shape (``GraspOut``, checked by the
+    tests), and validating 50 pydantic models per request was most of this hot route's
+    time."""
     page = list_grasps(session, **kwargs)
     items = _with_labels(session, page.items) if with_labels else page.items
     body = orjson.dumps({"items": items, "next_cursor": page.next_cursor}, option=orjson.OPT_UTC_Z)
-    return Response(body, media_type="application/json")
+    return Response(body, media_type="application/json"), not items
 
 
 def _filters(
@@ -261,7 +262,7 @@ LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
 )
 def mesh_grasps(
     mesh_id: int,
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     label: LabelQ = None,
     min_robustness: MinRQ = None,
@@ -272,16 +273,17 @@ def mesh_grasps(
     labels: LabelsQ = False,
 ) -> Response:
     with db() as session:
-        check_mesh(session, mesh_id)
-        return _page(
+        response, empty = _page(
             session,
-            settings,
             labels,
             mesh_id=mesh_id,
             filters=_filters(label, min_robustness, kind, cluster),
             limit=min(limit, settings.page_limit),
             cursor=cursor,
         )
+        if empty:  # only then is an unknown mesh possible: spare the hot path a query
+            check_mesh(session, mesh_id)
+        return response
 
 
 @router.get(
@@ -291,7 +293,7 @@ def mesh_grasps(
 )
 def category_grasps(
     category_id: int,
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     label: LabelQ = None,
     min_robustness: MinRQ = None,
@@ -305,10 +307,9 @@ def category_grasps(
         get_category(session, category_id)
         return _page(
             session,
-            settings,
             labels,
             category_id=category_id,
             filters=_filters(label, min_robustness, kind, cluster),
             limit=min(limit, settings.page_limit),
             cursor=cursor,
-        )
+        )[0]
