@@ -10,8 +10,8 @@ server is unreachable).
   ``segment_category`` job; another worker claims it once the lease lapses and finishes
   it, leaving exactly one set of results; running the job again changes no row count.
 - ``test_concurrent_first_upgrades``: processes migrating a new database at the same
-  time (an API and workers started together) all succeed. Expected to fail until
-  ``segxferd.store.db.upgrade`` serialises concurrent migrations (strict xfail).
+  time (an API and workers started together) all succeed: ``segxferd.store.db.upgrade``
+  serialises them (advisory lock on Postgres, ``BEGIN IMMEDIATE`` on SQLite).
 
 The server is ``tests/_e2e_app.py``'s factory: ``create_service`` would run an
 in-process worker on SQLite and reads no setting to turn it off. Each process's output
@@ -497,13 +497,6 @@ upgrade(url)
 """
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="BUG: segxferd.store.db.upgrade is not safe to run concurrently on a new "
-    "database (Postgres: UniqueViolation creating alembic_version; SQLite: "
-    "'database is locked'); remove this marker with the fix",
-)
 def test_concurrent_first_upgrades(
     db_url: str, db_engine: Engine, tmp_path: Path, procs: Procs
 ) -> None:

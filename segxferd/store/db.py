@@ -18,6 +18,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy import URL, Connection, Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import NullPool
 
 from segxferd.store.settings import StoreSettings
 
@@ -57,16 +58,19 @@ def _sqlite_setup(engine: Engine) -> None:
         dbapi_conn.isolation_level = None  # SQLAlchemy emits BEGIN itself (see below)
         cur = dbapi_conn.cursor()
         try:
+            # busy_timeout first: switching a new file to WAL takes a lock too, and
+            # another process may be doing the same at that moment.
+            cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             if not memory:
                 cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA foreign_keys=ON")
-            cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         finally:
             cur.close()
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Connection) -> None:
-        conn.exec_driver_sql("BEGIN")
+        immediate = conn.get_execution_options().get("sqlite_begin_immediate", False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
 def make_engine(url: str | URL | None = None, **kwargs: Any) -> Engine:
@@ -114,13 +118,40 @@ def alembic_config(url: str | URL | None = None, connection: Connection | None =
     return cfg
 
 
+#: Postgres advisory lock key that serialises concurrent migrations of one database.
+MIGRATION_LOCK_KEY = 0x5E6_0F0E
+
+
 def _run(fn: Any, target: str | URL | Engine | None, revision: str) -> None:
-    if isinstance(target, Engine):
-        with target.connect() as conn:
-            fn(alembic_config(connection=conn), revision)
-            conn.commit()
-    else:
-        fn(alembic_config(url=target), revision)
+    """Run an Alembic command in one transaction that holds the migration lock.
+
+    Several processes (an API and its workers) may migrate a new database at once:
+    on Postgres the transaction first takes an advisory lock, on SQLite it is a
+    ``BEGIN IMMEDIATE`` (the write lock, waiting up to ``busy_timeout``), so they run
+    one after the other and the later ones find the schema at head. On SQLite foreign
+    keys are switched off *before* that transaction (the pragma is a no-op inside
+    one; batch migrations recreate tables) and back on after it.
+    """
+    engine = target if isinstance(target, Engine) else make_engine(target, poolclass=NullPool)
+    try:
+        with engine.connect() as conn:
+            sqlite = conn.dialect.name == "sqlite"
+            if sqlite:
+                conn.connection.driver_connection.execute("PRAGMA foreign_keys=OFF")
+                conn.execution_options(sqlite_begin_immediate=True)
+                conn.begin()
+            elif conn.dialect.name == "postgresql":
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK_KEY})")
+            try:
+                fn(alembic_config(connection=conn), revision)
+                conn.commit()
+            finally:
+                if sqlite:
+                    conn.rollback()  # no-op after the commit; ends a failed one
+                    conn.connection.driver_connection.execute("PRAGMA foreign_keys=ON")
+    finally:
+        if engine is not target:
+            engine.dispose()
 
 
 def upgrade(target: str | URL | Engine | None = None, revision: str = "head") -> None:
