@@ -433,7 +433,7 @@ def bench_propagation(client, mesh_id: int) -> dict:
     tm = trimesh.Trimesh(vertices, np.asarray(m.faces), process=False)
     found = sample_antipodal_grasps(tm, 1, GripperSpec(), SamplerParams(), seed=0)
     grasp = found.grasps[0]
-    center, axis, _ = grasp.center_axis
+    center, axis = grasp.center, grasp.axis
     body = {"grasps": [{"center": center.tolist(), "axis": axis.tolist()}], "propagate": True}
     t0 = time.perf_counter()
     resp = client.post(f"/v1/meshes/{mesh_id}/grasps", json=body)

@@ -298,9 +298,9 @@ def worker_cmd(
     """
     import threading
 
-    from segxferd.service import make_worker
     from segxferd.settings import Settings
     from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+    from segxferd.workers.runner import make_worker
 
     settings = Settings()
     engine = make_engine(settings.database_url)

@@ -8,26 +8,17 @@ from __future__ import annotations
 
 import logging
 import threading
-from typing import Any
 
 from fastapi import FastAPI
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.api.app import create_app
 from segxferd.settings import Settings
-from segxferd.workers.handlers import make_handlers
-from segxferd.workers.queue import Worker
+from segxferd.workers.runner import make_worker
 
 __all__ = ["create_service", "make_worker", "start_worker_thread"]
 
 log = logging.getLogger(__name__)
-
-
-def make_worker(factory: sessionmaker[Session], settings: Settings, **kwargs: Any) -> Worker:
-    """A :class:`Worker` for every job kind, configured from ``settings``."""
-    kwargs.setdefault("lease_seconds", settings.lease_seconds)
-    kwargs.setdefault("poll_interval", settings.poll_seconds)
-    return Worker(factory, make_handlers(factory, settings=settings), **kwargs)
 
 
 def start_worker_thread(

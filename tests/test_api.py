@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from segxferd.api.app import create_app
-from segxferd.store.models import Job, Mesh
+from segxferd.store.models import Grasp, Job, Mesh
 
 pytest_plugins = ["_db", "_api"]
 
@@ -330,3 +330,123 @@ def test_upload_to_unknown_category_is_404(api: TestClient) -> None:
 def test_bad_cursor_is_400(api: TestClient) -> None:
     cat = _category(api)
     _problem(api.get(f"/v1/categories/{cat}/grasps", params={"cursor": "!!nope"}), 400)
+
+
+@pytest.mark.parametrize("path", ["/v1/categories", "/v1/jobs", "/v1/labels"])
+def test_bad_id_cursor_is_400(api: TestClient, path: str) -> None:
+    _problem(api.get(path, params={"cursor": "abc"}), 400)
+
+
+# --------------------------------------------------------------------------- grasps
+
+
+def _sampled_line(api: TestClient, mesh_id: int) -> tuple[list[float], list[float], float]:
+    """A center/axis whose jaws close on the stored mesh (sampled with the library)."""
+    import trimesh as tm
+
+    from segxfer.grasp import GripperSpec
+    from segxfer.mesh import load_mesh
+    from segxfer.sampling import sample_antipodal_grasps
+
+    mesh = api.get(f"/v1/meshes/{mesh_id}").json()
+    m = load_mesh(api.get(f"/v1/meshes/{mesh_id}/file").content, file_type=mesh["format"])
+    surface = tm.Trimesh(np.asarray(m.vertices) * mesh["scale"], np.asarray(m.faces), process=False)
+    grasp = sample_antipodal_grasps(surface, 1, GripperSpec(), seed=0).grasps[0]
+    center, axis, width = grasp.center, grasp.axis, grasp.width
+    return center.tolist(), axis.tolist(), float(width)
+
+
+def test_grasps_add_validate_query_page_and_label(api: TestClient) -> None:
+    cat = _category(api, params={"seed": 0, "robustness": {"n_samples": 10}})
+    meshes = api.post(f"/v1/categories/{cat}/meshes", files=_files(mug_off(3))).json()["meshes"]
+    m0 = meshes[0]["id"]
+    # Before processing, propagation is refused; storing alone is fine.
+    center, axis, width = _sampled_line(api, m0)
+    body = {"grasps": [{"center": center, "axis": axis}], "propagate": True}
+    _problem(api.post(f"/v1/meshes/{m0}/grasps", json=body), 409)
+    assert run_jobs(api) == 1
+
+    bad = [
+        ({"center": center, "axis": [1.0, 1.0, 0.0]}, "axis"),
+        ({"contacts": [{"point": [5.0, 5.0, 5.0]}, {"point": center}]}, "contacts[0].point"),
+        (
+            {
+                "contacts": [
+                    {"face": 10**6, "barycentric": [1, 0, 0]},
+                    {"face": 0, "barycentric": [1, 0, 0]},
+                ]
+            },
+            "contacts[0]",
+        ),
+    ]
+    for spec, field in bad:
+        problem = _problem(
+            api.post(f"/v1/meshes/{m0}/grasps", json={"grasps": [body["grasps"][0], spec]}), 422
+        )
+        assert problem["index"] == 1 and problem["field"].startswith(field), problem
+    # The same line on a category whose gripper opens only half as wide.
+    tiny = _category(api, "tiny-gripper", {"seed": 0, "gripper": {"max_opening": width / 2}})
+    t0 = api.post(f"/v1/categories/{tiny}/meshes", files=_files(mug_off(1))).json()["meshes"][0]
+    problem = _problem(
+        api.post(f"/v1/meshes/{t0['id']}/grasps", json={**body, "propagate": False}), 422
+    )
+    assert "max_opening" in problem["detail"], problem
+    _problem(api.post("/v1/meshes/999/grasps", json=body), 404)
+    with api.app.state.factory() as s:
+        assert s.scalar(select(func.count()).select_from(select(Grasp.id).subquery())) == 0
+
+    created = api.post(f"/v1/meshes/{m0}/grasps", json={**body, "labels": ["pour"]})
+    assert created.status_code == 202, created.text
+    grasp = created.json()["grasps"][0]
+    assert grasp["labels"] == ["pour"] and grasp["kind"] == "human"
+    assert grasp["segment_id"] is not None and created.json()["job"]["kind"] == "propagate_grasps"
+    assert run_jobs(api) == 1
+    detail = api.get(f"/v1/grasps/{grasp['id']}").json()
+    assert detail["robustness"] is not None
+    down = detail["provenance"]["down"]
+    assert down and all(step["transfer"]["status"] == "succeeded" for step in down)
+    child = down[0]["grasp"]
+    assert child["kind"] == "transferred" and child["root_id"] == grasp["id"]
+    assert "pour" in child["labels"]
+    up = api.get(f"/v1/grasps/{child['id']}").json()["provenance"]["up"]
+    assert up[0]["grasp"]["id"] == grasp["id"]
+
+    # Paging one by one gives the full best-first list, for the mesh and the category.
+    full = api.get(f"/v1/categories/{cat}/grasps", params={"limit": 500}).json()["items"]
+    ids, cursor = [], None
+    while True:
+        params = {"limit": 1, **({"cursor": cursor} if cursor else {})}
+        page = api.get(f"/v1/categories/{cat}/grasps", params=params).json()
+        ids += [g["id"] for g in page["items"]]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+    assert ids == [g["id"] for g in full] and len(ids) == 1 + len(down)
+    keys = [(-1.0 if g["robustness"] is None else g["robustness"]) for g in full]
+    assert keys == sorted(keys, reverse=True)
+    other = child["mesh_id"]
+    poured = api.get(f"/v1/meshes/{other}/grasps", params={"label": "pour"}).json()["items"]
+    assert child["id"] in [g["id"] for g in poured]
+    assert api.get(f"/v1/meshes/{other}/grasps", params={"kind": "human"}).json()["items"] == []
+    assert api.get(f"/v1/meshes/{other}/grasps", params={"min_robustness": 1.01}).status_code == 422
+
+    # Removing the direct label takes it off the whole lineage.
+    labels = api.get(f"/v1/grasps/{grasp['id']}/labels").json()
+    direct = next(x for x in labels if x["direct"])
+    propagated = api.get(f"/v1/grasps/{child['id']}/labels").json()
+    _problem(api.delete(f"/v1/labels/{propagated[0]['id']}"), 409)
+    assert api.delete(f"/v1/labels/{direct['id']}").status_code == 204
+    assert api.get(f"/v1/meshes/{other}/grasps", params={"label": "pour"}).json()["items"] == []
+
+    # An affordance on the child's cluster reaches the grasps on its segments.
+    cluster = child["cluster_id"]
+    made = api.post(f"/v1/clusters/{cluster}/labels", json={"name": "handle"})
+    assert made.status_code == 201 and made.json()["propagated"] >= 1
+    hits = api.get(f"/v1/categories/{cat}/grasps", params={"label": "handle", "limit": 500}).json()
+    assert {g["cluster_id"] for g in hits["items"]} == {cluster}
+    _problem(api.post(f"/v1/grasps/{child['id']}/transfer", json={}), 422)
+    again = api.post(f"/v1/grasps/{grasp['id']}/transfer", json={})
+    assert again.status_code == 202
+    assert run_jobs(api) == 1  # re-transferring adds no rows
+    after = api.get(f"/v1/categories/{cat}/grasps", params={"limit": 500}).json()["items"]
+    assert len(after) == len(full)

@@ -59,6 +59,7 @@ __all__ = [
     "GraspPage",
     "category_counts",
     "decode_cursor",
+    "decode_id_cursor",
     "encode_cursor",
     "grasp_dicts",
     "lineage_descendants",
@@ -93,6 +94,16 @@ def decode_cursor(cursor: str) -> tuple[float, int]:
     if not np.isfinite(key):
         raise CursorError(f"cursor {cursor!r} is not a cursor of this list")
     return key, grasp_id
+
+
+def decode_id_cursor(cursor: str | None) -> int | None:
+    """The id in a list cursor of the id-ordered lists (categories, meshes, jobs,
+    labels); :class:`CursorError` for anything else."""
+    if cursor is None:
+        return None
+    if not cursor.isdigit() or len(cursor) > 18:
+        raise CursorError(f"cursor {cursor!r} is not a cursor of this list")
+    return int(cursor)
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from segxferd.api.deps import SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.store.models import Cluster, Label, Segment
-from segxferd.store.queries import category_counts, category_rows
+from segxferd.store.queries import category_counts, category_rows, decode_id_cursor
 from segxferd.store.repo import create_category, get_category
 
 router = APIRouter(prefix="/v1/categories", tags=["categories"])
@@ -44,10 +44,13 @@ def list_categories(
     db: SessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 50,
-    cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[CategoryOut]:
+    after_id = decode_id_cursor(cursor)
     with db() as session:
-        rows, after = category_rows(session, limit=min(limit, settings.page_limit), after_id=cursor)
+        rows, after = category_rows(
+            session, limit=min(limit, settings.page_limit), after_id=after_id
+        )
         return Page(
             items=[category_out(c, category_counts(session, c.id)) for c in rows],
             next_cursor=None if after is None else str(after),

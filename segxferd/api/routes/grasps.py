@@ -104,7 +104,10 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
                 )
             ids = [r.id for r in rows]
         with session.begin():
-            grasps = [GraspOut(**get_grasp_dict(session, i)) for i in ids]
+            grasps = [
+                GraspOut(**d)
+                for d in _with_labels(session, [get_grasp_dict(session, i) for i in ids])
+            ]
             out = GraspsCreated(grasps=grasps, job=job_out(job) if job is not None else None)
         code = status.HTTP_202_ACCEPTED if job is not None else status.HTTP_201_CREATED
         return JSONResponse(out.model_dump(mode="json"), status_code=code)

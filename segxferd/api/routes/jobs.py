@@ -13,6 +13,7 @@ from segxferd.api.problems import Problem
 from segxferd.api.schemas import JobOut, Page
 from segxferd.store.jobs import cancel as cancel_job
 from segxferd.store.models import Job, JobStatus
+from segxferd.store.queries import decode_id_cursor
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -32,8 +33,9 @@ def list_jobs(
     kind: Annotated[str | None, Query(max_length=64)] = None,
     category: Annotated[int | None, Query(description="jobs of this category")] = None,
     limit: Annotated[int, Query(ge=1)] = 50,
-    cursor: Annotated[int | None, Query(description="next_cursor of the previous page")] = None,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[JobOut]:
+    after_id = decode_id_cursor(cursor)
     with db() as session:
         q = select(Job).order_by(Job.id.desc())
         if status is not None:
@@ -42,8 +44,8 @@ def list_jobs(
             q = q.where(Job.kind == kind)
         if category is not None:
             q = q.where(Job.payload["category_id"].as_integer() == category)
-        if cursor is not None:
-            q = q.where(Job.id < cursor)
+        if after_id is not None:
+            q = q.where(Job.id < after_id)
         limit = min(limit, settings.page_limit)
         rows = list(session.scalars(q.limit(limit + 1)))
         more = len(rows) > limit

@@ -15,6 +15,7 @@ from segxferd.api.problems import Problem
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
 from segxferd.store import labels as store
 from segxferd.store.models import Label, LabelKind, LabelTarget
+from segxferd.store.queries import decode_id_cursor
 
 router = APIRouter(tags=["labels"])
 
@@ -106,8 +107,9 @@ def list_labels(
     target: Annotated[Literal["grasp", "cluster"] | None, Query()] = None,
     direct_only: Annotated[bool, Query(description="omit propagated copies")] = True,
     limit: Annotated[int, Query(ge=1)] = 50,
-    cursor: Annotated[int | None, Query()] = None,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[LabelOut]:
+    after_id = decode_id_cursor(cursor)
     with db() as session:
         limit = min(limit, settings.page_limit)
         rows = store.list_labels(
@@ -117,7 +119,7 @@ def list_labels(
             target=LabelTarget(target) if target else None,
             direct_only=direct_only,
             limit=limit + 1,
-            after_id=cursor,
+            after_id=after_id,
         )
         more = len(rows) > limit
         rows = rows[:limit]

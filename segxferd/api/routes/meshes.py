@@ -33,6 +33,7 @@ from segxferd.store.models import (
     Segment,
     Segmentation,
 )
+from segxferd.store.queries import decode_id_cursor
 from segxferd.store.repo import add_mesh, get_category, get_mesh
 
 router = APIRouter(tags=["meshes"])
@@ -59,7 +60,8 @@ def _pending_segment_job(session: Session, category_id: int) -> Job | None:
         select(Job)
         .where(
             Job.kind == "segment_category",
-            Job.status == JobStatus.QUEUED,
+            # A running job notices the new meshes when it writes and reruns itself.
+            Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
             Job.payload["category_id"].as_integer() == category_id,
         )
         .order_by(Job.id)
@@ -149,13 +151,14 @@ def list_meshes(
     db: SessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 100,
-    cursor: Annotated[int | None, Query()] = None,
+    cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[MeshOut]:
+    after_id = decode_id_cursor(cursor)
     with db() as session:
         get_category(session, category_id)
         q = select(Mesh).where(Mesh.category_id == category_id).order_by(Mesh.id)
-        if cursor is not None:
-            q = q.where(Mesh.id > cursor)
+        if after_id is not None:
+            q = q.where(Mesh.id > after_id)
         limit = min(limit, settings.page_limit)
         rows = list(session.scalars(q.limit(limit + 1)))
         more = len(rows) > limit
