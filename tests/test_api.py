@@ -400,7 +400,7 @@ def test_grasps_add_validate_query_page_and_label(api: TestClient) -> None:
     grasp = created.json()["grasps"][0]
     assert grasp["labels"] == ["pour"] and grasp["kind"] == "human"
     assert grasp["segment_id"] is not None and created.json()["job"]["kind"] == "propagate_grasps"
-    assert run_jobs(api) == 1
+    assert run_jobs(api) == 2  # the tiny-gripper category's segmentation, then this
     detail = api.get(f"/v1/grasps/{grasp['id']}").json()
     assert detail["robustness"] is not None
     down = detail["provenance"]["down"]
