@@ -400,6 +400,51 @@ class Alignment:
         """(n, 3) float64 source coordinates -> target coordinates."""
         return np.asarray(points, dtype=np.float64) @ self.matrix[:3, :3].T + self.matrix[:3, 3]
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Everything as plain arrays (for storage; inverse :meth:`from_arrays`)."""
+        return {
+            "matrix": np.asarray(self.matrix, dtype=np.float64),
+            "rotation": np.asarray(self.rotation, dtype=np.float64),
+            "source": _whitening_array(self.source),
+            "target": _whitening_array(self.target),
+            "scores": np.array([self.lcp, self.rms, self.cost, self.seconds], dtype=np.float64),
+            "path": np.array(self.path),
+            "super4pcs_ran": np.array(bool(self.super4pcs_ran)),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Alignment:
+        """The alignment stored by :meth:`to_arrays`; ParameterError naming a bad field."""
+        shapes = {"matrix": (4, 4), "rotation": (3, 3), "source": (5, 3), "target": (5, 3), "scores": (4,)}
+        for name, shape in shapes.items():
+            if name not in arrays or np.shape(arrays[name]) != shape:
+                raise ParameterError(f"Alignment.{name} must be a {shape} array")
+        if "path" not in arrays or str(arrays["path"]) not in ("frame", "super4pcs", "none"):
+            raise ParameterError("Alignment.path must be 'frame', 'super4pcs' or 'none'")
+        lcp, rms, cost, seconds = (float(x) for x in arrays["scores"])
+        return cls(
+            matrix=np.array(arrays["matrix"], dtype=np.float64),
+            rotation=np.array(arrays["rotation"], dtype=np.float64),
+            source=_whitening_of(arrays["source"]),
+            target=_whitening_of(arrays["target"]),
+            lcp=lcp,
+            rms=rms,
+            cost=cost,
+            path=str(arrays["path"]),
+            seconds=seconds,
+            super4pcs_ran=bool(arrays.get("super4pcs_ran", False)),
+        )
+
+
+def _whitening_array(w: Whitening) -> np.ndarray:
+    """(5, 3) float64: centroid, the three axes (as rows of axes.T), scales."""
+    return np.vstack([w.centroid, np.asarray(w.axes).T, w.scales]).astype(np.float64)
+
+
+def _whitening_of(a: np.ndarray) -> Whitening:
+    a = np.asarray(a, dtype=np.float64)
+    return Whitening(centroid=a[0].copy(), axes=a[1:4].T.copy(), scales=a[4].copy())
+
 
 def frame_rotations(ambiguous_pairs: tuple[tuple[int, int], ...] = ()) -> np.ndarray:
     """Signed permutations mapping one whitened principal frame onto another.

@@ -98,12 +98,16 @@ class TransferMesh:
         Segment of each face (needed for ``method="segment"``).
     clusters : (s,) int64 or None
         Cluster of each segment (needed to find the target segments).
+    surface : trimesh.Trimesh or None
+        The same mesh as a trimesh, when the caller already has one: its ray
+        accelerator and cached properties are then shared instead of rebuilt.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     labels: np.ndarray | None = None
     clusters: np.ndarray | None = None
+    surface: trimesh.Trimesh | None = None
 
     def segment_faces(self, segment: int | None) -> np.ndarray:
         """(f,) int64 faces of a segment (all faces for None)."""
@@ -278,6 +282,16 @@ class GraspTransferer:
             rng = np.random.default_rng(_stable_seed(self.seed, "align", pair))
             self._alignments[pair] = align_clouds(self.cloud(*source), self.cloud(*target), self.params, rng)
         return self._alignments[pair]
+
+    def set_alignment(self, source: tuple, target: tuple, alignment: Alignment) -> None:
+        """Put a known alignment of (mesh, segment) ``source`` onto ``target`` in the
+        cache (e.g. one stored by an earlier run with the same parameters and seed)."""
+        self._alignments[(source, target)] = alignment
+
+    @property
+    def alignments(self) -> dict[tuple, Alignment]:
+        """The cached alignments, ``{(source, target): Alignment}`` (a copy)."""
+        return dict(self._alignments)
 
     def prefetch(
         self,
@@ -525,7 +539,9 @@ class GraspTransferer:
         mesh_key, segment = target
         if mesh_key not in self._whole:
             m = self.meshes[mesh_key]
-            self._whole[mesh_key] = trimesh.Trimesh(m.vertices, m.faces, process=False)
+            self._whole[mesh_key] = (
+                m.surface if m.surface is not None else trimesh.Trimesh(m.vertices, m.faces, process=False)
+            )
         whole = self._whole[mesh_key]
         d = mapped[:, 1] - mapped[:, 0]
         # Centre the jaws on the material the line crosses nearest the mapped contacts

@@ -156,7 +156,7 @@ def test_upload_zip_download_and_segmentation(api: TestClient) -> None:
     assert "attachment" in download.headers["content-disposition"]
     _problem(api.get(f"/v1/meshes/{mesh_id}/segmentation"), 409)
 
-    assert run_jobs(api) == 1
+    assert run_jobs(api) == 2  # segment_category, then the align_category it queues
     cat_out = api.get(f"/v1/categories/{cat}").json()
     assert cat_out["status"] == "ready"
     assert cat_out["counts"]["segmented_meshes"] == 2 and cat_out["counts"]["clusters"] >= 1
@@ -364,7 +364,7 @@ def test_grasps_add_validate_query_page_and_label(api: TestClient) -> None:
     center, axis, width = _sampled_line(api, m0)
     body = {"grasps": [{"center": center, "axis": axis}], "propagate": True}
     _problem(api.post(f"/v1/meshes/{m0}/grasps", json=body), 409)
-    assert run_jobs(api) == 1
+    assert run_jobs(api) == 2  # segment, align
 
     bad = [
         ({"center": center, "axis": [1.0, 1.0, 0.0]}, "axis"),
@@ -400,7 +400,7 @@ def test_grasps_add_validate_query_page_and_label(api: TestClient) -> None:
     grasp = created.json()["grasps"][0]
     assert grasp["labels"] == ["pour"] and grasp["kind"] == "human"
     assert grasp["segment_id"] is not None and created.json()["job"]["kind"] == "propagate_grasps"
-    assert run_jobs(api) == 2  # the tiny-gripper category's segmentation, then this
+    assert run_jobs(api) == 3  # the tiny-gripper category's segment + align, then this
     detail = api.get(f"/v1/grasps/{grasp['id']}").json()
     assert detail["robustness"] is not None
     down = detail["provenance"]["down"]

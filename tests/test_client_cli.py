@@ -98,7 +98,7 @@ def test_client_round_trip(service, settings, mugs):
         api.upload(cat.id, [("broken.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")])
     assert bad.value.status == 422 and bad.value.body.get("file") == "broken.off"
 
-    assert _run_jobs(app, settings, 1) == 1
+    assert _run_jobs(app, settings, 2) == 2  # segment_category, then its align_category
     seen = []
     done = api.wait(job, timeout=10, poll=0.01, on_progress=seen.append)
     assert done.status == "succeeded" and seen[-1].status == "succeeded"

@@ -69,7 +69,9 @@ def _run(factory: SM, kind: str, payload: dict, settings: Settings | None = None
 
 def _run_id(factory: SM, job_id: int, settings: Settings | None = None) -> Job:
     handlers = make_handlers(factory, settings=settings)
-    assert Worker(factory, handlers, lease_seconds=30).run(max_jobs=1) == 1
+    with factory() as s:
+        kind = s.get(Job, job_id).kind  # run only it (segment_category queues an align job)
+    assert Worker(factory, handlers, lease_seconds=30, kinds=[kind]).run(max_jobs=1) == 1
     with factory() as s:
         job = s.get(Job, job_id)
         assert job is not None

@@ -67,7 +67,9 @@ def _upload(factory: SM, files: list[tuple[str, bytes]]) -> int:
 def _run_job(factory: SM, payload: dict, **kw) -> Job:
     with session_scope(factory) as s:
         job_id = enqueue(s, "segment_category", payload, **kw).id
-    assert Worker(factory, make_handlers(factory), lease_seconds=30).run(max_jobs=1) == 1
+    # Only this kind: segment_category queues an align_category job behind itself.
+    worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=["segment_category"])
+    assert worker.run(max_jobs=1) == 1
     with factory() as s:
         job = s.get(Job, job_id)
         assert job is not None

@@ -62,6 +62,7 @@ __all__ = [
     "LabelTarget",
     "Mesh",
     "Segment",
+    "SegmentAlignment",
     "Segmentation",
     "Transfer",
     "UTCDateTime",
@@ -446,6 +447,27 @@ class Transfer(Base):
     target_mesh: Mapped[Mesh] = relationship()
     source_segment: Mapped[Segment | None] = relationship(foreign_keys=[source_segment_id])
     target_segment: Mapped[Segment | None] = relationship(foreign_keys=[target_segment_id])
+
+
+class SegmentAlignment(Base):
+    """The stored alignment of a source segment onto a target segment (migration 0005).
+
+    ``arrays``: :meth:`segxfer.alignment.Alignment.to_arrays`; ``params_key``: the
+    alignment parameters, samples and seed it was computed with
+    (:func:`segxferd.store.alignments.alignment_key`).
+    """
+
+    __tablename__ = "segment_alignments"
+    __table_args__ = (UniqueConstraint("source_segment_id", "target_segment_id", "params_key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    source_segment_id: Mapped[int] = mapped_column(_fk("segments.id"))
+    target_segment_id: Mapped[int] = mapped_column(_fk("segments.id"), index=True)
+    params_key: Mapped[str] = mapped_column(String(32))
+    path: Mapped[str] = mapped_column(String(16))
+    lcp: Mapped[float | None] = mapped_column(Float)
+    arrays: Mapped[dict[str, np.ndarray]] = mapped_column(NumpyArchive())
+    created_at: Mapped[datetime] = _created_at()
 
 
 class Label(Base):

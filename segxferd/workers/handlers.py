@@ -23,6 +23,7 @@ from segxfer.segmentation import CategorySegmentation, SegmentationParams
 from segxfer.segmentation import segment_category as _segment_meshes
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
+from segxferd.store.jobs import enqueue
 from segxferd.store.models import (
     Category,
     CategoryStatus,
@@ -37,6 +38,7 @@ from segxferd.store.models import (
 )
 from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
 from segxferd.workers.add_mesh import add_mesh
+from segxferd.workers.align import align_category
 from segxferd.workers.fanout import fanout
 from segxferd.workers.propagate import propagate_grasps
 from segxferd.workers.queue import JobContext, PermanentJobError
@@ -56,8 +58,9 @@ def make_handlers(
     """Every job kind's handler, bound to ``factory`` (and ``settings``, for fan-out).
 
     ``segment_category``, ``propagate_grasps`` (:mod:`segxferd.workers.propagate`),
-    ``sample_grasps`` (:mod:`segxferd.workers.sample`) and ``add_mesh``
-    (:mod:`segxferd.workers.add_mesh`). ``settings`` default: from the environment,
+    ``sample_grasps`` (:mod:`segxferd.workers.sample`), ``add_mesh``
+    (:mod:`segxferd.workers.add_mesh`) and ``align_category``
+    (:mod:`segxferd.workers.align`, queued by ``segment_category``). ``settings`` default: from the environment,
     read when a job fans out.
     """
     return {
@@ -65,6 +68,7 @@ def make_handlers(
         "propagate_grasps": partial(propagate_grasps, factory=factory, settings=settings),
         "sample_grasps": partial(sample_grasps, factory=factory, settings=settings),
         "add_mesh": partial(add_mesh, factory=factory, settings=settings),
+        "align_category": partial(align_category, factory=factory, settings=settings),
     }
 
 
@@ -197,6 +201,8 @@ def _segment_category(
             seg_params={"segmentation": seg_params.as_dict(), "seed": seed},
             cluster_params={"seed": seed, **cluster_kwargs},
         )
+        # Register the same-cluster segment pairs ahead of the first grasp.
+        enqueue(session, "align_category", {"category_id": category_id})
     result = {"meshes": n, "segments": len(X), "clusters": clusters.n_clusters}
     log.info("category %d segmented: %s", category_id, result)
     return result

@@ -37,7 +37,7 @@ import dataclasses
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +51,7 @@ from segxfer.replan import replan_grasp
 from segxfer.robustness import grasp_robustness
 from segxfer.transfer import GraspTransferer, TransferMesh, TransferResult
 from segxferd.settings import Settings
+from segxferd.store.alignments import load_alignments, store_alignments
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
     CategoryParamsError,
@@ -249,7 +250,7 @@ def _load(
     return plans
 
 
-def _segments_by_mesh(session: Session, category_id: int) -> dict[int, list[tuple[int, int, int]]]:
+def segments_by_mesh(session: Session, category_id: int) -> dict[int, list[tuple[int, int, int]]]:
     """Per segmented mesh of the category: ``(segment index, segment id, cluster id or -1)``."""
     out: dict[int, list[tuple[int, int, int]]] = {}
     for mesh_id, index, segment_id, cluster_id in session.execute(
@@ -264,6 +265,43 @@ def _segments_by_mesh(session: Session, category_id: int) -> dict[int, list[tupl
     return out
 
 
+def load_mesh_data(
+    session: Session,
+    mesh_ids: set[int],
+    segments: Mapping[int, list[tuple[int, int, int]]],
+) -> tuple[dict[int, _MeshData], dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """The segmented meshes among ``mesh_ids`` (metres, labels, segment and cluster
+    ids; ``segments`` from :func:`segments_by_mesh`) and every one's geometry."""
+    mesh_rows = session.scalars(
+        select(Mesh)
+        .where(Mesh.id.in_(mesh_ids))
+        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
+        .order_by(Mesh.id)
+    ).all()
+    all_labels = dict(
+        session.execute(
+            select(Segmentation.mesh_id, Segmentation.labels).where(
+                Segmentation.mesh_id.in_(mesh_ids)
+            )
+        ).all()
+    )
+    meshes: dict[int, _MeshData] = {}
+    geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for m in mesh_rows:
+        vertices, faces = mesh_geometry(m)
+        geometry[m.id] = (vertices, faces)
+        if m.id not in all_labels or m.id not in segments:
+            continue
+        labels = np.asarray(all_labels[m.id], dtype=np.int64)
+        n = max(int(labels.max()) + 1, max(i for i, _, _ in segments[m.id]) + 1)
+        segment_ids = np.full(n, -1, dtype=np.int64)
+        cluster_ids = np.full(n, -1, dtype=np.int64)
+        for i, s, c in segments[m.id]:
+            segment_ids[i], cluster_ids[i] = s, c
+        meshes[m.id] = _MeshData(vertices, faces, labels, segment_ids, cluster_ids)
+    return meshes, geometry
+
+
 def _load_category(
     session: Session,
     category_id: int,
@@ -271,7 +309,7 @@ def _load_category(
     rows: list[Grasp],
     target_mesh_id: int | None,
 ) -> _Plan:
-    segments = _segments_by_mesh(session, category_id)
+    segments = segments_by_mesh(session, category_id)
     labels_of = dict(
         session.execute(
             select(Segmentation.mesh_id, Segmentation.labels).where(
@@ -295,33 +333,7 @@ def _load_category(
             continue
         if any(c in clusters for _, _, c in segs):
             involved.add(mesh_id)
-    mesh_rows = session.scalars(
-        select(Mesh)
-        .where(Mesh.id.in_(involved))
-        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
-        .order_by(Mesh.id)
-    ).all()
-    all_labels = dict(
-        session.execute(
-            select(Segmentation.mesh_id, Segmentation.labels).where(
-                Segmentation.mesh_id.in_(involved)
-            )
-        ).all()
-    )
-    meshes: dict[int, _MeshData] = {}
-    geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for m in mesh_rows:
-        vertices, faces = mesh_geometry(m)
-        geometry[m.id] = (vertices, faces)
-        if m.id not in all_labels or m.id not in segments:
-            continue
-        labels = np.asarray(all_labels[m.id], dtype=np.int64)
-        n = max(int(labels.max()) + 1, max(i for i, _, _ in segments[m.id]) + 1)
-        segment_ids = np.full(n, -1, dtype=np.int64)
-        cluster_ids = np.full(n, -1, dtype=np.int64)
-        for i, s, c in segments[m.id]:
-            segment_ids[i], cluster_ids[i] = s, c
-        meshes[m.id] = _MeshData(vertices, faces, labels, segment_ids, cluster_ids)
+    meshes, geometry = load_mesh_data(session, involved, segments)
     sources = []
     for r in rows:
         vertices, faces = geometry[r.mesh_id]
@@ -354,6 +366,10 @@ class _Outcome:
     unattempted: Counter = field(default_factory=Counter)  # reason -> grasps
     existing: int = 0
     replanned: int = 0
+    # The transferer, its pairs and segment ids, so new alignments can be stored.
+    aligned: tuple[GraspTransferer, list, dict] | None = None
+    reused_alignments: int = 0
+    computed_alignments: int = 0
 
 
 def _record(src: _Source, res: TransferResult, plan: _Plan, contacts: str) -> TransferRecord:
@@ -385,6 +401,8 @@ def _compute(
     target_mesh_id: int | None,
     progress: Progress,
     span: tuple[float, float],
+    *,
+    factory: sessionmaker[Session] | None = None,
 ) -> _Outcome:
     p = plan.params
     out = _Outcome()
@@ -415,7 +433,7 @@ def _compute(
     # (b) targets still missing, and their alignments.
     transferer: GraspTransferer = p.transferer(
         {
-            k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids)
+            k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids, surface=m.trimesh)
             for k, m in plan.meshes.items()
         }
     )
@@ -443,9 +461,15 @@ def _compute(
     def on_alignment(done: int, total: int) -> None:
         report(0.05 + 0.55 * done / max(total, 1), f"alignments {done}/{total}")
 
+    segment_ids = segment_id_map(plan.meshes)
+    if factory is not None and pairs:
+        with factory() as session:  # a short read; the geometry holds no transaction
+            out.reused_alignments = load_alignments(session, transferer, set(pairs), segment_ids)
     start = time.perf_counter()
     with fanout(settings) as n_jobs:
         computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
+    out.computed_alignments = computed
+    out.aligned = (transferer, pairs, segment_ids)
     log.info(
         "category %d: %d alignments (%d pairs) in %.2f s",
         plan.category_id,
@@ -511,6 +535,16 @@ def _compute(
     return out
 
 
+def segment_id_map(meshes: Mapping[int, _MeshData]) -> dict[tuple[int, int], int]:
+    """``{(mesh id, segment index): segment row id}`` of loaded meshes."""
+    return {
+        (int(mesh_id), idx): int(sid)
+        for mesh_id, m in meshes.items()
+        for idx, sid in enumerate(m.segment_ids)
+        if sid >= 0
+    }
+
+
 # --------------------------------------------------------------------------- propagate
 
 
@@ -569,11 +603,17 @@ def propagate(
     share = 0.9 / max(len(plans), 1)
     for k, plan in enumerate(plans):
         span = (0.02 + k * share, 0.02 + (k + 1) * share)
-        outcomes.append(_compute(plan, replan, settings, target_mesh_id, progress, span))
+        outcomes.append(
+            _compute(plan, replan, settings, target_mesh_id, progress, span, factory=factory)
+        )
     progress(0.95, "writing results")
 
     with session_scope(factory) as session:
         transfers, grasps = _write(session, outcomes)
+        for outcome in outcomes:
+            if outcome.aligned is not None:
+                transferer, pairs, segment_ids = outcome.aligned
+                store_alignments(session, transferer, segment_ids, only=pairs)
     failed = Counter()
     for outcome in outcomes:
         failed.update(outcome.unattempted)
@@ -585,6 +625,8 @@ def propagate(
         "failed_by_reason": dict(sorted(failed.items())),
         "existing": sum(o.existing for o in outcomes),
         "replanned": sum(o.replanned for o in outcomes),
+        "alignments_reused": sum(o.reused_alignments for o in outcomes),
+        "alignments_computed": sum(o.computed_alignments for o in outcomes),
     }
     log.info("propagated grasps %s: %s", list(grasp_ids)[:10], result)
     return result

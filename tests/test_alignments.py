@@ -1,0 +1,139 @@
+"""Stored segment-pair alignments: the library's array form, the align_category job and
+their reuse by propagation (SQLite and Postgres)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer.alignment import Alignment
+from segxfer.datasets.synthetic import make_category
+from segxfer.transfer import TransferMesh
+from segxferd.store.alignments import alignment_key, load_alignments
+from segxferd.store.db import session_scope
+from segxferd.store.grasps import add_grasps, grasp_params
+from segxferd.store.models import Category, GraspKind, Job, JobStatus, Mesh, SegmentAlignment
+from segxferd.store.repo import add_mesh, create_category
+from segxferd.workers import Worker, enqueue
+from segxferd.workers.align import cluster_pairs
+from segxferd.workers.handlers import make_handlers
+from segxferd.workers.propagate import load_mesh_data, segment_id_map, segments_by_mesh
+
+pytest_plugins = ["_db"]
+
+SM = sessionmaker[Session]
+
+
+def _run(factory: SM, kind: str, payload: dict | None) -> Job:
+    """Enqueue ``payload`` (None: use the oldest queued job of ``kind``) and run it."""
+    with session_scope(factory) as s:
+        if payload is None:
+            job_id = s.scalars(
+                select(Job.id)
+                .where(Job.kind == kind, Job.status == JobStatus.QUEUED)
+                .order_by(Job.id)
+            ).first()
+        else:
+            job_id = enqueue(s, kind, payload).id
+    assert Worker(factory, make_handlers(factory), kinds=[kind]).run(max_jobs=1) == 1
+    with factory() as s:
+        return s.get(Job, job_id)
+
+
+@pytest.fixture(scope="module")
+def mugs():
+    return make_category("mug", 3, seed=0, target_faces=1200)
+
+
+@pytest.fixture
+def category(factory: SM, mugs) -> int:
+    with session_scope(factory) as s:
+        cat = create_category(s, "mugs", {"seed": 0, "robustness": {"n_samples": 10}})
+        for m in mugs:
+            text = trimesh.Trimesh(m.vertices, m.faces, process=False).export(file_type="off")
+            add_mesh(s, cat, m.name, text.encode(), "off")
+        cat_id = cat.id
+    assert _run(factory, "segment_category", {"category_id": cat_id}).status == JobStatus.SUCCEEDED
+    with factory() as s:  # segment_category queued the alignment of its pairs
+        queued = s.scalars(select(Job).where(Job.kind == "align_category")).all()
+        assert [j.payload["category_id"] for j in queued] == [cat_id]
+    return cat_id
+
+
+def _loaded(factory: SM, cat_id: int):
+    with factory() as s:
+        params = grasp_params(s.get(Category, cat_id).params)
+        segments = segments_by_mesh(s, cat_id)
+        meshes, _ = load_mesh_data(s, set(segments), segments)
+    transferer = params.transferer(
+        {k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids) for k, m in meshes.items()}
+    )
+    cluster_of = {(k, i): int(c) for k, m in meshes.items() for i, c in enumerate(m.cluster_ids)}
+    return transferer, cluster_pairs(cluster_of), segment_id_map(meshes)
+
+
+def test_alignment_arrays_round_trip(factory: SM, category: int) -> None:
+    transferer, pairs, _ = _loaded(factory, category)
+    a = transferer.alignment(*pairs[0])
+    b = Alignment.from_arrays(a.to_arrays())
+    points = np.random.default_rng(0).normal(size=(20, 3))
+    assert np.array_equal(b.matrix, a.matrix) and np.allclose(
+        b.map_points(points), a.map_points(points)
+    )
+    assert (b.lcp, b.rms, b.path, b.super4pcs_ran) == (a.lcp, a.rms, a.path, a.super4pcs_ran)
+    assert np.allclose(b.source.apply(points), a.source.apply(points))
+    with pytest.raises(ValueError, match="matrix"):
+        Alignment.from_arrays({**a.to_arrays(), "matrix": np.eye(3)})
+
+
+def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
+    factory: SM, category: int
+) -> None:
+    transferer, pairs, segment_ids = _loaded(factory, category)
+    # 3 mugs, body and handle clusters: each segment pairs with its 2 counterparts.
+    assert len(pairs) == 2 * 3 * 2
+    job = _run(factory, "align_category", None)  # the one segment_category queued
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result == {"pairs": 12, "stored_before": 0, "computed": 12, "stored": 12}
+    again = _run(factory, "align_category", {"category_id": category})
+    assert again.result == {"pairs": 12, "stored_before": 12, "computed": 0, "stored": 0}
+    with factory() as s:
+        assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
+        keys = set(s.scalars(select(SegmentAlignment.params_key)))
+        assert keys == {alignment_key(transferer)}
+        # What was stored is what a serial computation gives.
+        fresh, _, _ = _loaded(factory, category)
+        assert load_alignments(s, fresh, pairs, segment_ids) == 12
+    for pair in pairs[:4]:
+        assert np.allclose(fresh.alignments[pair].matrix, transferer.alignment(*pair).matrix)
+
+    # A new grasp on the first mug: propagated with no registration at all.
+    shape = make_category("mug", 1, seed=0, target_faces=1200)[0]
+    faces = np.nonzero(shape.labels == 1)[0]
+    tm = shape.to_trimesh()
+    with session_scope(factory) as s:
+        mesh = s.scalars(select(Mesh).where(Mesh.category_id == category).order_by(Mesh.id)).first()
+        specs = [
+            {
+                "center": (tm.triangles_center[f] - 0.004 * tm.face_normals[f]).tolist(),
+                "axis": (-tm.face_normals[f]).tolist(),
+            }
+            for f in faces[::60][:6]
+        ]
+        rows = []
+        for spec in specs:  # keep the lines that close on this mesh
+            try:
+                rows += add_grasps(s, mesh, [spec], GraspKind.HUMAN)
+            except ValueError:
+                continue
+        assert rows
+        ids = [r.id for r in rows]
+    job = _run(factory, "propagate_grasps", {"grasp_ids": ids})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["alignments_computed"] == 0
+    assert job.result["alignments_reused"] >= 2
+    with factory() as s:
+        assert s.scalar(select(func.count(SegmentAlignment.id))) == 12  # nothing added
