@@ -21,6 +21,8 @@ until clustered, and the propagation of one new grasp.
    ``$SEGXFER_PSB_DIR`` or ``../shared/data/psb``; skipped when absent) uploaded in
    one multipart request to a new category (``physical_size`` 0.15 m); timed until
    its ``segment_category`` job has succeeded (segmented and clustered).
+   Then until the ``align_category`` job it queues (every same-cluster segment pair
+   registered once and stored) has succeeded.
 3. **Propagation** (same server, after 2): one grasp sampled offline on the first
    cup is added with ``propagate=true``; timed from the POST until its
    ``propagate_grasps`` job has succeeded, with the job's own run time.
@@ -396,12 +398,20 @@ def bench_upload(args) -> dict | None:
             t_total = time.perf_counter() - t0
             if job["status"] != "succeeded":
                 raise RuntimeError(f"segment_category {job['status']}: {job['error']}")
+            aligns = client.get(
+                "/v1/jobs", params={"category": cat["id"], "kind": "align_category"}
+            ).json()["items"]
+            align = _wait_job(client, aligns[0]["id"], 900)
+            t_aligned = time.perf_counter() - t0
             counts = client.get(f"/v1/categories/{cat['id']}").json()["counts"]
             out = {
                 "meshes": len(files),
                 "upload_s": t_upload,
                 "until_clustered_s": t_total,
                 "job_run_s": _run_seconds(job),
+                "until_aligned_s": t_aligned,
+                "align_run_s": _run_seconds(align),
+                "align_result": align["result"],
                 "counts": counts,
             }
             out["propagation"] = bench_propagation(client, resp.json()["meshes"][0]["id"])
@@ -502,12 +512,18 @@ def main(argv: list[str] | None = None) -> None:
                 f"| until segmented and clustered (from the upload) | {r['until_clustered_s']:.1f} |"
             )
             print(f"| of which the segment_category job ran | {r['job_run_s']:.1f} |")
+            print(
+                f"| until every same-cluster segment pair is aligned (align_category) | {r['until_aligned_s']:.1f} |"
+            )
+            print(f"| of which the align_category job ran | {r['align_run_s']:.1f} |")
             pr = r["propagation"]
             print(
                 f"| one new grasp until propagated (POST to job done) | {pr['until_propagated_s']:.2f} |"
             )
             print(f"| of which the propagate_grasps job ran | {pr['job_run_s']:.2f} |")
-            print(f"\ncounts: {json.dumps(r['counts'])}; propagation: {json.dumps(pr['result'])}")
+            print(
+                f"\ncounts: {json.dumps(r['counts'])}; alignment: {json.dumps(r['align_result'])}; propagation: {json.dumps(pr['result'])}"
+            )
     if args.json:
         args.json.write_text(json.dumps(results, indent=2, default=str))
 
