@@ -104,8 +104,9 @@ def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
         assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
         keys = set(s.scalars(select(SegmentAlignment.params_key)))
         assert keys == {alignment_key(transferer)}
-        # What was stored is what a serial computation gives.
-        fresh, _, _ = _loaded(factory, category)
+    # What was stored is what a serial computation gives.
+    fresh, _, _ = _loaded(factory, category)
+    with factory() as s:
         assert load_alignments(s, fresh, pairs, segment_ids) == 12
     for pair in pairs[:4]:
         assert np.allclose(fresh.alignments[pair].matrix, transferer.alignment(*pair).matrix)

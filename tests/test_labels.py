@@ -355,7 +355,9 @@ def test_list_labels_filters_and_cursor(factory: SM) -> None:
         assert list_labels(s, name="st\x00ir", limit=10) == []  # impossible name: no match
         assert list_labels(s, name="", limit=10) == []
         everything = list_labels(s, direct_only=False, limit=100)
-        assert len(everything) == _count(factory) == 4 + 1 + 4
+        assert len(everything) == 4 + 1 + 4
+    assert _count(factory) == 4 + 1 + 4  # outside: a second session would wait for the first
+    with factory() as s:
         copies = list_labels(s, name="pour", direct_only=False, limit=100)
         assert {lb.origin_label_id for lb in copies} == {None, pour}
         with pytest.raises(LabelError, match="kind must be one of task, affordance"):

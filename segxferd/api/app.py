@@ -25,7 +25,7 @@ from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.routes import categories, grasps, health, jobs, labels, meshes
 from segxferd.settings import Settings
-from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+from segxferd.store.db import make_engine, make_read_sessionmaker, make_sessionmaker, upgrade
 
 __all__ = ["create_app"]
 
@@ -80,13 +80,6 @@ def create_app(
         )
     )
     factory = make_sessionmaker(engine)
-    # Read-only routes on Postgres run without a transaction (psycopg autocommit is a
-    # client-side switch): one round trip per query instead of BEGIN, query, ROLLBACK.
-    read_engine = (
-        engine.execution_options(isolation_level="AUTOCOMMIT")
-        if engine.dialect.name == "postgresql"
-        else engine
-    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -126,7 +119,7 @@ def create_app(
     app.state.settings = settings
     app.state.engine = engine
     app.state.factory = factory
-    app.state.read_factory = make_sessionmaker(read_engine)
+    app.state.read_factory = make_read_sessionmaker(engine)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     install_problem_handlers(app)
     for module in (health, categories, meshes, grasps, labels, jobs):

@@ -91,7 +91,26 @@ def make_engine(url: str | URL | None = None, **kwargs: Any) -> Engine:
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
-    """A session factory on ``engine`` (objects stay usable after commit)."""
+    """A session factory on ``engine`` (objects stay usable after commit).
+
+    On SQLite every transaction of these sessions is ``BEGIN IMMEDIATE``: it takes the
+    write lock up front (waiting up to ``busy_timeout``). A deferred transaction that
+    reads and then writes fails at once with "database is locked" when another
+    connection committed in between (WAL's snapshot rule), which a web request and a
+    worker writing together hit. For read-only work use :func:`make_read_sessionmaker`.
+    """
+    if engine.dialect.name == "sqlite":
+        engine = engine.execution_options(sqlite_begin_immediate=True)
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def make_read_sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    """A session factory for read-only work: deferred transactions on SQLite (readers
+    never wait for the write lock), no transaction at all on Postgres (psycopg
+    autocommit is client-side: one round trip per query instead of BEGIN, query,
+    ROLLBACK). Each statement still sees one consistent snapshot."""
+    if engine.dialect.name == "postgresql":
+        engine = engine.execution_options(isolation_level="AUTOCOMMIT")
     return sessionmaker(engine, expire_on_commit=False)
 
 

@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_out, label_out
-from segxferd.api.deps import SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.store.models import Cluster, Label, Segment
@@ -41,7 +41,7 @@ def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
 
 @router.get("", response_model=Page[CategoryOut], summary="List categories")
 def list_categories(
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
@@ -63,7 +63,7 @@ def list_categories(
     summary="Get a category with its status and counts",
     responses={404: {"description": "no such category"}},
 )
-def get(category_id: int, db: SessionFactoryDep) -> CategoryOut:
+def get(category_id: int, db: ReadSessionFactoryDep) -> CategoryOut:
     with db() as session:
         category = get_category(session, category_id)
         return category_out(category, category_counts(session, category_id))
@@ -74,7 +74,7 @@ def get(category_id: int, db: SessionFactoryDep) -> CategoryOut:
     response_model=list[ClusterOut],
     summary="Clusters of a category: their segments and affordance labels",
 )
-def clusters(category_id: int, db: SessionFactoryDep) -> list[ClusterOut]:
+def clusters(category_id: int, db: ReadSessionFactoryDep) -> list[ClusterOut]:
     with db() as session:
         get_category(session, category_id)
         rows = list(

@@ -195,7 +195,7 @@ def _with_labels(session: Session, items: list[dict[str, Any]]) -> list[dict[str
 )
 def get(
     grasp_id: int,
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     provenance: Annotated[bool, Query(description="include the provenance chains")] = True,
 ) -> GraspDetail:
     with db() as session:
@@ -216,7 +216,7 @@ def get(
     response_model=list[TransferOut],
     summary="Every transfer attempted from this grasp, failures included",
 )
-def transfers(grasp_id: int, db: SessionFactoryDep) -> list[TransferOut]:
+def transfers(grasp_id: int, db: ReadSessionFactoryDep) -> list[TransferOut]:
     with db() as session:
         _grasp_row(session, grasp_id)
         rows = session.scalars(

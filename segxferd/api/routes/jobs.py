@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 
 from segxferd.api.convert import job_out
-from segxferd.api.deps import SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import JobOut, Page
 from segxferd.store.jobs import cancel as cancel_job
@@ -25,7 +25,7 @@ class JobNotFound(LookupError):
 
 @router.get("", response_model=Page[JobOut], summary="List jobs, newest first")
 def list_jobs(
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     status: Annotated[
         Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()
@@ -56,7 +56,7 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="Get a job")
-def get(job_id: int, db: SessionFactoryDep) -> JobOut:
+def get(job_id: int, db: ReadSessionFactoryDep) -> JobOut:
     with db() as session:
         job = session.get(Job, job_id)
         if job is None:

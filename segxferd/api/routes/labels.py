@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
-from segxferd.api.deps import SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
 from segxferd.store import labels as store
@@ -50,7 +50,7 @@ def label_grasp(grasp_id: int, body: LabelCreate, db: SessionFactoryDep) -> Labe
     response_model=list[LabelOut],
     summary="Labels a grasp carries, direct and propagated (with their origin)",
 )
-def grasp_labels(grasp_id: int, db: SessionFactoryDep) -> list[LabelOut]:
+def grasp_labels(grasp_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
     with db() as session:
         return [label_out(x) for x in store.labels_of_grasp(session, grasp_id)]
 
@@ -76,7 +76,7 @@ def label_cluster(cluster_id: int, body: LabelCreate, db: SessionFactoryDep) -> 
     response_model=list[LabelOut],
     summary="Affordance labels of a cluster",
 )
-def cluster_labels(cluster_id: int, db: SessionFactoryDep) -> list[LabelOut]:
+def cluster_labels(cluster_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
     with db() as session:
         return [label_out(x) for x in store.labels_of_cluster(session, cluster_id)]
 
@@ -100,7 +100,7 @@ def remove(label_id: int, db: SessionFactoryDep) -> Response:
 
 @router.get("/v1/labels", response_model=Page[LabelOut], summary="List labels")
 def list_labels(
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     name: Annotated[str | None, Query(max_length=100)] = None,
     kind: Annotated[Literal["task", "affordance"] | None, Query()] = None,

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, undefer
 
 from segxfer.errors import MeshError
 from segxferd.api.convert import job_out, mesh_out
-from segxferd.api.deps import SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     MeshOut,
@@ -148,7 +148,7 @@ def upload(
 )
 def list_meshes(
     category_id: int,
-    db: SessionFactoryDep,
+    db: ReadSessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 100,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
@@ -171,7 +171,7 @@ def list_meshes(
 
 
 @router.get("/v1/meshes/{mesh_id}", response_model=MeshOut, summary="Get a mesh")
-def get(mesh_id: int, db: SessionFactoryDep) -> MeshOut:
+def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
     with db() as session:
         mesh = get_mesh(session, mesh_id)
         return mesh_out(mesh, bool(_segmented_ids(session, [mesh_id])))
@@ -183,7 +183,7 @@ def get(mesh_id: int, db: SessionFactoryDep) -> MeshOut:
     response_class=Response,
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
-def download(mesh_id: int, db: SessionFactoryDep) -> Response:
+def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
         mesh = session.scalars(
             select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.data))
@@ -219,7 +219,7 @@ def _segmentation(session: Session, mesh_id: int) -> Segmentation:
     summary="Per-face segment labels (stored faces and the file's own faces)",
     responses={409: {"description": "not segmented yet"}},
 )
-def segmentation(mesh_id: int, db: SessionFactoryDep) -> SegmentationOut:
+def segmentation(mesh_id: int, db: ReadSessionFactoryDep) -> SegmentationOut:
     with db() as session:
         seg = _segmentation(session, mesh_id)
         mesh = session.scalars(
@@ -245,7 +245,7 @@ def segmentation(mesh_id: int, db: SessionFactoryDep) -> SegmentationOut:
     summary="Segments of a mesh with their cluster",
     responses={409: {"description": "not segmented yet"}},
 )
-def segments(mesh_id: int, db: SessionFactoryDep) -> list[SegmentOut]:
+def segments(mesh_id: int, db: ReadSessionFactoryDep) -> list[SegmentOut]:
     with db() as session:
         seg = _segmentation(session, mesh_id)
         counts = np.bincount(np.asarray(seg.labels, dtype=np.int64))
