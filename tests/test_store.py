@@ -53,6 +53,9 @@ def _npy(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+# SQLite cannot reflect the expression index ix_grasps_mesh_rank (migration 0004);
+# test_queries checks that it exists and serves the grasp query on both backends.
+@pytest.mark.filterwarnings("ignore:.*expression-based index")
 def test_upgrade_creates_exactly_the_models_tables(engine: Engine) -> None:
     upgrade(engine)
     assert _tables(engine) == set(metadata.tables) | {"alembic_version"}
