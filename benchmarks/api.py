@@ -221,6 +221,14 @@ class Conn:
         return status
 
 
+async def _connect(conns: list[Conn]) -> None:
+    """Open the connections one by one, a few ms apart, as independent clients would
+    (a burst of 50 connects lands on whichever server process wakes first)."""
+    for c in conns:
+        await c.open()
+        await asyncio.sleep(0.005)
+
+
 def _paths(mesh_ids: list[int], n: int, seed: int) -> list[str]:
     r = random.Random(seed)
     return [f"/v1/meshes/{r.choice(mesh_ids)}/grasps?label=pour&limit=50" for _ in range(n)]
@@ -229,7 +237,7 @@ def _paths(mesh_ids: list[int], n: int, seed: int) -> list[str]:
 async def closed_loop(url: str, mesh_ids, clients: int, seconds: float) -> dict:
     host, port = url.split("//")[1].split(":")
     conns = [Conn(host, int(port)) for _ in range(clients)]
-    await asyncio.gather(*(c.open() for c in conns))
+    await _connect(conns)
     latencies: list[float] = []
     errors = 0
     all_paths = [_paths(mesh_ids, 1000, k) for k in range(clients)]
@@ -257,7 +265,7 @@ async def closed_loop(url: str, mesh_ids, clients: int, seconds: float) -> dict:
 async def open_loop(url: str, mesh_ids, clients: int, rate: float, seconds: float) -> dict:
     host, port = url.split("//")[1].split(":")
     conns = [Conn(host, int(port)) for _ in range(clients)]
-    await asyncio.gather(*(c.open() for c in conns))
+    await _connect(conns)
     free: asyncio.Queue[Conn] = asyncio.Queue()
     for c in conns:
         free.put_nowait(c)

@@ -112,6 +112,42 @@ def test_category_validation_is_422(api: TestClient, body: dict) -> None:
     assert problem["errors"]
 
 
+@pytest.mark.parametrize(
+    ("params", "field"),
+    [
+        ({"colour": "red"}, "params.colour"),
+        ({"segmentation": {"k": 0}}, "params.segmentation"),
+        ({"segmentation": {"kk": 3}}, "params.segmentation"),
+        ({"clustering": {"n_init": 2, "bogus": 1}}, "params.clustering.bogus"),
+        ({"physical_size": -1}, "params.physical_size"),
+        ({"physical_size": 0.1, "scale": 1}, "params.scale"),
+        ({"robustness": {"n_samples": 0}}, "params.robustness"),
+        ({"gripper": {"max_opening": "wide"}}, "params.gripper"),
+        ({"transfer": {"contacts": "glue"}}, "params.transfer"),
+        ({"seed": -3}, "params.seed"),
+    ],
+)
+def test_category_params_are_checked_at_creation(api: TestClient, params, field) -> None:
+    problem = _problem(api.post("/v1/categories", json={"name": "x", "params": params}), 422)
+    assert problem["field"].startswith(field), problem
+    assert api.get("/v1/categories").json()["items"] == []  # nothing stored
+
+
+def test_every_documented_param_is_accepted(api: TestClient) -> None:
+    params = {
+        "seed": 1,
+        "physical_size": 0.15,
+        "segmentation": {"k": 8},
+        "clustering": {"n_init": 2},
+        "gripper": {"max_opening": 0.1},
+        "robustness": {"n_samples": 20},
+        "transfer": {"contacts": "segment"},
+        "replan": {},
+        "sampler": {},
+    }
+    assert api.post("/v1/categories", json={"name": "ok", "params": params}).status_code == 201
+
+
 # --------------------------------------------------------------------------- uploads
 
 

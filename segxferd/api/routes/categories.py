@@ -12,7 +12,9 @@ from segxferd.api.convert import category_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
+from segxferd.store.grasps import CategoryParamsError
 from segxferd.store.models import Cluster, Label, Segment
+from segxferd.store.params import validate_category_params
 from segxferd.store.queries import category_counts, category_rows, decode_id_cursor
 from segxferd.store.repo import create_category, get_category
 
@@ -24,9 +26,16 @@ router = APIRouter(prefix="/v1/categories", tags=["categories"])
     status_code=status.HTTP_201_CREATED,
     response_model=CategoryOut,
     summary="Create a category",
-    responses={409: {"description": "a category with that name exists"}},
+    responses={
+        409: {"description": "a category with that name exists"},
+        422: {"description": "a parameter the jobs would refuse (the field named)"},
+    },
 )
 def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
+    try:
+        validate_category_params(body.params)
+    except CategoryParamsError as exc:
+        raise Problem(422, "invalid-params", str(exc), field=f"params.{exc.field}") from exc
     with db() as session:
         try:
             with session.begin():
