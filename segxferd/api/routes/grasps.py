@@ -3,10 +3,11 @@ provenance up and down, and query per mesh or per category, best first."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import orjson
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Depends, Query, status
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -236,17 +237,6 @@ def _page(session: Session, with_labels: bool, **kwargs: Any) -> tuple[Response,
     return Response(body, media_type="application/json"), not items
 
 
-def _filters(
-    label: str | None, min_robustness: float | None, kind: Kind | None, cluster: int | None
-) -> GraspFilter:
-    return GraspFilter(
-        label=label,
-        min_robustness=min_robustness,
-        kind=GraspKind(kind) if kind else None,
-        cluster_id=cluster,
-    )
-
-
 LabelQ = Annotated[
     str | None, Query(description="only grasps carrying this label", examples=["pour"])
 ]
@@ -258,14 +248,17 @@ CursorQ = Annotated[str | None, Query(description="next_cursor of the previous p
 LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
 
 
-@router.get(
-    "/v1/meshes/{mesh_id}/grasps",
-    response_model=Page[GraspOut],
-    summary="Grasps of a mesh, most robust first, with filters",
-)
-def mesh_grasps(
-    mesh_id: int,
-    db: ReadSessionFactoryDep,
+@dataclass(frozen=True)
+class ListQuery:
+    """The query parameters shared by the grasp lists, parsed and capped."""
+
+    filters: GraspFilter
+    limit: int
+    cursor: str | None
+    labels: bool
+
+
+async def list_query(
     settings: SettingsDep,
     label: LabelQ = None,
     min_robustness: MinRQ = None,
@@ -274,15 +267,29 @@ def mesh_grasps(
     limit: LimitQ = 50,
     cursor: CursorQ = None,
     labels: LabelsQ = False,
-) -> Response:
+) -> ListQuery:
+    """(``async``: no I/O, so no thread-pool hop on the hot route.)"""
+    filters = GraspFilter(
+        label=label,
+        min_robustness=min_robustness,
+        kind=GraspKind(kind) if kind else None,
+        cluster_id=cluster,
+    )
+    return ListQuery(filters, min(limit, settings.page_limit), cursor, labels)
+
+
+ListQueryDep = Annotated[ListQuery, Depends(list_query)]
+
+
+@router.get(
+    "/v1/meshes/{mesh_id}/grasps",
+    response_model=Page[GraspOut],
+    summary="Grasps of a mesh, most robust first, with filters",
+)
+def mesh_grasps(mesh_id: int, db: ReadSessionFactoryDep, q: ListQueryDep) -> Response:
     with db() as session:
         response, empty = _page(
-            session,
-            labels,
-            mesh_id=mesh_id,
-            filters=_filters(label, min_robustness, kind, cluster),
-            limit=min(limit, settings.page_limit),
-            cursor=cursor,
+            session, q.labels, mesh_id=mesh_id, filters=q.filters, limit=q.limit, cursor=q.cursor
         )
         if empty:  # only then is an unknown mesh possible: spare the hot path a query
             check_mesh(session, mesh_id)
@@ -294,25 +301,15 @@ def mesh_grasps(
     response_model=Page[GraspOut],
     summary="Grasps of every mesh of a category, most robust first, with filters",
 )
-def category_grasps(
-    category_id: int,
-    db: ReadSessionFactoryDep,
-    settings: SettingsDep,
-    label: LabelQ = None,
-    min_robustness: MinRQ = None,
-    kind: KindQ = None,
-    cluster: ClusterQ = None,
-    limit: LimitQ = 50,
-    cursor: CursorQ = None,
-    labels: LabelsQ = False,
-) -> Response:
+def category_grasps(category_id: int, db: ReadSessionFactoryDep, q: ListQueryDep) -> Response:
     with db() as session:
         get_category(session, category_id)
-        return _page(
+        response, _ = _page(
             session,
-            labels,
+            q.labels,
             category_id=category_id,
-            filters=_filters(label, min_robustness, kind, cluster),
-            limit=min(limit, settings.page_limit),
-            cursor=cursor,
-        )[0]
+            filters=q.filters,
+            limit=q.limit,
+            cursor=q.cursor,
+        )
+        return response
