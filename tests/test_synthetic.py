@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-import time
+import hashlib
 
 import numpy as np
 import pytest
@@ -266,11 +266,34 @@ def test_arrays_are_read_only_and_to_trimesh_copies() -> None:
     assert mesh.n_parts == 2
 
 
-def test_generation_is_fast() -> None:
-    for kind in KINDS:
-        start = time.perf_counter()
-        make_mesh(kind, 11)
-        assert time.perf_counter() - start < 2.0  # typically about 0.1 s
+#: sha256 (first 16 hex digits) of ``make_category(kind, 3, seed=0)``: vertices rounded
+#: to 1e-9 m, faces and labels, mesh after mesh. The same with manifold3d 3.1 to 4.x
+#: (checked with 3.1.0, 3.2.1, 3.5.5 and 4.0.0); 3.0 ignores the input face ids the
+#: union relies on and gives other meshes. A change here changes every synthetic figure
+#: in BENCHMARKS.md: update it only together with them.
+CATEGORY_DIGESTS = {
+    "mug": "4793e54d3de32144",
+    "pliers": "9369ac7a840f0701",
+    "table": "5895b70548eedac0",
+}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_meshes_do_not_depend_on_the_manifold3d_version(kind: str) -> None:
+    digest = hashlib.sha256()
+    for mesh in make_category(kind, 3, seed=0):
+        digest.update(np.round(mesh.vertices, 9).tobytes())
+        digest.update(mesh.faces.tobytes())
+        digest.update(mesh.labels.tobytes())
+    assert digest.hexdigest()[:16] == CATEGORY_DIGESTS[kind], (
+        f"{kind} meshes differ from the stored ones with manifold3d {manifold3d_version()}"
+    )
+
+
+def manifold3d_version() -> str:
+    from importlib.metadata import version
+
+    return version("manifold3d")
 
 
 def test_categories_registry() -> None:

@@ -91,6 +91,7 @@ _MIN_TARGET_FACES = 500
 _MAX_TARGET_FACES = 200_000
 _RETRIES = 4  # unions tried with slightly different edge lengths before giving up
 _GOOD_MIN_ANGLE = 5.0  # degrees; a smallest angle below this triggers a retry
+_HINGE_OFFSET = 1e-3  # relative offset of the pliers' hinge rings and columns, see there
 
 
 # --------------------------------------------------------------------------------------
@@ -743,19 +744,36 @@ class _GenerationError(RuntimeError):
 
 
 def _union(name: str, primitives: list[_Primitive]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Boolean union of closed primitives; each result face keeps its primitive's label."""
+    """Boolean union of closed primitives; each result face keeps its primitive's label.
+
+    Every input triangle is given its own ``face_id`` and every primitive a
+    reserved original id in the mesh itself (not through ``as_original``, which
+    recomputes coplanar faces).  A boolean never merges triangles of different
+    faces, so the union keeps the primitives' own tessellation away from the
+    intersection curves on every manifold3d version: 3.x merged nothing by
+    default, 4.x collapses edges inside each coplanar face of its result (which
+    had turned the flat sides of the pliers into a handful of long triangles).
+    """
     manifolds = []
     label_of_id: dict[int, int] = {}
-    for vertices, faces, label in primitives:
+    first_id = int(manifold3d.Manifold.reserve_ids(len(primitives)))
+    for index, (vertices, faces, label) in enumerate(primitives):
+        n_faces = len(faces)
+        original = first_id + index
         mesh = manifold3d.Mesh64(
             vert_properties=np.ascontiguousarray(vertices, dtype=np.float64),
             tri_verts=np.ascontiguousarray(faces, dtype=np.uint64),
+            run_index=np.array([0, 3 * n_faces], dtype=np.uint64),
+            run_original_id=np.array([original], dtype=np.uint32),
+            face_id=np.arange(n_faces, dtype=np.uint64),
         )
-        solid = manifold3d.Manifold(mesh)
+        try:
+            solid = manifold3d.Manifold(mesh)
+        except RuntimeError as exc:  # manifold3d 4 raises ManifoldError (a RuntimeError)
+            raise _GenerationError(f"{name}: primitive {label} is not manifold: {exc}") from exc
         if solid.status() != manifold3d.Error.NoError:
             raise _GenerationError(f"{name}: primitive {label} is not manifold: {solid.status()}")
-        solid = solid.as_original()
-        label_of_id[solid.original_id()] = label
+        label_of_id[original] = label
         manifolds.append(solid)
     result = manifold3d.Manifold.batch_boolean(manifolds, manifold3d.OpType.Add)
     if result.status() != manifold3d.Error.NoError:
@@ -772,7 +790,124 @@ def _union(name: str, primitives: list[_Primitive]) -> tuple[np.ndarray, np.ndar
         labels[start:stop] = label_of_id[int(original)]
     if (labels < 0).any():
         raise _GenerationError(f"{name}: union lost the provenance of some faces")
-    return vertices, faces, labels
+    face_ids = np.array(out.face_id, dtype=np.int64)
+    if face_ids.shape != (len(faces),):
+        raise _GenerationError(f"{name}: union lost the face ids of its triangles")
+    return _canonical_mesh(vertices, faces, labels, face_ids)
+
+
+#: Vertex coordinates of a union are rounded to this grid (metres, 2**-40): the
+#: intersection points of two manifold3d versions differ in the last bits.
+_VERTEX_GRID = 2.0**-40
+
+
+def _canonical_mesh(
+    vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, face_ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The union's mesh in a form that does not depend on how manifold3d built it.
+
+    The polygons a boolean cuts out of an input triangle are triangulated
+    differently by different manifold3d versions, and the order of vertices and
+    faces is its own.  Here coordinates are rounded to :data:`_VERTEX_GRID`,
+    vertices sorted lexicographically, every cut polygon (the triangles sharing
+    a label and an input ``face_id``, all in one plane) re-triangulated to its
+    constrained Delaunay triangulation by edge flips (:func:`_delaunay_flips`),
+    and faces sorted; each face starts at its smallest vertex index, keeping
+    its winding.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+    labels : (m,) int64
+        Part label per face.
+    face_ids : (m,) int64
+        The input triangle each face was cut from (unique within a label).
+    """
+    rounded = np.round(vertices / _VERTEX_GRID) * _VERTEX_GRID + 0.0  # + 0.0: no -0.0
+    order = np.lexsort(rounded.T[::-1])
+    if len(np.unique(rounded, axis=0)) != len(rounded):
+        raise _GenerationError("union vertices closer than the rounding grid")
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    vertices = rounded[order]
+    faces = rank[faces]
+    group = labels * (int(face_ids.max(initial=0)) + 1) + face_ids
+    faces = _delaunay_flips(vertices, faces, group)
+    start = np.argmin(faces, axis=1)
+    faces = faces[np.arange(len(faces))[:, None], (start[:, None] + np.arange(3)) % 3]
+    face_order = np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0], labels))
+    return vertices, faces[face_order], labels[face_order]
+
+
+def _opposite_angle_sum(vertices: np.ndarray, p: int, q: int, r: int, s: int) -> float:
+    """Angles at ``r`` and ``s`` opposite the edge ``p``–``q``, in radians."""
+    total = 0.0
+    for apex in (r, s):
+        u = vertices[p] - vertices[apex]
+        v = vertices[q] - vertices[apex]
+        total += math.atan2(float(np.linalg.norm(np.cross(u, v))), float(np.dot(u, v)))
+    return total
+
+
+def _delaunay_flips(vertices: np.ndarray, faces: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Lawson flips inside each group of coplanar faces until every edge is Delaunay.
+
+    Only edges whose two faces share a group are flipped, so each group's outer
+    boundary (and every part boundary) stays.  An edge is flipped when its
+    opposite angles add up to more than pi; in a cocircular quad (a sum within
+    1e-9 of pi, as on the cut of a cylinder) the diagonal that avoids the quad's
+    smallest vertex index is kept, the rule of a symbolic perturbation, so the
+    result is the same from any starting triangulation of the same polygons.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64
+        Consistently wound; a modified copy is returned.
+    group : (m,) int64
+        Faces of one group lie in one plane.
+    """
+    faces = faces.copy()
+    _, group_index = np.unique(group, return_inverse=True)
+    candidates = np.flatnonzero(np.bincount(group_index)[group_index] > 1)
+    edge_face: dict[tuple[int, int], int] = {}  # directed edge -> the face that has it
+    for f in candidates:
+        a, b, c = (int(x) for x in faces[f])
+        edge_face[(a, b)] = edge_face[(b, c)] = edge_face[(c, a)] = int(f)
+    stack = sorted({(min(a, b), max(a, b)) for a, b in edge_face}, reverse=True)
+    tolerance = 1e-9
+    while stack:
+        a, b = stack.pop()
+        f, g = edge_face.get((a, b)), edge_face.get((b, a))
+        if f is None or g is None or group[f] == -1 or group[f] != group[g]:
+            continue
+        if _rotate_to(faces[f], a)[1] != b:
+            a, b, f, g = b, a, g, f  # make f the face with the directed edge a -> b
+        r = _rotate_to(faces[f], a)[2]  # f = (a, b, r)
+        s = _rotate_to(faces[g], b)[2]  # g = (b, a, s)
+        angle_sum = _opposite_angle_sum(vertices, a, b, r, s)
+        if angle_sum < math.pi - tolerance:
+            continue
+        if angle_sum <= math.pi + tolerance and min(a, b, r, s) not in (a, b):
+            continue  # cocircular: the diagonal already avoids the smallest vertex
+        for edge in ((a, b), (b, r), (r, a), (b, a), (a, s), (s, b)):
+            del edge_face[edge]
+        faces[f] = (r, s, b)  # the quad a, s, b, r keeps its winding
+        faces[g] = (s, r, a)
+        edge_face[(r, s)] = edge_face[(s, b)] = edge_face[(b, r)] = f
+        edge_face[(s, r)] = edge_face[(r, a)] = edge_face[(a, s)] = g
+        stack.extend((min(x, y), max(x, y)) for x, y in ((a, s), (s, b), (b, r), (r, a)))
+    return faces
+
+
+def _rotate_to(face: np.ndarray, first: int) -> tuple[int, int, int]:
+    a, b, c = (int(x) for x in face)
+    if a == first:
+        return a, b, c
+    if b == first:
+        return b, c, a
+    return c, a, b
 
 
 def _connect_parts(name: str, faces: np.ndarray, labels: np.ndarray, n_parts: int) -> np.ndarray:
@@ -875,6 +1010,7 @@ def _build_mesh(
             break
         logger.debug("%s: smallest angle %.2f deg after clean-up, retrying", name, worst)
     _, vertices, faces, labels = best
+    vertices = vertices + 0.0  # no negative zeros: the same bytes on every platform
     labels = _connect_parts(name, faces, labels, len(part_types))
     _check(name, vertices, faces, labels, len(part_types))
     logger.debug(
@@ -1050,21 +1186,25 @@ def _pliers_primitives(p: dict[str, float], h: float) -> list[_Primitive]:
     jaw2 = bar(-half_open, -1.0, *jaw)
     handle1 = bar(math.pi + half_open + spread, -1.0, *handle)
     handle2 = bar(math.pi - half_open - spread, +1.0, *handle)
-    # The hinge wall has rings at z = -t/2 and t/2 and vertex columns at the angles
-    # where the bars' faces cut it, so every crease there runs along mesh edges
-    # instead of slicing thin slivers off the wall.
+    # The hinge wall has rings just beyond z = -t/2 and t/2 and vertex columns just
+    # beside the angles where the bars' faces cut it, so every crease there runs
+    # next to mesh edges instead of slicing thin slivers off the wall; the clean-up
+    # collapses the hair-thin strips in between.  Not exactly on them: a bar face
+    # through a wall edge is a degenerate contact that manifold3d 3.x and 4.x
+    # resolve differently (and then the meshes of the two differ).
+    ring = 0.5 * t * (1.0 + _HINGE_OFFSET)
     hinge = _revolve(
         [
             (0.0, -half_height),
             (hinge_radius, -half_height),
-            (hinge_radius, -t / 2.0),
-            (hinge_radius, t / 2.0),
+            (hinge_radius, -ring),
+            (hinge_radius, ring),
             (hinge_radius, half_height),
             (0.0, half_height),
         ],
         h,
         min_segments=16,
-        wall_angles=np.array(cut_angles),
+        wall_angles=np.array(cut_angles) + _HINGE_OFFSET / 10.0,
     )
     return [(*jaw1, 0), (*jaw2, 1), (*handle1, 2), (*handle2, 3), (*hinge, 4)]
 
