@@ -101,10 +101,35 @@ def principal_frame(area: float, first: np.ndarray, second: np.ndarray) -> Princ
     values, vectors = np.linalg.eigh(0.5 * (cov + cov.T))
     order = np.argsort(values)[::-1]
     values = np.maximum(values[order], 0.0)
-    vectors = vectors[:, order]
-    if np.linalg.det(vectors) < 0:
-        vectors[:, 2] = -vectors[:, 2]
-    return PrincipalFrame(centroid, values, vectors)
+    return PrincipalFrame(centroid, values, canonical_axes(vectors[:, order]))
+
+
+def canonical_axes(vectors: np.ndarray) -> np.ndarray:
+    """Principal axes with the sign fixed, whatever sign the eigensolver returned.
+
+    An eigenvector is defined up to sign, and LAPACK builds differ in the sign
+    they return.  The first two axes are turned so that their component of
+    largest magnitude is positive (the first such component on a tie, as
+    scikit-learn's ``svd_flip``); the third is their cross product, so the frame
+    is right-handed.
+
+    Parameters
+    ----------
+    vectors : (3, 3) float64
+        Orthonormal columns, the principal axes in order.
+
+    Returns
+    -------
+    axes : (3, 3) float64
+        A new array.
+    """
+    axes = np.array(vectors, dtype=np.float64)
+    for k in range(2):
+        column = axes[:, k]
+        if column[np.argmax(np.abs(column))] < 0:
+            axes[:, k] = -column
+    axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
+    return axes
 
 
 def scaling_factors(eigenvalues: np.ndarray) -> np.ndarray:
@@ -240,15 +265,41 @@ def d2_distance_matrix(
     d : (na, nb) float64
     """
     sq = np.stack(
-        [
-            (hist_a[:, i] ** 2).sum(1)[:, None]
-            + (hist_b[:, i] ** 2).sum(1)[None, :]
-            - 2.0 * hist_a[:, i] @ hist_b[:, i].T
-            for i in range(hist_a.shape[1])
-        ]
+        [_squared_distances(hist_a[:, i], hist_b[:, i]) for i in range(hist_a.shape[1])]
     )
-    eig = (eig_a**2).sum(1)[:, None] + (eig_b**2).sum(1)[None, :] - 2.0 * eig_a @ eig_b.T
-    return np.sqrt(np.maximum(sq.min(axis=0) + lam * eig, 0.0))
+    eig = _squared_distances(eig_a, eig_b)
+    return np.sqrt(sq.min(axis=0) + lam * eig)
+
+
+#: Squared distances below this share of ``||a||^2 + ||b||^2`` are recomputed directly.
+_CANCELLATION = 1e-9
+
+
+def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``||a_i - b_j||^2`` for every pair of rows, never negative, exactly 0 for equal rows.
+
+    Expanded as ``|a|^2 + |b|^2 - 2 a.b`` (one matrix product), which loses
+    everything to cancellation for nearly equal rows: there, pairs whose result
+    is below ``_CANCELLATION`` times ``|a|^2 + |b|^2`` are recomputed from the
+    differences, so a segment's distance to an identical one is 0, not 1e-9, on
+    every BLAS.
+
+    Parameters
+    ----------
+    a : (na, d) float64
+    b : (nb, d) float64
+
+    Returns
+    -------
+    sq : (na, nb) float64
+    """
+    norm_a = (a**2).sum(1)[:, None]
+    norm_b = (b**2).sum(1)[None, :]
+    sq = norm_a + norm_b - 2.0 * (a @ b.T)
+    rows, cols = np.nonzero(sq <= _CANCELLATION * (norm_a + norm_b))
+    if len(rows):
+        sq[rows, cols] = ((a[rows] - b[cols]) ** 2).sum(1)
+    return np.maximum(sq, 0.0)
 
 
 def d2_distance(

@@ -157,7 +157,11 @@ def test_results_serialize(mugs, transferer):
 
 def test_jaws_rule_closes_on_the_whole_target_and_needs_the_segment(mugs):
     meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
-    grasps = _handle_grasps(mugs[0], 6)
+    # Grasps across the handle's width (the jaws close along y), as a hand holds it:
+    # an oblique line near the handle's bends also crosses the body, and there the
+    # jaws rule rightly answers too_wide where the segment rule ignores the body.
+    grasps = [g for g in _handle_grasps(mugs[0], 16) if abs(g.axis[1]) > 0.9][:6]
+    assert len(grasps) == 6
     seg = GraspTransferer(meshes, params=FAST, seed=0)
     jaws = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
     a = seg.transfer(grasps, mugs[0].name)
