@@ -11,7 +11,7 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * ``segxfer db upgrade`` migrates the database to the current schema;
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
-  ``grasp``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``.
+  ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``.
   ``--json`` prints the API's JSON instead of a table. An error answer prints the
   problem's detail and exits 1.
 
@@ -514,6 +514,56 @@ def meshes(
             [
                 [m.id, m.name, m.format, m.n_faces, f"{m.scale:g}", "yes" if m.segmented else "no"]
                 for m in rows
+            ],
+        )
+    )
+
+
+@app.command()
+def clusters(
+    category: Annotated[int, typer.Argument(help="Category id.")],
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """List the clusters of a category: how many meshes each covers, how big its parts are.
+
+    A cluster's "area share" is the median share of its segments in their meshes'
+    area: on mugs the handles' cluster is the one with a small share, the bodies'
+    the one near 1. Label a cluster with ``segxfer label-cluster ID NAME``.
+    """
+    with _client(url) as client:
+        found = client.clusters(category)
+        meshes_ = client.meshes(category)
+        segments = [s for m in meshes_ if m.segmented for s in client.segments(m.id)]
+    mesh_area: dict[int, float] = {}
+    for s in segments:
+        mesh_area[s.mesh_id] = mesh_area.get(s.mesh_id, 0.0) + s.area
+    by_id = {s.id: s for s in segments}
+    rows = []
+    for c in found:
+        members = [by_id[i] for i in c.segment_ids if i in by_id]
+        shares = sorted(s.area / mesh_area[s.mesh_id] for s in members if mesh_area[s.mesh_id] > 0)
+        rows.append(
+            {
+                "id": c.id,
+                "index": c.index,
+                "segments": len(c.segment_ids),
+                "meshes": len({s.mesh_id for s in members}),
+                "area_share": shares[len(shares) // 2] if shares else None,
+                "labels": [label.name for label in c.labels],
+            }
+        )
+    if as_json:
+        _print_json(rows)
+        return
+    out.print(
+        _table(
+            f"clusters of category {category} ({len(meshes_)} meshes)",
+            ("id", "index", "segments", "meshes", "area share", "labels"),
+            [
+                [r["id"], r["index"], r["segments"], r["meshes"], _fmt(r["area_share"]),
+                 ", ".join(r["labels"])]
+                for r in rows
             ],
         )
     )

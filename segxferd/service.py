@@ -38,16 +38,16 @@ def create_service(
     settings: Settings | None = None, *, worker: bool | None = None, demo: bool = False
 ) -> FastAPI:
     """The API app; with ``worker`` (default: on SQLite) an in-process worker thread;
-    with ``demo`` the synthetic demo category is loaded on start (see
-    :func:`segxferd.demo.load_demo`)."""
+    with ``demo`` the synthetic demo category is loaded on start and checked once
+    processed (see :func:`segxferd.demo.start_demo`)."""
     settings = settings or Settings()
     if worker is None:
         worker = settings.database_url.startswith("sqlite")
     on_startup = None
     if demo:
-        from segxferd.demo import load_demo
+        from segxferd.demo import start_demo
 
-        on_startup = load_demo
+        on_startup = start_demo
     return create_app(
         settings,
         background=start_worker_thread if worker else None,

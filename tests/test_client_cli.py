@@ -233,6 +233,26 @@ def test_cli_upload_jobs_and_queries(cli_service, settings, mugs, tmp_path):
     assert waited.exit_code == 0, waited.output
     assert json.loads(waited.stdout)["status"] == "succeeded"
 
+    # clusters: what the API says, with each cluster's median share of its meshes' area
+    # (a mug's handle is a small share, its body most of it)
+    category_id = api.categories()[0].id
+    listed = runner.invoke(cli.app, ["clusters", str(category_id), "--json"])
+    assert listed.exit_code == 0, listed.output
+    rows = {r["id"]: r for r in json.loads(listed.stdout)}
+    segments = {s.id: s for m in api.meshes(category_id) for s in api.segments(m.id)}
+    area = {m: sum(s.area for s in segments.values() if s.mesh_id == m) for m in
+            {s.mesh_id for s in segments.values()}}
+    for c in api.clusters(category_id):
+        members = [segments[i] for i in c.segment_ids]
+        shares = sorted(s.area / area[s.mesh_id] for s in members)
+        assert rows[c.id]["segments"] == len(members)
+        assert rows[c.id]["meshes"] == len({s.mesh_id for s in members})
+        assert rows[c.id]["area_share"] == pytest.approx(shares[len(shares) // 2])
+    assert min(r["area_share"] for r in rows.values()) < 0.3
+    assert max(r["area_share"] for r in rows.values()) > 0.7
+    table = runner.invoke(cli.app, ["clusters", str(category_id)])
+    assert table.exit_code == 0 and "area share" in table.output
+
     mesh = body["meshes"][0]["id"]
     added = api.add_grasps(mesh, _handle_grasps(1), propagate=False)
     gid = added.grasps[0].id
