@@ -647,6 +647,10 @@ def _line_crossings(mesh: trimesh.Trimesh, a: np.ndarray, b: np.ndarray):
     extent = float(np.linalg.norm(mesh.extents)) + 1.0
     origins = a - direction * (extent + np.linalg.norm(a - mesh.centroid, axis=1))[:, None]
     locs, ray_idx, tri_idx = mesh.ray.intersects_location(origins, direction, multiple_hits=True)
+    # Without hits some trimesh/embreex versions return locations of shape (0,).
+    locs = np.asarray(locs, dtype=np.float64).reshape(-1, 3)
+    ray_idx = np.asarray(ray_idx, dtype=np.int64)
+    tri_idx = np.asarray(tri_idx, dtype=np.int64)
     normals = mesh.face_normals[tri_idx] if len(tri_idx) else np.zeros((0, 3))
     s_all = np.einsum("ij,ij->i", locs - a[ray_idx], direction[ray_idx]) / np.where(good, length, 1.0)[ray_idx]
     entering_all = np.einsum("ij,ij->i", normals, direction[ray_idx]) < 0

@@ -141,6 +141,8 @@ def test_numpy_array_rejects_object_dtype(engine: Engine) -> None:
         NumpyArray().process_bind_param(bad, engine.dialect)
     with pytest.raises(TypeError, match="object"):
         NumpyArchive().process_bind_param({"x": bad}, engine.dialect)
+    with pytest.raises(ValueError, match="allow_pickle"):  # savez's own keyword
+        NumpyArchive().process_bind_param({"allow_pickle": np.ones(2)}, engine.dialect)
     with engine.connect() as conn, pytest.raises(StatementError) as info:
         conn.execute(select(literal(bad, NumpyArray())))
     assert isinstance(info.value.orig, TypeError)

@@ -136,8 +136,12 @@ def dump_archive(arrays: Mapping[str, Any]) -> bytes:
         a = np.asarray(value)
         _check_dtype(a, f"NumpyArchive[{name!r}]")
         converted[name] = a
+    if "allow_pickle" in converted:  # numpy >= 2.1 takes it for savez's own keyword
+        raise ValueError("NumpyArchive: 'allow_pickle' cannot name an array")
     buf = io.BytesIO()
-    np.savez(buf, allow_pickle=False, **converted)
+    # No allow_pickle=False here: numpy < 2.1 has no such keyword and would store it as
+    # an array; _check_dtype has already refused every object array.
+    np.savez(buf, **converted)
     return buf.getvalue()
 
 
