@@ -18,10 +18,11 @@ RUN apt-get update \
 WORKDIR /app
 
 # Only what the package needs (see .dockerignore); tests and benchmarks stay out.
-COPY pyproject.toml README.md ./
+# Installed with the lock (the exact versions the test suite last passed with).
+COPY pyproject.toml README.md constraints.txt ./
 COPY segxfer ./segxfer
 COPY segxferd ./segxferd
-RUN pip install ".[dask]"
+RUN pip install -c constraints.txt ".[dask]"
 
 # Run as an unprivileged user; the default SQLite database lives in /data.
 RUN useradd --create-home --uid 10001 segxfer \
