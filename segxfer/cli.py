@@ -467,15 +467,17 @@ def experiment(
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from exc
     table = Table(title="segxfer experiment")
-    for col in ("category", "method", "attempts", "success rate", "mean ΔR", "sd ΔR"):
+    for col in ("category", "method", "coverage", "attempts", "success rate", "mean ΔR", "sd ΔR"):
         table.add_column(col, justify="left" if col in ("category", "method") else "right")
     for cat, row in summary.items():
         for method in ("segment", "full"):
             s = row[method]
+            share = (s.get("coverage") or {}).get("coverage")
+            cov = "—" if share is None else f"{100 * share:.1f} %"
             rate = "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %"
             mean = "—" if s["delta_r"]["mean"] is None else f"{s['delta_r']['mean']:.3f}"
             sd = "—" if s["delta_r"]["sd"] is None else f"{s['delta_r']['sd']:.3f}"
-            table.add_row(cat, method, str(s["attempts"]), rate, mean, sd)
+            table.add_row(cat, method, cov, str(s["attempts"]), rate, mean, sd)
     out.print(table)
     out.print(f"report.md, results.json, delta_r.png and success.png in {out_dir}/")
 

@@ -14,6 +14,15 @@ A transfer *succeeds* when a transferred grasp was found; its ΔR = R(transferre
 − R(original). With ``replan`` every successful transfer is also re-planned
 locally (:mod:`segxfer.replan`) and ΔR after re-planning recorded.
 
+The paper's success rate divides by the transfers attempted, and the segment
+method attempts none onto a mesh with no segment in the source segment's
+cluster. *Coverage* counts what a user gets: of all (source grasp, other mesh of
+the category) pairs, the share where that mesh received at least one successful
+transfer (onto another segment of the source mesh itself does not count). The
+report gives it per category next to the success rate, with where the rest was
+lost: ``not_attempted`` (no target segment in the cluster) or the failure reason
+of the pair's attempts (:func:`coverage`).
+
 :func:`run_experiment` writes into its output folder ``categories/<name>.json``
 (one per finished category, so an interrupted run resumes where it stopped),
 ``results.json`` (every figure and per-transfer record), ``report.md`` (the
@@ -49,8 +58,10 @@ from segxfer.transfer import GraspTransferer, TransferMesh
 
 __all__ = [
     "METHODS",
+    "NOT_ATTEMPTED",
     "CategoryInput",
     "ExperimentConfig",
+    "coverage",
     "run_category",
     "run_experiment",
     "summarize",
@@ -61,6 +72,9 @@ log = logging.getLogger(__name__)
 
 #: Methods compared, baseline last as in the paper's table.
 METHODS = ("segment", "full")
+
+#: Why a (source grasp, target mesh) pair got no grasp when nothing was tried on it.
+NOT_ATTEMPTED = "not_attempted"
 
 #: Progress callback: (category, stage, done, total).
 Progress = Callable[[str, str, int, int], None]
@@ -294,9 +308,67 @@ def _diff_ci(a: dict, b: dict, level: float = 0.95) -> list[float] | None:
     return [d - h, d + h]
 
 
-def summarize(records: list[dict], replan: bool) -> dict:
-    """Per category and overall, per method: attempts, successes, rate, ΔR statistics, CI of the difference."""
-    cats = sorted({r["category"] for r in records})
+def coverage(records: Sequence[dict], categories: Sequence[dict], method: str) -> dict:
+    """Share of (source grasp, other mesh) pairs that received a working grasp.
+
+    Parameters
+    ----------
+    records : sequence of dict
+        Transfer records (``category``, ``method``, ``source``, ``grasp``,
+        ``target``, ``ok``, ``reason``) as :func:`run_category` writes them.
+    categories : sequence of dict
+        Per category ``category``, ``meshes`` (all names) and
+        ``grasps_per_source`` (source name -> grasps sampled on it).
+    method : str
+
+    Returns
+    -------
+    dict
+        ``pairs``, ``covered``, ``coverage`` (None without pairs) and ``lost``:
+        reason -> uncovered pairs, where the reason is :data:`NOT_ATTEMPTED` or the
+        most frequent failure reason among the pair's attempts (ties in the order
+        of :data:`segxfer.transfer.FAILURE_REASONS`).
+    """
+    from segxfer.transfer import FAILURE_REASONS
+
+    rank = {reason: i for i, reason in enumerate(FAILURE_REASONS)}
+    attempts: dict[tuple, list[dict]] = {}
+    for r in records:
+        if r["method"] == method and r["target"] != r["source"]:
+            attempts.setdefault((r["category"], r["source"], r["grasp"], r["target"]), []).append(r)
+    pairs = covered = 0
+    lost: dict[str, int] = {}
+    for cat in categories:
+        for source, n_grasps in cat["grasps_per_source"].items():
+            for grasp in range(int(n_grasps)):
+                for target in cat["meshes"]:
+                    if target == source:
+                        continue
+                    pairs += 1
+                    tried = attempts.get((cat["category"], source, grasp, target), [])
+                    if any(r["ok"] for r in tried):
+                        covered += 1
+                        continue
+                    if not tried:
+                        reason = NOT_ATTEMPTED
+                    else:
+                        counts: dict[str, int] = {}
+                        for r in tried:
+                            counts[r["reason"]] = counts.get(r["reason"], 0) + 1
+                        reason = min(counts, key=lambda k: (-counts[k], rank.get(k, len(rank)), k))
+                    lost[reason] = lost.get(reason, 0) + 1
+    return {
+        "pairs": pairs,
+        "covered": covered,
+        "coverage": covered / pairs if pairs else None,
+        "lost": dict(sorted(lost.items(), key=lambda kv: -kv[1])),
+    }
+
+
+def summarize(records: list[dict], replan: bool, categories: Sequence[dict] | None = None) -> dict:
+    """Per category and overall, per method: attempts, successes, rate, ΔR statistics, CI of
+    the difference; with ``categories`` (see :func:`coverage`) also the coverage."""
+    cats = sorted({r["category"] for r in records} | {c["category"] for c in categories or ()})
     out = {}
     for cat in [*cats, "all"]:
         sel = [r for r in records if cat == "all" or r["category"] == cat]
@@ -319,6 +391,9 @@ def summarize(records: list[dict], replan: bool) -> dict:
             }
             if replan:
                 row[method]["delta_r_replanned"] = _stats([r.get("delta_r_replanned") for r in ok])
+            if categories is not None:
+                these = [c for c in categories if cat == "all" or c["category"] == cat]
+                row[method]["coverage"] = coverage(sel, these, method)
         row["delta_r_difference_ci95"] = _diff_ci(row["segment"]["delta_r"], row["full"]["delta_r"])
         if replan:
             row["delta_r_replanned_difference_ci95"] = _diff_ci(row["segment"]["delta_r_replanned"],
@@ -351,9 +426,18 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
            if config.repair else ""),
         "",
     ]
-    head = ("| category | method | attempts | successes | success rate | without repair | both on segment "
-            "| mean ΔR | sd ΔR |")
-    sep = "|---|---|---|---|---|---|---|---|---|"
+    with_coverage = any("coverage" in row[m] for row in summary.values() for m in METHODS)
+    if with_coverage:
+        lines += [
+            "Coverage = share of (source grasp, other mesh of the category) pairs where that mesh got "
+            "at least one successful transfer — what a user counts; the success rate (the paper's "
+            "figure) divides by attempted transfers only, and the segment method attempts none onto a "
+            "mesh with no segment in the source segment's cluster.",
+            "",
+        ]
+    head = "| category | method |" + (" coverage |" if with_coverage else "") + (
+        " attempts | successes | success rate | without repair | both on segment | mean ΔR | sd ΔR |")
+    sep = "|---|---|" + ("---|" if with_coverage else "") + "---|---|---|---|---|---|---|"
     if config.replan:
         head += " mean ΔR re-planned | sd |"
         sep += "---|---|"
@@ -363,7 +447,12 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
     for cat, row in summary.items():
         for method in METHODS:
             s = row[method]
-            cells = [f"**{cat}**" if cat == "all" else cat, method, str(s["attempts"]), str(s["successes"]),
+            cells = [f"**{cat}**" if cat == "all" else cat, method]
+            if with_coverage:
+                cov = s.get("coverage") or {}
+                cells.append("—" if cov.get("coverage") is None else
+                             f"**{100 * cov['coverage']:.1f} %** of {cov['pairs']}")
+            cells += [str(s["attempts"]), str(s["successes"]),
                      "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
                      "—" if s["success_rate_unrepaired"] is None else f"{100 * s['success_rate_unrepaired']:.1f} %",
                      "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
@@ -377,11 +466,23 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
     for method in METHODS:
         fails = summary["all"][method]["failures"]
         lines.append(f"- {method}: " + (", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none"))
+    if with_coverage:
+        lines += ["", "Where coverage is lost (uncovered pairs by reason; `not_attempted`: the target "
+                  "has no segment in the source segment's cluster):", "",
+                  "| category | method | uncovered | reasons |", "|---|---|---|---|"]
+        for cat, row in summary.items():
+            for method in METHODS:
+                cov = row[method].get("coverage")
+                if not cov:
+                    continue
+                reasons = ", ".join(f"{k} {v}" for k, v in cov["lost"].items()) or "none"
+                lines.append(f"| {cat} | {method} | {cov['pairs'] - cov['covered']} | {reasons} |")
     return "\n".join(lines) + "\n"
 
 
 def plot_figures(records: list[dict], summary: dict, out_dir: Path, replan: bool) -> list[Path]:
-    """``delta_r.png`` (Fig. 7: ΔR histograms per method) and ``success.png``."""
+    """``delta_r.png`` (Fig. 7: ΔR histograms per method) and ``success.png`` (coverage,
+    when the summary has it, above the paper's success rate)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -406,15 +507,21 @@ def plot_figures(records: list[dict], summary: dict, out_dir: Path, replan: bool
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
     cats = [c for c in summary if c != "all"] + ["all"]
-    fig, ax = plt.subplots(figsize=(1.6 * len(cats) + 2, 4))
+    panels = [("success_rate", "success rate of attempts (the paper's), %")]
+    if any("coverage" in summary[c][m] for c in cats for m in METHODS):
+        panels.insert(0, ("coverage", "coverage (pairs that got a grasp), %"))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(1.6 * len(cats) + 2, 3.6 * len(panels)),
+                             squeeze=False)
     x = np.arange(len(cats))
-    for k, method in enumerate(METHODS):
-        rates = [100 * (summary[c][method]["success_rate"] or 0.0) for c in cats]
-        ax.bar(x + (k - 0.5) * 0.4, rates, 0.4, label=method)
-    ax.set_xticks(x, cats)
-    ax.set_ylabel("success rate, %")
-    ax.set_ylim(0, 100)
-    ax.legend()
+    for ax, (key, title) in zip(axes[:, 0], panels, strict=True):
+        for k, method in enumerate(METHODS):
+            values = [summary[c][method]["coverage"]["coverage"] if key == "coverage"
+                      else summary[c][method]["success_rate"] for c in cats]
+            ax.bar(x + (k - 0.5) * 0.4, [100 * (v or 0.0) for v in values], 0.4, label=method)
+        ax.set_xticks(x, cats)
+        ax.set_ylabel(title)
+        ax.set_ylim(0, 100)
+        ax.legend()
     fig.tight_layout()
     paths.append(out_dir / "success.png")
     fig.savefig(paths[-1], dpi=120)
@@ -431,7 +538,7 @@ def _write_json(path: Path, data) -> None:
 def write_report(out_dir: Path, categories: list[dict], config: ExperimentConfig, seconds: float) -> dict:
     """Write ``results.json``, ``report.md`` and the figures from finished categories; returns the summary."""
     records = [r for c in categories for r in c["records"]]
-    summary = summarize(records, config.replan)
+    summary = summarize(records, config.replan, categories)
     meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seconds": seconds}
     _write_json(out_dir / "results.json", {
         "config": config.as_dict(), "meta": meta, "summary": summary,

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from segxfer.cli import app
 from segxfer.errors import ParameterError
-from segxfer.experiment import ExperimentConfig, _diff_ci, summarize
+from segxfer.experiment import NOT_ATTEMPTED, ExperimentConfig, _diff_ci, coverage, summarize
 
 runner = CliRunner()
 ARGS = ["experiment", "--synthetic", "mug,table", "--meshes", "3", "--sources", "2", "--grasps", "3",
@@ -55,6 +55,18 @@ def test_outputs_and_the_papers_columns(run):
     assert s["successes_unrepaired"] == sum(r["method"] == "segment" and r["ok"] and not r["repaired"]
                                             for r in recs)
     assert "segment" in res.output and "full" in res.output
+    # coverage: the headline column, and per category where it was lost
+    assert "coverage" in report and "Where coverage is lost" in report
+    for cat in ("mug", "table", "all"):
+        for method in ("segment", "full"):
+            cov = data["summary"][cat][method]["coverage"]
+            n = sum(sum(c["grasps_per_source"].values()) * (len(c["meshes"]) - 1)
+                    for c in data["categories"] if cat in ("all", c["category"]))
+            assert cov["pairs"] == n
+            assert cov["covered"] + sum(cov["lost"].values()) == n
+    # the baseline attempts every pair once: its coverage is its success rate
+    full_all = data["summary"]["all"]["full"]
+    assert full_all["coverage"]["covered"] == full_all["successes"]
 
 
 def test_resume_reuses_finished_categories_and_refuses_another_config(run):
@@ -83,6 +95,33 @@ def test_summary_statistics_and_ci():
     b = {"n": 1000, "mean": -0.05, "sd": 0.1}
     lo, hi = _diff_ci(a, b)
     assert lo > 0 and hi - lo == pytest.approx(2 * 1.96 * 0.1 * np.sqrt(2 / 1000), rel=0.01)
+
+
+def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
+    def rec(grasp, target, ok, reason=None, method="segment"):
+        return {"category": "c", "method": method, "source": "a", "grasp": grasp, "target": target,
+                "ok": ok, "reason": None if ok else reason, "delta_r": 0.0 if ok else None}
+
+    records = [
+        rec(0, "b", False, "too_wide"), rec(0, "b", True),  # a second target segment worked
+        rec(0, "c", False, "too_wide"), rec(0, "c", False, "too_wide"),
+        rec(0, "c", False, "no_intersection"),
+        rec(1, "b", False, "no_alignment"),  # nothing tried on c for grasp 1
+        rec(1, "a", True),  # onto another segment of the source itself: not coverage
+        rec(1, "c", True, method="full"),
+    ]
+    cats = [{"category": "c", "meshes": ["a", "b", "c"], "grasps_per_source": {"a": 2}}]
+    seg = coverage(records, cats, "segment")
+    assert seg == {"pairs": 4, "covered": 1, "coverage": 0.25,
+                   "lost": {"too_wide": 1, "no_alignment": 1, NOT_ATTEMPTED: 1}}
+    full = coverage(records, cats, "full")
+    assert (full["covered"], full["lost"]) == (1, {NOT_ATTEMPTED: 3})
+    summary = summarize(records, replan=False, categories=cats)
+    assert summary["c"]["segment"]["coverage"] == seg == summary["all"]["segment"]["coverage"]
+    assert summary["c"]["segment"]["success_rate"] == pytest.approx(2 / 7)
+    assert "coverage" not in summarize(records, replan=False)["c"]["segment"]
+    assert coverage([], [{"category": "x", "meshes": ["a"], "grasps_per_source": {"a": 3}}],
+                    "segment")["coverage"] is None
 
 
 def test_config_is_validated():
