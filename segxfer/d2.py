@@ -109,9 +109,9 @@ def canonical_axes(vectors: np.ndarray) -> np.ndarray:
 
     An eigenvector is defined up to sign, and LAPACK builds differ in the sign
     they return.  The first two axes are turned so that their component of
-    largest magnitude is positive (the first such component on a tie, as
-    scikit-learn's ``svd_flip``); the third is their cross product, so the frame
-    is right-handed.
+    largest magnitude is positive (the first of those within a relative 1e-9 of
+    it, so a diagonal axis does not flip with rounding; cf. scikit-learn's
+    ``svd_flip``); the third is their cross product, so the frame is right-handed.
 
     Parameters
     ----------
@@ -126,7 +126,11 @@ def canonical_axes(vectors: np.ndarray) -> np.ndarray:
     axes = np.array(vectors, dtype=np.float64)
     for k in range(2):
         column = axes[:, k]
-        if column[np.argmax(np.abs(column))] < 0:
+        size = np.abs(column)
+        # the first component within rounding of the largest: a 45-degree axis has two
+        # equal ones, and which is larger by 1e-16 must not decide the sign
+        lead = int(np.flatnonzero(size >= size.max() * (1.0 - 1e-9))[0])
+        if column[lead] < 0:
             axes[:, k] = -column
     axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
     return axes

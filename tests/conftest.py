@@ -2,10 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import _meshes
 import pytest
+from hypothesis import settings
 
 from segxfer.dual_graph import build_dual_graph
+
+# Property tests draw the same examples on every machine and every run (no example
+# database, a fixed derivation of examples from each test), so a fresh CI machine runs
+# exactly what passed here; HYPOTHESIS_PROFILE=explore draws new random examples.
+settings.register_profile("deterministic", derandomize=True, database=None)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 
 @pytest.fixture(scope="session")

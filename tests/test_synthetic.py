@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import platform
 
 import numpy as np
 import pytest
@@ -268,16 +269,24 @@ def test_arrays_are_read_only_and_to_trimesh_copies() -> None:
 
 #: sha256 (first 16 hex digits) of ``make_category(kind, 3, seed=0)``: vertices rounded
 #: to 1e-9 m, faces and labels, mesh after mesh. The same with manifold3d 3.1 to 4.x
-#: (checked with 3.1.0, 3.2.1, 3.5.5 and 4.0.0); 3.0 ignores the input face ids the
-#: union relies on and gives other meshes. A change here changes every synthetic figure
-#: in BENCHMARKS.md: update it only together with them.
+#: (checked with 3.1.0, 3.5.5 and 4.0.0); 3.0 ignores the input face ids the union relies
+#: on and gives other meshes. Mugs and tables were byte-identical on 3.5.5 and 4.0.0 for
+#: seeds 0, 1 and 7 (20 meshes each); pliers in 54 of 60: where a bar face meets the
+#: hinge wall exactly, the two majors' symbolic perturbation can cut differently (a few
+#: faces apart; see _pliers_primitives). The digests also hold the last bits of libm's
+#: sin/cos, so they are checked on the reference platform (Linux x86_64) only. A change
+#: here changes the synthetic figures in BENCHMARKS.md.
 CATEGORY_DIGESTS = {
     "mug": "4793e54d3de32144",
-    "pliers": "9369ac7a840f0701",
+    "pliers": "afffa099cb0b0a7e",
     "table": "5895b70548eedac0",
 }
 
 
+@pytest.mark.skipif(
+    (platform.system(), platform.machine()) != ("Linux", "x86_64"),
+    reason="the stored digests are of Linux x86_64's libm",
+)
 @pytest.mark.parametrize("kind", KINDS)
 def test_meshes_do_not_depend_on_the_manifold3d_version(kind: str) -> None:
     digest = hashlib.sha256()

@@ -91,7 +91,6 @@ _MIN_TARGET_FACES = 500
 _MAX_TARGET_FACES = 200_000
 _RETRIES = 4  # unions tried with slightly different edge lengths before giving up
 _GOOD_MIN_ANGLE = 5.0  # degrees; a smallest angle below this triggers a retry
-_HINGE_OFFSET = 1e-3  # relative offset of the pliers' hinge rings and columns, see there
 
 
 # --------------------------------------------------------------------------------------
@@ -1186,25 +1185,26 @@ def _pliers_primitives(p: dict[str, float], h: float) -> list[_Primitive]:
     jaw2 = bar(-half_open, -1.0, *jaw)
     handle1 = bar(math.pi + half_open + spread, -1.0, *handle)
     handle2 = bar(math.pi - half_open - spread, +1.0, *handle)
-    # The hinge wall has rings just beyond z = -t/2 and t/2 and vertex columns just
-    # beside the angles where the bars' faces cut it, so every crease there runs
-    # next to mesh edges instead of slicing thin slivers off the wall; the clean-up
-    # collapses the hair-thin strips in between.  Not exactly on them: a bar face
-    # through a wall edge is a degenerate contact that manifold3d 3.x and 4.x
-    # resolve differently (and then the meshes of the two differ).
-    ring = 0.5 * t * (1.0 + _HINGE_OFFSET)
+    # The hinge wall has rings at z = -t/2 and t/2 and vertex columns at the angles
+    # where the bars' faces cut it, so every crease there runs along mesh edges
+    # instead of slicing thin slivers off the wall. Those exact contacts are
+    # degenerate for the boolean, which resolves them by symbolic perturbation;
+    # manifold3d 3.x and 4.x occasionally resolve one differently (1 pliers mesh in
+    # 60 tested differs, by a few faces). Moving the rings and columns off the faces
+    # avoids that but leaves slivers no edge length removes (4 of 600 pliers failed
+    # at 600 faces), so the contacts stay exact.
     hinge = _revolve(
         [
             (0.0, -half_height),
             (hinge_radius, -half_height),
-            (hinge_radius, -ring),
-            (hinge_radius, ring),
+            (hinge_radius, -t / 2.0),
+            (hinge_radius, t / 2.0),
             (hinge_radius, half_height),
             (0.0, half_height),
         ],
         h,
         min_segments=16,
-        wall_angles=np.array(cut_angles) + _HINGE_OFFSET / 10.0,
+        wall_angles=np.array(cut_angles),
     )
     return [(*jaw1, 0), (*jaw2, 1), (*handle1, 2), (*handle2, 3), (*hinge, 4)]
 
