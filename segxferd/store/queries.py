@@ -121,6 +121,10 @@ class GraspFilter:
     cluster_id: int | None = None
 
 
+#: No filter at all (a frozen instance, shared as the default argument).
+NO_FILTER = GraspFilter()
+
+
 @dataclass(frozen=True)
 class GraspPage:
     """One page: ``items`` (grasp dicts, best first) and the cursor of the next page."""
@@ -230,7 +234,7 @@ def list_grasps(
     *,
     mesh_id: int | None = None,
     category_id: int | None = None,
-    filters: GraspFilter = GraspFilter(),
+    filters: GraspFilter = NO_FILTER,
     limit: int = 50,
     cursor: str | None = None,
 ) -> GraspPage:
