@@ -242,6 +242,23 @@ def _db_where(url: str) -> str:
 # --------------------------------------------------------------------------- server verbs
 
 
+def _log_to_stderr(level: str) -> None:
+    """Send the segxfer/segxferd loggers to stderr at ``level`` (uvicorn's names; its
+    ``trace`` is debug here), in uvicorn's layout, so a service's own messages — a
+    failed job, the demo's check — appear beside the server's."""
+    number = logging.getLevelName("DEBUG" if level.lower() == "trace" else level.upper())
+    if not isinstance(number, int):
+        raise typer.BadParameter(f"unknown log level {level!r}", param_hint="--log-level")
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)-9s %(name)s: %(message)s"))
+    for name in ("segxfer", "segxferd"):
+        logger = logging.getLogger(name)
+        if not any(getattr(h, "_segxfer_cli", False) for h in logger.handlers):
+            handler._segxfer_cli = True  # type: ignore[attr-defined]
+            logger.addHandler(handler)
+        logger.setLevel(number)
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
@@ -263,6 +280,7 @@ def serve(
     from segxferd.service import create_service
     from segxferd.settings import Settings
 
+    _log_to_stderr(log_level)
     settings = Settings()
     if worker is None:
         worker = settings.database_url.startswith("sqlite")
@@ -289,6 +307,7 @@ def worker_cmd(
             help="Only these job kinds (repeat, or comma-separate) [default: every kind].",
         ),
     ] = None,
+    log_level: Annotated[str, typer.Option(help="Log level of the worker's messages.")] = "info",
 ) -> None:
     """Run a job worker on SEGXFER_DATABASE_URL until SIGINT/SIGTERM (or --max-jobs).
 
@@ -302,6 +321,7 @@ def worker_cmd(
     from segxferd.store.db import make_engine, make_sessionmaker, upgrade
     from segxferd.workers.runner import make_worker
 
+    _log_to_stderr(log_level)
     settings = Settings()
     engine = make_engine(settings.database_url)
     try:

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import typer
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
@@ -286,3 +287,26 @@ def test_cli_worker_and_db_upgrade(settings, mugs, monkeypatch, tmp_path):
         assert result.exit_code == 0, result.output
         assert "1 job(s) processed" in result.output
         assert api.job(job).status == "succeeded"
+
+
+def test_serve_and_worker_log_the_service_messages_to_stderr():
+    import logging
+
+    saved = {n: (logging.getLogger(n).level, list(logging.getLogger(n).handlers))
+             for n in ("segxfer", "segxferd")}
+    try:
+        cli._log_to_stderr("warning")
+        cli._log_to_stderr("warning")  # twice: still one handler
+        for name in ("segxfer", "segxferd"):
+            logger = logging.getLogger(name)
+            assert logger.level == logging.WARNING
+            assert sum(getattr(h, "_segxfer_cli", False) for h in logger.handlers) == 1
+        cli._log_to_stderr("trace")
+        assert logging.getLogger("segxferd").level == logging.DEBUG
+        with pytest.raises(typer.BadParameter, match="loud"):
+            cli._log_to_stderr("loud")
+    finally:
+        for name, (level, handlers) in saved.items():
+            logger = logging.getLogger(name)
+            logger.setLevel(level)
+            logger.handlers[:] = handlers
