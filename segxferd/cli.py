@@ -27,7 +27,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
@@ -90,6 +90,7 @@ UrlOpt = Annotated[
     ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of a table.")]
+CategoryArg = Annotated[int, typer.Argument(help="Category id.")]
 
 
 def main() -> None:  # pragma: no cover - console entry point
@@ -146,6 +147,20 @@ def _dump(value: Any) -> Any:
 
 def _print_json(value: Any) -> None:
     typer.echo(json.dumps(_dump(value), indent=2))
+
+
+def _show(
+    value: Any,
+    as_json: bool,
+    title: str,
+    columns: Sequence[str],
+    rows: Callable[[], Sequence[Sequence[Any]]],
+) -> None:
+    """``value`` as the API's JSON with ``--json``, else a table of ``rows()``."""
+    if as_json:
+        _print_json(value)
+    else:
+        out.print(_table(title, columns, rows()))
 
 
 def _fmt(x: float | None, digits: int = 3) -> str:
@@ -517,33 +532,26 @@ def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
 
 @app.command()
 def meshes(
-    category: Annotated[int, typer.Argument(help="Category id.")],
-    url: UrlOpt = None,
-    as_json: JsonOpt = False,
+    category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False
 ) -> None:
     """List the meshes of a category."""
     with _client(url) as client:
         rows = client.meshes(category)
-    if as_json:
-        _print_json(rows)
-        return
-    out.print(
-        _table(
-            f"meshes of category {category}",
-            ("id", "name", "format", "faces", "scale (m/unit)", "segmented"),
-            [
-                [m.id, m.name, m.format, m.n_faces, f"{m.scale:g}", "yes" if m.segmented else "no"]
-                for m in rows
-            ],
-        )
+    _show(
+        rows,
+        as_json,
+        f"meshes of category {category}",
+        ("id", "name", "format", "faces", "scale (m/unit)", "segmented"),
+        lambda: [
+            [m.id, m.name, m.format, m.n_faces, f"{m.scale:g}", "yes" if m.segmented else "no"]
+            for m in rows
+        ],
     )
 
 
 @app.command()
 def clusters(
-    category: Annotated[int, typer.Argument(help="Category id.")],
-    url: UrlOpt = None,
-    as_json: JsonOpt = False,
+    category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False
 ) -> None:
     """List the clusters of a category: how many meshes each covers, how big its parts are.
 
@@ -573,19 +581,16 @@ def clusters(
                 "labels": [label.name for label in c.labels],
             }
         )
-    if as_json:
-        _print_json(rows)
-        return
-    out.print(
-        _table(
-            f"clusters of category {category} ({len(meshes_)} meshes)",
-            ("id", "index", "segments", "meshes", "area share", "labels"),
-            [
-                [r["id"], r["index"], r["segments"], r["meshes"], _fmt(r["area_share"]),
-                 ", ".join(r["labels"])]
-                for r in rows
-            ],
-        )
+    _show(
+        rows,
+        as_json,
+        f"clusters of category {category} ({len(meshes_)} meshes)",
+        ("id", "index", "segments", "meshes", "area share", "labels"),
+        lambda: [
+            [r["id"], r["index"], r["segments"], r["meshes"], _fmt(r["area_share"]),
+             ", ".join(r["labels"])]
+            for r in rows
+        ],
     )
 
 
