@@ -106,6 +106,7 @@ __all__ = [
     "human_consistency",
     "kmeans_centroid_baseline",
     "mean_scores",
+    "minor_part_of_two",
     "one_segment_baseline",
     "score_against_references",
 ]
@@ -647,3 +648,43 @@ def kmeans_centroid_baseline(
     for w in caught:
         logger.info("kmeans_centroid_baseline: %s", w.message)
     return np.asarray(labels, dtype=np.int64)
+
+
+def minor_part_of_two(
+    segmentations: Sequence[np.ndarray], areas: np.ndarray
+) -> np.ndarray | None:
+    """Faces in the smaller part of the two-part human segmentations, by majority.
+
+    A ground truth for a part that two-part segmentations agree on, such as a cup's
+    handle: each segmentation with exactly two segments votes for the faces of its
+    smaller segment (by area); a face is in the minor part when more than half of
+    those segmentations put it there.
+
+    Parameters
+    ----------
+    segmentations : sequence of (m,) int64
+        Segment id per face, every array in one face order.
+    areas : (m,) float64
+        Face areas in that order.
+
+    Returns
+    -------
+    (m,) bool ndarray, or None when no segmentation has exactly two segments.
+    """
+    areas = np.asarray(areas, dtype=np.float64)
+    votes, n_two = np.zeros(len(areas), dtype=np.int64), 0
+    for labels in segmentations:
+        labels = np.asarray(labels)
+        if labels.shape != areas.shape:
+            raise ParameterError(
+                f"a segmentation has {labels.shape} labels for {areas.shape} face areas"
+            )
+        ids = np.unique(labels)
+        if len(ids) != 2:
+            continue
+        part_area = np.array([areas[labels == i].sum() for i in ids])
+        votes += labels == ids[int(np.argmin(part_area))]
+        n_two += 1
+    if n_two == 0:
+        return None
+    return votes * 2 > n_two

@@ -25,7 +25,9 @@ of the pair's attempts (:func:`coverage`).
 
 :func:`run_experiment` writes into its output folder ``categories/<name>.json``
 (one per finished category, so an interrupted run resumes where it stopped),
-``results.json`` (every figure and per-transfer record), ``report.md`` (the
+``results.json`` (every figure and per-transfer record, with the faces of the
+source grasp's and the transferred grasp's contacts in the category's face order,
+so a transfer can be judged against ground-truth parts), ``report.md`` (the
 paper's table: attempts, successes, success rate, mean and sd of ΔR per method,
 and the 95 % confidence interval of the difference in mean ΔR between the
 methods), ``delta_r.png`` (ΔR histograms per method, the paper's Fig. 7) and
@@ -253,8 +255,10 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                 "r_source": r0, "r_transfer": None, "delta_r": None,
                 "lcp": None if not np.isfinite(res.lcp) else float(res.lcp), "path": res.path,
                 "seconds": float(res.seconds), "repaired": bool(res.repaired),
+                "source_faces": [int(res.source_grasp.c1.face), int(res.source_grasp.c2.face)],
             }
             if res.ok:
+                rec["target_faces"] = [int(res.grasp.c1.face), int(res.grasp.c2.face)]
                 if res.target_segment is not None:
                     lab = meshes[res.target_mesh].labels
                     rec["both_on_segment"] = bool(lab[res.grasp.c1.face] == res.target_segment

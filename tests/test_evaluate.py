@@ -484,3 +484,21 @@ def test_invalid_meshes_and_labels_rejected():
     flat[:, 1] = 0.0  # every triangle degenerate
     with pytest.raises(ParameterError, match="area"):
         compare_segmentations(flat, f, labels, labels)
+
+
+def test_minor_part_of_two_is_the_smaller_part_by_majority():
+    from segxfer.evaluate import minor_part_of_two
+
+    areas = np.array([1.0, 1.0, 1.0, 1.0, 0.5, 0.5])
+    handle = np.array([0, 0, 0, 0, 1, 1])  # the small part: faces 4, 5 (area 1 of 5)
+    wider = np.array([7, 7, 7, 3, 3, 3])  # small part by area: 3, 4, 5 (area 2 of 5)
+    three = np.array([0, 1, 2, 0, 1, 2])  # three segments: no vote
+    got = minor_part_of_two([handle, wider, handle, three], areas)
+    assert got.tolist() == [False, False, False, False, True, True]
+    # the part's label value does not matter, its area does
+    flipped = np.where(handle == 1, 0, 1)
+    assert minor_part_of_two([flipped], areas).tolist() == (handle == 1).tolist()
+    assert minor_part_of_two([three], areas) is None
+    assert minor_part_of_two([], areas) is None
+    with pytest.raises(ParameterError, match="labels"):
+        minor_part_of_two([handle[:3]], areas)
