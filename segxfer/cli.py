@@ -420,6 +420,10 @@ def experiment(
         str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")
     ] = "jaws",
     repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 16,
+    fallback: Annotated[
+        str, typer.Option(help="Segment method: 'full' transfers onto every mesh its cluster did not reach "
+                               "by whole-mesh alignment; 'none' is the paper's method alone.")
+    ] = "full",
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -429,6 +433,7 @@ def experiment(
         config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
                                   longest_extent=longest, jobs=jobs, contacts=contacts,
                                   repair=repair if contacts == "jaws" else 0,
+                                  fallback=None if fallback == "none" else fallback,
                                   gripper=GripperSpec(max_opening=max_opening))
         if synthetic:
             from segxfer.datasets.synthetic import make_category

@@ -116,6 +116,11 @@ class ExperimentConfig:
         How target contacts are chosen (:class:`segxfer.transfer.GraspTransferer`):
         by closing the jaws along the mapped line on the target mesh (at least one
         contact on the target segment), or on the target segment alone.
+    fallback : {"full", None}
+        Not in the paper: for the segment method, a whole-mesh transfer onto every
+        mesh a grasp did not reach through its cluster
+        (:meth:`segxfer.transfer.GraspTransferer.transfer`); None is the paper's
+        segment method alone.
     """
 
     sources: int = 5
@@ -126,6 +131,7 @@ class ExperimentConfig:
     jobs: int = 1
     contacts: str = "jaws"
     repair: int = 16
+    fallback: str | None = "full"
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -144,6 +150,10 @@ class ExperimentConfig:
             raise ParameterError(f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}")
         if self.repair and self.contacts != "jaws":
             raise ParameterError("ExperimentConfig.repair needs contacts='jaws'")
+        from segxfer.transfer import FALLBACKS
+
+        if self.fallback not in FALLBACKS:
+            raise ParameterError(f"ExperimentConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ParameterError(f"ExperimentConfig.seed must be a non-negative integer, got {self.seed!r}")
 
@@ -214,7 +224,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))
-            for gi, res in _transfer_indexed(tr, grasps[name], name, method):
+            for gi, res in _transfer_indexed(tr, grasps[name], name, method, config.fallback):
                 results.append((name, gi, res))
         progress(cat.name, f"transfer ({method})", len(source_names), len(source_names))
         timing[f"transfer_{method}"] = time.perf_counter() - t0
@@ -254,7 +264,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                 "target_segment": res.target_segment, "ok": res.ok, "reason": res.reason,
                 "r_source": r0, "r_transfer": None, "delta_r": None,
                 "lcp": None if not np.isfinite(res.lcp) else float(res.lcp), "path": res.path,
-                "seconds": float(res.seconds), "repaired": bool(res.repaired),
+                "seconds": float(res.seconds), "repaired": bool(res.repaired), "fallback": res.fallback,
                 "source_faces": [int(res.source_grasp.c1.face), int(res.source_grasp.c2.face)],
             }
             if res.ok:
@@ -279,9 +289,11 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     }
 
 
-def _transfer_indexed(tr: GraspTransferer, grasps: Sequence, source: str, method: str):
+def _transfer_indexed(tr: GraspTransferer, grasps: Sequence, source: str, method: str,
+                      fallback: str | None = None):
     """(grasp index, TransferResult) pairs for all grasps of one source mesh."""
-    results = tr.transfer(list(grasps), source, method=method)
+    results = tr.transfer(list(grasps), source, method=method,
+                          fallback=fallback if method == "segment" else None)
     ids = {id(g): i for i, g in enumerate(grasps)}
     return [(ids[id(r.source_grasp)], r) for r in results]
 
@@ -388,6 +400,7 @@ def summarize(records: list[dict], replan: bool, categories: Sequence[dict] | No
             direct = [r for r in ok if not r.get("repaired")]
             row[method] = {
                 "attempts": len(m), "successes": len(ok), "success_rate": len(ok) / len(m) if m else None,
+                "successes_fallback": sum(1 for r in ok if r.get("fallback")),
                 "successes_unrepaired": len(direct),
                 "success_rate_unrepaired": len(direct) / len(m) if m else None,
                 "both_contacts_on_segment": (sum(both) / len(both)) if both else None,
@@ -439,9 +452,20 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             "mesh with no segment in the source segment's cluster.",
             "",
         ]
+    with_fallback = config.fallback is not None
+    if with_fallback:
+        lines += [
+            f"Fallback ({config.fallback}): the segment method also transfers a grasp by whole-mesh "
+            "alignment onto every mesh its cluster did not reach (no segment there, or no attempt "
+            "worked); 'of which fallback' counts those successes. `--fallback none` is the paper's "
+            "method alone.",
+            "",
+        ]
     head = "| category | method |" + (" coverage |" if with_coverage else "") + (
-        " attempts | successes | success rate | without repair | both on segment | mean ΔR | sd ΔR |")
-    sep = "|---|---|" + ("---|" if with_coverage else "") + "---|---|---|---|---|---|---|"
+        " attempts | successes |" + (" of which fallback |" if with_fallback else "")
+        + " success rate | without repair | both on segment | mean ΔR | sd ΔR |")
+    sep = "|---|---|" + ("---|" if with_coverage else "") + ("---|" if with_fallback else "") + (
+        "---|---|---|---|---|---|---|")
     if config.replan:
         head += " mean ΔR re-planned | sd |"
         sep += "---|---|"
@@ -456,11 +480,15 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
                 cov = s.get("coverage") or {}
                 cells.append("—" if cov.get("coverage") is None else
                              f"**{100 * cov['coverage']:.1f} %** of {cov['pairs']}")
-            cells += [str(s["attempts"]), str(s["successes"]),
-                     "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
-                     "—" if s["success_rate_unrepaired"] is None else f"{100 * s['success_rate_unrepaired']:.1f} %",
-                     "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
-                     _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"])]
+            cells += [str(s["attempts"]), str(s["successes"])]
+            if with_fallback:
+                cells.append(str(s.get("successes_fallback", 0)))
+            cells += [
+                "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
+                "—" if s["success_rate_unrepaired"] is None else f"{100 * s['success_rate_unrepaired']:.1f} %",
+                "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
+                _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"]),
+            ]
             if config.replan:
                 cells += [_f(s["delta_r_replanned"]["mean"]), _f(s["delta_r_replanned"]["sd"])]
             ci = row["delta_r_difference_ci95"]

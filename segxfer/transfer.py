@@ -39,7 +39,7 @@ import hashlib
 import logging
 import time
 from collections.abc import Callable, Hashable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
@@ -60,6 +60,7 @@ from segxfer.jaws import JAW_FAILURES, close_jaws, lines_near
 __all__ = [
     "CONTACT_RULES",
     "FAILURE_REASONS",
+    "FALLBACKS",
     "METHODS",
     "GraspTransferer",
     "TransferMesh",
@@ -72,6 +73,10 @@ METHODS = ("segment", "full")
 
 #: How target contacts are chosen (``GraspTransferer(contacts=...)``).
 CONTACT_RULES = ("segment", "jaws")
+
+#: What a segment-method transfer falls back to for a mesh it did not reach
+#: (``GraspTransferer.transfer(..., fallback=...)``); None is the paper's method.
+FALLBACKS = (None, "full")
 
 #: Why a transfer can fail.
 FAILURE_REASONS = {
@@ -143,6 +148,10 @@ class TransferResult:
     repaired : bool
         The mapped line itself failed and the grasp is the nearest working line
         found by the repair search (``GraspTransferer(repair=...)``).
+    fallback : str or None
+        ``"full"`` when this is the whole-mesh transfer a segment-method transfer
+        fell back to (``transfer(..., fallback="full")``): the target mesh had no
+        segment in the source segment's cluster, or no transfer onto one worked.
     """
 
     source_grasp: Grasp
@@ -159,6 +168,7 @@ class TransferResult:
     path: str
     seconds: float
     repaired: bool = False
+    fallback: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -179,6 +189,7 @@ class TransferResult:
             "alignment": {"lcp": self.lcp, "rms": self.rms, "path": self.path},
             "seconds": self.seconds,
             "repaired": self.repaired,
+            "fallback": self.fallback,
         }
 
 
@@ -387,6 +398,7 @@ class GraspTransferer:
         method: str = "segment",
         targets: Iterable[tuple] | None = None,
         source_segment: int | None = None,
+        fallback: str | None = None,
     ) -> list[TransferResult]:
         """Transfer grasps of one source mesh to targets.
 
@@ -401,14 +413,23 @@ class GraspTransferer:
             or every other mesh (``"full"``; segment None).
         source_segment : int, optional
             Force the source segment (default: :meth:`segment_of` each grasp).
+        fallback : {None, "full"}
+            Not in the paper. With ``method="segment"`` and the default targets,
+            every other mesh that got no working transfer of a grasp — no segment
+            in its cluster, or every attempt failed — then gets the grasp's
+            whole-mesh transfer (``method="full"``, ``fallback="full"``), so no
+            mesh is left without an attempt. None (default): the paper's method.
 
         Returns
         -------
         list of TransferResult
-            One per (grasp, target), grasps in order, targets in order.
+            One per (grasp, target), grasps in order, targets in order (the
+            fallback transfers of a grasp after its segment transfers).
         """
         if method not in METHODS:
             raise ParameterError(f"method must be one of {METHODS}, got {method!r}")
+        if fallback not in FALLBACKS:
+            raise ParameterError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
         if isinstance(grasps, Grasp):
             grasps = [grasps]
         src = self.meshes[source_mesh]
@@ -434,7 +455,24 @@ class GraspTransferer:
             for tgt in tlist:
                 for i, res in zip(idx, self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, tgt, method), strict=True):
                     per_grasp.setdefault(i, []).append(res)
+        if fallback == "full" and method == "segment" and target_list is None:
+            self._fall_back_to_full(grasps, source_mesh, per_grasp)
         return [r for i in range(len(grasps)) for r in per_grasp.get(i, [])]
+
+    def _fall_back_to_full(
+        self, grasps: Sequence[Grasp], source_mesh: Hashable, per_grasp: dict[int, list[TransferResult]]
+    ) -> None:
+        """Whole-mesh transfers of every grasp onto each other mesh it did not reach."""
+        needs: dict[Hashable, list[int]] = {}
+        for i in range(len(grasps)):
+            served = {r.target_mesh for r in per_grasp.get(i, []) if r.ok}
+            for key in self.meshes:
+                if key != source_mesh and key not in served:
+                    needs.setdefault(key, []).append(i)
+        for key, idx in needs.items():
+            results = self._transfer_pair([grasps[i] for i in idx], source_mesh, None, (key, None), "full")
+            for i, res in zip(idx, results, strict=True):
+                per_grasp.setdefault(i, []).append(replace(res, fallback="full"))
 
     def _failure(self, g, reason, method, source_mesh, source_segment, target, alignment, seconds=0.0):
         return TransferResult(

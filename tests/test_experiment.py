@@ -67,6 +67,13 @@ def test_outputs_and_the_papers_columns(run):
     # the baseline attempts every pair once: its coverage is its success rate
     full_all = data["summary"]["all"]["full"]
     assert full_all["coverage"]["covered"] == full_all["successes"]
+    # the default fallback: every (grasp, other mesh) pair the segments did not serve got a
+    # whole-mesh attempt, so the segment method left no pair unattempted
+    seg_all = data["summary"]["all"]["segment"]
+    assert "not_attempted" not in seg_all["coverage"]["lost"]
+    assert seg_all["successes_fallback"] == sum(
+        1 for r in recs if r["method"] == "segment" and r["ok"] and r["fallback"] == "full")
+    assert "of which fallback" in report
 
 
 def test_resume_reuses_finished_categories_and_refuses_another_config(run):

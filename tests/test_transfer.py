@@ -203,3 +203,34 @@ def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
         GraspTransferer(meshes, contacts="segment", repair=4)
     with pytest.raises(ParameterError, match="contacts"):
         GraspTransferer(meshes, contacts="nearest")
+
+
+def test_fallback_reaches_a_mesh_the_cluster_does_not(mugs):
+    # mug 3's handle is in a cluster of its own: the segment method cannot reach mug 3
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    odd = mugs[3]
+    meshes[odd.name] = TransferMesh(odd.vertices, odd.faces, odd.labels, np.array([0, 2]))
+    grasps = [g for g in _handle_grasps(mugs[0], 16) if abs(g.axis[1]) > 0.9][:3]
+    tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
+    paper = tr.transfer(grasps, mugs[0].name)
+    assert {r.target_mesh for r in paper} == {m.name for m in mugs[1:3]}
+    assert all(r.fallback is None for r in paper)
+    served = tr.transfer(grasps, mugs[0].name, fallback="full")
+    extra = [r for r in served if r.fallback == "full"]
+    # every grasp gets a whole-mesh attempt on mug 3, after its segment transfers
+    assert [r.source_grasp for r in extra if r.target_mesh == odd.name] == grasps
+    for r in extra:
+        assert r.method == "full" and r.target_segment is None
+        # only meshes the grasp did not reach through its cluster
+        reached = {x.target_mesh for x in paper if x.source_grasp is r.source_grasp and x.ok}
+        assert r.target_mesh not in reached
+    # the segment transfers themselves are unchanged
+    assert [(r.target_mesh, r.reason) for r in served if r.fallback is None] == [
+        (r.target_mesh, r.reason) for r in paper]
+    ok = [r for r in extra if r.target_mesh == odd.name and r.ok]
+    assert ok, "the whole-mesh alignment of two mugs reaches the handle"
+    for r in ok:
+        assert meshes[odd.name].labels[r.grasp.c1.face] == 1 or meshes[odd.name].labels[r.grasp.c2.face] == 1
+    assert extra[0].to_dict()["fallback"] == "full"
+    with pytest.raises(ParameterError, match="fallback"):
+        tr.transfer(grasps, mugs[0].name, fallback="nearest")
