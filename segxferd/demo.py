@@ -23,11 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from sqlalchemy import select
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.datasets.synthetic import SyntheticMesh, make_category
 from segxferd.settings import Settings
-from segxferd.store.db import session_scope
+from segxferd.store.db import make_read_sessionmaker, session_scope
 from segxferd.store.jobs import enqueue
 from segxferd.store.models import Category, CategoryStatus
 from segxferd.store.repo import add_mesh, create_category
@@ -147,16 +148,19 @@ def watch_demo(
     stop = stop or threading.Event()
     deadline = time.monotonic() + timeout
     while not stop.is_set():
-        with factory() as session:
-            category = session.get(Category, category_id)
-            status = category.status if category is not None else None
-            if status == CategoryStatus.READY:
-                result = check_demo(session, category_id)
-                break
-            if status in (CategoryStatus.FAILED, None):
-                error = category.error if category is not None else "category deleted"
-                log.error("demo category %r was not processed: %s", DEMO_CATEGORY, error)
-                return None
+        try:
+            with factory() as session:
+                category = session.get(Category, category_id)
+                status = category.status if category is not None else None
+                if status == CategoryStatus.READY:
+                    result = check_demo(session, category_id)
+                    break
+                if status in (CategoryStatus.FAILED, None):
+                    error = category.error if category is not None else "category deleted"
+                    log.error("demo category %r was not processed: %s", DEMO_CATEGORY, error)
+                    return None
+        except OperationalError as exc:  # the database busy or briefly away: poll again
+            log.warning("demo check: database not readable yet (%s)", exc.orig)
         if time.monotonic() > deadline:
             log.error("demo category %r not processed after %.0f s", DEMO_CATEGORY, timeout)
             return None
@@ -178,10 +182,16 @@ def watch_demo(
 
 
 def start_demo(factory: sessionmaker[Session], settings: Settings | None = None) -> int:
-    """:func:`load_demo`, then :func:`watch_demo` in a daemon thread; returns the id."""
+    """:func:`load_demo`, then :func:`watch_demo` in a daemon thread; returns the id.
+
+    The watcher reads through a read-only session factory on the same engine, so its
+    polls never take SQLite's write lock from the worker.
+    """
     category_id = load_demo(factory, settings)
+    bind = factory.kw["bind"]
+    reader = make_read_sessionmaker(bind.execution_options(sqlite_begin_immediate=False))
     threading.Thread(
-        target=watch_demo, args=(factory, category_id), name="segxfer-demo-check", daemon=True
+        target=watch_demo, args=(reader, category_id), name="segxfer-demo-check", daemon=True
     ).start()
     return category_id
 

@@ -8,13 +8,14 @@ and names what differs, so a tampered result must be reported, not passed.
 from __future__ import annotations
 
 import logging
+import time
 
 import numpy as np
 import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from segxferd.demo import DEMO_CATEGORY, check_demo, load_demo, watch_demo
+from segxferd.demo import DEMO_CATEGORY, check_demo, load_demo, start_demo, watch_demo
 from segxferd.store.db import session_scope
 from segxferd.store.models import Category, Mesh, Segment
 from segxferd.workers import Worker
@@ -100,3 +101,17 @@ def test_unprocessed_or_failed_demo_is_reported(factory, caplog):
     with caplog.at_level(logging.ERROR, logger="segxferd.demo"):
         assert watch_demo(factory, category_id, timeout=5, poll=0.01) is None
     assert "segmentation blew up" in caplog.text
+
+
+def test_start_demo_checks_in_the_background_while_the_worker_writes(factory, caplog):
+    caplog.set_level(logging.INFO, logger="segxferd.demo")
+    category_id = start_demo(factory)  # the watcher polls (reading) from now on
+    worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=["segment_category"])
+    assert worker.run(max_jobs=1) == 1
+    deadline = time.monotonic() + 20
+    while "holds the handles" not in caplog.text and time.monotonic() < deadline:
+        time.sleep(0.05)
+    with factory() as session:
+        handles = check_demo(session, category_id).handle_cluster
+    assert f"cluster {handles} holds the handles" in caplog.text
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
