@@ -64,11 +64,9 @@ def psb_cups(root) -> tuple[CategoryInput, dict[str, np.ndarray], list[str]]:
         names.append(name)
         vertices.append(mesh.vertices)
         faces.append(mesh.faces)
-        tri = mesh.vertices[mesh.faces]
-        areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
         human = [seg[mesh.input_face_index]
                  for seg in load_human_segmentations(model, mesh.n_input_faces)]
-        handle = minor_part_of_two(human, areas)
+        handle = minor_part_of_two(human, mesh.face_areas)
         if handle is None:
             left_out.append(name)
             continue

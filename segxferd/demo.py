@@ -80,7 +80,7 @@ class DemoCheck:
 def check_demo(session: Session, category_id: int) -> DemoCheck:
     """Compare the processed demo category with the mugs' ground-truth parts.
 
-    Each mug must be in two segments, one mostly (over half its area's faces)
+    Each mug must be in two segments, one mostly (over half of its faces)
     handle and one mostly body; the category must have two clusters, one with
     every handle segment and the other with every body segment.
     """

@@ -879,7 +879,7 @@ def _delaunay_flips(vertices: np.ndarray, faces: np.ndarray, group: np.ndarray) 
     while stack:
         a, b = stack.pop()
         f, g = edge_face.get((a, b)), edge_face.get((b, a))
-        if f is None or g is None or group[f] == -1 or group[f] != group[g]:
+        if f is None or g is None or group[f] != group[g]:
             continue
         if _rotate_to(faces[f], a)[1] != b:
             a, b, f, g = b, a, g, f  # make f the face with the directed edge a -> b
