@@ -62,7 +62,7 @@ def test_upgrade_creates_exactly_the_models_tables(engine: Engine) -> None:
     with engine.connect() as conn:
         mc = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(mc, metadata) == []
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0005"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0006"
 
 
 def test_0002_adds_the_input_faces_and_keeps_older_rows(engine: Engine) -> None:

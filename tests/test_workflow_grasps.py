@@ -192,6 +192,56 @@ def test_propagate_grasps_job(factory: SM, mug_files) -> None:
     assert (_count(factory, Grasp), _count(factory, Transfer), _count(factory, Label)) == counts
 
 
+def _unclustered_handle(factory: SM, source_grasp: int, mesh_id: int) -> int:
+    """Take ``mesh_id``'s segment in the source grasp's cluster out of every cluster."""
+    with session_scope(factory) as s:
+        cluster_id = s.get(Segment, s.get(Grasp, source_grasp).segment_id).cluster_id
+        seg = s.scalars(
+            select(Segment)
+            .join(Segmentation, Segment.segmentation_id == Segmentation.id)
+            .where(Segmentation.mesh_id == mesh_id, Segment.cluster_id == cluster_id)
+        ).one()
+        seg.cluster_id = None
+        return seg.id
+
+
+@pytest.mark.parametrize("fallback", ["full", None])
+def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback) -> None:
+    """A mesh with no segment in the grasp's cluster gets the whole-mesh transfer,
+    recorded as a fallback, and it lands on that mesh's handle; ``fallback: null``
+    (the paper's method) leaves the mesh without an attempt."""
+    cat_id, mesh_ids = _processed(factory, mug_files)
+    if fallback is None:
+        with session_scope(factory) as s:
+            s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": None}}
+    gid = _add_human(factory, mesh_ids[0])
+    handle = _unclustered_handle(factory, gid, mesh_ids[2])
+
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [gid]})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    with factory() as s:
+        rows = s.scalars(select(Transfer).order_by(Transfer.target_mesh_id)).all()
+        assert [t.target_mesh_id for t in rows] == mesh_ids[1 : 3 if fallback else 2]
+        direct = rows[0]
+        assert (direct.method, direct.fallback, direct.reason) == ("segment", None, None)
+        if fallback is None:
+            return
+        back = rows[1]
+        assert (back.method, back.fallback, back.reason) == ("full", "full", None)
+        assert back.source_segment_id is None and back.target_segment_id is None
+        assert back.transform.shape == (4, 4) and 0 < back.lcp <= 1
+        res = back.result_grasp
+        assert res.mesh_id == mesh_ids[2] and res.parent_id == gid
+        # The whole-mesh alignment put the handle grasp on the target's handle.
+        assert res.segment_id == handle
+    assert job.result["transfers"] == 2 and job.result["succeeded"] == 2
+
+    again = _rerun(factory, job.id)
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["transfers"] == 0 and again.result["existing"] == 1
+    assert _count(factory, Transfer) == 2
+
+
 @pytest.mark.parametrize(
     ("payload", "needle"),
     [

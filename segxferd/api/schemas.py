@@ -274,6 +274,13 @@ class TransferOut(BaseModel):
     status: Literal["succeeded", "failed"]
     reason: str | None
     repaired: bool
+    fallback: str | None = Field(
+        default=None,
+        description=(
+            "what served a mesh the source grasp's cluster did not reach: 'full' = the "
+            "whole-mesh transfer (target_segment_id null); null = the paper's segment method"
+        ),
+    )
     seconds: float | None
     created_at: datetime
 

@@ -47,7 +47,7 @@ from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.replan import ReplanParams
 from segxfer.robustness import RobustnessParams
 from segxfer.sampling import SamplerParams
-from segxfer.transfer import GraspTransferer
+from segxfer.transfer import FALLBACKS, GraspTransferer
 from segxferd.store.models import Grasp, GraspKind, Mesh, Segment, Segmentation, Transfer
 from segxferd.store.repo import mesh_geometry
 
@@ -65,6 +65,7 @@ __all__ = [
     "grasp_row_to_library",
     "library_to_row_values",
     "mesh_segment_ids",
+    "served_meshes",
     "surface_tolerance",
     "write_transfers",
 ]
@@ -81,6 +82,8 @@ SURFACE_ATOL = 1e-5
 
 #: The transfer setting of the paper's experiment (:class:`segxfer.experiment.ExperimentConfig`).
 DEFAULT_TRANSFER = {"contacts": "jaws", "repair": 16}
+#: … and its fallback for the meshes a grasp's cluster does not reach.
+DEFAULT_FALLBACK = "full"
 
 
 # --------------------------------------------------------------------------- parameters
@@ -117,6 +120,11 @@ class GraspParams:
         (default 16 with ``"jaws"``, 0 with ``"segment"``), optional ``n_points``,
         ``repair_radius``, ``repair_angle`` and ``params`` (an
         :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``).
+    fallback : {"full", None}
+        ``params["transfer"]["fallback"]`` (default ``"full"``, as the experiment):
+        onto every mesh an original grasp's cluster gave no working grasp, its
+        whole-mesh transfer (:meth:`segxfer.transfer.GraspTransferer.transfer`);
+        ``null`` is the paper's segment method alone.
     replan : ReplanParams
         ``params["replan"]``.
     sampler : SamplerParams
@@ -127,6 +135,7 @@ class GraspParams:
     gripper: GripperSpec = field(default_factory=GripperSpec)
     robustness: RobustnessParams = field(default_factory=RobustnessParams)
     transfer: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_TRANSFER))
+    fallback: str | None = DEFAULT_FALLBACK
     replan: ReplanParams = field(default_factory=ReplanParams)
     sampler: SamplerParams = field(default_factory=SamplerParams)
 
@@ -184,7 +193,15 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
     sampler = _dataclass_params("sampler", SamplerParams, _section(params, "sampler"))
 
     raw = _section(params, "transfer")
-    allowed = {"contacts", "repair", "repair_radius", "repair_angle", "n_points", "alignment"}
+    allowed = {
+        "contacts",
+        "repair",
+        "repair_radius",
+        "repair_angle",
+        "n_points",
+        "alignment",
+        "fallback",
+    }
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise CategoryParamsError(
@@ -211,6 +228,11 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         if not isinstance(alignment, Mapping):
             raise CategoryParamsError("transfer.alignment", "must be an object")
         transfer["params"] = _dataclass_params("transfer.alignment", AlignmentParams, alignment)
+    fallback = raw.get("fallback", DEFAULT_FALLBACK)
+    if fallback not in FALLBACKS:
+        raise CategoryParamsError(
+            "transfer.fallback", f"must be one of {list(FALLBACKS)} (null: none), got {fallback!r}"
+        )
     try:  # the transferer's own checks (contact rule, repair needs jaws, ranges)
         GraspTransferer({}, gripper=gripper, seed=int(seed), **transfer)
     except (ParameterError, TypeError) as exc:
@@ -220,6 +242,7 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         gripper=gripper,
         robustness=robustness,
         transfer=transfer,
+        fallback=fallback,
         replan=replan,
         sampler=sampler,
     )
@@ -625,6 +648,11 @@ class TransferRecord:
     grasp : segxfer.grasp.Grasp or None
         The transferred grasp on the target mesh.
     robustness : float or None
+    fallback : str or None
+        What served a mesh the source's cluster did not reach (``"full"``), else None.
+    grasp_segment_id : int or None
+        The segment the transferred grasp lies on when ``target_segment_id`` is None
+        (a whole-mesh transfer): that of its first contact.
     """
 
     source_grasp_id: int
@@ -643,6 +671,8 @@ class TransferRecord:
     seconds: float
     grasp: LibraryGrasp | None = None
     robustness: float | None = None
+    fallback: str | None = None
+    grasp_segment_id: int | None = None
 
     @property
     def key(self) -> tuple[int, int, int | None, str]:
@@ -679,6 +709,23 @@ def existing_transfer_keys(
     return out
 
 
+def served_meshes(session: Session, source_grasp_ids: Sequence[int]) -> set[tuple[int, int]]:
+    """``(source_grasp_id, target_mesh_id)`` pairs with a stored successful transfer."""
+    out: set[tuple[int, int]] = set()
+    ids = sorted(set(int(i) for i in source_grasp_ids))
+    for start in range(0, len(ids), 500):
+        chunk = ids[start : start + 500]
+        out.update(
+            (int(a), int(b))
+            for a, b in session.execute(
+                select(Transfer.source_grasp_id, Transfer.target_mesh_id)
+                .where(Transfer.source_grasp_id.in_(chunk), Transfer.reason.is_(None))
+                .distinct()
+            )
+        )
+    return out
+
+
 def write_transfers(
     session: Session, records: Sequence[TransferRecord]
 ) -> tuple[list[Transfer], list[Grasp]]:
@@ -710,7 +757,9 @@ def write_transfers(
         if r.grasp is not None:
             grasps[k] = Grasp(
                 mesh_id=r.target_mesh_id,
-                segment_id=r.target_segment_id,
+                segment_id=(
+                    r.target_segment_id if r.target_segment_id is not None else r.grasp_segment_id
+                ),
                 kind=GraspKind.TRANSFERRED,
                 parent_id=r.source_grasp_id,
                 root_id=r.source_root_id,
@@ -740,6 +789,7 @@ def write_transfers(
                 path=r.path,
                 reason=r.reason,
                 repaired=bool(r.repaired),
+                fallback=r.fallback,
                 seconds=_finite_or_none(r.seconds),
             )
         )

@@ -397,6 +397,9 @@ class Transfer(Base):
     ``result_grasp_id`` is set), else a key of ``FAILURE_REASONS``; ``transform``
     ``(4, 4) float64`` source → target (NULL if no alignment); ``lcp``/``rms`` NULL
     where the library gives NaN; segment ids NULL for ``method="full"``.
+    ``fallback`` names what served a grasp whose cluster did not reach the target
+    mesh (``"full"``: the whole-mesh transfer, see
+    :meth:`segxfer.transfer.GraspTransferer.transfer`); NULL for the paper's method.
     Unique per (source grasp, target mesh, target segment, method), NULL segment
     included, so re-running a propagation adds no rows.
     """
@@ -439,6 +442,7 @@ class Transfer(Base):
     path: Mapped[str] = mapped_column(String(16))
     reason: Mapped[str | None] = mapped_column(String(32))
     repaired: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    fallback: Mapped[str | None] = mapped_column(String(16))
     seconds: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = _created_at()
 

@@ -301,6 +301,7 @@ def transfer_dict(t: Transfer) -> dict[str, Any]:
         "status": "succeeded" if t.reason is None else "failed",
         "reason": t.reason,
         "repaired": bool(t.repaired),
+        "fallback": t.fallback,
         "seconds": t.seconds,
         "created_at": t.created_at,
     }

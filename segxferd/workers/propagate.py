@@ -14,8 +14,13 @@ b. transfer of each to every other segment of its segment's cluster
    target segment) alignment is computed once (fanned out with
    :meth:`~segxfer.transfer.GraspTransferer.prefetch` through
    :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
+b'. with ``params.transfer.fallback = "full"`` (the default), onto every other
+   segmented mesh that has no successful transfer of the grasp — stored or from
+   step b (no segment in its cluster, or every attempt failed) — the whole-mesh
+   transfer (``method="full"``, target segment NULL, ``fallback="full"`` in the
+   row; the grasp lies on the segment of its first contact);
 c. robustness of each transferred grasp (seeded by the category seed, the source
-   grasp id and the target segment id);
+   grasp id and the target segment id, or the target mesh id for a fallback);
 d. with ``replan``, :func:`segxfer.replan.replan_grasp` of each, keeping the
    re-planned grasp when it scores higher on fresh samples (as the experiment does);
 e. one write transaction: a ``transfers`` row per attempt and a ``transferred``
@@ -24,7 +29,7 @@ e. one write transaction: a ``transfers`` row per attempt and a ``transferred``
    (:func:`segxferd.store.labels.inherit_labels`).
 
 Idempotent: only the targets without a ``transfers`` row for (source grasp, target
-mesh, target segment, ``"segment"``) are computed, so a re-run adds no rows; the
+mesh, target segment, method) are computed, so a re-run adds no rows; the
 seeds depend only on ids, so a partial earlier run and a full run agree.
 
 Returns ``{"grasps": n, "transfers": attempted, "succeeded": k, "failed_by_reason":
@@ -60,6 +65,7 @@ from segxferd.store.grasps import (
     existing_transfer_keys,
     grasp_params,
     grasp_row_to_library,
+    served_meshes,
     write_transfers,
 )
 from segxferd.store.labels import inherit_labels
@@ -91,14 +97,16 @@ log = logging.getLogger(__name__)
 
 #: The job kind.
 KIND = "propagate_grasps"
-#: Transfers are between matching segments (the paper's method).
+#: Transfers are between matching segments (the paper's method) …
 METHOD = "segment"
+#: … with the whole-mesh transfer as the fallback (``params.transfer.fallback``).
+FALLBACK_METHOD = "full"
 
 #: ``progress(fraction in [0, 1], message)``; :meth:`JobContext.progress` fits.
 Progress = Callable[[float, str], None]
 
 # Seed tags: one stream per random step, so no two steps share samples.
-_SOURCE_R, _TRANSFER_R, _REPLAN = 1, 2, 3
+_SOURCE_R, _TRANSFER_R, _REPLAN, _FALLBACK_R, _FALLBACK_REPLAN = 1, 2, 3, 4, 5
 
 
 class CategoryNotReadyError(RuntimeError):
@@ -206,6 +214,7 @@ class _Plan:
     meshes: dict[int, _MeshData]
     existing: set[tuple[int, int, int | None, str]]
     source_meshes: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    served: set[tuple[int, int]] = field(default_factory=set)  # (source id, mesh id) with a grasp
 
 
 def _load(
@@ -331,7 +340,8 @@ def _load_category(
     for mesh_id, segs in segments.items():
         if target_mesh_id is not None and mesh_id != target_mesh_id:
             continue
-        if any(c in clusters for _, _, c in segs):
+        # The fallback may reach every segmented mesh, not only those of the clusters.
+        if params.fallback is not None or any(c in clusters for _, _, c in segs):
             involved.add(mesh_id)
     meshes, geometry = load_mesh_data(session, involved, segments)
     sources = []
@@ -351,8 +361,10 @@ def _load_category(
             sid = int(data.segment_ids[src.segment_index])
             src.segment_id = sid if sid >= 0 else None
         sources.append(src)
-    existing = existing_transfer_keys(session, [s.id for s in sources])
-    return _Plan(category_id, params, sources, meshes, existing, geometry)
+    ids = [s.id for s in sources]
+    existing = existing_transfer_keys(session, ids)
+    served = served_meshes(session, ids) if params.fallback is not None else set()
+    return _Plan(category_id, params, sources, meshes, existing, geometry, served)
 
 
 # --------------------------------------------------------------------------- compute
@@ -372,15 +384,27 @@ class _Outcome:
     computed_alignments: int = 0
 
 
+def _segment_id(mesh: _MeshData, index: int | None) -> int | None:
+    if index is None:
+        return None
+    sid = int(mesh.segment_ids[index])
+    return sid if sid >= 0 else None
+
+
 def _record(src: _Source, res: TransferResult, plan: _Plan, contacts: str) -> TransferRecord:
     target = plan.meshes[int(res.target_mesh)]
     source = plan.meshes[src.mesh_id]
+    grasp_segment = None
+    if res.grasp is not None and res.target_segment is None:
+        grasp_segment = _segment_id(target, int(target.labels[res.grasp.c1.face]))
     return TransferRecord(
         source_grasp_id=src.id,
         source_root_id=src.root_id,
         target_mesh_id=int(res.target_mesh),
-        source_segment_id=int(source.segment_ids[res.source_segment]),
-        target_segment_id=int(target.segment_ids[res.target_segment]),
+        source_segment_id=_segment_id(source, res.source_segment),
+        target_segment_id=_segment_id(target, res.target_segment),
+        fallback=res.fallback,
+        grasp_segment_id=grasp_segment,
         method=res.method,
         contacts=contacts,
         reason=res.reason,
@@ -493,6 +517,9 @@ def _compute(
                 out.unattempted[res.reason or "unknown"] += 1  # off_segment: no target row
                 continue
             results.append((src, res))
+    if p.fallback is not None:
+        with fanout(settings) as n_jobs:
+            results.extend(_fallbacks(plan, transferer, results, target_mesh_id, n_jobs))
     report(0.7, f"{len(results)} transfers")
 
     # (c) robustness and (d) re-planning of the successes.
@@ -502,26 +529,28 @@ def _compute(
         record = _record(src, res, plan, p.contacts)
         if res.ok:
             target = plan.meshes[int(res.target_mesh)]
-            tseg_id = record.target_segment_id
             grasp = res.grasp
+            if res.target_segment is None:  # a fallback: seeded by the target mesh
+                r_seed = seeded(p.seed, _FALLBACK_R, src.id, res.target_mesh)
+                replan_seed = seeded(p.seed, _FALLBACK_REPLAN, src.id, res.target_mesh)
+                on = int(target.labels[grasp.c1.face])
+            else:
+                tseg_id = record.target_segment_id
+                r_seed = seeded(p.seed, _TRANSFER_R, src.id, tseg_id)
+                replan_seed = seeded(p.seed, _REPLAN, src.id, tseg_id)
+                on = res.target_segment
             r = float(
-                grasp_robustness(
-                    target.trimesh,
-                    [grasp],
-                    p.gripper,
-                    p.robustness,
-                    seed=seeded(p.seed, _TRANSFER_R, src.id, tseg_id),
-                )[0]
+                grasp_robustness(target.trimesh, [grasp], p.gripper, p.robustness, seed=r_seed)[0]
             )
             if replan:
                 rp = replan_grasp(
                     target.trimesh,
                     grasp,
                     p.gripper,
-                    np.flatnonzero(target.labels == res.target_segment),
+                    np.flatnonzero(target.labels == on),
                     p.replan,
                     p.robustness,
-                    seed=seeded(p.seed, _REPLAN, src.id, tseg_id),
+                    seed=replan_seed,
                 )
                 if rp.improved:
                     grasp, r = rp.grasp, float(rp.robustness_after)
@@ -532,6 +561,59 @@ def _compute(
                 report(0.7 + 0.25 * done / max(n_ok, 1), f"robustness {done}/{n_ok}")
         out.records.append(record)
     report(1.0, "computed")
+    return out
+
+
+def _fallbacks(
+    plan: _Plan,
+    transferer: GraspTransferer,
+    results: Sequence[tuple[_Source, TransferResult]],
+    target_mesh_id: int | None,
+    n_jobs: int,
+) -> list[tuple[_Source, TransferResult]]:
+    """Step b': whole-mesh transfers of each source onto the meshes it has no grasp on.
+
+    A mesh counts as served when a stored transfer or one of ``results`` put a
+    working grasp of the source on it; meshes with a stored fallback row are skipped
+    (idempotence). The whole-mesh alignments are computed with ``n_jobs`` workers.
+    """
+    served = set(plan.served)
+    served.update((src.id, int(res.target_mesh)) for src, res in results if res.ok)
+    groups: dict[tuple[int, tuple[int, ...]], list[_Source]] = {}
+    for src in plan.sources:
+        if src.mesh_id not in plan.meshes:
+            continue  # an unsegmented source mesh: it is not in the transferer
+        targets = tuple(
+            mesh_id
+            for mesh_id in plan.meshes
+            if mesh_id != src.mesh_id
+            and (target_mesh_id is None or mesh_id == target_mesh_id)
+            and (src.id, mesh_id) not in served
+            and (src.id, mesh_id, None, FALLBACK_METHOD) not in plan.existing
+        )
+        if targets:
+            groups.setdefault((src.mesh_id, targets), []).append(src)
+    pairs = [((m, None), (t, None)) for (m, targets) in groups for t in targets]
+    transferer.prefetch(pairs, n_jobs=n_jobs)
+    out: list[tuple[_Source, TransferResult]] = []
+    for (mesh_id, targets), members in groups.items():
+        by_identity = {id(s.grasp): s for s in members}
+        for res in transferer.transfer(
+            [s.grasp for s in members],
+            mesh_id,
+            method=FALLBACK_METHOD,
+            targets=[(t, None) for t in targets],
+        ):
+            out.append(
+                (by_identity[id(res.source_grasp)], dataclasses.replace(res, fallback="full"))
+            )
+    if pairs:
+        log.info(
+            "category %d: fallback to the whole mesh for %d (grasp, mesh) pairs, %d served",
+            plan.category_id,
+            sum(len(t) * len(m) for (_, t), m in groups.items()),
+            sum(res.ok for _, res in out),
+        )
     return out
 
 
