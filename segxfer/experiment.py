@@ -52,7 +52,7 @@ from segxfer.alignment import AlignmentParams
 from segxfer.errors import ParameterError
 from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams, replan_grasp
-from segxfer.robustness import RobustnessParams, grasp_robustness
+from segxfer.robustness import RobustnessParams, grasp_robustness, nominal_force_closure
 from segxfer.sampling import SamplerParams, sample_antipodal_grasps
 from segxfer.scale import DEFAULT_LONGEST_EXTENT, physical_scale
 from segxfer.segmentation import SegmentationParams, segment_category
@@ -231,14 +231,17 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         # Robustness of the successes, batched per target mesh.
         t0 = time.perf_counter()
         r_new = np.full(len(results), np.nan)
+        closed = np.zeros(len(results), dtype=bool)
         by_target: dict[str, list[int]] = {}
         for j, (_, _, res) in enumerate(results):
             if res.ok:
                 by_target.setdefault(res.target_mesh, []).append(j)
         for k, (target, idx) in enumerate(sorted(by_target.items())):
             progress(cat.name, f"robustness ({method})", k, len(by_target))
-            r_new[idx] = grasp_robustness(tms[target], [results[j][2].grasp for j in idx], config.gripper,
+            new = [results[j][2].grasp for j in idx]
+            r_new[idx] = grasp_robustness(tms[target], new, config.gripper,
                                           config.robustness, seed=_seed(config, cat.name, method, target, "R"))
+            closed[idx] = nominal_force_closure(tms[target], new, config.robustness)
         timing[f"robustness_{method}"] = time.perf_counter() - t0
         r_replan = np.full(len(results), np.nan)
         if config.replan:
@@ -275,6 +278,9 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                                                   and lab[res.grasp.c2.face] == res.target_segment)
                 rec["r_transfer"] = float(r_new[j])
                 rec["delta_r"] = float(r_new[j]) - r0
+                rec["force_closure"] = bool(closed[j])
+                rec.update(offset=float(res.offset), width_ratio=float(res.width_ratio),
+                           cone_angle=float(res.cone_angle))
                 if config.replan:
                     rec["r_replanned"] = float(r_replan[j])
                     rec["delta_r_replanned"] = float(r_replan[j]) - r0

@@ -152,6 +152,16 @@ class TransferResult:
         ``"full"`` when this is the whole-mesh transfer a segment-method transfer
         fell back to (``transfer(..., fallback="full")``): the target mesh had no
         segment in the source segment's cluster, or no transfer onto one worked.
+    offset : float
+        How far the target contacts lie from the mapped source contacts: the larger
+        of the two distances, as a fraction of the source grasp's width (NaN on
+        failure). Near 0 when the target holds material where the map puts it.
+    width_ratio : float
+        Target grasp width over source grasp width (NaN on failure).
+    cone_angle : float
+        Radians: the larger angle between a target contact's inward surface normal
+        and the jaw axis there (0 = perfectly antipodal; NaN on failure). A grasp
+        is in nominal force closure when it is within ``atan(mu)``.
     """
 
     source_grasp: Grasp
@@ -169,6 +179,9 @@ class TransferResult:
     seconds: float
     repaired: bool = False
     fallback: str | None = None
+    offset: float = float("nan")
+    width_ratio: float = float("nan")
+    cone_angle: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -190,6 +203,7 @@ class TransferResult:
             "seconds": self.seconds,
             "repaired": self.repaired,
             "fallback": self.fallback,
+            "fit": {"offset": self.offset, "width_ratio": self.width_ratio, "cone_angle": self.cone_angle},
         }
 
 
@@ -260,6 +274,7 @@ class GraspTransferer:
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._targets: dict[tuple, _Target] = {}
         self._alignments: dict[tuple, Alignment] = {}
+        self._normals: dict[Hashable, np.ndarray] = {}
 
     # -- caches ---------------------------------------------------------------
     def cloud(self, mesh: Hashable, segment: int | None) -> SegmentCloud:
@@ -511,8 +526,9 @@ class GraspTransferer:
         else:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
+        normals = self._face_normals(target[0])
         out = []
-        for g, (reason, pick, repaired) in zip(grasps, picks, strict=True):
+        for k, (g, (reason, pick, repaired)) in enumerate(zip(grasps, picks, strict=True)):
             secs = (time.perf_counter() - start) / n
             new = None
             if reason is None:
@@ -550,9 +566,19 @@ class GraspTransferer:
                     path=alignment.path,
                     seconds=secs,
                     repaired=repaired,
+                    **_fit(points.reshape(n, 2, 3)[k], mapped[k], new, normals),
                 )
             )
         return out
+
+    def _face_normals(self, mesh: Hashable) -> np.ndarray:
+        """(m, 3) float64 outward unit face normals of a mesh (cached)."""
+        if mesh not in self._normals:
+            m = self.meshes[mesh]
+            tri = np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)]
+            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            self._normals[mesh] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        return self._normals[mesh]
 
     def _segment_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
         """Per line ``mapped (n, 2, 3)``: (reason, ((face, point), (face, point))) on the target segment."""
@@ -638,6 +664,21 @@ class GraspTransferer:
             j = int(np.flatnonzero(good[i])[np.argmin(cost[i][good[i]])])
             f, p = faces[i, j], points[i, j]
             out[k] = (None, ((f[0], p[0]), (f[1], p[1])), True)
+
+
+def _fit(source: np.ndarray, mapped: np.ndarray, grasp: Grasp, normals: np.ndarray) -> dict:
+    """How well a transferred grasp fits its map: :class:`TransferResult`'s ``offset``,
+    ``width_ratio`` and ``cone_angle`` from the source contacts ``(2, 3)``, the mapped
+    contacts ``(2, 3)``, the target grasp and the target's face normals ``(m, 3)``."""
+    width = max(float(np.linalg.norm(source[1] - source[0])), 1e-300)
+    q = np.stack([grasp.c1.point, grasp.c2.point])
+    offset = float(np.linalg.norm(q - mapped, axis=1).max()) / width
+    axis = q[1] - q[0]
+    axis = axis / max(float(np.linalg.norm(axis)), 1e-300)
+    # Inward normals should point along +axis at c1 and -axis at c2.
+    cos = np.array([-normals[grasp.c1.face] @ axis, normals[grasp.c2.face] @ axis])
+    cone = float(np.arccos(np.clip(cos.min(), -1.0, 1.0)))
+    return {"offset": offset, "width_ratio": float(np.linalg.norm(q[1] - q[0])) / width, "cone_angle": cone}
 
 
 def _align_segments(

@@ -76,6 +76,8 @@ def test_transfer_onto_a_moved_copy_lands_on_the_moved_contacts(mugs):
     t = GraspTransferer(meshes, params=FAST, seed=1)
     grasps = _handle_grasps(shape, 6, seed=3)
     size = float(np.linalg.norm(np.ptp(shape.vertices, axis=0)))
+    normals = shape.to_trimesh().face_normals
+    same_faces = 0
     for method in ("segment", "full"):
         results = t.transfer(grasps, "a", method=method, targets=[("b", 1 if method == "segment" else None)])
         for g, r in zip(grasps, results, strict=True):
@@ -85,6 +87,35 @@ def test_transfer_onto_a_moved_copy_lands_on_the_moved_contacts(mugs):
             assert np.linalg.norm(r.grasp.c1.point - want1) < 0.01 * size
             assert np.linalg.norm(r.grasp.c2.point - want2) < 0.01 * size
             assert abs(r.grasp.width - g.width) < 0.01 * size
+            # The fit of the transferred grasp to its map: contacts where the map puts
+            # them, the same width, and the source's own contact angles.
+            assert r.offset < 0.05 and r.width_ratio == pytest.approx(1.0, abs=0.02)
+            if (r.grasp.c1.face, r.grasp.c2.face) == (g.c1.face, g.c2.face):
+                same_faces += 1
+                cos = min(-normals[g.c1.face] @ g.axis, normals[g.c2.face] @ g.axis)
+                assert r.cone_angle == pytest.approx(np.arccos(np.clip(cos, -1, 1)), abs=0.02)
+    assert same_faces >= len(grasps)  # (a contact may also land on a neighbouring face)
+
+
+def test_fit_is_nan_on_failure_and_wide_targets_show_in_the_width_ratio(mugs):
+    grasps = _handle_grasps(mugs[0], 3)
+    shape = mugs[0]
+    scaled = shape.vertices * 1.5  # the same mug, 1.5x larger
+    meshes = {
+        "a": TransferMesh(shape.vertices, shape.faces, shape.labels, np.array([0, 1])),
+        "b": TransferMesh(scaled, shape.faces, shape.labels, np.array([0, 1])),
+    }
+    results = GraspTransferer(meshes, params=FAST, seed=0).transfer(grasps, "a", targets=[("b", 1)])
+    assert sum(r.ok for r in results) >= 2
+    for r in results:
+        if r.ok:
+            assert r.width_ratio == pytest.approx(1.5, abs=0.05) and r.offset < 0.1
+            assert 0 <= r.cone_angle <= np.pi
+    gripper = GripperSpec(max_opening=1.2 * min(g.width for g in grasps))
+    wide = GraspTransferer(meshes, gripper=gripper, params=FAST, seed=0)
+    for r in wide.transfer(grasps, "a", targets=[("b", 1)]):
+        assert r.reason == "too_wide"
+        assert np.isnan(r.offset) and np.isnan(r.width_ratio) and np.isnan(r.cone_angle)
 
 
 def test_full_method_targets_every_other_mesh(mugs, transferer):
