@@ -421,8 +421,9 @@ def experiment(
     ] = "jaws",
     repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 16,
     fallback: Annotated[
-        str, typer.Option(help="Segment method: 'full' transfers onto every mesh its cluster did not reach "
-                               "by whole-mesh alignment; 'none' is the paper's method alone.")
+        str, typer.Option(help="Segment method, onto every mesh its cluster did not reach: 'full' the "
+                               "whole-mesh transfer; 'nearest' first the segment nearest in D2, then the "
+                               "whole mesh; 'none' is the paper's method alone.")
     ] = "full",
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""

@@ -116,11 +116,12 @@ class ExperimentConfig:
         How target contacts are chosen (:class:`segxfer.transfer.GraspTransferer`):
         by closing the jaws along the mapped line on the target mesh (at least one
         contact on the target segment), or on the target segment alone.
-    fallback : {"full", None}
-        Not in the paper: for the segment method, a whole-mesh transfer onto every
-        mesh a grasp did not reach through its cluster
-        (:meth:`segxfer.transfer.GraspTransferer.transfer`); None is the paper's
-        segment method alone.
+    fallback : {"full", "nearest", None}
+        Not in the paper: for the segment method, onto every mesh a grasp did not
+        reach through its cluster, the whole-mesh transfer (``"full"``), or first
+        the transfer onto that mesh's segment nearest in D2 descriptor and then
+        the whole mesh (``"nearest"``; :meth:`segxfer.transfer.GraspTransferer.transfer`);
+        None is the paper's segment method alone.
     """
 
     sources: int = 5
@@ -195,7 +196,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     clusters = np.asarray(cluster_segments(X, mesh_index=mesh_index, seed=config.seed).labels)
     labels = [np.asarray(s.labels, dtype=np.int64) for s in seg.meshes]
     meshes = {
-        cat.names[i]: TransferMesh(scaled[i], faces[i], labels[i], clusters[mesh_index == i]) for i in range(n)
+        cat.names[i]: TransferMesh(scaled[i], faces[i], labels[i], clusters[mesh_index == i],
+                                   descriptors=X[mesh_index == i]) for i in range(n)
     }
     tms = {k: trimesh.Trimesh(m.vertices, m.faces, process=False) for k, m in meshes.items()}
     progress(cat.name, "segment", 1, 1)

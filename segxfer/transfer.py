@@ -75,8 +75,10 @@ METHODS = ("segment", "full")
 CONTACT_RULES = ("segment", "jaws")
 
 #: What a segment-method transfer falls back to for a mesh it did not reach
-#: (``GraspTransferer.transfer(..., fallback=...)``); None is the paper's method.
-FALLBACKS = (None, "full")
+#: (``GraspTransferer.transfer(..., fallback=...)``): ``"full"`` the whole mesh,
+#: ``"nearest"`` first the target segment nearest in D2 descriptor, then the whole
+#: mesh; None is the paper's method.
+FALLBACKS = (None, "full", "nearest")
 
 #: Why a transfer can fail.
 FAILURE_REASONS = {
@@ -103,6 +105,9 @@ class TransferMesh:
         Segment of each face (needed for ``method="segment"``).
     clusters : (s,) int64 or None
         Cluster of each segment (needed to find the target segments).
+    descriptors : (s, d) float64 or None
+        D2 descriptor of each segment (:mod:`segxfer.d2`; needed for
+        ``fallback="nearest"``).
     surface : trimesh.Trimesh or None
         The same mesh as a trimesh, when the caller already has one: its ray
         accelerator and cached properties are then shared instead of rebuilt.
@@ -113,6 +118,7 @@ class TransferMesh:
     labels: np.ndarray | None = None
     clusters: np.ndarray | None = None
     surface: trimesh.Trimesh | None = None
+    descriptors: np.ndarray | None = None
 
     def segment_faces(self, segment: int | None) -> np.ndarray:
         """(f,) int64 faces of a segment (all faces for None)."""
@@ -149,9 +155,11 @@ class TransferResult:
         The mapped line itself failed and the grasp is the nearest working line
         found by the repair search (``GraspTransferer(repair=...)``).
     fallback : str or None
-        ``"full"`` when this is the whole-mesh transfer a segment-method transfer
-        fell back to (``transfer(..., fallback="full")``): the target mesh had no
-        segment in the source segment's cluster, or no transfer onto one worked.
+        Set when a segment-method transfer fell back to this one
+        (``transfer(..., fallback=...)``) because the target mesh had no segment
+        in the source segment's cluster, or no transfer onto one worked:
+        ``"nearest"`` onto the target's segment nearest in D2 descriptor,
+        ``"full"`` the whole-mesh transfer.
     offset : float
         How far the target contacts lie from the mapped source contacts: the larger
         of the two distances, as a fraction of the source grasp's width (NaN on
@@ -428,12 +436,16 @@ class GraspTransferer:
             or every other mesh (``"full"``; segment None).
         source_segment : int, optional
             Force the source segment (default: :meth:`segment_of` each grasp).
-        fallback : {None, "full"}
+        fallback : {None, "full", "nearest"}
             Not in the paper. With ``method="segment"`` and the default targets,
             every other mesh that got no working transfer of a grasp — no segment
-            in its cluster, or every attempt failed — then gets the grasp's
-            whole-mesh transfer (``method="full"``, ``fallback="full"``), so no
-            mesh is left without an attempt. None (default): the paper's method.
+            in its cluster, or every attempt failed — then gets more attempts, so
+            no mesh is left without one: ``"nearest"`` first the transfer onto
+            that mesh's segment nearest the source segment in D2 descriptor (not
+            tried yet; ``fallback="nearest"``, needs ``TransferMesh.descriptors``),
+            then, if that fails too, for both: the grasp's whole-mesh transfer
+            (``method="full"``, ``fallback="full"``). None (default): the paper's
+            method.
 
         Returns
         -------
@@ -470,21 +482,69 @@ class GraspTransferer:
             for tgt in tlist:
                 for i, res in zip(idx, self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, tgt, method), strict=True):
                     per_grasp.setdefault(i, []).append(res)
-        if fallback == "full" and method == "segment" and target_list is None:
+        if fallback is not None and method == "segment" and target_list is None:
+            if fallback == "nearest":
+                self._fall_back_to_nearest(grasps, source_mesh, per_grasp, source_segment)
             self._fall_back_to_full(grasps, source_mesh, per_grasp)
         return [r for i in range(len(grasps)) for r in per_grasp.get(i, [])]
+
+    def _unserved(self, n: int, source_mesh: Hashable, per_grasp: dict[int, list[TransferResult]],
+                  by_segment: bool = False) -> dict:
+        """``{mesh: [grasp index, ...]}``: the other meshes each grasp has no working
+        transfer on (with ``by_segment``, only grasps that have a source segment)."""
+        needs: dict[Hashable, list[int]] = {}
+        for i in range(n):
+            results = per_grasp.get(i, [])
+            if by_segment and any(r.reason in ("off_segment", "no_segment") for r in results):
+                continue
+            served = {r.target_mesh for r in results if r.ok}
+            for key in self.meshes:
+                if key != source_mesh and key not in served:
+                    needs.setdefault(key, []).append(i)
+        return needs
+
+    def nearest_segment(self, mesh: Hashable, segment: int, target_mesh: Hashable,
+                        exclude: Iterable[int] = ()) -> int | None:
+        """The segment of ``target_mesh`` nearest segment ``segment`` of ``mesh`` in D2
+        descriptor (Euclidean), leaving out ``exclude``; None without descriptors."""
+        src, tgt = self.meshes[mesh], self.meshes[target_mesh]
+        if src.descriptors is None or tgt.descriptors is None or tgt.labels is None:
+            return None
+        d = np.linalg.norm(np.asarray(tgt.descriptors) - np.asarray(src.descriptors)[segment], axis=1)
+        d[[s for s in exclude if 0 <= s < len(d)]] = np.inf
+        present = np.zeros(len(d), dtype=bool)
+        present[np.unique(tgt.labels)[np.unique(tgt.labels) < len(d)]] = True
+        d[~present] = np.inf
+        best = int(np.argmin(d))
+        return best if np.isfinite(d[best]) else None
+
+    def _fall_back_to_nearest(
+        self,
+        grasps: Sequence[Grasp],
+        source_mesh: Hashable,
+        per_grasp: dict[int, list[TransferResult]],
+        source_segment: int | None,
+    ) -> None:
+        """Transfers onto the nearest not yet tried segment of each mesh a grasp did not reach."""
+        needs = self._unserved(len(grasps), source_mesh, per_grasp, by_segment=True)
+        jobs: dict[tuple, list[int]] = {}
+        for key, idx in needs.items():
+            for i in idx:
+                seg = self.segment_of(source_mesh, grasps[i]) if source_segment is None else source_segment
+                tried = {r.target_segment for r in per_grasp.get(i, []) if r.target_mesh == key}
+                near = self.nearest_segment(source_mesh, seg, key, exclude=tried)
+                if near is not None:
+                    jobs.setdefault((seg, key, near), []).append(i)
+        for (seg, key, near), idx in jobs.items():
+            results = self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, (key, near), "segment")
+            for i, res in zip(idx, results, strict=True):
+                per_grasp.setdefault(i, []).append(replace(res, fallback="nearest"))
 
     def _fall_back_to_full(
         self, grasps: Sequence[Grasp], source_mesh: Hashable, per_grasp: dict[int, list[TransferResult]]
     ) -> None:
         """Whole-mesh transfers of every grasp onto each other mesh it did not reach."""
-        needs: dict[Hashable, list[int]] = {}
-        for i in range(len(grasps)):
-            served = {r.target_mesh for r in per_grasp.get(i, []) if r.ok}
-            for key in self.meshes:
-                if key != source_mesh and key not in served:
-                    needs.setdefault(key, []).append(i)
-        for key, idx in needs.items():
+        for key, idx in self._unserved(len(grasps), source_mesh, per_grasp).items():
             results = self._transfer_pair([grasps[i] for i in idx], source_mesh, None, (key, None), "full")
             for i, res in zip(idx, results, strict=True):
                 per_grasp.setdefault(i, []).append(replace(res, fallback="full"))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
@@ -264,4 +266,32 @@ def test_fallback_reaches_a_mesh_the_cluster_does_not(mugs):
         assert meshes[odd.name].labels[r.grasp.c1.face] == 1 or meshes[odd.name].labels[r.grasp.c2.face] == 1
     assert extra[0].to_dict()["fallback"] == "full"
     with pytest.raises(ParameterError, match="fallback"):
-        tr.transfer(grasps, mugs[0].name, fallback="nearest")
+        tr.transfer(grasps, mugs[0].name, fallback="closest")
+
+
+def test_nearest_fallback_tries_the_nearest_segment_in_d2_before_the_whole_mesh(mugs):
+    # As above, mug 3's handle in a cluster of its own; descriptors (s, 2) put each
+    # mesh's handle near the others' handles.
+    descriptors = np.array([[1.0, 0.0], [0.0, 1.0]])
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1]), descriptors=descriptors)
+              for m in mugs}
+    odd = mugs[3]
+    meshes[odd.name] = TransferMesh(odd.vertices, odd.faces, odd.labels, np.array([0, 2]),
+                                    descriptors=np.array([[0.9, 0.1], [0.2, 0.8]]))
+    grasps = [g for g in _handle_grasps(mugs[0], 16) if abs(g.axis[1]) > 0.9][:3]
+    tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
+    assert tr.nearest_segment(mugs[0].name, 1, odd.name) == 1
+    assert tr.nearest_segment(mugs[0].name, 1, odd.name, exclude=[1]) == 0
+    results = tr.transfer(grasps, mugs[0].name, fallback="nearest")
+    on_odd = [r for r in results if r.target_mesh == odd.name]
+    near = [r for r in on_odd if r.fallback == "nearest"]
+    assert [r.source_grasp for r in near] == grasps
+    assert all(r.method == "segment" and r.source_segment == 1 and r.target_segment == 1 for r in near)
+    assert all(r.ok for r in near), [r.reason for r in near]
+    # Served by the nearest segment: no whole-mesh attempt on mug 3.
+    assert not [r for r in on_odd if r.fallback == "full"]
+    # Without descriptors "nearest" has nothing to go on: straight to the whole mesh.
+    bare = {k: replace(m, descriptors=None) for k, m in meshes.items()}
+    plain = GraspTransferer(bare, params=FAST, seed=0, contacts="jaws").transfer(
+        grasps, mugs[0].name, fallback="nearest")
+    assert {r.fallback for r in plain if r.target_mesh == odd.name} == {"full"}

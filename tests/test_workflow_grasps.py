@@ -205,15 +205,16 @@ def _unclustered_handle(factory: SM, source_grasp: int, mesh_id: int) -> int:
         return seg.id
 
 
-@pytest.mark.parametrize("fallback", ["full", None])
+@pytest.mark.parametrize("fallback", ["full", "nearest", None])
 def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback) -> None:
-    """A mesh with no segment in the grasp's cluster gets the whole-mesh transfer,
-    recorded as a fallback, and it lands on that mesh's handle; ``fallback: null``
-    (the paper's method) leaves the mesh without an attempt."""
+    """A mesh with no segment in the grasp's cluster gets the whole-mesh transfer
+    (or with "nearest", first its segment nearest in D2), recorded as a fallback,
+    and it lands on that mesh's handle; ``fallback: null`` (the paper's method)
+    leaves the mesh without an attempt."""
     cat_id, mesh_ids = _processed(factory, mug_files)
-    if fallback is None:
+    if fallback != "full":
         with session_scope(factory) as s:
-            s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": None}}
+            s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": fallback}}
     gid = _add_human(factory, mesh_ids[0])
     handle = _unclustered_handle(factory, gid, mesh_ids[2])
 
@@ -227,8 +228,13 @@ def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback
         if fallback is None:
             return
         back = rows[1]
-        assert (back.method, back.fallback, back.reason) == ("full", "full", None)
-        assert back.source_segment_id is None and back.target_segment_id is None
+        if fallback == "nearest":
+            # The handle is the mesh's segment nearest the source handle in D2.
+            assert (back.method, back.fallback, back.reason) == ("segment", "nearest", None)
+            assert back.target_segment_id == handle
+        else:
+            assert (back.method, back.fallback, back.reason) == ("full", "full", None)
+            assert back.source_segment_id is None and back.target_segment_id is None
         assert back.transform.shape == (4, 4) and 0 < back.lcp <= 1
         res = back.result_grasp
         assert res.mesh_id == mesh_ids[2] and res.parent_id == gid

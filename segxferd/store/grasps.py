@@ -120,11 +120,13 @@ class GraspParams:
         (default 16 with ``"jaws"``, 0 with ``"segment"``), optional ``n_points``,
         ``repair_radius``, ``repair_angle`` and ``params`` (an
         :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``).
-    fallback : {"full", None}
+    fallback : {"full", "nearest", None}
         ``params["transfer"]["fallback"]`` (default ``"full"``, as the experiment):
         onto every mesh an original grasp's cluster gave no working grasp, its
-        whole-mesh transfer (:meth:`segxfer.transfer.GraspTransferer.transfer`);
-        ``null`` is the paper's segment method alone.
+        whole-mesh transfer, or (``"nearest"``) first the transfer onto that mesh's
+        segment nearest in D2 and then the whole mesh
+        (:meth:`segxfer.transfer.GraspTransferer.transfer`); ``null`` is the
+        paper's segment method alone.
     replan : ReplanParams
         ``params["replan"]``.
     sampler : SamplerParams

@@ -14,11 +14,14 @@ b. transfer of each to every other segment of its segment's cluster
    target segment) alignment is computed once (fanned out with
    :meth:`~segxfer.transfer.GraspTransferer.prefetch` through
    :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
-b'. with ``params.transfer.fallback = "full"`` (the default), onto every other
+b'. with ``params.transfer.fallback`` set (default ``"full"``), onto every other
    segmented mesh that has no successful transfer of the grasp — stored or from
-   step b (no segment in its cluster, or every attempt failed) — the whole-mesh
-   transfer (``method="full"``, target segment NULL, ``fallback="full"`` in the
-   row; the grasp lies on the segment of its first contact);
+   step b (no segment in its cluster, or every attempt failed): with ``"nearest"``
+   first the transfer onto that mesh's segment nearest the source segment in D2
+   descriptor, not tried yet (``fallback="nearest"`` in the row); then, where the
+   mesh is still not served, the whole-mesh transfer (``method="full"``, target
+   segment NULL, ``fallback="full"``; the grasp lies on the segment of its first
+   contact);
 c. robustness of each transferred grasp (seeded by the category seed, the source
    grasp id and the target segment id, or the target mesh id for a fallback);
 d. with ``replan``, :func:`segxfer.replan.replan_grasp` of each, keeping the
@@ -195,6 +198,7 @@ class _MeshData:
     labels: np.ndarray  # (m,) int64
     segment_ids: np.ndarray  # (s,) int64 row id per segment index (-1: none)
     cluster_ids: np.ndarray  # (s,) int64 cluster row id per segment index (-1: unclustered)
+    descriptors: np.ndarray | None = None  # (s, d) float64 D2 descriptor per segment index
     _trimesh: trimesh.Trimesh | None = field(default=None, repr=False)
 
     @property
@@ -294,6 +298,15 @@ def load_mesh_data(
             )
         ).all()
     )
+    descriptors: dict[int, dict[int, np.ndarray]] = {}
+    for mesh_id, index, descriptor in session.execute(
+        select(Segmentation.mesh_id, Segment.index, Segment.descriptor)
+        .join(Segment, Segment.segmentation_id == Segmentation.id)
+        .where(Segmentation.mesh_id.in_(mesh_ids))
+    ):
+        descriptors.setdefault(int(mesh_id), {})[int(index)] = np.asarray(
+            descriptor, dtype=np.float64
+        )
     meshes: dict[int, _MeshData] = {}
     geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for m in mesh_rows:
@@ -307,8 +320,27 @@ def load_mesh_data(
         cluster_ids = np.full(n, -1, dtype=np.int64)
         for i, s, c in segments[m.id]:
             segment_ids[i], cluster_ids[i] = s, c
-        meshes[m.id] = _MeshData(vertices, faces, labels, segment_ids, cluster_ids)
+        meshes[m.id] = _MeshData(
+            vertices,
+            faces,
+            labels,
+            segment_ids,
+            cluster_ids,
+            _descriptor_matrix(descriptors.get(m.id), n),
+        )
     return meshes, geometry
+
+
+def _descriptor_matrix(by_index: Mapping[int, np.ndarray] | None, n: int) -> np.ndarray | None:
+    """(n, d) float64 descriptors by segment index (rows of missing segments +inf), or None."""
+    if not by_index:
+        return None
+    d = len(next(iter(by_index.values())))
+    out = np.full((n, d), np.inf)
+    for i, row in by_index.items():
+        if i < n and len(row) == d:
+            out[i] = row
+    return out
 
 
 def _load_category(
@@ -457,7 +489,14 @@ def _compute(
     # (b) targets still missing, and their alignments.
     transferer: GraspTransferer = p.transferer(
         {
-            k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids, surface=m.trimesh)
+            k: TransferMesh(
+                m.vertices,
+                m.faces,
+                m.labels,
+                m.cluster_ids,
+                surface=m.trimesh,
+                descriptors=m.descriptors,
+            )
             for k, m in plan.meshes.items()
         }
     )
@@ -571,31 +610,78 @@ def _fallbacks(
     target_mesh_id: int | None,
     n_jobs: int,
 ) -> list[tuple[_Source, TransferResult]]:
-    """Step b': whole-mesh transfers of each source onto the meshes it has no grasp on.
+    """Step b': the fallback transfers of each source onto the meshes it has no grasp on.
 
     A mesh counts as served when a stored transfer or one of ``results`` put a
-    working grasp of the source on it; meshes with a stored fallback row are skipped
-    (idempotence). The whole-mesh alignments are computed with ``n_jobs`` workers.
+    working grasp of the source on it. ``"nearest"`` first tries the mesh's segment
+    nearest the source segment in D2 (not tried before, by a stored row or in
+    ``results``); then every mesh still not served, without a stored whole-mesh row
+    (idempotence), gets the whole-mesh transfer, its alignments computed with
+    ``n_jobs`` workers.
     """
     served = set(plan.served)
-    served.update((src.id, int(res.target_mesh)) for src, res in results if res.ok)
-    groups: dict[tuple[int, tuple[int, ...]], list[_Source]] = {}
-    for src in plan.sources:
+    tried: set[tuple[int, int, int]] = set()  # (source id, mesh id, segment index)
+    for src, res in results:
+        tried.add((src.id, int(res.target_mesh), int(res.target_segment)))
+        if res.ok:
+            served.add((src.id, int(res.target_mesh)))
+    index_of = {
+        (mesh_id, int(sid)): i
+        for mesh_id, m in plan.meshes.items()
+        for i, sid in enumerate(m.segment_ids)
+        if sid >= 0
+    }
+    for source_id, mesh_id, segment_id, method in plan.existing:
+        if method == METHOD and segment_id is not None and (mesh_id, segment_id) in index_of:
+            tried.add((source_id, mesh_id, index_of[(mesh_id, segment_id)]))
+
+    def unserved(src: _Source) -> list[int]:
         if src.mesh_id not in plan.meshes:
-            continue  # an unsegmented source mesh: it is not in the transferer
-        targets = tuple(
+            return []  # an unsegmented source mesh: it is not in the transferer
+        return [
             mesh_id
             for mesh_id in plan.meshes
             if mesh_id != src.mesh_id
             and (target_mesh_id is None or mesh_id == target_mesh_id)
             and (src.id, mesh_id) not in served
-            and (src.id, mesh_id, None, FALLBACK_METHOD) not in plan.existing
+        ]
+
+    out: list[tuple[_Source, TransferResult]] = []
+    if plan.params.fallback == "nearest":
+        near: dict[tuple[int, int, int, int], list[_Source]] = {}
+        for src in plan.sources:
+            if src.segment_index is None:
+                continue
+            for mesh_id in unserved(src):
+                done = {i for s, m, i in tried if s == src.id and m == mesh_id}
+                seg = transferer.nearest_segment(
+                    src.mesh_id, src.segment_index, mesh_id, exclude=done
+                )
+                if seg is not None and plan.meshes[mesh_id].segment_ids[seg] >= 0:
+                    near.setdefault((src.mesh_id, src.segment_index, mesh_id, seg), []).append(src)
+        for (mesh_id, segment, target, seg), members in near.items():
+            by_identity = {id(s.grasp): s for s in members}
+            for res in transferer.transfer(
+                [s.grasp for s in members],
+                mesh_id,
+                method=METHOD,
+                targets=[(target, seg)],
+                source_segment=segment,
+            ):
+                src = by_identity[id(res.source_grasp)]
+                out.append((src, dataclasses.replace(res, fallback="nearest")))
+                if res.ok:
+                    served.add((src.id, target))
+
+    groups: dict[tuple[int, tuple[int, ...]], list[_Source]] = {}
+    for src in plan.sources:
+        targets = tuple(
+            m for m in unserved(src) if (src.id, m, None, FALLBACK_METHOD) not in plan.existing
         )
         if targets:
             groups.setdefault((src.mesh_id, targets), []).append(src)
     pairs = [((m, None), (t, None)) for (m, targets) in groups for t in targets]
     transferer.prefetch(pairs, n_jobs=n_jobs)
-    out: list[tuple[_Source, TransferResult]] = []
     for (mesh_id, targets), members in groups.items():
         by_identity = {id(s.grasp): s for s in members}
         for res in transferer.transfer(
@@ -607,11 +693,12 @@ def _fallbacks(
             out.append(
                 (by_identity[id(res.source_grasp)], dataclasses.replace(res, fallback="full"))
             )
-    if pairs:
+    if out:
         log.info(
-            "category %d: fallback to the whole mesh for %d (grasp, mesh) pairs, %d served",
+            "category %d: %d fallback transfers (%s), %d served",
             plan.category_id,
-            sum(len(t) * len(m) for (_, t), m in groups.items()),
+            len(out),
+            plan.params.fallback,
             sum(res.ok for _, res in out),
         )
     return out
