@@ -425,6 +425,10 @@ def experiment(
                                "whole-mesh transfer; 'nearest' first the segment nearest in D2, then the "
                                "whole mesh; 'none' is the paper's method alone.")
     ] = "full",
+    closure: Annotated[
+        bool, typer.Option("--closure/--no-closure",
+                           help="A transferred grasp must be in force closure (the repair seeks one that is).")
+    ] = False,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -434,7 +438,7 @@ def experiment(
         config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
                                   longest_extent=longest, jobs=jobs, contacts=contacts,
                                   repair=repair if contacts == "jaws" else 0,
-                                  fallback=None if fallback == "none" else fallback,
+                                  fallback=None if fallback == "none" else fallback, closure=closure,
                                   gripper=GripperSpec(max_opening=max_opening))
         if synthetic:
             from segxfer.datasets.synthetic import make_category

@@ -122,6 +122,11 @@ class ExperimentConfig:
         the transfer onto that mesh's segment nearest in D2 descriptor and then
         the whole mesh (``"nearest"``; :meth:`segxfer.transfer.GraspTransferer.transfer`);
         None is the paper's segment method alone.
+    closure : bool
+        Not in the paper: a transferred grasp must be in force closure at its
+        contacts (friction ``robustness.friction_mean``), the repair search
+        looking for the nearest line whose grasp is (``GraspTransferer(closure=...)``;
+        needs ``contacts="jaws"``). Both methods.
     """
 
     sources: int = 5
@@ -133,6 +138,7 @@ class ExperimentConfig:
     contacts: str = "jaws"
     repair: int = 16
     fallback: str | None = "full"
+    closure: bool = False
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -151,6 +157,8 @@ class ExperimentConfig:
             raise ParameterError(f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}")
         if self.repair and self.contacts != "jaws":
             raise ParameterError("ExperimentConfig.repair needs contacts='jaws'")
+        if self.closure and self.contacts != "jaws":
+            raise ParameterError("ExperimentConfig.closure needs contacts='jaws'")
         from segxfer.transfer import FALLBACKS
 
         if self.fallback not in FALLBACKS:
@@ -222,7 +230,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     for method in METHODS:
         t0 = time.perf_counter()
         tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed,
-                             contacts=config.contacts, repair=config.repair)
+                             contacts=config.contacts, repair=config.repair,
+                             closure=config.robustness.friction_mean if config.closure else None)
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))
@@ -348,7 +357,9 @@ def coverage(records: Sequence[dict], categories: Sequence[dict], method: str) -
     Returns
     -------
     dict
-        ``pairs``, ``covered``, ``coverage`` (None without pairs) and ``lost``:
+        ``pairs``, ``covered``, ``coverage`` (None without pairs), ``covered_closure``
+        and ``coverage_closure`` (pairs with a successful transfer in nominal force
+        closure on the target, where the records say — ``force_closure``) and ``lost``:
         reason -> uncovered pairs, where the reason is :data:`NOT_ATTEMPTED` or the
         most frequent failure reason among the pair's attempts (ties in the order
         of :data:`segxfer.transfer.FAILURE_REASONS`).
@@ -360,7 +371,7 @@ def coverage(records: Sequence[dict], categories: Sequence[dict], method: str) -
     for r in records:
         if r["method"] == method and r["target"] != r["source"]:
             attempts.setdefault((r["category"], r["source"], r["grasp"], r["target"]), []).append(r)
-    pairs = covered = 0
+    pairs = covered = closed = 0
     lost: dict[str, int] = {}
     for cat in categories:
         for source, n_grasps in cat["grasps_per_source"].items():
@@ -372,6 +383,7 @@ def coverage(records: Sequence[dict], categories: Sequence[dict], method: str) -
                     tried = attempts.get((cat["category"], source, grasp, target), [])
                     if any(r["ok"] for r in tried):
                         covered += 1
+                        closed += any(r["ok"] and r.get("force_closure") for r in tried)
                         continue
                     if not tried:
                         reason = NOT_ATTEMPTED
@@ -385,6 +397,8 @@ def coverage(records: Sequence[dict], categories: Sequence[dict], method: str) -
         "pairs": pairs,
         "covered": covered,
         "coverage": covered / pairs if pairs else None,
+        "covered_closure": closed,
+        "coverage_closure": closed / pairs if pairs else None,
         "lost": dict(sorted(lost.items(), key=lambda kv: -kv[1])),
     }
 
@@ -457,7 +471,9 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             "Coverage = share of (source grasp, other mesh of the category) pairs where that mesh got "
             "at least one successful transfer — what a user counts; the success rate (the paper's "
             "figure) divides by attempted transfers only, and the segment method attempts none onto a "
-            "mesh with no segment in the source segment's cluster.",
+            "mesh with no segment in the source segment's cluster. *In closure*: the same, counting "
+            "only transfers whose grasp is in force closure at its own contacts on the target "
+            f"(friction {config.robustness.friction_mean}) — a grasp that can hold at all.",
             "",
         ]
     with_fallback = config.fallback is not None
@@ -469,10 +485,10 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             "method alone.",
             "",
         ]
-    head = "| category | method |" + (" coverage |" if with_coverage else "") + (
+    head = "| category | method |" + (" coverage | in closure |" if with_coverage else "") + (
         " attempts | successes |" + (" of which fallback |" if with_fallback else "")
         + " success rate | without repair | both on segment | mean ΔR | sd ΔR |")
-    sep = "|---|---|" + ("---|" if with_coverage else "") + ("---|" if with_fallback else "") + (
+    sep = "|---|---|" + ("---|---|" if with_coverage else "") + ("---|" if with_fallback else "") + (
         "---|---|---|---|---|---|---|")
     if config.replan:
         head += " mean ΔR re-planned | sd |"
@@ -488,6 +504,7 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
                 cov = s.get("coverage") or {}
                 cells.append("—" if cov.get("coverage") is None else
                              f"**{100 * cov['coverage']:.1f} %** of {cov['pairs']}")
+                cells.append("—" if cov.get("coverage_closure") is None else f"{100 * cov['coverage_closure']:.1f} %")
             cells += [str(s["attempts"]), str(s["successes"])]
             if with_fallback:
                 cells.append(str(s.get("successes_fallback", 0)))

@@ -56,6 +56,7 @@ from segxfer.grasp import (
     contacts_from_barycentric,
 )
 from segxfer.jaws import JAW_FAILURES, close_jaws, lines_near
+from segxfer.robustness import force_closure
 
 __all__ = [
     "CONTACT_RULES",
@@ -88,6 +89,7 @@ FAILURE_REASONS = {
     "too_narrow": "the transferred grasp is narrower than the gripper's minimum opening",
     "off_segment": "the source grasp's contacts are not on the source segment",
     "missed_segment": "the jaws closed on the target mesh, but neither contact is on the target segment",
+    "no_force_closure": "the jaws closed, but not in force closure (the contact normals lie outside the friction cones)",
     "no_segment": "the source mesh has no segmentation (needed for method='segment')",
 }
 
@@ -248,6 +250,13 @@ class GraspTransferer:
         (center within ``repair_radius`` times the target segment's RMS radius,
         axis within ``repair_angle`` radians; seeded) and keep the nearest that
         works (``TransferResult.repaired``). 0 = off.
+    closure : float or None
+        Not in the paper. With ``"jaws"`` and a friction coefficient ``mu``: a
+        transferred grasp must be in force closure at its own contacts
+        (:func:`segxfer.robustness.force_closure`); one that is not fails
+        ``no_force_closure`` and, with ``repair``, the nearest nearby line whose
+        grasp is takes its place. None (default): the jaws closing is enough,
+        as in the paper.
     """
 
     def __init__(
@@ -261,6 +270,7 @@ class GraspTransferer:
         repair: int = 0,
         repair_radius: float = 0.15,
         repair_angle: float = float(np.radians(20.0)),
+        closure: float | None = None,
     ):
         if contacts not in CONTACT_RULES:
             raise ParameterError(f"contacts must be one of {CONTACT_RULES}, got {contacts!r}")
@@ -271,6 +281,12 @@ class GraspTransferer:
         if not (repair_radius >= 0 and 0 <= repair_angle <= np.pi / 2):
             raise ParameterError(f"need repair_radius >= 0 and 0 <= repair_angle <= pi/2, got "
                                  f"{repair_radius!r}, {repair_angle!r}")
+        if closure is not None:
+            if contacts != "jaws":
+                raise ParameterError("closure needs contacts='jaws' (it checks the closed jaws' contact normals)")
+            if isinstance(closure, bool) or not (isinstance(closure, (int, float)) and 0 <= closure < 10):
+                raise ParameterError(f"closure must be a friction coefficient in [0, 10) or None, got {closure!r}")
+        self.closure = None if closure is None else float(closure)
         self.repair, self.repair_radius, self.repair_angle = int(repair), float(repair_radius), float(repair_angle)
         self.meshes = dict(meshes)
         self.gripper = gripper or GripperSpec()
@@ -681,6 +697,7 @@ class GraspTransferer:
         on = None
         if segment is not None and labels is not None:
             on = labels == segment
+        closed = self._in_closure(jaws)
         out = []
         for k in range(len(mapped)):
             code = JAW_FAILURES[int(jaws.failure[k])]
@@ -689,12 +706,24 @@ class GraspTransferer:
                 out.append(({"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(code, code), None, False))
             elif on is not None and not on[f].any():
                 out.append(("missed_segment", None, False))
+            elif not closed[k]:
+                out.append(("no_force_closure", None, False))
             else:
                 out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1])), False))
         failed = [k for k, o in enumerate(out) if o[0] is not None]
         if self.repair and failed:
             self._repair(out, failed, whole, centers, d, on, target, mapped)
         return out
+
+    def _in_closure(self, jaws) -> np.ndarray:
+        """(n,) bool: closed jaws in force closure (all True without ``closure``)."""
+        if self.closure is None:
+            return np.ones(len(jaws.failure), dtype=bool)
+        fc = np.zeros(len(jaws.failure), dtype=bool)
+        ok = jaws.ok
+        if ok.any():
+            fc[ok] = force_closure(jaws.points[ok], jaws.normals[ok], self.closure)
+        return fc
 
     def _repair(self, out, failed, whole, centers, d, on, target, mapped) -> None:
         """Replace failed entries of ``out`` by the nearest working line, when one is found."""
@@ -713,7 +742,7 @@ class GraspTransferer:
             cost.append(shift + angle)
         jaws = close_jaws(whole, np.concatenate(cand_c), np.concatenate(cand_a), self.gripper.max_opening,
                           self.gripper.min_opening)
-        good = jaws.ok.reshape(len(failed), m)
+        good = (jaws.ok & self._in_closure(jaws)).reshape(len(failed), m)
         faces = jaws.faces.reshape(len(failed), m, 2)
         points = jaws.points.reshape(len(failed), m, 2, 3)
         if on is not None:

@@ -105,12 +105,13 @@ def test_summary_statistics_and_ci():
 
 
 def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
-    def rec(grasp, target, ok, reason=None, method="segment"):
+    def rec(grasp, target, ok, reason=None, method="segment", closure=True):
         return {"category": "c", "method": method, "source": "a", "grasp": grasp, "target": target,
-                "ok": ok, "reason": None if ok else reason, "delta_r": 0.0 if ok else None}
+                "ok": ok, "reason": None if ok else reason, "delta_r": 0.0 if ok else None,
+                "force_closure": closure if ok else None}
 
     records = [
-        rec(0, "b", False, "too_wide"), rec(0, "b", True),  # a second target segment worked
+        rec(0, "b", False, "too_wide"), rec(0, "b", True, closure=False),  # a second segment worked
         rec(0, "c", False, "too_wide"), rec(0, "c", False, "too_wide"),
         rec(0, "c", False, "no_intersection"),
         rec(1, "b", False, "no_alignment"),  # nothing tried on c for grasp 1
@@ -119,10 +120,10 @@ def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
     ]
     cats = [{"category": "c", "meshes": ["a", "b", "c"], "grasps_per_source": {"a": 2}}]
     seg = coverage(records, cats, "segment")
-    assert seg == {"pairs": 4, "covered": 1, "coverage": 0.25,
+    assert seg == {"pairs": 4, "covered": 1, "coverage": 0.25, "covered_closure": 0, "coverage_closure": 0.0,
                    "lost": {"too_wide": 1, "no_alignment": 1, NOT_ATTEMPTED: 1}}
     full = coverage(records, cats, "full")
-    assert (full["covered"], full["lost"]) == (1, {NOT_ATTEMPTED: 3})
+    assert (full["covered"], full["covered_closure"], full["lost"]) == (1, 1, {NOT_ATTEMPTED: 3})
     summary = summarize(records, replan=False, categories=cats)
     assert summary["c"]["segment"]["coverage"] == seg == summary["all"]["segment"]["coverage"]
     assert summary["c"]["segment"]["success_rate"] == pytest.approx(2 / 7)

@@ -238,6 +238,38 @@ def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
         GraspTransferer(meshes, contacts="nearest")
 
 
+def test_closure_refuses_a_grasp_outside_the_friction_cones_and_repair_finds_one_inside():
+    from segxfer.robustness import force_closure
+
+    box = trimesh.creation.box((0.04, 0.06, 0.2))
+    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
+                                  np.array([0]))}
+    # A line through the box 40 degrees off the x faces' normal: the jaws close on the
+    # x faces, outside friction cones of mu = 0.5 (26.6 degrees).
+    t = np.radians(40.0)
+    d = 0.02 * np.array([np.cos(t), np.sin(t), 0.0])
+    line = np.array([[-d, d]])
+    plain = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
+    (reason, pick, _), = plain._jaw_contacts(line, ("box", 0))
+    assert reason is None
+    points = np.array([[pick[0][1], pick[1][1]]])
+    normals = np.asarray(box.face_normals)[[[pick[0][0], pick[1][0]]]]
+    assert not force_closure(points, normals, 0.5)[0]
+    strict = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", closure=0.5)
+    (reason, _, _), = strict._jaw_contacts(line, ("box", 0))
+    assert reason == "no_force_closure"
+    fixed = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", closure=0.5, repair=64)
+    (reason, pick, repaired), = fixed._jaw_contacts(line, ("box", 0))
+    assert reason is None and repaired
+    points = np.array([[pick[0][1], pick[1][1]]])
+    normals = np.asarray(box.face_normals)[[[pick[0][0], pick[1][0]]]]
+    assert force_closure(points, normals, 0.5)[0]
+    with pytest.raises(ParameterError, match="closure"):
+        GraspTransferer(meshes, contacts="segment", closure=0.5)
+    with pytest.raises(ParameterError, match="closure"):
+        GraspTransferer(meshes, contacts="jaws", closure=-1.0)
+
+
 def test_fallback_reaches_a_mesh_the_cluster_does_not(mugs):
     # mug 3's handle is in a cluster of its own: the segment method cannot reach mug 3
     meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
