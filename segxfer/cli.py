@@ -419,16 +419,17 @@ def experiment(
     contacts: Annotated[
         str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")
     ] = "jaws",
-    repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 16,
+    repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 64,
     fallback: Annotated[
         str, typer.Option(help="Segment method, onto every mesh its cluster did not reach: 'full' the "
                                "whole-mesh transfer; 'nearest' first the segment nearest in D2, then the "
                                "whole mesh; 'none' is the paper's method alone.")
-    ] = "full",
+    ] = "nearest",
     closure: Annotated[
         bool, typer.Option("--closure/--no-closure",
-                           help="A transferred grasp must be in force closure (the repair seeks one that is).")
-    ] = False,
+                           help="A transferred grasp must be in force closure (the repair seeks one that is); "
+                                "--no-closure accepts any grasp the jaws close on, as the paper.")
+    ] = True,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment

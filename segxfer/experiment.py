@@ -136,9 +136,9 @@ class ExperimentConfig:
     longest_extent: float = DEFAULT_LONGEST_EXTENT
     jobs: int = 1
     contacts: str = "jaws"
-    repair: int = 16
-    fallback: str | None = "full"
-    closure: bool = False
+    repair: int = 64
+    fallback: str | None = "nearest"
+    closure: bool = True
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -479,10 +479,19 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
     with_fallback = config.fallback is not None
     if with_fallback:
         lines += [
-            f"Fallback ({config.fallback}): the segment method also transfers a grasp by whole-mesh "
-            "alignment onto every mesh its cluster did not reach (no segment there, or no attempt "
-            "worked); 'of which fallback' counts those successes. `--fallback none` is the paper's "
-            "method alone.",
+            f"Fallback ({config.fallback}): onto every mesh its cluster did not reach (no segment "
+            "there, or no attempt worked) the segment method also transfers a grasp "
+            + ("first onto that mesh's segment nearest in D2 descriptor, then " if config.fallback == "nearest"
+               else "")
+            + "by whole-mesh alignment; 'of which fallback' counts those successes. `--fallback none` "
+            "is the paper's method alone.",
+            "",
+        ]
+    if config.closure:
+        lines += [
+            "Closure (not in the paper): a transfer succeeds only when its grasp is in force closure at "
+            f"its own contacts (friction {config.robustness.friction_mean}); the repair looks for the "
+            "nearest line whose grasp is. `--no-closure` accepts any grasp the jaws close on, as the paper.",
             "",
         ]
     head = "| category | method |" + (" coverage | in closure |" if with_coverage else "") + (

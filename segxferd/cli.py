@@ -531,9 +531,7 @@ def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
 
 
 @app.command()
-def meshes(
-    category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False
-) -> None:
+def meshes(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
     """List the meshes of a category."""
     with _client(url) as client:
         rows = client.meshes(category)
@@ -550,9 +548,7 @@ def meshes(
 
 
 @app.command()
-def clusters(
-    category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False
-) -> None:
+def clusters(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
     """List the clusters of a category: how many meshes each covers, how big its parts are.
 
     A cluster's "area share" is the median share of its segments in their meshes'
@@ -587,8 +583,14 @@ def clusters(
         f"clusters of category {category} ({len(meshes_)} meshes)",
         ("id", "index", "segments", "meshes", "area share", "labels"),
         lambda: [
-            [r["id"], r["index"], r["segments"], r["meshes"], _fmt(r["area_share"]),
-             ", ".join(r["labels"])]
+            [
+                r["id"],
+                r["index"],
+                r["segments"],
+                r["meshes"],
+                _fmt(r["area_share"]),
+                ", ".join(r["labels"]),
+            ]
             for r in rows
         ],
     )
@@ -637,6 +639,13 @@ def grasps(
     cluster: Annotated[
         int | None, typer.Option(help="Only grasps on this cluster's segments.")
     ] = None,
+    min_confidence: Annotated[
+        float | None,
+        typer.Option(
+            "--min-confidence",
+            help="Transferred grasps predicted to work at least this likely (0-1); originals pass.",
+        ),
+    ] = None,
     limit: Annotated[int, typer.Option(help="At most this many.")] = 50,
     url: UrlOpt = None,
     as_json: JsonOpt = False,
@@ -649,6 +658,7 @@ def grasps(
             min_robustness=min_robustness,
             kind=kind,
             cluster=cluster,
+            min_confidence=min_confidence,
             limit=limit,
             labels=True,
         )

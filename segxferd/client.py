@@ -401,6 +401,7 @@ class Client:
         min_robustness: float | None = None,
         kind: str | None = None,
         cluster: int | None = None,
+        min_confidence: float | None = None,
         limit: int = 50,
         cursor: str | None = None,
         labels: bool = False,
@@ -408,7 +409,9 @@ class Client:
         """One page of the grasps of a mesh or a category, most robust first.
 
         Filters: ``label`` (a task or affordance label they carry), ``min_robustness``,
-        ``kind`` (``human``, ``sampled``, ``imported``, ``transferred``), ``cluster``.
+        ``kind`` (``human``, ``sampled``, ``imported``, ``transferred``), ``cluster``,
+        ``min_confidence`` (transferred grasps predicted to work at least that likely;
+        originals pass).
         ``labels`` lists each grasp's label names. Pass the page's ``next_cursor`` as
         ``cursor`` for the next page, or use :meth:`iter_grasps`.
         """
@@ -418,6 +421,7 @@ class Client:
             min_robustness=min_robustness,
             kind=kind,
             cluster=cluster,
+            min_confidence=min_confidence,
             limit=limit,
             cursor=cursor,
             labels=labels,
@@ -433,6 +437,7 @@ class Client:
         min_robustness: float | None = None,
         kind: str | None = None,
         cluster: int | None = None,
+        min_confidence: float | None = None,
         limit: int = 50,
         labels: bool = False,
     ) -> Iterator[GraspOut]:
@@ -444,6 +449,7 @@ class Client:
             min_robustness=min_robustness,
             kind=kind,
             cluster=cluster,
+            min_confidence=min_confidence,
             limit=limit,
             labels=labels,
         )

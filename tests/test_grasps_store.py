@@ -191,7 +191,7 @@ def test_bad_specs_name_the_field(mug, spec, field) -> None:
 def test_grasp_params_defaults_and_overrides() -> None:
     p = grasp_params({})
     assert p.seed == 0 and p.gripper == GripperSpec()
-    assert p.transfer == {"contacts": "jaws", "repair": 16} and p.contacts == "jaws"
+    assert p.transfer == {"contacts": "jaws", "repair": 64, "closure": 0.5} and p.contacts == "jaws"
     p = grasp_params(
         {
             "seed": 4,
@@ -208,6 +208,13 @@ def test_grasp_params_defaults_and_overrides() -> None:
     assert p.replan.n_candidates == 4 and p.sampler.friction == 0.3
     tr = p.transferer({})
     assert tr.contacts == "segment" and tr.seed == 4 and tr.gripper.max_opening == 0.1
+    assert tr.closure is None and p.fallback == "nearest"
+    # closure: the robustness model's mean friction; fallbacks by name, null = none.
+    p = grasp_params({"robustness": {"friction_mean": 0.4},
+                      "transfer": {"closure": True, "fallback": "nearest"}})
+    assert p.transferer({}).closure == 0.4 and p.fallback == "nearest"
+    assert grasp_params({"transfer": {"closure": False, "fallback": None}}).transferer({}).closure is None
+    assert grasp_params({"transfer": {"fallback": None}}).fallback is None
 
 
 @pytest.mark.parametrize(
@@ -222,6 +229,9 @@ def test_grasp_params_defaults_and_overrides() -> None:
         ({"transfer": {"contacts": "segment", "repair": 4}}, "transfer"),
         ({"transfer": {"n_points": 3}}, "transfer.n_points"),
         ({"transfer": {"alignment": {"delta": -1}}}, "transfer.alignment"),
+        ({"transfer": {"closure": 0.5}}, "transfer.closure"),
+        ({"transfer": {"contacts": "segment", "closure": True}}, "transfer"),
+        ({"transfer": {"fallback": "closest"}}, "transfer.fallback"),
         ({"replan": {"radius": -1}}, "replan"),
         ({"sampler": {"friction": 0}}, "sampler"),
     ],

@@ -174,6 +174,24 @@ def test_filters(factory, store) -> None:
     assert _all_pages(factory, 5, mesh_id=mesh, filters=GraspFilter(label="nothing")) == []
 
 
+def test_min_confidence_keeps_originals_and_confident_transfers(factory, store) -> None:
+    with session_scope(factory) as s:
+        mesh = s.get(Mesh, store["mesh"])
+        root = store["rows"][0][0]
+        made = {
+            c: _grasp(s, mesh, 0.3, kind=GraspKind.TRANSFERRED, parent_id=root, root_id=root,
+                      confidence=c).id
+            for c in (0.2, 0.6, 0.95, None)
+        }
+    rows = [*store["rows"], *((gid, 0.3, None, GraspKind.TRANSFERRED) for gid in made.values())]
+    got = _all_pages(factory, 4, mesh_id=store["mesh"], filters=GraspFilter(min_confidence=0.5))
+    keep = {made[0.6], made[0.95]} | {r[0] for r in store["rows"]}
+    assert got == _expected(rows, lambda r: r[0] in keep)
+    with factory() as s:
+        items = {d["id"]: d for d in list_grasps(s, mesh_id=store["mesh"], limit=100).items}
+    assert items[made[0.6]]["confidence"] == 0.6 and items[root]["confidence"] is None
+
+
 def test_category_query_spans_its_meshes(factory, store) -> None:
     ids = _all_pages(factory, 6, category_id=store["cat"])
     rows = [*store["rows"], (store["other"], 0.99, None, GraspKind.HUMAN)]

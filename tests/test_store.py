@@ -63,6 +63,13 @@ def test_upgrade_creates_exactly_the_models_tables(engine: Engine) -> None:
         mc = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(mc, metadata) == []
         assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0006"
+        # The expression index survives every later migration (a SQLite batch copy of
+        # grasps would drop it silently: it cannot be reflected).
+        if engine.dialect.name == "sqlite":
+            names = "SELECT name FROM sqlite_master WHERE type = 'index'"
+        else:
+            names = "SELECT indexname FROM pg_indexes WHERE schemaname = current_schema()"
+        assert "ix_grasps_mesh_rank" in set(conn.execute(text(names)).scalars())
 
 
 def test_0002_adds_the_input_faces_and_keeps_older_rows(engine: Engine) -> None:

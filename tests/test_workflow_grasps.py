@@ -30,6 +30,7 @@ from segxferd.store.models import (
     Label,
     Mesh,
     Segment,
+    SegmentAlignment,
     Segmentation,
     Transfer,
 )
@@ -169,7 +170,7 @@ def test_propagate_grasps_job(factory: SM, mug_files) -> None:
             assert res.parent_id == gid and res.root_id == gid
             assert res.mesh_id == t.target_mesh_id and res.segment_id == t.target_segment_id
             assert s.get(Segment, res.segment_id).cluster_id == cluster_id
-            assert 0.0 <= res.robustness <= 1.0
+            assert 0.0 <= res.robustness <= 1.0 and 0.0 < res.confidence < 1.0
             # Its contacts lie on the target mesh (re-applied barycentrics = the points).
             mesh = s.get(Mesh, res.mesh_id)
             v = mesh.vertices * mesh.scale
@@ -212,9 +213,8 @@ def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback
     and it lands on that mesh's handle; ``fallback: null`` (the paper's method)
     leaves the mesh without an attempt."""
     cat_id, mesh_ids = _processed(factory, mug_files)
-    if fallback != "full":
-        with session_scope(factory) as s:
-            s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": fallback}}
+    with session_scope(factory) as s:
+        s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": fallback}}
     gid = _add_human(factory, mesh_ids[0])
     handle = _unclustered_handle(factory, gid, mesh_ids[2])
 
@@ -232,6 +232,14 @@ def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback
             # The handle is the mesh's segment nearest the source handle in D2.
             assert (back.method, back.fallback, back.reason) == ("segment", "nearest", None)
             assert back.target_segment_id == handle
+            # Its alignment is stored like any segment pair's, for the next grasp.
+            stored = s.scalars(
+                select(SegmentAlignment).where(
+                    SegmentAlignment.source_segment_id == back.source_segment_id,
+                    SegmentAlignment.target_segment_id == handle,
+                )
+            ).all()
+            assert len(stored) == 1
         else:
             assert (back.method, back.fallback, back.reason) == ("full", "full", None)
             assert back.source_segment_id is None and back.target_segment_id is None

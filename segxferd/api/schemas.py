@@ -254,6 +254,11 @@ class GraspOut(BaseModel):
     axis: Vec3
     width: float
     robustness: float | None
+    confidence: float | None = Field(
+        default=None,
+        description="transferred grasps: predicted probability that the transfer works "
+        "(force closure, at least half the source's robustness); null for originals",
+    )
     created_at: datetime
     labels: list[str] | None = Field(default=None, description="label names it carries")
 

@@ -81,9 +81,11 @@ SURFACE_RTOL = 1e-4
 SURFACE_ATOL = 1e-5
 
 #: The transfer setting of the paper's experiment (:class:`segxfer.experiment.ExperimentConfig`).
-DEFAULT_TRANSFER = {"contacts": "jaws", "repair": 16}
-#: … and its fallback for the meshes a grasp's cluster does not reach.
-DEFAULT_FALLBACK = "full"
+DEFAULT_TRANSFER = {"contacts": "jaws", "repair": 64}
+#: … and its fallback for the meshes a grasp's cluster does not reach …
+DEFAULT_FALLBACK = "nearest"
+#: … and whether a transferred grasp must be in force closure (``transfer.closure``).
+DEFAULT_CLOSURE = True
 
 
 # --------------------------------------------------------------------------- parameters
@@ -117,11 +119,14 @@ class GraspParams:
     transfer : dict
         Keyword arguments of :class:`segxfer.transfer.GraspTransferer` besides the
         meshes, gripper and seed: ``contacts`` (default ``"jaws"``), ``repair``
-        (default 16 with ``"jaws"``, 0 with ``"segment"``), optional ``n_points``,
-        ``repair_radius``, ``repair_angle`` and ``params`` (an
-        :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``).
+        (default 64 with ``"jaws"``, 0 with ``"segment"``), optional ``n_points``,
+        ``repair_radius``, ``repair_angle``, ``params`` (an
+        :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``)
+        and ``closure``: with ``params["transfer"]["closure"]`` true, a transferred grasp
+        must be in force closure at the robustness model's mean friction (the repair
+        seeks the nearest line whose grasp is).
     fallback : {"full", "nearest", None}
-        ``params["transfer"]["fallback"]`` (default ``"full"``, as the experiment):
+        ``params["transfer"]["fallback"]`` (default ``"nearest"``, as the experiment):
         onto every mesh an original grasp's cluster gave no working grasp, its
         whole-mesh transfer, or (``"nearest"``) first the transfer onto that mesh's
         segment nearest in D2 and then the whole mesh
@@ -203,6 +208,7 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         "n_points",
         "alignment",
         "fallback",
+        "closure",
     }
     unknown = sorted(set(raw) - allowed)
     if unknown:
@@ -230,6 +236,11 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         if not isinstance(alignment, Mapping):
             raise CategoryParamsError("transfer.alignment", "must be an object")
         transfer["params"] = _dataclass_params("transfer.alignment", AlignmentParams, alignment)
+    closure = raw.get("closure", DEFAULT_CLOSURE if transfer["contacts"] == "jaws" else False)
+    if not isinstance(closure, bool):
+        raise CategoryParamsError("transfer.closure", f"must be true or false, got {closure!r}")
+    if closure:
+        transfer["closure"] = robustness.friction_mean
     fallback = raw.get("fallback", DEFAULT_FALLBACK)
     if fallback not in FALLBACKS:
         raise CategoryParamsError(
@@ -655,6 +666,8 @@ class TransferRecord:
     grasp_segment_id : int or None
         The segment the transferred grasp lies on when ``target_segment_id`` is None
         (a whole-mesh transfer): that of its first contact.
+    confidence : float or None
+        Of a success: :mod:`segxfer.confidence`'s score, stored on the grasp.
     """
 
     source_grasp_id: int
@@ -675,6 +688,7 @@ class TransferRecord:
     robustness: float | None = None
     fallback: str | None = None
     grasp_segment_id: int | None = None
+    confidence: float | None = None
 
     @property
     def key(self) -> tuple[int, int, int | None, str]:
@@ -766,6 +780,7 @@ def write_transfers(
                 parent_id=r.source_grasp_id,
                 root_id=r.source_root_id,
                 robustness=_finite_or_none(r.robustness),
+                confidence=_finite_or_none(r.confidence),
                 **library_to_row_values(r.grasp),
             )
     session.add_all(grasps.values())

@@ -345,6 +345,8 @@ class Grasp(Base):
     Contacts on faces ``c1_face``/``c2_face`` at ``barycentrics`` ``(2, 3) float64``;
     ``center`` ``(3,) float64`` = (c1 + c2) / 2, ``axis`` ``(3,) float64`` unit c1 → c2,
     ``width`` = |c2 − c1| (metres). ``robustness`` in [0, 1], NULL until evaluated.
+    ``confidence`` in [0, 1]: for a transferred grasp, the predicted probability that
+    it works (:mod:`segxfer.confidence`); NULL for originals.
     """
 
     __tablename__ = "grasps"
@@ -375,6 +377,7 @@ class Grasp(Base):
     axis: Mapped[np.ndarray] = mapped_column(NumpyArray())
     width: Mapped[float] = mapped_column(Float)
     robustness: Mapped[float | None] = mapped_column(Float)
+    confidence: Mapped[float | None] = mapped_column(Float)
     job_id: Mapped[int | None] = mapped_column(_fk("jobs.id", "SET NULL"), index=True)
     created_at: Mapped[datetime] = _created_at()
 

@@ -32,6 +32,7 @@ from sqlalchemy import (
     exists,
     func,
     literal_column,
+    or_,
     select,
     tuple_,
     type_coerce,
@@ -112,11 +113,13 @@ class GraspFilter:
 
     ``label``: carries a label of that name (task or affordance, direct or
     propagated); ``min_robustness``: robustness ≥ it (excludes unevaluated grasps);
-    ``kind``: one of :class:`GraspKind`; ``cluster_id``: on a segment of that cluster.
+    ``kind``: one of :class:`GraspKind`; ``cluster_id``: on a segment of that cluster;
+    ``min_confidence``: transferred grasps with confidence ≥ it (originals pass).
     """
 
     label: str | None = None
     min_robustness: float | None = None
+    min_confidence: float | None = None
     kind: GraspKind | None = None
     cluster_id: int | None = None
 
@@ -150,6 +153,7 @@ _GRASP_COLUMNS = (
     type_coerce(Grasp.axis, LargeBinary).label("axis"),
     Grasp.width,
     Grasp.robustness,
+    Grasp.confidence,
     Grasp.created_at,
 )
 
@@ -184,6 +188,7 @@ def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
             "axis": axis[i],
             "width": r.width,
             "robustness": r.robustness,
+            "confidence": r.confidence,
             "created_at": r.created_at,
         }
         for i, r in enumerate(rows)
@@ -196,7 +201,13 @@ def _grasp_select() -> Any:
 
 @lru_cache(maxsize=128)
 def _list_statement(
-    by_mesh: bool, label: bool, min_robustness: bool, kind: bool, cluster: bool, cursor: bool
+    by_mesh: bool,
+    label: bool,
+    min_robustness: bool,
+    kind: bool,
+    cluster: bool,
+    cursor: bool,
+    min_confidence: bool = False,
 ) -> Any:
     """The grasp-list SELECT for one combination of filters, with bound parameters.
 
@@ -216,6 +227,13 @@ def _list_statement(
         q = q.where(Grasp.robustness >= bindparam("min_robustness"))
     if cluster:
         q = q.where(Segment.cluster_id == bindparam("cluster_id"))
+    if min_confidence:
+        q = q.where(
+            or_(
+                Grasp.kind != GraspKind.TRANSFERRED,
+                Grasp.confidence >= bindparam("min_confidence"),
+            )
+        )
     if label:
         q = q.where(
             exists().where(and_(Label.grasp_id == Grasp.id, Label.name == bindparam("label")))
@@ -258,6 +276,8 @@ def list_grasps(
         params["min_robustness"] = float(filters.min_robustness)
     if filters.cluster_id is not None:
         params["cluster_id"] = filters.cluster_id
+    if filters.min_confidence is not None:
+        params["min_confidence"] = float(filters.min_confidence)
     if filters.label is not None:
         params["label"] = filters.label
     if cursor is not None:
@@ -269,6 +289,7 @@ def list_grasps(
         filters.kind is not None,
         filters.cluster_id is not None,
         cursor is not None,
+        filters.min_confidence is not None,
     )
     rows = session.execute(stmt, params).all()
     more = len(rows) > limit

@@ -10,7 +10,7 @@ a. robustness of those whose robustness is NULL (:func:`segxfer.robustness.grasp
 b. transfer of each to every other segment of its segment's cluster
    (:class:`segxfer.transfer.GraspTransferer`, ``method="segment"``, the category's
    ``transfer`` parameters, by default the experiment's ``contacts="jaws"``,
-   ``repair=16``). One transferer per category and job: each (source segment,
+   ``repair=64``, ``closure`` on). One transferer per category and job: each (source segment,
    target segment) alignment is computed once (fanned out with
    :meth:`~segxfer.transfer.GraspTransferer.prefetch` through
    :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
@@ -23,7 +23,9 @@ b'. with ``params.transfer.fallback`` set (default ``"full"``), onto every other
    segment NULL, ``fallback="full"``; the grasp lies on the segment of its first
    contact);
 c. robustness of each transferred grasp (seeded by the category seed, the source
-   grasp id and the target segment id, or the target mesh id for a fallback);
+   grasp id and the target segment id, or the target mesh id for a fallback) and
+   its confidence (:data:`segxfer.confidence.DEFAULT`, from the transfer's own fit:
+   the predicted probability that it works);
 d. with ``replan``, :func:`segxfer.replan.replan_grasp` of each, keeping the
    re-planned grasp when it scores higher on fresh samples (as the experiment does);
 e. one write transaction: a ``transfers`` row per attempt and a ``transferred``
@@ -54,6 +56,7 @@ import trimesh
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker, undefer
 
+from segxfer.confidence import DEFAULT as CONFIDENCE
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.replan import replan_grasp
 from segxfer.robustness import grasp_robustness
@@ -558,7 +561,15 @@ def _compute(
             results.append((src, res))
     if p.fallback is not None:
         with fanout(settings) as n_jobs:
-            results.extend(_fallbacks(plan, transferer, results, target_mesh_id, n_jobs))
+            extra = _fallbacks(plan, transferer, results, target_mesh_id, n_jobs)
+        results.extend(extra)
+        # The nearest-segment pairs are segment pairs too: store them with the others.
+        pairs = pairs + [
+            ((src.mesh_id, res.source_segment), (int(res.target_mesh), res.target_segment))
+            for src, res in extra
+            if res.target_segment is not None
+        ]
+        out.aligned = (transferer, pairs, segment_ids)
     report(0.7, f"{len(results)} transfers")
 
     # (c) robustness and (d) re-planning of the successes.
@@ -594,7 +605,8 @@ def _compute(
                 if rp.improved:
                     grasp, r = rp.grasp, float(rp.robustness_after)
                     out.replanned += 1
-            record = dataclasses.replace(record, grasp=grasp, robustness=r)
+            confidence = float(CONFIDENCE.score_results([res])[0])
+            record = dataclasses.replace(record, grasp=grasp, robustness=r, confidence=confidence)
             done += 1
             if done % 25 == 0:
                 report(0.7 + 0.25 * done / max(n_ok, 1), f"robustness {done}/{n_ok}")

@@ -241,6 +241,15 @@ LabelQ = Annotated[
     str | None, Query(description="only grasps carrying this label", examples=["pour"])
 ]
 MinRQ = Annotated[float | None, Query(ge=0.0, le=1.0, description="robustness at least this")]
+MinCQ = Annotated[
+    float | None,
+    Query(
+        ge=0.0,
+        le=1.0,
+        description="transferred grasps with confidence (predicted probability that the "
+        "transfer works) at least this; originals pass",
+    ),
+]
 KindQ = Annotated[Kind | None, Query(description="only grasps of this kind")]
 ClusterQ = Annotated[int | None, Query(description="only grasps on segments of this cluster")]
 LimitQ = Annotated[int, Query(ge=1, description="page size (capped by SEGXFER_PAGE_LIMIT)")]
@@ -264,6 +273,7 @@ async def list_query(
     min_robustness: MinRQ = None,
     kind: KindQ = None,
     cluster: ClusterQ = None,
+    min_confidence: MinCQ = None,
     limit: LimitQ = 50,
     cursor: CursorQ = None,
     labels: LabelsQ = False,
@@ -274,6 +284,7 @@ async def list_query(
         min_robustness=min_robustness,
         kind=GraspKind(kind) if kind else None,
         cluster_id=cluster,
+        min_confidence=min_confidence,
     )
     return ListQuery(filters, min(limit, settings.page_limit), cursor, labels)
 
