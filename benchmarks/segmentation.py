@@ -3,8 +3,13 @@
 Segments each category of the PSB subset jointly (20 meshes) and scores every
 mesh against all of its human segmentations, as the benchmark does:
 
-    python benchmarks/segmentation.py                      # all four, both variants
+    python benchmarks/segmentation.py                      # every category present, both variants
+    python benchmarks/segmentation.py --categories paper   # the paper's four (cup, glasses, plier, bearing)
     python benchmarks/segmentation.py --categories cup --variants segxfer --jobs 2
+
+By default every PSB category with at least one mesh under the data root is run
+(the shared subset has nine: the paper's four and five more, to check that no
+parameter is fitted to the paper's categories).
 
 Each (category, variant) runs in a fresh subprocess so its peak memory (main
 process + largest joblib worker) is its own. Prints a Markdown table (paste it
@@ -28,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-CATEGORIES = ("cup", "glasses", "plier", "bearing")
+#: The paper's four categories (``--categories paper``).
+PAPER_CATEGORIES = ("cup", "glasses", "plier", "bearing")
 VARIANTS = ("segxfer", "paper")
 METRICS = ("rand_index_error", "hamming", "hamming_rm", "hamming_rf", "cut_discrepancy", "gce", "lce")
 
@@ -101,6 +107,18 @@ def human_row(root: Path, category: str) -> dict:
     return {"category": category, "variant": "human", **mean_scores(scores).as_dict()}
 
 
+def _categories(root: Path, spec: str | None) -> list[str]:
+    """The categories to run: ``spec`` split on commas, ``"paper"`` for the paper's four,
+    or (``None``) every PSB category with at least one mesh under ``root``, in id order."""
+    from segxfer.datasets.psb import PSB_CATEGORIES, list_models
+
+    if spec is None:
+        return [c for c in PSB_CATEGORIES if list_models(root, c)]
+    if spec == "paper":
+        return list(PAPER_CATEGORIES)
+    return [c for c in spec.split(",") if c]
+
+
 def _subprocess(args: list[str]) -> dict:
     proc = subprocess.run(
         [sys.executable, __file__, *args], capture_output=True, text=True, check=False
@@ -141,8 +159,16 @@ def markdown(rows: list[dict], humans: dict[str, dict]) -> str:
     variants = sorted({r["variant"] for r in rows})
     summary = []
     for v in variants:
-        vals = [r["rand_index_error"] for r in rows if r["variant"] == v]
-        summary.append(f"mean 1 − RI over {len(vals)} categories, {v}: {np.mean(vals):.3f}")
+        mine = [r for r in rows if r["variant"] == v]
+        vals = [r["rand_index_error"] for r in mine]
+        worst = max(mine, key=lambda r: r["rand_index_error"])
+        summary.append(
+            f"mean 1 − RI over {len(vals)} categories, {v}: {np.mean(vals):.3f} "
+            f"(worst {worst['category']} {worst['rand_index_error']:.3f})"
+        )
+        paper = [r["rand_index_error"] for r in mine if r["category"] in PAPER_CATEGORIES]
+        if 0 < len(paper) < len(vals):
+            summary.append(f"mean 1 − RI over the paper's {len(paper)} categories, {v}: {np.mean(paper):.3f}")
     if humans:
         summary.append(
             f"mean 1 − RI, human vs human: {np.mean([h['rand_index_error'] for h in humans.values()]):.3f}"
@@ -153,7 +179,12 @@ def markdown(rows: list[dict], humans: dict[str, dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--psb", default=None, help="PSB root (off/ and seg/Benchmark/)")
-    parser.add_argument("--categories", default=",".join(CATEGORIES))
+    parser.add_argument(
+        "--categories",
+        default=None,
+        help="comma-separated PSB categories, or 'paper' for the paper's four "
+        "(default: every category with meshes under the data root)",
+    )
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
@@ -177,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(human_row(root, args.human_one)))
         return 0
 
-    cats = [c for c in args.categories.split(",") if c]
+    cats = _categories(root, args.categories)
     variants = [v for v in args.variants.split(",") if v]
     rows = []
     for cat in cats:
