@@ -84,11 +84,22 @@ class SegmentationParams:
         :func:`segxfer.selection.merge_flat_boundaries`). ``None`` is the paper's
         Section IV exactly; :meth:`paper` builds that variant.
     eta_floor : float
-        Not in the paper: lower bound on Eq. 8's ``eta_r = gamma (mu_r - sigma_r)``.
-        ``eta_r`` is tiny when most candidates have concave boundaries (0.01-0.2
-        on the synthetic pliers and tables, 0.21 on PSB bearings), and then ``H``
-        vanishes for all but the single most concave candidate. The paper's
-        variant keeps only a numerical floor of ``1e-3``.
+        Not in the paper: lower bound on Eq. 8's ``eta_r = gamma (mu_r - sigma_r)``
+        in ``H = exp(-gamma (c / p) / eta_r**2)``, i.e. a bound on how sharp H
+        can get. ``eta_r`` is tiny when most candidates have concave boundaries
+        (0.01-0.2 on the synthetic pliers and tables, 0.21 on PSB bearings), and
+        then ``H`` vanishes for all but the single most concave candidate. The
+        paper's variant keeps only a numerical floor of ``1e-3``.
+
+        Known limit of the default 0.5 (measured, not yet fixed): computed
+        ``eta_r`` is 0.21-0.85 on the nine shared PSB categories, and ``H``,
+        which enters Eq. 7 twice (``H(S_i)`` and ``H(S_k*)``), then differs
+        10-100x between candidates, so the cover ``{small sharply cut part, its
+        complement}`` outweighs every finer one (the complement, almost the
+        whole mesh, shares the part's concave boundary): every PSB teddy comes
+        out in 2 segments and half the four-legged animals too. A floor of 0.8
+        avoids that, but a flatter ``H`` lets ``sum sqrt(A)`` split synthetic
+        mugs' handles in two (from about 0.7), so no constant floor serves both.
     """
 
     k: int = 10

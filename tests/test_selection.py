@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from segxfer.candidates import generate_candidates, union_statistics
+from segxfer.candidates import Candidates, generate_candidates, union_statistics
 from segxfer.d2 import d2_distance, principal_frame, triangle_moments
 from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError, SegxferError
@@ -354,6 +354,75 @@ def test_concavity_weights_floor(caplog):
     H, eta = concavity_weights(cut, perim, 2.0, eta_floor=0.5)
     assert eta == 0.5
     assert H == pytest.approx(np.exp(-2.0 * cut / 0.25))
+
+
+def _limbed_body(n_limbs: int = 4) -> Candidates:
+    """Hand-built candidates of a body with a head, limbs and a tiny sharply cut tip.
+
+    Base segments (one face each): 0 the tip (area 0.01), 1 the head (0.19),
+    ``2 .. n_limbs + 1`` the limbs (0.1 each), the last the body (0.4). The tip's
+    boundary is a sharp crease (cost per length 0.25); neck and limb joints are
+    concave but not sharp (0.4), like the PSB teddies' and animals'. Merges run
+    body-first up to "everything but the tip", as hierarchical clustering of
+    such a mesh does. Every candidate has its own one-bin D2 histograms, so a
+    candidate's closest match on an identical mesh is itself (D = 1).
+    """
+    k = n_limbs + 3
+    area = np.array([0.01, 0.19] + [0.1] * n_limbs + [0.4])
+    length, ratio = np.zeros((k, k)), np.zeros((k, k))
+
+    def link(a, b, ell, r):
+        length[a, b] = length[b, a] = ell
+        ratio[a, b] = ratio[b, a] = r
+
+    link(0, 1, 0.1, 0.25)
+    link(1, k - 1, 0.5, 0.4)
+    for i in range(2, 2 + n_limbs):
+        link(i, k - 1, 0.4, 0.4)
+    cost = length * ratio
+    rows = list(np.eye(k, dtype=bool))
+    grown = np.eye(k, dtype=bool)[k - 1]
+    for i in [*range(2, 2 + n_limbs), 1]:
+        grown = grown.copy()
+        grown[i] = True
+        rows.append(grown)
+    member = np.array(rows)
+    stats = union_statistics(
+        member, cost, length, area, np.zeros((k, 3)), np.tile(np.eye(3), (k, 1, 1))
+    )
+    c = len(member)
+    d2 = np.zeros((c, 3, c))
+    d2[np.arange(c), :, np.arange(c)] = 1.0
+    labels = np.arange(k)
+    return Candidates(
+        initial_labels=labels, base_labels=labels, membership=member,
+        base_cost=cost, base_length=length, base_area=area,
+        base_first=np.zeros((k, 3)), base_second=np.tile(np.eye(3), (k, 1, 1)),
+        area=stats.area, perimeter=stats.perimeter, cut_cost=stats.cut_cost,
+        centroids=stats.centroids, eigenvalues=np.ones((c, 3)), axes=stats.axes,
+        d2=d2, mesh_area=1.0,
+    )  # fmt: skip
+
+
+def test_sharp_eq8_collapses_a_limbed_body_to_tip_and_rest():
+    """The PSB teddy / four-legged failure in miniature (SegmentationParams.eta_floor).
+
+    With a sharp Eq. 8 (eta_r 0.5, the default floor) the tip's crease makes both
+    the tip and its complement (almost the whole mesh) far heavier than any part
+    cut at a merely concave joint, so the LP returns {tip, rest}; with eta_r 0.8
+    the head, limbs and body are kept.
+    """
+    cands = [_limbed_body(), _limbed_body()]
+    k = cands[0].n_base
+    sharp = category_weights(cands, eta_floor=0.5)
+    assert sharp.eta_r == 0.5  # the computed eta_r is below both floors
+    selected, _ = select_segments(cands[0], sharp.weights[0])
+    assert sorted(selected.tolist()) == [0, len(cands[0]) - 1]  # tip and "all but the tip"
+
+    flatter = category_weights(cands, eta_floor=0.8)
+    assert flatter.eta_r == 0.8
+    selected, _ = select_segments(cands[0], flatter.weights[0])
+    assert sorted(selected.tolist()) == list(range(k))  # every part on its own
 
 
 def test_concavity_weights_zero_perimeter_does_not_divide_by_zero():
