@@ -108,6 +108,17 @@ def server(env: dict[str, str], worker: bool, processes: int = 1):
             proc.kill()
 
 
+def sqlite_service_env(folder: Path, n_jobs: int) -> dict[str, str]:
+    """The environment of a service with its own SQLite file and data under ``folder``,
+    ``n_jobs`` worker processes and uploads up to 1 GiB (a whole PSB category)."""
+    return {
+        "SEGXFER_DATABASE_URL": f"sqlite:///{folder / 'service.db'}",
+        "SEGXFER_DATA_DIR": str(folder),
+        "SEGXFER_N_JOBS": str(n_jobs),
+        "SEGXFER_MAX_UPLOAD_BYTES": str(1 << 30),
+    }
+
+
 def _app():
     """The API without a worker (what the query benchmark serves)."""
     from segxferd.service import create_service
@@ -387,12 +398,7 @@ def bench_upload(args) -> dict | None:
         for m in models
     ]
     with tempfile.TemporaryDirectory() as tmp:
-        env = {
-            "SEGXFER_DATABASE_URL": f"sqlite:///{Path(tmp) / 'upload.db'}",
-            "SEGXFER_DATA_DIR": tmp,
-            "SEGXFER_N_JOBS": str(args.n_jobs),
-            "SEGXFER_MAX_UPLOAD_BYTES": str(1 << 30),
-        }
+        env = sqlite_service_env(Path(tmp), args.n_jobs)
         with server(env, worker=True) as base, httpx.Client(base_url=base, timeout=600) as client:
             cat = client.post(
                 "/v1/categories",

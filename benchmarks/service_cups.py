@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.api import _run_seconds, _wait_job, server
+from benchmarks.api import _run_seconds, _wait_job, server, sqlite_service_env
 from benchmarks.correct_part import psb_cups
 
 
@@ -93,12 +93,7 @@ def main(argv: list[str] | None = None) -> None:
              for m in models.values()]
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        env = {
-            "SEGXFER_DATABASE_URL": f"sqlite:///{Path(tmp) / 'cups.db'}",
-            "SEGXFER_DATA_DIR": tmp,
-            "SEGXFER_N_JOBS": str(args.n_jobs),
-            "SEGXFER_MAX_UPLOAD_BYTES": str(1 << 30),
-        }
+        env = sqlite_service_env(Path(tmp), args.n_jobs)
         with server(env, worker=True) as base, httpx.Client(base_url=base, timeout=600) as client:
             cat = client.post("/v1/categories", json={"name": "cups", "params": params})
             cat.raise_for_status()
