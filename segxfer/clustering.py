@@ -115,9 +115,11 @@ __all__ = [
     "COVARIANCE_TYPES",
     "TRANSFORMS",
     "SegmentClusters",
+    "capped_assignment",
     "cluster_segments",
     "default_n_clusters",
     "segment_vectors",
+    "typical_counts",
 ]
 
 log = logging.getLogger(__name__)
@@ -306,6 +308,11 @@ class SegmentClusters:
     n_iter : int
     lower_bound : float
         Per-sample log-likelihood lower bound of the best EM run.
+    per_mesh : (g,) int64 or None
+        Not in the paper: the most segments one mesh puts in each cluster (the
+        typical count of the fit, see :func:`cluster_segments`'s ``balance``);
+        :meth:`predict` with ``mesh_index`` moves a mesh's extra segments to
+        their next most probable cluster. None: no cap (the paper).
     """
 
     labels: np.ndarray
@@ -326,6 +333,7 @@ class SegmentClusters:
     converged: bool
     n_iter: int
     lower_bound: float
+    per_mesh: np.ndarray | None = None
 
     # ---- summaries ---------------------------------------------------------------
 
@@ -390,20 +398,34 @@ class SegmentClusters:
         w = np.exp(w - w.max(axis=1, keepdims=True))
         return w / w.sum(axis=1, keepdims=True)
 
-    def predict(self, X: np.ndarray) -> np.ndarray:
+    def predict(self, X: np.ndarray, mesh_index: np.ndarray | None = None) -> np.ndarray:
         """(k,) int64: most probable cluster of each segment, without refitting.
 
         Parameters
         ----------
         X : (k, d) float64
             Descriptors of new segments (e.g. of a mesh added after fitting).
+        mesh_index : (k,) int64, optional
+            The mesh of each segment. With :attr:`per_mesh` set, no mesh puts more
+            than ``per_mesh[c]`` segments in cluster ``c``: the most probable ones
+            stay, the others go to their next most probable cluster with room
+            (:func:`capped_assignment`).
         """
-        return np.argmax(self._log_resp_unnormalized(X), axis=1).astype(np.int64)
+        log_resp = self._log_resp_unnormalized(X)
+        if self.per_mesh is None or mesh_index is None:
+            return np.argmax(log_resp, axis=1).astype(np.int64)
+        mesh_index = _check_mesh_index(mesh_index, len(log_resp))
+        labels = np.empty(len(log_resp), dtype=np.int64)
+        for m in np.unique(mesh_index):
+            rows = np.flatnonzero(mesh_index == m)
+            labels[rows] = capped_assignment(log_resp[rows], self.per_mesh)
+        return labels
 
     # ---- portable storage ----------------------------------------------------------
 
     _ARRAYS = ("labels", "weights", "means", "covariances", "precisions_cholesky")
     _OPTIONAL = ("center", "scale", "pca_mean", "pca_components")
+    _OPTIONAL_INT = ("per_mesh",)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every field as a numpy array (0-d for scalars, unicode for strings).
@@ -423,7 +445,7 @@ class SegmentClusters:
             "n_iter": np.array(self.n_iter, dtype=np.int64),
             "lower_bound": np.array(self.lower_bound, dtype=np.float64),
         }
-        for name in self._ARRAYS + self._OPTIONAL:
+        for name in self._ARRAYS + self._OPTIONAL + self._OPTIONAL_INT:
             value = getattr(self, name)
             if value is not None:
                 out[name] = np.array(value, copy=True)
@@ -451,6 +473,8 @@ class SegmentClusters:
             raise ParameterError(f"arrays: format_version {version} is not {_FORMAT_VERSION}")
         optional = {k: (np.asarray(arrays[k], dtype=np.float64) if k in arrays else None)
                     for k in cls._OPTIONAL}
+        optional |= {k: (np.asarray(arrays[k], dtype=np.int64) if k in arrays else None)
+                     for k in cls._OPTIONAL_INT}
         result = cls(
             labels=np.asarray(arrays["labels"], dtype=np.int64),
             n_clusters=int(arrays["n_clusters"]),
@@ -492,6 +516,10 @@ class SegmentClusters:
             expected |= {"center": (d,), "scale": (d,)}
         if self.pca_components is not None:
             expected |= {"pca_mean": (d,), "pca_components": (p, d)}
+        if self.per_mesh is not None:
+            expected |= {"per_mesh": (g,)}
+            if (self.per_mesh < 1).any():
+                raise ParameterError("arrays: per_mesh must be >= 1 for every cluster")
         for name, shape in expected.items():
             value = getattr(self, name)
             if value is None or value.shape != shape:
@@ -534,6 +562,72 @@ def _canonical_order(labels: np.ndarray, g: int) -> np.ndarray:
     first = np.full(g, len(labels), dtype=np.int64)
     np.minimum.at(first, labels, np.arange(len(labels)))
     return np.argsort(first, kind="stable")
+
+
+def capped_assignment(log_resp: np.ndarray, caps: np.ndarray) -> np.ndarray:
+    """(k,) int64: clusters of one mesh's ``k`` segments with at most ``caps[c]`` in cluster ``c``.
+
+    ``log_resp (k, g) float64`` are the segments' (unnormalized) log posteriors.
+    Each segment starts in its most probable cluster; while a cluster holds more
+    than its cap, the members least probable under it move to their most probable
+    cluster not yet refused to them. A segment with no cluster left stays where it
+    was last refused (a mesh with more segments than all caps together).
+    """
+    log_resp = np.asarray(log_resp, dtype=np.float64)
+    k, g = log_resp.shape
+    caps = np.asarray(caps, dtype=np.int64)
+    labels = np.argmax(log_resp, axis=1).astype(np.int64)
+    refused = np.zeros((k, g), dtype=bool)
+    for _ in range(g * k + 1):
+        counts = np.bincount(labels, minlength=g)
+        over = np.flatnonzero(counts > caps)
+        if len(over) == 0:
+            break
+        moved = False
+        for c in over:
+            members = np.flatnonzero(labels == c)
+            order = members[np.argsort(-log_resp[members, c], kind="stable")]
+            for i in order[caps[c]:]:
+                refused[i, c] = True
+                options = np.where(refused[i], -np.inf, log_resp[i])
+                if np.isfinite(options.max()):
+                    labels[i] = int(np.argmax(options))
+                    moved = True
+        if not moved:
+            break
+    return labels
+
+
+def typical_counts(labels: np.ndarray, mesh_index: np.ndarray, n_clusters: int) -> np.ndarray:
+    """(g,) int64: per cluster, the median number of segments a mesh holding any puts
+    there, rounded up (1 for an empty cluster)."""
+    labels = np.asarray(labels, dtype=np.int64)
+    _, mesh = np.unique(np.asarray(mesh_index), return_inverse=True)
+    table = np.zeros((mesh.max() + 1, n_clusters), dtype=np.int64)
+    np.add.at(table, (mesh, labels), 1)
+    out = np.ones(n_clusters, dtype=np.int64)
+    for c in range(n_clusters):
+        held = table[:, c][table[:, c] > 0]
+        if len(held):
+            out[c] = int(np.ceil(np.median(held)))
+    return out
+
+
+def _renumbered(result: SegmentClusters, labels: np.ndarray) -> SegmentClusters:
+    """``result`` with its components renumbered by the lowest member of ``labels``."""
+    order = _canonical_order(labels, result.n_clusters)
+    if np.array_equal(order, np.arange(result.n_clusters)):
+        return result
+    tied = result.covariance_type == "tied"
+    return replace(
+        result,
+        weights=np.ascontiguousarray(result.weights[order]),
+        means=np.ascontiguousarray(result.means[order]),
+        covariances=result.covariances if tied else np.ascontiguousarray(result.covariances[order]),
+        precisions_cholesky=(result.precisions_cholesky if tied
+                             else np.ascontiguousarray(result.precisions_cholesky[order])),
+        per_mesh=None if result.per_mesh is None else result.per_mesh[order],
+    )
 
 
 def _fit_mixture(
@@ -603,6 +697,7 @@ def cluster_segments(
     max_iter: int = 500,
     tol: float = 1e-3,
     seed: int = 0,
+    balance: bool = True,
 ) -> SegmentClusters:
     """Cluster segment descriptors with a Gaussian mixture (Section V).
 
@@ -637,6 +732,13 @@ def cluster_segments(
     seed : int
         ``random_state`` of the mixture (its k-means initialisations); the
         result depends only on the inputs and ``seed``.
+    balance : bool
+        Not in the paper (``False`` is). With ``mesh_index``: a mesh holds at most
+        the typical number of segments of each cluster (:func:`typical_counts` of
+        the mixture's own assignment, kept as :attr:`SegmentClusters.per_mesh`);
+        its extra segments — a cup's handle put with the bodies beside its own
+        body, a plier's jaws with the handles beside its handles — go to their
+        next most probable cluster (:func:`capped_assignment`).
 
     Returns
     -------
@@ -728,6 +830,16 @@ def cluster_segments(
     )
     # Labels from the stored arrays themselves, so predict(X) == labels exactly.
     result = replace(result, labels=result.predict(X))
+    if balance and mesh_index is not None:
+        per_mesh = typical_counts(result.labels, mesh_index, g)
+        capped = replace(result, per_mesh=per_mesh)
+        labels = capped.predict(X, mesh_index)
+        if not np.array_equal(labels, result.labels):
+            log.info("per-mesh caps moved %d segments to another cluster", int((labels != result.labels).sum()))
+            result = _renumbered(capped, labels)
+        else:
+            result = capped
+        result = replace(result, labels=result.predict(X, mesh_index))
     log.info(
         "clustered %d segments into %d of %d clusters (%s, %s, %s axes, reg %.3g): sizes %s",
         n,

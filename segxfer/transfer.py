@@ -249,7 +249,8 @@ class GraspTransferer:
         With ``"jaws"``: when the mapped line fails, try this many lines near it
         (center within ``repair_radius`` times the target segment's RMS radius,
         axis within ``repair_angle`` radians; seeded) and keep the nearest that
-        works (``TransferResult.repaired``). 0 = off.
+        works (``TransferResult.repaired``), preferring lines whose two contacts
+        are both on the target segment. 0 = off.
     closure : float or None
         Not in the paper. With ``"jaws"`` and a friction coefficient ``mu``: a
         transferred grasp must be in force closure at its own contacts
@@ -456,10 +457,12 @@ class GraspTransferer:
             Not in the paper. With ``method="segment"`` and the default targets,
             every other mesh that got no working transfer of a grasp — no segment
             in its cluster, or every attempt failed — then gets more attempts, so
-            no mesh is left without one: ``"nearest"`` first the transfer onto
-            that mesh's segment nearest the source segment in D2 descriptor (not
-            tried yet; ``fallback="nearest"``, needs ``TransferMesh.descriptors``),
-            then, if that fails too, for both: the grasp's whole-mesh transfer
+            no mesh is left without one: ``"nearest"``, on a mesh with no segment
+            in the cluster, first the transfer onto its segment nearest the source
+            segment in D2 descriptor (``fallback="nearest"``, needs
+            ``TransferMesh.descriptors``; where the cluster's segment was tried and
+            failed, another segment would be another part), then, wherever the
+            mesh is still not served, for both: the grasp's whole-mesh transfer
             (``method="full"``, ``fallback="full"``). None (default): the paper's
             method.
 
@@ -541,14 +544,15 @@ class GraspTransferer:
         per_grasp: dict[int, list[TransferResult]],
         source_segment: int | None,
     ) -> None:
-        """Transfers onto the nearest not yet tried segment of each mesh a grasp did not reach."""
+        """Transfers onto the nearest segment of each mesh a grasp's cluster has no segment on."""
         needs = self._unserved(len(grasps), source_mesh, per_grasp, by_segment=True)
         jobs: dict[tuple, list[int]] = {}
         for key, idx in needs.items():
             for i in idx:
+                if any(r.target_mesh == key for r in per_grasp.get(i, [])):
+                    continue  # its cluster's segment there was tried: a failure, not a gap
                 seg = self.segment_of(source_mesh, grasps[i]) if source_segment is None else source_segment
-                tried = {r.target_segment for r in per_grasp.get(i, []) if r.target_mesh == key}
-                near = self.nearest_segment(source_mesh, seg, key, exclude=tried)
+                near = self.nearest_segment(source_mesh, seg, key)
                 if near is not None:
                     jobs.setdefault((seg, key, near), []).append(i)
         for (seg, key, near), idx in jobs.items():
@@ -745,12 +749,17 @@ class GraspTransferer:
         good = (jaws.ok & self._in_closure(jaws)).reshape(len(failed), m)
         faces = jaws.faces.reshape(len(failed), m, 2)
         points = jaws.points.reshape(len(failed), m, 2, 3)
+        both = np.ones_like(good)
         if on is not None:
-            good &= on[np.maximum(faces, 0)].any(axis=2)
+            touched = on[np.maximum(faces, 0)]
+            good &= touched.any(axis=2)
+            both = touched.all(axis=2)
         for i, k in enumerate(failed):
             if not good[i].any():
                 continue
-            j = int(np.flatnonzero(good[i])[np.argmin(cost[i][good[i]])])
+            # Lines holding the target segment with both jaws first, then the nearest.
+            pool = good[i] & both[i] if (good[i] & both[i]).any() else good[i]
+            j = int(np.flatnonzero(pool)[np.argmin(cost[i][pool])])
             f, p = faces[i, j], points[i, j]
             out[k] = (None, ((f[0], p[0]), (f[1], p[1])), True)
 

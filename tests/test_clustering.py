@@ -12,9 +12,11 @@ from segxfer.clustering import (
     COVARIANCE_TYPES,
     TRANSFORMS,
     SegmentClusters,
+    capped_assignment,
     cluster_segments,
     default_n_clusters,
     segment_vectors,
+    typical_counts,
 )
 from segxfer.datasets.synthetic import make_category
 from segxfer.errors import ParameterError
@@ -327,3 +329,46 @@ def test_more_principal_axes_than_samples_is_reduced():
     c = cluster_segments(X, 2, n_components=50)
     assert c.pca_components.shape == (len(X), 12)
     assert c.means.shape == (2, len(X))
+
+
+def test_capped_assignment_moves_the_least_probable_extra_segment():
+    # Three segments of one mesh; cluster 0 may hold one: segment 1 (less probable
+    # under 0) goes to its next best, cluster 2; segment 2 stays in 1.
+    log_resp = np.log(np.array([[0.9, 0.05, 0.05], [0.6, 0.1, 0.3], [0.1, 0.8, 0.1]]))
+    assert capped_assignment(log_resp, np.array([1, 1, 1])).tolist() == [0, 2, 1]
+    # Room everywhere: the plain argmax.
+    assert capped_assignment(log_resp, np.array([3, 3, 3])).tolist() == [0, 0, 1]
+    # More segments than all caps together: every segment still gets a cluster.
+    many = np.log(np.full((4, 2), 0.5))
+    got = capped_assignment(many, np.array([1, 1]))
+    assert sorted(np.bincount(got, minlength=2).tolist()) in ([1, 3], [2, 2])
+
+
+def test_typical_counts_is_the_rounded_up_median_over_meshes_holding_the_cluster():
+    labels = np.array([0, 0, 1, 0, 0, 1, 0, 0, 0, 0, 1])
+    mesh = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 2])
+    assert typical_counts(labels, mesh, 3).tolist() == [2, 1, 1]
+
+
+def test_balance_keeps_one_segment_per_mesh_where_the_category_has_one():
+    # Six meshes, each a "body" and a "handle" descriptor; on mesh 5 the handle looks
+    # like a body (nearer the bodies' blob): the caps put it with the handles.
+    rng = np.random.default_rng(0)
+    body, handle = np.full(8, 1.0), np.full(8, 5.0)
+    rows, mesh = [], []
+    for m in range(6):
+        rows += [body + 0.1 * rng.standard_normal(8), handle + 0.1 * rng.standard_normal(8)]
+        mesh += [m, m]
+    rows[-1] = body + 1.6 + 0.1 * rng.standard_normal(8)
+    X, mesh = np.abs(np.array(rows)), np.array(mesh)
+    paper = cluster_segments(X, mesh_index=mesh, balance=False, transform="none", n_components=None)
+    assert paper.per_mesh is None and paper.labels[-1] == paper.labels[-2]
+    ours = cluster_segments(X, mesh_index=mesh, transform="none", n_components=None)
+    assert ours.per_mesh.tolist() == [1, 1]
+    assert ours.labels[-1] != ours.labels[-2] and ours.labels[-1] == ours.labels[1]
+    assert (ours.predict(X, mesh) == ours.labels).all()
+    # Stored and restored, the caps still apply; a new mesh alone is capped the same way.
+    back = SegmentClusters.from_arrays(ours.to_arrays())
+    np.testing.assert_array_equal(back.per_mesh, ours.per_mesh)
+    assert back.predict(X[-2:], np.zeros(2, dtype=np.int64)).tolist() == ours.labels[-2:].tolist()
+    assert back.predict(X[-2:]).tolist() == [ours.labels[0]] * 2  # without mesh_index: argmax

@@ -164,7 +164,8 @@ def add_mesh(
         mseg = segment_mesh_against((vertices, faces), reference, seg_params, seed=seed)
         clusters = SegmentClusters.from_arrays(model_arrays)
         X = np.stack([np.asarray(s.descriptor, dtype=np.float64) for s in mseg.segments])
-        predicted = clusters.predict(X)
+        # One mesh: the category's per-mesh caps apply to its segments.
+        predicted = clusters.predict(X, mesh_index=np.zeros(len(X), dtype=np.int64))
         candidates = CategoryReference(
             d2=[mseg.candidates.d2],
             eigenvalues=[mseg.candidates.eigenvalues],

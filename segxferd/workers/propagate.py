@@ -16,9 +16,10 @@ b. transfer of each to every other segment of its segment's cluster
    :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
 b'. with ``params.transfer.fallback`` set (default ``"full"``), onto every other
    segmented mesh that has no successful transfer of the grasp — stored or from
-   step b (no segment in its cluster, or every attempt failed): with ``"nearest"``
-   first the transfer onto that mesh's segment nearest the source segment in D2
-   descriptor, not tried yet (``fallback="nearest"`` in the row); then, where the
+   step b (no segment in its cluster, or every attempt failed): with ``"nearest"``,
+   where no segment of the mesh is in the cluster, first the transfer onto its
+   segment nearest the source segment in D2 descriptor (``fallback="nearest"`` in
+   the row); then, where the
    mesh is still not served, the whole-mesh transfer (``method="full"``, target
    segment NULL, ``fallback="full"``; the grasp lies on the segment of its first
    contact);
@@ -625,9 +626,10 @@ def _fallbacks(
     """Step b': the fallback transfers of each source onto the meshes it has no grasp on.
 
     A mesh counts as served when a stored transfer or one of ``results`` put a
-    working grasp of the source on it. ``"nearest"`` first tries the mesh's segment
-    nearest the source segment in D2 (not tried before, by a stored row or in
-    ``results``); then every mesh still not served, without a stored whole-mesh row
+    working grasp of the source on it. ``"nearest"`` first tries, on each mesh
+    where no segment was tried (by a stored row or in ``results``: none is in the
+    cluster), its segment nearest the source segment in D2; then every mesh still
+    not served, without a stored whole-mesh row
     (idempotence), gets the whole-mesh transfer, its alignments computed with
     ``n_jobs`` workers.
     """
@@ -665,10 +667,9 @@ def _fallbacks(
             if src.segment_index is None:
                 continue
             for mesh_id in unserved(src):
-                done = {i for s, m, i in tried if s == src.id and m == mesh_id}
-                seg = transferer.nearest_segment(
-                    src.mesh_id, src.segment_index, mesh_id, exclude=done
-                )
+                if any(s == src.id and m == mesh_id for s, m, _ in tried):
+                    continue  # its cluster's segment there failed: another one is another part
+                seg = transferer.nearest_segment(src.mesh_id, src.segment_index, mesh_id)
                 if seg is not None and plan.meshes[mesh_id].segment_ids[seg] >= 0:
                     near.setdefault((src.mesh_id, src.segment_index, mesh_id, seg), []).append(src)
         for (mesh_id, segment, target, seg), members in near.items():
