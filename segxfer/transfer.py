@@ -457,11 +457,12 @@ class GraspTransferer:
             Not in the paper. With ``method="segment"`` and the default targets,
             every other mesh that got no working transfer of a grasp — no segment
             in its cluster, or every attempt failed — then gets more attempts, so
-            no mesh is left without one: ``"nearest"``, on a mesh with no segment
-            in the cluster, first the transfer onto its segment nearest the source
-            segment in D2 descriptor (``fallback="nearest"``, needs
-            ``TransferMesh.descriptors``; where the cluster's segment was tried and
-            failed, another segment would be another part), then, wherever the
+            no mesh is left without one: ``"nearest"`` first the transfer onto that
+            mesh's segment nearest the source segment in D2 descriptor, unless that
+            segment was tried already (``fallback="nearest"``, needs
+            ``TransferMesh.descriptors``; a failed nearest segment is the right
+            part, and another would be another part; a misclustered right part
+            is nearer than the segment the cluster put there), then, wherever the
             mesh is still not served, for both: the grasp's whole-mesh transfer
             (``method="full"``, ``fallback="full"``). None (default): the paper's
             method.
@@ -544,16 +545,17 @@ class GraspTransferer:
         per_grasp: dict[int, list[TransferResult]],
         source_segment: int | None,
     ) -> None:
-        """Transfers onto the nearest segment of each mesh a grasp's cluster has no segment on."""
+        """Transfers onto the nearest segment of each mesh a grasp did not reach, unless tried."""
         needs = self._unserved(len(grasps), source_mesh, per_grasp, by_segment=True)
         jobs: dict[tuple, list[int]] = {}
         for key, idx in needs.items():
             for i in idx:
-                if any(r.target_mesh == key for r in per_grasp.get(i, [])):
-                    continue  # its cluster's segment there was tried: a failure, not a gap
                 seg = self.segment_of(source_mesh, grasps[i]) if source_segment is None else source_segment
                 near = self.nearest_segment(source_mesh, seg, key)
-                if near is not None:
+                tried = {r.target_segment for r in per_grasp.get(i, []) if r.target_mesh == key}
+                # Only a segment nearer than every one tried: when the cluster's segment
+                # there failed and is the nearest, any other is another part.
+                if near is not None and near not in tried:
                     jobs.setdefault((seg, key, near), []).append(i)
         for (seg, key, near), idx in jobs.items():
             results = self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, (key, near), "segment")

@@ -16,10 +16,9 @@ b. transfer of each to every other segment of its segment's cluster
    :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
 b'. with ``params.transfer.fallback`` set (default ``"full"``), onto every other
    segmented mesh that has no successful transfer of the grasp — stored or from
-   step b (no segment in its cluster, or every attempt failed): with ``"nearest"``,
-   where no segment of the mesh is in the cluster, first the transfer onto its
-   segment nearest the source segment in D2 descriptor (``fallback="nearest"`` in
-   the row); then, where the
+   step b (no segment in its cluster, or every attempt failed): with ``"nearest"``
+   first the transfer onto that mesh's segment nearest the source segment in D2
+   descriptor, unless it was tried (``fallback="nearest"`` in the row); then, where the
    mesh is still not served, the whole-mesh transfer (``method="full"``, target
    segment NULL, ``fallback="full"``; the grasp lies on the segment of its first
    contact);
@@ -626,10 +625,9 @@ def _fallbacks(
     """Step b': the fallback transfers of each source onto the meshes it has no grasp on.
 
     A mesh counts as served when a stored transfer or one of ``results`` put a
-    working grasp of the source on it. ``"nearest"`` first tries, on each mesh
-    where no segment was tried (by a stored row or in ``results``: none is in the
-    cluster), its segment nearest the source segment in D2; then every mesh still
-    not served, without a stored whole-mesh row
+    working grasp of the source on it. ``"nearest"`` first tries the mesh's segment
+    nearest the source segment in D2, unless it was tried (by a stored row or in
+    ``results``); then every mesh still not served, without a stored whole-mesh row
     (idempotence), gets the whole-mesh transfer, its alignments computed with
     ``n_jobs`` workers.
     """
@@ -667,10 +665,14 @@ def _fallbacks(
             if src.segment_index is None:
                 continue
             for mesh_id in unserved(src):
-                if any(s == src.id and m == mesh_id for s, m, _ in tried):
-                    continue  # its cluster's segment there failed: another one is another part
                 seg = transferer.nearest_segment(src.mesh_id, src.segment_index, mesh_id)
-                if seg is not None and plan.meshes[mesh_id].segment_ids[seg] >= 0:
+                # Only a segment not tried yet: a failed nearest segment is the right
+                # part, and any other would be another part.
+                if (
+                    seg is not None
+                    and (src.id, mesh_id, seg) not in tried
+                    and plan.meshes[mesh_id].segment_ids[seg] >= 0
+                ):
                     near.setdefault((src.mesh_id, src.segment_index, mesh_id, seg), []).append(src)
         for (mesh_id, segment, target, seg), members in near.items():
             by_identity = {id(s.grasp): s for s in members}
