@@ -430,6 +430,10 @@ def experiment(
                            help="A transferred grasp must be in force closure (the repair seeks one that is); "
                                 "--no-closure accepts any grasp the jaws close on, as the paper.")
     ] = True,
+    max_offset: Annotated[
+        float, typer.Option(help="A transferred grasp's contacts at most this many source widths from the "
+                                 "mapped ones (0 = no limit).")
+    ] = 0.0,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -440,6 +444,7 @@ def experiment(
                                   longest_extent=longest, jobs=jobs, contacts=contacts,
                                   repair=repair if contacts == "jaws" else 0,
                                   fallback=None if fallback == "none" else fallback, closure=closure,
+                                  max_offset=max_offset or None,
                                   gripper=GripperSpec(max_opening=max_opening))
         if synthetic:
             from segxfer.datasets.synthetic import make_category

@@ -127,6 +127,10 @@ class ExperimentConfig:
         contacts (friction ``robustness.friction_mean``), the repair search
         looking for the nearest line whose grasp is (``GraspTransferer(closure=...)``;
         needs ``contacts="jaws"``). Both methods.
+    max_offset : float or None
+        Not in the paper: a transferred grasp whose contacts lie farther than this
+        many source widths from the mapped contacts fails ``off_target``
+        (``GraspTransferer(max_offset=...)``; needs ``contacts="jaws"``). Both methods.
     """
 
     sources: int = 5
@@ -139,6 +143,7 @@ class ExperimentConfig:
     repair: int = 64
     fallback: str | None = "nearest"
     closure: bool = True
+    max_offset: float | None = None
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -159,6 +164,8 @@ class ExperimentConfig:
             raise ParameterError("ExperimentConfig.repair needs contacts='jaws'")
         if self.closure and self.contacts != "jaws":
             raise ParameterError("ExperimentConfig.closure needs contacts='jaws'")
+        if self.max_offset is not None and (self.contacts != "jaws" or not self.max_offset > 0):
+            raise ParameterError(f"ExperimentConfig.max_offset must be > 0 with contacts='jaws', got {self.max_offset!r}")
         from segxfer.transfer import FALLBACKS
 
         if self.fallback not in FALLBACKS:
@@ -231,7 +238,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         t0 = time.perf_counter()
         tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed,
                              contacts=config.contacts, repair=config.repair,
-                             closure=config.robustness.friction_mean if config.closure else None)
+                             closure=config.robustness.friction_mean if config.closure else None,
+                             max_offset=config.max_offset)
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))

@@ -90,6 +90,7 @@ FAILURE_REASONS = {
     "off_segment": "the source grasp's contacts are not on the source segment",
     "missed_segment": "the jaws closed on the target mesh, but neither contact is on the target segment",
     "no_force_closure": "the jaws closed, but not in force closure (the contact normals lie outside the friction cones)",
+    "off_target": "the jaws closed on material farther from the mapped contacts than max_offset source widths",
     "no_segment": "the source mesh has no segmentation (needed for method='segment')",
 }
 
@@ -258,6 +259,12 @@ class GraspTransferer:
         ``no_force_closure`` and, with ``repair``, the nearest nearby line whose
         grasp is takes its place. None (default): the jaws closing is enough,
         as in the paper.
+    max_offset : float or None
+        Not in the paper. With ``"jaws"``: a transferred grasp whose contacts lie
+        farther than this many source-grasp widths from the mapped contacts
+        (:attr:`TransferResult.offset`) closed on other material than the map
+        points at — a handle grasp's jaws on the cup's body — and fails
+        ``off_target`` (the repair looks for a line that does not). None: no limit.
     """
 
     def __init__(
@@ -272,6 +279,7 @@ class GraspTransferer:
         repair_radius: float = 0.15,
         repair_angle: float = float(np.radians(20.0)),
         closure: float | None = None,
+        max_offset: float | None = None,
     ):
         if contacts not in CONTACT_RULES:
             raise ParameterError(f"contacts must be one of {CONTACT_RULES}, got {contacts!r}")
@@ -288,6 +296,12 @@ class GraspTransferer:
             if isinstance(closure, bool) or not (isinstance(closure, (int, float)) and 0 <= closure < 10):
                 raise ParameterError(f"closure must be a friction coefficient in [0, 10) or None, got {closure!r}")
         self.closure = None if closure is None else float(closure)
+        if max_offset is not None:
+            if contacts != "jaws":
+                raise ParameterError("max_offset needs contacts='jaws'")
+            if isinstance(max_offset, bool) or not (isinstance(max_offset, (int, float)) and max_offset > 0):
+                raise ParameterError(f"max_offset must be a positive number or None, got {max_offset!r}")
+        self.max_offset = None if max_offset is None else float(max_offset)
         self.repair, self.repair_radius, self.repair_angle = int(repair), float(repair_radius), float(repair_angle)
         self.meshes = dict(meshes)
         self.gripper = gripper or GripperSpec()
@@ -604,7 +618,8 @@ class GraspTransferer:
         points = contacts_from_barycentric(src.vertices, src.faces, faces.ravel(), bary.reshape(-1, 3))
         mapped = alignment.map_points(points).reshape(n, 2, 3)
         if self.contacts == "jaws":
-            picks = self._jaw_contacts(mapped, target)
+            widths = np.linalg.norm(points.reshape(n, 2, 3)[:, 1] - points.reshape(n, 2, 3)[:, 0], axis=1)
+            picks = self._jaw_contacts(mapped, target, widths)
         else:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
@@ -680,8 +695,9 @@ class GraspTransferer:
             out.append((None, ((glob[0], q[0]), (glob[1], q[1])), False))
         return out
 
-    def _jaw_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
-        """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``)."""
+    def _jaw_contacts(self, mapped: np.ndarray, target: tuple, widths: np.ndarray | None = None) -> list[tuple]:
+        """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``);
+        ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``)."""
         mesh_key, segment = target
         if mesh_key not in self._whole:
             m = self.meshes[mesh_key]
@@ -704,6 +720,7 @@ class GraspTransferer:
         if segment is not None and labels is not None:
             on = labels == segment
         closed = self._in_closure(jaws)
+        near = self._near_mapped(jaws.points, mapped, widths)
         out = []
         for k in range(len(mapped)):
             code = JAW_FAILURES[int(jaws.failure[k])]
@@ -714,11 +731,13 @@ class GraspTransferer:
                 out.append(("missed_segment", None, False))
             elif not closed[k]:
                 out.append(("no_force_closure", None, False))
+            elif not near[k]:
+                out.append(("off_target", None, False))
             else:
                 out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1])), False))
         failed = [k for k, o in enumerate(out) if o[0] is not None]
         if self.repair and failed:
-            self._repair(out, failed, whole, centers, d, on, target, mapped)
+            self._repair(out, failed, whole, centers, d, on, target, mapped, widths)
         return out
 
     def _in_closure(self, jaws) -> np.ndarray:
@@ -731,7 +750,16 @@ class GraspTransferer:
             fc[ok] = force_closure(jaws.points[ok], jaws.normals[ok], self.closure)
         return fc
 
-    def _repair(self, out, failed, whole, centers, d, on, target, mapped) -> None:
+    def _near_mapped(self, points: np.ndarray, mapped: np.ndarray, widths: np.ndarray | None) -> np.ndarray:
+        """(n,) bool: contacts ``points (n, 2, 3)`` within ``max_offset`` source widths of
+        ``mapped (n, 2, 3)`` (all True without ``max_offset`` or ``widths``)."""
+        if self.max_offset is None or widths is None:
+            return np.ones(len(points), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            off = np.linalg.norm(points - mapped, axis=2).max(axis=1)
+            return off <= self.max_offset * np.asarray(widths, dtype=np.float64)
+
+    def _repair(self, out, failed, whole, centers, d, on, target, mapped, widths=None) -> None:
         """Replace failed entries of ``out`` by the nearest working line, when one is found."""
         m = self.repair
         rng = np.random.default_rng(_stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes()))
@@ -748,7 +776,11 @@ class GraspTransferer:
             cost.append(shift + angle)
         jaws = close_jaws(whole, np.concatenate(cand_c), np.concatenate(cand_a), self.gripper.max_opening,
                           self.gripper.min_opening)
-        good = (jaws.ok & self._in_closure(jaws)).reshape(len(failed), m)
+        good = jaws.ok & self._in_closure(jaws)
+        if self.max_offset is not None and widths is not None:
+            good &= self._near_mapped(jaws.points, np.repeat(mapped[failed], m, axis=0),
+                                      np.repeat(np.asarray(widths)[failed], m))
+        good = good.reshape(len(failed), m)
         faces = jaws.faces.reshape(len(failed), m, 2)
         points = jaws.points.reshape(len(failed), m, 2, 3)
         both = np.ones_like(good)

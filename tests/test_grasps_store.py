@@ -215,6 +215,7 @@ def test_grasp_params_defaults_and_overrides() -> None:
     assert p.transferer({}).closure == 0.4 and p.fallback == "nearest"
     assert grasp_params({"transfer": {"closure": False, "fallback": None}}).transferer({}).closure is None
     assert grasp_params({"transfer": {"fallback": None}}).fallback is None
+    assert grasp_params({"transfer": {"max_offset": 1.5}}).transferer({}).max_offset == 1.5
 
 
 @pytest.mark.parametrize(
@@ -232,6 +233,8 @@ def test_grasp_params_defaults_and_overrides() -> None:
         ({"transfer": {"closure": 0.5}}, "transfer.closure"),
         ({"transfer": {"contacts": "segment", "closure": True}}, "transfer"),
         ({"transfer": {"fallback": "closest"}}, "transfer.fallback"),
+        ({"transfer": {"max_offset": 0}}, "transfer.max_offset"),
+        ({"transfer": {"max_offset": "far"}}, "transfer.max_offset"),
         ({"replan": {"radius": -1}}, "replan"),
         ({"sampler": {"friction": 0}}, "sampler"),
     ],

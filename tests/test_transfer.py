@@ -270,6 +270,26 @@ def test_closure_refuses_a_grasp_outside_the_friction_cones_and_repair_finds_one
         GraspTransferer(meshes, contacts="jaws", closure=-1.0)
 
 
+def test_max_offset_refuses_jaws_that_close_far_from_the_mapped_contacts():
+    box = trimesh.creation.box((0.04, 0.06, 0.2))
+    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
+                                  np.array([0]))}
+    # Mapped contacts 1 cm apart inside the box: the jaws close on its faces at x = +-0.02,
+    # 1.5 source widths from them.
+    line = np.array([[[-0.005, 0.0, 0.0], [0.005, 0.0, 0.0]]])
+    widths = np.array([0.01])
+    for limit, want in ((None, None), (2.0, None), (1.0, "off_target")):
+        tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", max_offset=limit)
+        (reason, pick, _), = tr._jaw_contacts(line, ("box", 0), widths)
+        assert reason == want
+        if want is None:
+            assert abs(abs(pick[0][1][0]) - 0.02) < 1e-9
+    with pytest.raises(ParameterError, match="max_offset"):
+        GraspTransferer(meshes, contacts="segment", max_offset=1.0)
+    with pytest.raises(ParameterError, match="max_offset"):
+        GraspTransferer(meshes, contacts="jaws", max_offset=0.0)
+
+
 def test_fallback_reaches_a_mesh_the_cluster_does_not(mugs):
     # mug 3's handle is in a cluster of its own: the segment method cannot reach mug 3
     meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}

@@ -86,6 +86,8 @@ DEFAULT_TRANSFER = {"contacts": "jaws", "repair": 64}
 DEFAULT_FALLBACK = "nearest"
 #: … and whether a transferred grasp must be in force closure (``transfer.closure``).
 DEFAULT_CLOSURE = True
+#: … and how far (source widths) its contacts may lie from the mapped ones (``transfer.max_offset``).
+DEFAULT_MAX_OFFSET: float | None = None
 
 
 # --------------------------------------------------------------------------- parameters
@@ -124,7 +126,8 @@ class GraspParams:
         :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``)
         and ``closure``: with ``params["transfer"]["closure"]`` true, a transferred grasp
         must be in force closure at the robustness model's mean friction (the repair
-        seeks the nearest line whose grasp is).
+        seeks the nearest line whose grasp is); ``max_offset``: its contacts at most
+        that many source widths from the mapped ones (``params["transfer"]["max_offset"]``).
     fallback : {"full", "nearest", None}
         ``params["transfer"]["fallback"]`` (default ``"nearest"``, as the experiment):
         onto every mesh an original grasp's cluster gave no working grasp, its
@@ -209,6 +212,7 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         "alignment",
         "fallback",
         "closure",
+        "max_offset",
     }
     unknown = sorted(set(raw) - allowed)
     if unknown:
@@ -241,6 +245,15 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
         raise CategoryParamsError("transfer.closure", f"must be true or false, got {closure!r}")
     if closure:
         transfer["closure"] = robustness.friction_mean
+    max_offset = raw.get(
+        "max_offset", DEFAULT_MAX_OFFSET if transfer["contacts"] == "jaws" else None
+    )
+    if max_offset is not None:
+        if isinstance(max_offset, bool) or not isinstance(max_offset, Real) or not max_offset > 0:
+            raise CategoryParamsError(
+                "transfer.max_offset", f"must be a positive number or null, got {max_offset!r}"
+            )
+        transfer["max_offset"] = float(max_offset)
     fallback = raw.get("fallback", DEFAULT_FALLBACK)
     if fallback not in FALLBACKS:
         raise CategoryParamsError(
