@@ -37,6 +37,7 @@ from segxfer.candidates import Candidates, generate_candidates, union_d2
 from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError
 from segxfer.selection import (
+    MATCH_MODES,
     CategoryReference,
     category_weights,
     concavity_of,
@@ -100,6 +101,18 @@ class SegmentationParams:
         out in 2 segments and half the four-legged animals too. A floor of 0.8
         avoids that, but a flatter ``H`` lets ``sum sqrt(A)`` split synthetic
         mugs' handles in two (from about 0.7), so no constant floor serves both.
+    match : {"closest", "support"}
+        How Eq. 7's sum takes its term from each other mesh ``k``. ``"closest"``
+        (the default) is the paper's Eq. 10 (``D(S_i, S_k*) H(S_k*)``, ``S_k*`` the
+        D2-closest candidate); ``"support"`` (not in the paper) takes
+        ``max_j D(S_i, S_kj) H(S_kj)`` (see
+        :func:`segxfer.selection.category_weights`). D2 distances to another
+        mesh's candidates are often near-ties, so the argmin picks an almost
+        arbitrary ``H(S_k*)``; with the flatter ``H`` of ``eta_floor=0.8`` that
+        noise alone split a synthetic mug's inner floor off its body (the body
+        without the floor happened to match a body with ``H`` 0.99, the body
+        with it a half-body with ``H`` 0.16). The maximum does not jump between
+        near-ties.
     """
 
     k: int = 10
@@ -112,11 +125,15 @@ class SegmentationParams:
     d2_max_distance: float = 6.0
     flat_merge: float | None = 0.8
     eta_floor: float = 0.5
+    match: str = "closest"
 
     @classmethod
     def paper(cls, **overrides) -> SegmentationParams:
-        """The paper's Section IV with nothing added (``flat_merge=None``, ``eta_floor=1e-3``)."""
-        return cls(**{"flat_merge": None, "eta_floor": 1e-3, **overrides})
+        """The paper's Section IV with nothing added.
+
+        ``flat_merge=None``, ``eta_floor=1e-3``, ``match="closest"``.
+        """
+        return cls(**{"flat_merge": None, "eta_floor": 1e-3, "match": "closest", **overrides})
 
     def __post_init__(self) -> None:
         def integer(value) -> bool:
@@ -133,6 +150,7 @@ class SegmentationParams:
             "d2_max_distance": np.isfinite(self.d2_max_distance) and self.d2_max_distance > 0,
             "flat_merge": self.flat_merge is None or np.isfinite(self.flat_merge),
             "eta_floor": np.isfinite(self.eta_floor) and self.eta_floor > 0,
+            "match": self.match in MATCH_MODES,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -420,7 +438,9 @@ def segment_category(
     t_cand = time.perf_counter() - start
 
     cands = [r[0] for r in results]
-    cw = category_weights(cands, lam=params.lam, gamma=params.gamma, eta_floor=params.eta_floor)
+    cw = category_weights(
+        cands, lam=params.lam, gamma=params.gamma, eta_floor=params.eta_floor, match=params.match
+    )
     out = [
         _finish_mesh(v, f, c, w, params, fs, secs, h)
         for (v, f), c, w, h, (_, secs), fs in zip(
@@ -501,7 +521,9 @@ def segment_mesh_against(
     vertices, faces = _mesh_arrays(mesh)
     cand_seed, final_seed = _mesh_seeds(seed, 1)[0]
     cands, secs = mesh_candidates(vertices, faces, params, cand_seed)
-    weights = reference_weights(cands, reference, lam=params.lam, gamma=params.gamma)
+    weights = reference_weights(
+        cands, reference, lam=params.lam, gamma=params.gamma, match=params.match
+    )
     H = concavity_of(cands.cut_cost, cands.perimeter, params.gamma, reference.eta_r)
     out = _finish_mesh(vertices, faces, cands, weights, params, final_seed, secs, H)
     log.info(

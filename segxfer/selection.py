@@ -7,6 +7,9 @@ Every candidate of every mesh gets a weight (Eq. 7)::
 with the concavity weight H (Eq. 8), the shape-match weight D (Eq. 9) and S_k*
 the candidate of mesh k closest in shape to S_i (Eq. 10). The sum runs over the
 *other* meshes of the category; a one-mesh category uses S_i itself (D = 1).
+With ``match="support"`` (not the paper; :class:`segxfer.segmentation.SegmentationParams`
+default) Eq. 10's hard argmin is replaced by the candidate of mesh k that best
+supports S_i, ``max_j D(S_i, S_kj) H(S_kj)`` (see :func:`category_weights`).
 Each mesh's segmentation is then the linear relaxation of the exact-cover
 program ``max w.x  s.t. A x = 1, 0 <= x <= 1`` solved with HiGHS, rounded
 iteratively (Eq. 13): snap the largest remaining indicator to 1 and zero every
@@ -31,6 +34,7 @@ from segxfer.d2 import d2_distance_matrix
 from segxfer.errors import ParameterError, SegxferError
 
 __all__ = [
+    "MATCH_MODES",
     "REFERENCE_ARRAYS",
     "CategoryReference",
     "CategoryWeights",
@@ -48,6 +52,11 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: How Eq. 7's sum picks its term from each other mesh: ``"closest"`` is the
+#: paper's Eq. 10 (``D(S_i, S_k*) H(S_k*)`` with ``S_k*`` the D2-closest
+#: candidate), ``"support"`` the best-supporting one (``max_j D(S_i, S_kj) H(S_kj)``).
+MATCH_MODES = ("closest", "support")
 
 #: Floor on eta_r of Eq. 8, so a category whose candidates all have the same
 #: perimeter-normalized cut cost does not divide by zero.
@@ -131,6 +140,25 @@ def concavity_weights(
     return concavity_of(cut_cost, perimeter, gamma, eta), eta
 
 
+def _check_match(match: str) -> None:
+    if match not in MATCH_MODES:
+        raise ParameterError(f"match must be one of {MATCH_MODES}, got {match!r}")
+
+
+def _support_per_mesh(dh: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(n, n_mesh) float64: per row and mesh, the largest of ``dh`` over that mesh's columns.
+
+    Parameters
+    ----------
+    dh : (n, sum(sizes)) float64
+        ``D(S_i, S_j) H(S_j)`` for every pair, columns grouped by mesh.
+    sizes : (n_mesh,) int64
+        Candidates per mesh, each at least 1.
+    """
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return np.maximum.reduceat(dh, starts, axis=1)
+
+
 @dataclass(frozen=True)
 class CategoryWeights:
     """Eq. 7 weights of every candidate of a category, with the terms that made them.
@@ -157,6 +185,7 @@ def category_weights(
     lam: float = 0.1,
     gamma: float = float(np.log(4.0)),
     eta_floor: float = _ETA_FLOOR,
+    match: str = "closest",
 ) -> CategoryWeights:
     """Eq. 7 weights computed jointly over all meshes of a category.
 
@@ -170,7 +199,22 @@ def category_weights(
         Concavity strength of Eq. 8 (paper: log 4).
     eta_floor : float
         Lower bound on Eq. 8's ``eta_r``.
+    match : {"closest", "support"}
+        ``"closest"`` (paper, Eq. 10): mesh ``k`` contributes ``D(S_i, S_k*) H(S_k*)``
+        with ``S_k*`` its candidate closest to ``S_i`` in D2 distance.
+        ``"support"`` (not in the paper): it contributes ``max_j D(S_i, S_kj) H(S_kj)``,
+        its candidate that best supports ``S_i``. The D2 distances between a
+        candidate and all candidates of another mesh are often nearly equal
+        (synthetic mugs: 0.013-0.021 with ``sigma_d`` 0.014), so the argmin, and
+        with it ``H(S_k*)``, is close to arbitrary; the maximum does not jump
+        between near-ties. ``sigma_d`` is the same in both modes.
+
+    Raises
+    ------
+    ParameterError
+        No meshes, or an unknown ``match``.
     """
+    _check_match(match)
     if not candidates:
         raise ParameterError("a category needs at least one mesh")
     sizes = np.array([len(c) for c in candidates])
@@ -202,9 +246,11 @@ def category_weights(
     sigma_d = float(np.median(best_d[other]))
     if sigma_d <= 0:
         sigma_d = float(np.finfo(float).eps)
-    D = np.exp(-(best_d**2) / (2.0 * sigma_d**2))
-    match = np.where(other, D * H[best], 0.0).sum(axis=1)
-    weights = H * np.sqrt(area_frac) * match
+    if match == "closest":
+        term = np.exp(-(best_d**2) / (2.0 * sigma_d**2)) * H[best]
+    else:
+        term = _support_per_mesh(np.exp(-(dist**2) / (2.0 * sigma_d**2)) * H[None, :], sizes)
+    weights = H * np.sqrt(area_frac) * np.where(other, term, 0.0).sum(axis=1)
     split = np.cumsum(sizes)[:-1]
     return CategoryWeights(np.split(weights, split), np.split(H, split), eta, sigma_d)
 
@@ -387,6 +433,7 @@ def reference_weights(
     reference: CategoryReference,
     lam: float = 0.1,
     gamma: float = float(np.log(4.0)),
+    match: str = "closest",
 ) -> np.ndarray:
     """Eq. 7 weights of a new mesh's candidates against an already-segmented category::
 
@@ -412,11 +459,15 @@ def reference_weights(
         Eigenvalue weight of the D2 distance (the category's; paper: 0.1).
     gamma : float
         Concavity strength of Eq. 8 (the category's; paper: log 4).
+    match : {"closest", "support"}
+        How each reference mesh's term is picked, as in :func:`category_weights`
+        (the category's; paper: ``"closest"``).
 
     Returns
     -------
     weights : (c,) float64
     """
+    _check_match(match)
     if candidates.d2.shape[1:] != (3, reference.n_bins):
         raise ParameterError(
             f"candidates.d2 must be (c, 3, {reference.n_bins}) like the reference's, "
@@ -427,6 +478,19 @@ def reference_weights(
     if np.isnan(reference.sigma_d):
         log.info("reference sigma_d is NaN (one-mesh category): one-mesh rule of Eq. 7")
         return local * H
+    if match == "support":
+        dist = d2_distance_matrix(
+            candidates.d2,
+            candidates.eigenvalues,
+            np.concatenate(reference.d2),
+            np.concatenate(reference.eigenvalues),
+            lam,
+        )
+        dh = np.exp(-(dist**2) / (2.0 * reference.sigma_d**2)) * np.concatenate(
+            reference.concavity
+        )[None, :]
+        sizes = np.array([len(h) for h in reference.concavity])
+        return local * _support_per_mesh(dh, sizes).sum(axis=1)
     best_d, best_h = closest_match_distances(candidates.d2, candidates.eigenvalues, reference, lam)
     D = np.exp(-(best_d**2) / (2.0 * reference.sigma_d**2))
     return local * (D * best_h).sum(axis=1)

@@ -54,18 +54,20 @@ def sub_reference(ref: CategoryReference, keep: list[int]) -> CategoryReference:
 
 
 # ================================================================= Eq. 7 exactness
-def test_reference_weights_equal_category_weights(category) -> None:
+@pytest.mark.parametrize("match", ["support", "closest"])
+def test_reference_weights_equal_category_weights(category, match) -> None:
     """Mesh i against the other meshes (full category's eta_r, sigma_d) = its joint weights."""
     ref = category.reference()
     cands = [m.candidates for m in category.meshes]
-    cw = category_weights(cands, PARAMS.lam, PARAMS.gamma, PARAMS.eta_floor)
+    cw = category_weights(cands, PARAMS.lam, PARAMS.gamma, PARAMS.eta_floor, match=match)
     assert cw.eta_r == category.eta_r and cw.sigma_d == category.sigma_d
     for i in range(len(cands)):
         others = sub_reference(ref, [k for k in range(len(cands)) if k != i])
-        w = reference_weights(cands[i], others, PARAMS.lam, PARAMS.gamma)
+        w = reference_weights(cands[i], others, PARAMS.lam, PARAMS.gamma, match=match)
         assert w.shape == (len(cands[i]),) and w.dtype == np.float64
         np.testing.assert_allclose(w, cw.weights[i], rtol=1e-12, atol=0)
-        np.testing.assert_allclose(w, category.meshes[i].weights, rtol=1e-12, atol=0)
+        if match == PARAMS.match:
+            np.testing.assert_allclose(w, category.meshes[i].weights, rtol=1e-12, atol=0)
 
 
 def test_mesh_against_the_others_reproduces_its_joint_segmentation(mugs, category) -> None:
@@ -97,7 +99,9 @@ def test_one_mesh_reference_uses_the_one_mesh_rule(mugs) -> None:
     np.testing.assert_allclose(new.weights, H**2 * np.sqrt(c.area / c.mesh_area))
     # The one-mesh rule is what category_weights gives a category of one mesh.
     np.testing.assert_allclose(
-        reference_weights(one.meshes[0].candidates, ref, PARAMS.lam, PARAMS.gamma),
+        reference_weights(
+            one.meshes[0].candidates, ref, PARAMS.lam, PARAMS.gamma, match=PARAMS.match
+        ),
         one.meshes[0].weights,
     )
     assert np.isfinite(new.weights).all() and new.n_segments >= 1

@@ -12,9 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from segxfer.candidates import Candidates, generate_candidates, union_statistics
-from segxfer.d2 import d2_distance, principal_frame, triangle_moments
+from segxfer.d2 import d2_distance, d2_distance_matrix, principal_frame, triangle_moments
 from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError, SegxferError
+from segxfer.segmentation import SegmentationParams
 from segxfer.selection import (
     category_weights,
     concavity_weights,
@@ -573,3 +574,113 @@ def test_merge_flat_boundaries_returns_a_coarser_exact_cover(seed, k, threshold)
     np.fill_diagonal(ln, 0.0)
     ratio = np.where(ln > 0, c / np.where(ln > 0, ln, 1.0), -np.inf)
     assert len(out) == 1 or ratio.max() <= threshold
+
+
+def _hand_built(area, links, rows, d2) -> Candidates:
+    """Candidates over one-face base segments from boundary ``links`` ``(a, b, length, ratio)``.
+
+    ``area`` (k,) and ``rows`` (c, k) bool give the base areas and the laminar
+    family; ``d2`` (c, 3, b) the candidates' D2 histograms (eigenvalues all 1, so
+    only the histograms tell candidates apart). Mesh area 1.
+    """
+    area = np.asarray(area, dtype=np.float64)
+    k = len(area)
+    length, ratio = np.zeros((k, k)), np.zeros((k, k))
+    for a, b, ell, r in links:
+        length[a, b] = length[b, a] = ell
+        ratio[a, b] = ratio[b, a] = r
+    cost = length * ratio
+    member = np.asarray(rows, dtype=bool)
+    stats = union_statistics(
+        member, cost, length, area, np.zeros((k, 3)), np.tile(np.eye(3), (k, 1, 1))
+    )
+    c = len(member)
+    labels = np.arange(k)
+    return Candidates(
+        initial_labels=labels, base_labels=labels, membership=member,
+        base_cost=cost, base_length=length, base_area=area,
+        base_first=np.zeros((k, 3)), base_second=np.tile(np.eye(3), (k, 1, 1)),
+        area=stats.area, perimeter=stats.perimeter, cut_cost=stats.cut_cost,
+        centroids=stats.centroids, eigenvalues=np.ones((c, 3)), axes=stats.axes,
+        d2=np.asarray(d2, dtype=np.float64), mesh_area=1.0,
+    )  # fmt: skip
+
+
+def _mug_pair() -> list[Candidates]:
+    """Two hand-built mugs whose D2 matches of "wall" and "wall + floor" cross.
+
+    Base segments: 0 the wall (area 0.8), 1 the inner floor (0.1, behind a
+    concave crease, cost per length 0.25), 2 the handle (0.1, behind a sharp
+    crease, 0.02); candidate 3 is wall + floor, so the covers are {3, 2} (the
+    cup and its handle) or {0, 1, 2}. In D2 space (bin 1 offsets, units eps)
+    mesh A's wall sits at 0 and wall + floor at 3, mesh B's at 1.6 and 1.4: each
+    mesh's wall is nearest the other's wall + floor and vice versa, by 1.4 to
+    1.6, the near-tie the PSB-sized histograms show. Floors and handles match at
+    distance 1.5.
+    """
+    eps = 1e-2
+    rows = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0]]
+    links = [(0, 1, 1.0, 0.25), (0, 2, 0.3, 0.02)]
+
+    def hist(wall, cup, floor, handle):
+        h = np.zeros((4, 3, 5))
+        h[[0, 3], :, 0] = 1.0
+        h[0, :, 1], h[3, :, 1] = wall * eps, cup * eps
+        h[1, :, 2], h[2, :, 3] = 1.0, 1.0
+        h[1, :, 4], h[2, :, 4] = floor * eps, handle * eps
+        return h
+
+    area = [0.8, 0.1, 0.1]
+    return [
+        _hand_built(area, links, rows, hist(0.0, 3.0, 0.0, 0.0)),
+        _hand_built(area, links, rows, hist(1.6, 1.4, 1.5, 1.5)),
+    ]
+
+
+@pytest.mark.parametrize("mesh", [0, 1])
+def test_support_match_keeps_the_cup_whole_where_the_closest_match_splits_it(mesh):
+    """SegmentationParams.match: Eq. 10's argmin over near-ties vs the best support.
+
+    With the default flatter Eq. 8 (eta_r 0.8), the closest match gives the wall
+    the other mesh's high-H "wall + floor" and "wall + floor" the low-H wall, so
+    the LP cuts the floor off; the best-supporting match gives both the high H
+    and the LP keeps the cup and its handle.
+    """
+    cands = _mug_pair()
+    closest = category_weights(cands, eta_floor=0.8, match="closest")
+    support = category_weights(cands, eta_floor=0.8, match="support")
+    assert closest.eta_r == support.eta_r == 0.8
+    assert closest.sigma_d == support.sigma_d == pytest.approx(1.45e-2)
+    selected, _ = select_segments(cands[mesh], closest.weights[mesh])
+    assert sorted(selected.tolist()) == [0, 1, 2]
+    selected, _ = select_segments(cands[mesh], support.weights[mesh])
+    assert sorted(selected.tolist()) == [2, 3]
+
+
+def test_support_match_by_hand():
+    """Eq. 7 with match="support": H(S_i) sqrt(A_i) sum_k max_j D(S_i, S_kj) H(S_kj)."""
+    cands = _mug_pair()
+    cw = category_weights(cands, eta_floor=0.8, match="support")
+    H = np.concatenate(cw.concavity)
+    d = d2_distance_matrix(cands[0].d2, cands[0].eigenvalues, cands[1].d2, cands[1].eigenvalues)
+    D = np.exp(-(d**2) / (2.0 * cw.sigma_d**2))
+    expected = H[:4] * np.sqrt(cands[0].area) * (D * H[None, 4:]).max(axis=1)
+    np.testing.assert_allclose(cw.weights[0], expected, rtol=1e-12)
+    closest = category_weights(cands, eta_floor=0.8, match="closest")
+    np.testing.assert_allclose(
+        closest.weights[0], H[:4] * np.sqrt(cands[0].area) * (D * H[None, 4:])[
+            np.arange(4), np.argmin(d, axis=1)
+        ], rtol=1e-12,
+    )  # fmt: skip
+    # Every term of the maximum is at least the closest candidate's.
+    assert np.all(cw.weights[0] >= closest.weights[0] - 1e-15)
+
+
+def test_match_mode_is_validated():
+    cands = _mug_pair()
+    with pytest.raises(ParameterError, match="match"):
+        category_weights(cands, match="nearest")
+    with pytest.raises(ParameterError, match="match"):
+        SegmentationParams(match="nearest")
+    assert SegmentationParams.paper().match == "closest"
+
