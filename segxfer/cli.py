@@ -180,7 +180,7 @@ def segment(
         float, typer.Option(help="Lower bound on Eq. 8's eta_r (not in the paper, which only avoids 0).")
     ] = SegmentationParams().eta_floor,
     paper: Annotated[
-        bool, typer.Option("--paper", help="The paper's Section IV exactly (no flat merge, eta floor 1e-3).")
+        bool, typer.Option("--paper", help="The paper's Section IV exactly (no flat merge, eta floor 1e-3, closest match).")
     ] = False,
     seed: Annotated[int, typer.Option(help="Seed of the D2 sampling.")] = 0,
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes (-1 = all cores).")] = 1,

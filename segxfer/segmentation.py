@@ -87,24 +87,19 @@ class SegmentationParams:
     eta_floor : float
         Not in the paper: lower bound on Eq. 8's ``eta_r = gamma (mu_r - sigma_r)``
         in ``H = exp(-gamma (c / p) / eta_r**2)``, i.e. a bound on how sharp H
-        can get. ``eta_r`` is tiny when most candidates have concave boundaries
-        (0.01-0.2 on the synthetic pliers and tables, 0.21 on PSB bearings), and
-        then ``H`` vanishes for all but the single most concave candidate. The
-        paper's variant keeps only a numerical floor of ``1e-3``.
-
-        Known limit of the default 0.5 (measured, not yet fixed): computed
-        ``eta_r`` is 0.21-0.85 on the nine shared PSB categories, and ``H``,
-        which enters Eq. 7 twice (``H(S_i)`` and ``H(S_k*)``), then differs
-        10-100x between candidates, so the cover ``{small sharply cut part, its
-        complement}`` outweighs every finer one (the complement, almost the
-        whole mesh, shares the part's concave boundary): every PSB teddy comes
-        out in 2 segments and half the four-legged animals too. A floor of 0.8
-        avoids that, but a flatter ``H`` lets ``sum sqrt(A)`` split synthetic
-        mugs' handles in two (from about 0.7), so no constant floor serves both.
-    match : {"closest", "support"}
+        can get. Computed ``eta_r`` is 0.21-0.85 on the nine shared PSB
+        categories; below about 0.7 ``H``, which enters Eq. 7 twice (``H(S_i)``
+        and ``H(S_k*)``), differs 10-100x between candidates, and the cover
+        ``{small sharply cut part, its complement}`` (the complement, almost the
+        whole mesh, shares the part's concave boundary) outweighs every finer one:
+        with a floor of 0.5 every PSB teddy came out in 2 segments and half the
+        four-legged animals too. The default 0.8 keeps ``H`` within a few times
+        between merely concave and sharp cuts. The paper's variant keeps only a
+        numerical floor of ``1e-3``.
+    match : {"support", "closest"}
         How Eq. 7's sum takes its term from each other mesh ``k``. ``"closest"``
-        (the default) is the paper's Eq. 10 (``D(S_i, S_k*) H(S_k*)``, ``S_k*`` the
-        D2-closest candidate); ``"support"`` (not in the paper) takes
+        is the paper's Eq. 10 (``D(S_i, S_k*) H(S_k*)``, ``S_k*`` the D2-closest
+        candidate); ``"support"`` (not in the paper, the default) takes
         ``max_j D(S_i, S_kj) H(S_kj)`` (see
         :func:`segxfer.selection.category_weights`). D2 distances to another
         mesh's candidates are often near-ties, so the argmin picks an almost
@@ -124,8 +119,8 @@ class SegmentationParams:
     d2_bins: int = 128
     d2_max_distance: float = 6.0
     flat_merge: float | None = 0.8
-    eta_floor: float = 0.5
-    match: str = "closest"
+    eta_floor: float = 0.8
+    match: str = "support"
 
     @classmethod
     def paper(cls, **overrides) -> SegmentationParams:

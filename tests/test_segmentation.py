@@ -244,7 +244,8 @@ def test_paper_params():
     assert SegmentationParams.paper(k=5).flat_merge is None
     assert SegmentationParams.paper(k=5).k == 5
     assert SegmentationParams().flat_merge == 0.8
-    assert paper.eta_floor == 1e-3 and SegmentationParams().eta_floor == 0.5
+    assert paper.eta_floor == 1e-3 and SegmentationParams().eta_floor == 0.8
+    assert paper.match == "closest" and SegmentationParams().match == "support"
     d = paper.as_dict()
     assert d["flat_merge"] is None and d["k"] == 10
     assert SegmentationParams(**d) == paper

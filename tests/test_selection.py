@@ -408,10 +408,10 @@ def _limbed_body(n_limbs: int = 4) -> Candidates:
 def test_sharp_eq8_collapses_a_limbed_body_to_tip_and_rest():
     """The PSB teddy / four-legged failure in miniature (SegmentationParams.eta_floor).
 
-    With a sharp Eq. 8 (eta_r 0.5, the default floor) the tip's crease makes both
-    the tip and its complement (almost the whole mesh) far heavier than any part
-    cut at a merely concave joint, so the LP returns {tip, rest}; with eta_r 0.8
-    the head, limbs and body are kept.
+    With a sharp Eq. 8 (eta_r 0.5, the former default floor) the tip's crease
+    makes both the tip and its complement (almost the whole mesh) far heavier
+    than any part cut at a merely concave joint, so the LP returns {tip, rest};
+    with eta_r 0.8 (the default now) the head, limbs and body are kept.
     """
     cands = [_limbed_body(), _limbed_body()]
     k = cands[0].n_base
@@ -683,4 +683,13 @@ def test_match_mode_is_validated():
     with pytest.raises(ParameterError, match="match"):
         SegmentationParams(match="nearest")
     assert SegmentationParams.paper().match == "closest"
+    assert SegmentationParams().match == "support"
 
+
+def test_default_params_keep_the_limbed_body_apart():
+    """The collapse of test_sharp_eq8_collapses_a_limbed_body_to_tip_and_rest is gone by default."""
+    p = SegmentationParams()
+    cands = [_limbed_body(), _limbed_body()]
+    cw = category_weights(cands, p.lam, p.gamma, p.eta_floor, match=p.match)
+    selected, _ = select_segments(cands[0], cw.weights[0])
+    assert sorted(selected.tolist()) == list(range(cands[0].n_base))
