@@ -28,6 +28,13 @@ large shear once mapped back. The refinement is a rigid ICP (point-to-point by d
 coordinates normalised by the target's size, composed after the whitened map.
 The score is the LCP fraction within ``delta`` target sample spacings and the
 RMS of those inlier distances.
+
+The best candidate then gets two more steps (``rigid_alternative`` and the
+polish, :func:`polish_map`): the rigid part of its map is refined too and kept
+when it fits at least as well — between two copies of a surface whose whitenings
+disagree (a rough copy's variances and axes are not the original's) the stretch
+of the whitened map is error, not shape — and one fine ICP pass on more samples,
+run to convergence, closes the last degrees the candidates' short passes leave.
 """
 
 from __future__ import annotations
@@ -53,7 +60,9 @@ __all__ = [
     "Whitening",
     "align_clouds",
     "frame_rotations",
+    "polish_map",
     "refine_map",
+    "rigid_part",
     "score_map",
     "segment_cloud",
     "start_rotations",
@@ -278,6 +287,24 @@ class AlignmentParams:
         known motions most often (71 % of trials, against 60 % point-to-plane
         and 31 % GICP; see BENCHMARKS.md), the normals and covariances of noisy
         samples being noisy themselves.
+    rigid_alternative : bool
+        For the best ``polish_top`` candidates, also refine the rigid part of the
+        map (:func:`rigid_part`: the polar factor of its linear part) and keep it
+        when its cost is at most ``1 + rigid_preference`` times the affine map's.
+        The whitened map of two copies of one surface stretches by the error of
+        the two whitenings (2 % median, 7 % p90 on PSB segments with 1 % vertex
+        noise), which no rigid correction removes; between different segments the
+        stretch is shape and the affine map keeps winning.
+    rigid_preference : float
+        See ``rigid_alternative`` (0 = the lower cost wins).
+    polish_points, polish_iterations, polish_epsilon, polish_top
+        The final refinement (:func:`polish_map`) of the best ``polish_top``
+        candidates: one fine ICP pass on ``polish_points`` source samples (0 =
+        none), run until a step moves less than ``polish_epsilon`` (radians and
+        normalised units) or for ``polish_iterations``.
+    icp_rotation_epsilon, icp_translation_epsilon
+        small_gicp's convergence thresholds for the candidates' ICP passes
+        (radians; units of the target's RMS radius), its defaults.
     frame_path : bool
         Try the frame rotations (False: Super4PCS only).
     super4pcs : bool
@@ -309,6 +336,14 @@ class AlignmentParams:
     icp_iterations: int = 30
     fine_correspondence: float = 2.5
     icp_type: str = "ICP"
+    rigid_alternative: bool = True
+    rigid_preference: float = 0.0
+    polish_points: int = 1000
+    polish_iterations: int = 60
+    polish_epsilon: float = 1e-5
+    polish_top: int = 1
+    icp_rotation_epsilon: float = float(np.radians(0.1))
+    icp_translation_epsilon: float = 1e-3
     frame_path: bool = True
     super4pcs: bool = True
     always_super4pcs: bool = False
@@ -334,6 +369,17 @@ class AlignmentParams:
                 problems.append(f"{name}={getattr(self, name)} (needs >= 1)")
         if not self.frame_preference >= 0:
             problems.append(f"frame_preference={self.frame_preference} (needs >= 0)")
+        if not self.rigid_preference >= 0:
+            problems.append(f"rigid_preference={self.rigid_preference} (needs >= 0)")
+        if self.polish_points < 0:
+            problems.append(f"polish_points={self.polish_points} (needs >= 0)")
+        if self.polish_top < 1:
+            problems.append(f"polish_top={self.polish_top} (needs >= 1)")
+        if self.polish_iterations < 1:
+            problems.append(f"polish_iterations={self.polish_iterations} (needs >= 1)")
+        if not (self.icp_rotation_epsilon > 0 and self.icp_translation_epsilon > 0):
+            problems.append(f"icp_rotation_epsilon={self.icp_rotation_epsilon}, icp_translation_epsilon="
+                            f"{self.icp_translation_epsilon} (need > 0)")
         if not self.max_correspondence > 0:
             problems.append(f"max_correspondence={self.max_correspondence} (needs > 0)")
         if self.icp_type not in ICP_TYPES:
@@ -350,7 +396,8 @@ class AlignmentParams:
         paper's delta of 0.002 whitened units is far below the sample spacing; the
         spacing-derived default is used instead)."""
         base = cls(frame_path=False, always_super4pcs=True, refine=False, s4pcs_overlap=0.25,
-                   s4pcs_samples=100, s4pcs_max_bases=40, s4pcs_max_time=None, s4pcs_refine_iterations=10)
+                   s4pcs_samples=100, s4pcs_max_bases=40, s4pcs_max_time=None, s4pcs_refine_iterations=10,
+                   rigid_alternative=False, polish_points=0)
         return replace(base, **overrides)
 
 
@@ -585,12 +632,49 @@ def _start_costs(src: SegmentCloud, tgt: SegmentCloud, maps: np.ndarray, params:
     return (np.minimum(d.reshape(len(maps), -1), limit) ** 2).mean(axis=1) / limit**2
 
 
+def _icp(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams,
+         n_points: int, distances: tuple[float, ...], iterations: int,
+         epsilons: tuple[float, float] | None = None) -> np.ndarray:
+    """Rigid ICP passes (one per correspondence distance, in the target's normalised
+    frame) of the first ``n_points`` source samples mapped by ``matrix`` (4, 4) onto the
+    target's dense cloud; returns ``correction @ matrix`` (4, 4) float64."""
+    norm = tgt.normalize_matrix
+    start = norm @ matrix
+    source = small_gicp.PointCloud(src.samples[:n_points] @ start[:3, :3].T + start[:3, 3])
+    if params.icp_type == "GICP":
+        small_gicp.estimate_covariances(source, small_gicp.KdTree(source), 20)
+    eps = epsilons or (params.icp_rotation_epsilon, params.icp_translation_epsilon)
+    t = np.eye(4)
+    for distance in distances:
+        if distance <= 0:
+            continue
+        result = small_gicp.align(
+            tgt.dense_cloud,
+            source,
+            tgt.dense_tree,
+            init_T_target_source=t,
+            registration_type=params.icp_type,
+            max_correspondence_distance=distance,
+            num_threads=1,
+            max_iterations=iterations,
+            rotation_epsilon=eps[0],
+            translation_epsilon=eps[1],
+        )
+        t = np.asarray(result.T_target_source, dtype=np.float64).copy()
+    u, _, vt = np.linalg.svd(t[:3, :3])
+    t[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    t[3] = (0.0, 0.0, 0.0, 1.0)
+    return np.linalg.inv(norm) @ t @ start
+
+
 def refine_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None) -> np.ndarray:
-    """Rigid point-to-plane ICP correction of an affine source -> target map.
+    """Rigid ICP correction of an affine source -> target map.
 
     The first ``icp_points`` source samples are mapped by ``matrix`` into the
     target's normalised frame and registered onto the target cloud there
-    (small_gicp ``PLANE_ICP``, correspondences within ``max_correspondence``).
+    (small_gicp ``icp_type``): a coarse pass with correspondences within
+    ``max_correspondence``, then a fine one within ``fine_correspondence``
+    target sample spacings.
 
     Parameters
     ----------
@@ -604,32 +688,59 @@ def refine_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params:
         ``correction @ matrix``, the correction a proper rigid motion of target coordinates.
     """
     params = params or AlignmentParams()
-    norm = tgt.normalize_matrix
-    start = norm @ matrix
-    source = small_gicp.PointCloud(src.samples[: params.icp_points] @ start[:3, :3].T + start[:3, 3])
-    if params.icp_type == "GICP":
-        small_gicp.estimate_covariances(source, small_gicp.KdTree(source), 20)
-    t = np.eye(4)
     # Coarse, then fine: the second pass only matches samples within the LCP
     # distance, so a partial overlap is fitted rather than averaged with the rest.
-    for distance in (params.max_correspondence, params.fine_correspondence * tgt.spacing / tgt.size):
-        if distance <= 0:
-            continue
-        result = small_gicp.align(
-            tgt.dense_cloud,
-            source,
-            tgt.dense_tree,
-            init_T_target_source=t,
-            registration_type=params.icp_type,
-            max_correspondence_distance=distance,
-            num_threads=1,
-            max_iterations=params.icp_iterations,
-        )
-        t = np.asarray(result.T_target_source, dtype=np.float64).copy()
-    u, _, vt = np.linalg.svd(t[:3, :3])
-    t[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    t[3] = (0.0, 0.0, 0.0, 1.0)
-    return np.linalg.inv(norm) @ t @ start
+    distances = (params.max_correspondence, params.fine_correspondence * tgt.spacing / tgt.size)
+    return _icp(src, tgt, matrix, params, params.icp_points, distances, params.icp_iterations)
+
+
+def polish_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None) -> np.ndarray:
+    """The final refinement :func:`align_clouds` gives its winner: one fine ICP pass
+    (correspondences within ``fine_correspondence`` target spacings) of the first
+    ``polish_points`` source samples, run until it moves less than ``polish_epsilon``
+    (radians, and normalised units) or ``polish_iterations``.
+
+    Point-to-point ICP creeps along a smooth surface in steps that shrink with the
+    remaining error, so the coarse candidates' loose stopping rule leaves them
+    degrees short of the minimum; run on every candidate that convergence would
+    cost too much, on the winner it is one pass.
+
+    Parameters
+    ----------
+    src, tgt : SegmentCloud
+    matrix : (4, 4) float64
+    params : AlignmentParams, optional
+
+    Returns
+    -------
+    (4, 4) float64
+        ``correction @ matrix`` (``matrix`` itself when ``polish_points`` is 0).
+    """
+    params = params or AlignmentParams()
+    if params.polish_points <= 0:
+        return np.array(matrix, dtype=np.float64)
+    distance = params.fine_correspondence * tgt.spacing / tgt.size
+    if distance <= 0:
+        distance = params.max_correspondence
+    return _icp(src, tgt, matrix, params, params.polish_points, (distance,), params.polish_iterations,
+                (params.polish_epsilon, params.polish_epsilon))
+
+
+def rigid_part(src: SegmentCloud, matrix: np.ndarray) -> np.ndarray:
+    """The rigid motion closest to an affine source -> target map (4, 4) float64.
+
+    Its rotation is the polar factor of the linear part, and it maps the source
+    centroid where ``matrix`` does: for two copies of one surface the stretch a
+    whitened map carries is the error of the two whitenings (a rough or partial
+    copy's variances differ from the original's), not a shape difference.
+    """
+    u, _, vt = np.linalg.svd(matrix[:3, :3])
+    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+    c = src.whitening.centroid
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = matrix[:3, :3] @ c + matrix[:3, 3] - rot @ c
+    return out
 
 
 def align_clouds(
@@ -655,17 +766,20 @@ def align_clouds(
     params = params or AlignmentParams()
     rng = rng if rng is not None else np.random.default_rng(0)
     start = time.perf_counter()
-    best_score, best_map, best_rot, path = (0.0, np.inf, np.inf), np.eye(4), np.eye(3), "none"
-    best_rank = np.inf
+    # (rank, score, matrix, rotation, path name, canonical) of every refined candidate
+    candidates: list[tuple[float, tuple[float, float, float], np.ndarray, np.ndarray, str, bool]] = []
+
+    def rank_of(score: tuple[float, float, float], canonical: bool) -> float:
+        return score[2] * (1.0 if canonical else 1.0 + params.frame_preference)
 
     def consider(rotation: np.ndarray, matrix: np.ndarray, name: str, canonical: bool) -> None:
-        nonlocal best_score, best_map, best_rot, path, best_rank
         if params.refine:
             matrix = refine_map(src, tgt, matrix, params)
         score = score_map(src, tgt, matrix, params.delta)
-        rank = score[2] * (1.0 if canonical else 1.0 + params.frame_preference)
-        if rank < best_rank:
-            best_score, best_map, best_rot, path, best_rank = score, matrix, rotation, name, rank
+        candidates.append((rank_of(score, canonical), score, matrix, rotation, name, canonical))
+
+    def best_lcp() -> float:
+        return min(candidates, key=lambda c: c[0])[1][0] if candidates else 0.0
 
     if params.frame_path:
         ambiguous = tuple(sorted(set(_ambiguous_pairs(src.whitening, params.ambiguity))
@@ -682,7 +796,7 @@ def align_clouds(
         for k in chosen:
             consider(rots[k], maps[k], "frame", bool(canonical[k]))
     ran = False
-    if params.super4pcs and (params.always_super4pcs or best_score[0] < params.accept_lcp):
+    if params.super4pcs and (params.always_super4pcs or best_lcp() < params.accept_lcp):
         from segxfer.super4pcs import super4pcs
 
         ran = True
@@ -695,6 +809,27 @@ def align_clouds(
         m = np.eye(4)
         m[:3, :3], m[:3, 3] = res.R, res.t
         consider(res.R, tgt.whitening.inverse_matrix @ m @ src.whitening.matrix, "super4pcs", False)
+    candidates.sort(key=lambda c: c[0])
+    # The best few: their rigid part as an alternative, then the polish, then rank again.
+    for k, (_, score, matrix, rotation, name, canonical) in enumerate(candidates[: params.polish_top]):
+        if params.rigid_alternative:
+            rigid = rigid_part(src, matrix)
+            if params.refine:
+                rigid = refine_map(src, tgt, rigid, params)
+            rigid_score = score_map(src, tgt, rigid, params.delta)
+            if rigid_score[2] <= score[2] * (1.0 + params.rigid_preference):
+                matrix, score = rigid, rigid_score
+        if params.refine and params.polish_points > 0:
+            polished = polish_map(src, tgt, matrix, params)
+            polished_score = score_map(src, tgt, polished, params.delta)
+            if polished_score[2] <= score[2]:
+                matrix, score = polished, polished_score
+        candidates[k] = (rank_of(score, canonical), score, matrix, rotation, name, canonical)
+    candidates.sort(key=lambda c: c[0])
+    if candidates:
+        _, best_score, best_map, best_rot, path, _ = candidates[0]
+    else:
+        best_score, best_map, best_rot, path = (0.0, np.inf, np.inf), np.eye(4), np.eye(3), "none"
     if best_score[0] < params.min_lcp:
         path = "none"
     return Alignment(

@@ -14,7 +14,9 @@ from segxfer.alignment import (
     AlignmentParams,
     align_clouds,
     frame_rotations,
+    polish_map,
     refine_map,
+    rigid_part,
     score_map,
     segment_cloud,
     start_rotations,
@@ -236,3 +238,96 @@ def test_alignment_with_the_super4pcs_fallback_is_deterministic(handle):
     assert runs[0].super4pcs_ran and runs[1].super4pcs_ran
     np.testing.assert_array_equal(runs[0].matrix, runs[1].matrix)
     assert runs[0].cost == runs[1].cost and runs[0].path == runs[1].path
+
+
+def _rough_copy(vertices, faces, seed, sigma_fraction=0.01):
+    """The mesh moved by a random rotation and translation, with Gaussian noise of
+    ``sigma_fraction`` of its bounding-box diagonal on every vertex."""
+    moved, rot, shift = _moved(vertices, seed)
+    size = np.linalg.norm(np.ptp(vertices, axis=0))
+    noise = np.random.default_rng(100 + seed).normal(scale=sigma_fraction * size, size=moved.shape)
+    return moved + noise, rot, shift, size
+
+
+@pytest.fixture(scope="module")
+def wedge():
+    """A hand-built asymmetric shape: a box bent and sheared unevenly, finely subdivided
+    (so vertex noise roughens the surface rather than tilting a few large faces)."""
+    box = trimesh.creation.box((1.0, 0.6, 0.3))
+    v, f = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, 0.04)
+    v = np.array(v, dtype=np.float64)
+    x, y = v[:, 0].copy(), v[:, 1].copy()
+    v[:, 1] *= 1.0 + 0.6 * x  # tapered: no 180-degree turn maps it onto itself
+    v[:, 2] += 0.3 * x**2 + 0.2 * x**3 + 0.2 * x * y
+    return v, np.asarray(f)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_rough_rotated_copy_is_recovered_within_two_degrees(wedge, seed):
+    # The target's whitening is that of the rough surface: its frame is off and
+    # its variances differ from the source's, so the whitened map stretches.
+    v, f = wedge
+    rough, rot, shift, size = _rough_copy(v, f, seed)
+    rng = np.random.default_rng(seed)
+    src, tgt = segment_cloud(v, f, None, rng), segment_cloud(rough, f, None, rng)
+    a = align_clouds(src, tgt, AlignmentParams(), rng)
+    assert a.ok
+    u, _, vt = np.linalg.svd(a.matrix[:3, :3])
+    assert np.degrees(Rotation.from_matrix((u @ vt) @ rot.T).magnitude()) < 2.0
+    err = np.linalg.norm(a.map_points(v) - (v @ rot.T + shift), axis=1)
+    assert err.max() < 0.01 * size
+
+
+def test_rigid_part_is_the_nearest_rigid_motion_and_keeps_the_centroid(handle):
+    v, f, faces = handle
+    src = segment_cloud(v, f, faces, np.random.default_rng(0))
+    rot = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    affine = np.eye(4)
+    affine[:3, :3] = rot @ np.diag([1.05, 0.97, 1.02])
+    affine[:3, 3] = (0.1, 0.2, -0.3)
+    rigid = rigid_part(src, affine)
+    np.testing.assert_allclose(rigid[:3, :3], rot, atol=1e-12)
+    c = src.whitening.centroid
+    np.testing.assert_allclose(rigid[:3, :3] @ c + rigid[:3, 3], affine[:3, :3] @ c + affine[:3, 3], atol=1e-12)
+    np.testing.assert_array_equal(rigid[3], (0, 0, 0, 1))
+
+
+def test_the_rigid_alternative_and_the_polish_make_a_rough_copy_more_accurate(wedge):
+    # Without them the stretch of the two whitenings stays in the map.
+    v, f = wedge
+    errors = {}
+    for name, params in (("old", AlignmentParams(rigid_alternative=False, polish_points=0)),
+                         ("new", AlignmentParams())):
+        worst = []
+        for seed in range(4):
+            rough, rot, shift, size = _rough_copy(v, f, seed)
+            rng = np.random.default_rng(seed)
+            src, tgt = segment_cloud(v, f, None, rng), segment_cloud(rough, f, None, rng)
+            a = align_clouds(src, tgt, params, rng)
+            worst.append(np.linalg.norm(a.map_points(v) - (v @ rot.T + shift), axis=1).max() / size)
+        errors[name] = np.mean(worst)
+    assert errors["new"] < errors["old"]
+
+
+def test_polish_map_converges_from_a_few_degrees_off(handle):
+    v, f, faces = handle
+    rng = np.random.default_rng(7)
+    src, tgt = segment_cloud(v, f, faces, rng), segment_cloud(v, f, faces, rng)
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec([0.0, np.radians(3.0), 0.0]).as_matrix()
+    c = src.whitening.centroid
+    off[:3, 3] = c - off[:3, :3] @ c
+    fixed = polish_map(src, tgt, off)
+    pts = v[np.unique(f[faces])]
+    size = np.linalg.norm(np.ptp(pts, axis=0))
+    assert np.abs(pts @ fixed[:3, :3].T + fixed[:3, 3] - pts).max() < 0.01 * size
+    np.testing.assert_array_equal(polish_map(src, tgt, off, AlignmentParams(polish_points=0)), off)
+
+
+def test_paper_variant_keeps_the_old_refinement_off():
+    p = AlignmentParams.paper()
+    assert not p.refine and not p.rigid_alternative and p.polish_points == 0
+    for bad in ({"polish_points": -1}, {"polish_top": 0}, {"rigid_preference": -1.0},
+                {"icp_rotation_epsilon": 0.0}):
+        with pytest.raises(ParameterError, match=next(iter(bad))):
+            AlignmentParams(**bad)
