@@ -297,6 +297,10 @@ class AlignmentParams:
         stretch is shape and the affine map keeps winning.
     rigid_preference : float
         See ``rigid_alternative`` (0 = the lower cost wins).
+    rigid_max_stretch : float
+        The rigid part is tried only when the map's singular values differ by at
+        most this fraction (largest / smallest - 1): beyond it the stretch is the
+        segments' shape, not whitening error, and the extra ICP would be wasted.
     polish_points, polish_iterations, polish_epsilon, polish_top
         The final refinement (:func:`polish_map`) of the best ``polish_top``
         candidates: one fine ICP pass on ``polish_points`` source samples (0 =
@@ -338,6 +342,7 @@ class AlignmentParams:
     icp_type: str = "ICP"
     rigid_alternative: bool = True
     rigid_preference: float = 0.0
+    rigid_max_stretch: float = 0.15
     polish_points: int = 1000
     polish_iterations: int = 60
     polish_epsilon: float = 1e-5
@@ -369,6 +374,8 @@ class AlignmentParams:
                 problems.append(f"{name}={getattr(self, name)} (needs >= 1)")
         if not self.frame_preference >= 0:
             problems.append(f"frame_preference={self.frame_preference} (needs >= 0)")
+        if not self.rigid_max_stretch >= 0:
+            problems.append(f"rigid_max_stretch={self.rigid_max_stretch} (needs >= 0)")
         if not self.rigid_preference >= 0:
             problems.append(f"rigid_preference={self.rigid_preference} (needs >= 0)")
         if self.polish_points < 0:
@@ -812,7 +819,8 @@ def align_clouds(
     candidates.sort(key=lambda c: c[0])
     # The best few: their rigid part as an alternative, then the polish, then rank again.
     for k, (_, score, matrix, rotation, name, canonical) in enumerate(candidates[: params.polish_top]):
-        if params.rigid_alternative:
+        sv = np.linalg.svd(matrix[:3, :3], compute_uv=False)
+        if params.rigid_alternative and sv[0] <= (1.0 + params.rigid_max_stretch) * sv[-1]:
             rigid = rigid_part(src, matrix)
             if params.refine:
                 rigid = refine_map(src, tgt, rigid, params)

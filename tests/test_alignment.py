@@ -327,7 +327,7 @@ def test_polish_map_converges_from_a_few_degrees_off(handle):
 def test_paper_variant_keeps_the_old_refinement_off():
     p = AlignmentParams.paper()
     assert not p.refine and not p.rigid_alternative and p.polish_points == 0
-    for bad in ({"polish_points": -1}, {"polish_top": 0}, {"rigid_preference": -1.0},
+    for bad in ({"polish_points": -1}, {"polish_top": 0}, {"rigid_preference": -1.0}, {"rigid_max_stretch": -1.0},
                 {"icp_rotation_epsilon": 0.0}):
         with pytest.raises(ParameterError, match=next(iter(bad))):
             AlignmentParams(**bad)
