@@ -18,7 +18,9 @@ Measures, on real segments of the four PSB categories of the paper:
    vertex within 1 % of size of the true moved *surface* and scores an LCP as
    high as the true pose's (within 0.02, the true pose refined by the same ICP)
    is a *symmetric* outcome (a rotationally symmetric segment has several
-   equally good poses), counted apart from the failures.
+   equally good poses), counted apart from the failures. The *oracle* column
+   judges the same refinement started from the true pose (``refine_map`` then
+   ``polish_map``): the ceiling the refinement allows on that noise.
 2. **Speed of one alignment**, ``align_clouds`` alone with the clouds built
    beforehand, pinned to one core with one BLAS/OpenMP thread: on the pairs
    of (1), and on real cross-mesh pairs (each segment of a few source meshes
@@ -213,6 +215,7 @@ class RigidPair:
     t0: np.ndarray
     true_lcp: float  # LCP of the true pose, best of unrefined and ICP-refined
     ambiguity: float  # max over both clouds of Whitening.ambiguity
+    oracle: np.ndarray  # (4, 4) the refinement of align_clouds started from the true pose
     _surface: object = field(default=None, repr=False)
 
     def surface_distance(self, points: np.ndarray, rng: np.random.Generator) -> float:
@@ -258,7 +261,7 @@ class _NoisySamples:
 
 
 def make_rigid_pair(mesh, face_ids, rng, n_points, noise, noise_mode, params, meta) -> RigidPair:
-    from segxfer.alignment import refine_map, score_map, segment_cloud
+    from segxfer.alignment import polish_map, refine_map, score_map, segment_cloud
     from segxfer.rigid import random_rotation
 
     V = np.asarray(mesh.vertices, dtype=np.float64)
@@ -282,12 +285,14 @@ def make_rigid_pair(mesh, face_ids, rng, n_points, noise, noise_mode, params, me
     # The true map from source to target coordinates, and the LCP it scores (as is and
     # after the same ICP refinement align_clouds applies).
     T_true = _rigid4(R0, t0)
-    true_lcp = max(score_map(src, tgt, T_true, params.delta)[0],
-                   score_map(src, tgt, refine_map(src, tgt, T_true, params), params.delta)[0])
+    refined = refine_map(src, tgt, T_true, params)
+    true_lcp = max(score_map(src, tgt, T_true, params.delta)[0], score_map(src, tgt, refined, params.delta)[0])
+    # The oracle: align_clouds' refinement (ICP, then the polish) started from the true pose.
+    oracle = polish_map(src, tgt, refined, params) if params.refine else T_true
     return RigidPair(
         meta[0], meta[1], meta[2], meta[3], len(face_ids), size, src, tgt, V[vid], moved[vid],
         np.searchsorted(vid, F[face_ids]), src.whitening.centroid, R0, t0, true_lcp,
-        max(src.whitening.ambiguity, tgt.whitening.ambiguity),
+        max(src.whitening.ambiguity, tgt.whitening.ambiguity), oracle,
     )
 
 
@@ -374,13 +379,18 @@ def timed_align(src, tgt, params, rng, probe: _Super4PCSProbe):
 
 
 def run_alignment(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
+    from segxfer.alignment import score_map
+
+    oracle = judge(pair, pair.oracle, score_map(pair.src, pair.tgt, pair.oracle, params.delta)[0])
     al, timing = timed_align(pair.src, pair.tgt, params, rng, probe)
     # Alignment.matrix is the affine map of Alignment.map_points (checked here).
     composite = al.matrix
     if not np.allclose(al.map_points(pair.vertices[:5]),
                        pair.vertices[:5] @ composite[:3, :3].T + composite[:3, 3]):
         raise AssertionError("Alignment.matrix differs from Alignment.map_points")
-    return {**_pair_meta(pair), **judge(pair, composite, al.lcp), **timing}
+    return {**_pair_meta(pair), **judge(pair, composite, al.lcp), **timing,
+            "oracle_outcome": oracle["outcome"], "oracle_rotation_deg": oracle["rotation_deg"],
+            "oracle_max_error": oracle["max_error"]}
 
 
 def run_super4pcs(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
@@ -519,6 +529,8 @@ def accuracy_rows(rows: list[dict], cats: list[str]) -> list[dict]:
             "err_median_ok": _q([100 * r["max_error"] for r in good], 50),
             "err_p95_ok": _q([100 * r["max_error"] for r in good], 95),
             "trans_p95_ok": _q([100 * r["translation_error"] for r in good], 95),
+            "oracle_ok": sum(r.get("oracle_outcome") == "ok" for r in sel),
+            "oracle_symmetric": sum(r.get("oracle_outcome") == "symmetric" for r in sel),
         })
     return out
 
@@ -528,8 +540,9 @@ def accuracy_table(acc: list[dict]) -> str:
         "| category | segments (sym.) | trials | ok / symmetric / fail (near misses, equal LCP) | success, all | "
         "success, excl. symmetric outcomes | success, non-symmetric segments | ≤ 2° | "
         "max err ≤ 1 % | rot. err ° of ok (median / p95) | max vertex err % of ok (median / p95) "
-        "| centroid err % p95 |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| centroid err % p95 | oracle, refined from the true pose: ok / symmetric / fail (success all, "
+        "excl. symmetric) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in acc:
         lines.append(
@@ -541,7 +554,9 @@ def accuracy_table(acc: list[dict]) -> str:
             f"{100 * a['within_2deg']:.1f} % | {100 * a['within_1pct']:.1f} % | "
             f"{_fmt(a['rot_median_ok'], 2)} / {_fmt(a['rot_p95_ok'], 2)} | "
             f"{_fmt(a['err_median_ok'], 2)} / {_fmt(a['err_p95_ok'], 2)} | "
-            f"{_fmt(a['trans_p95_ok'], 2)} |"
+            f"{_fmt(a['trans_p95_ok'], 2)} | "
+            f"{a['oracle_ok']} / {a['oracle_symmetric']} / {a['trials'] - a['oracle_ok'] - a['oracle_symmetric']} "
+            f"({_pct(a['oracle_ok'], a['trials'])}, {_pct(a['oracle_ok'], a['trials'] - a['oracle_symmetric'])}) |"
         )
     return "\n".join(lines)
 
@@ -847,7 +862,9 @@ def main(argv: list[str] | None = None) -> int:
           f"size of the true moved surface and the LCP is ≥ the true pose's (ICP-refined) − "
           f"{SYMMETRY_LCP_TOL}: an equally good pose; a segment is symmetric when any of its trials "
           f"is. Near miss: a failure within {NEAR_MISS_DEG:g}° (accuracy, not a wrong pose); equal LCP: "
-          f"a failure the LCP cannot tell from the true pose (≥ its LCP − {SYMMETRY_LCP_TOL}).\n")
+          f"a failure the LCP cannot tell from the true pose (≥ its LCP − {SYMMETRY_LCP_TOL}). Oracle: "
+          f"align_clouds' own refinement (refine_map, then polish_map) started from the true pose and "
+          f"judged the same way: what the refinement can reach on this noise with a perfect start.\n")
     print("**1. Recovery of a known rigid motion, `align_clouds(src, tgt, AlignmentParams())`**\n")
     print(accuracy_table(acc) + "\n")
     print("**2. Time of one `align_clouds` call (clouds built beforehand, one core)**\n")
