@@ -29,8 +29,12 @@ coordinates normalised by the target's size, composed after the whitened map.
 The score is the LCP fraction within ``delta`` target sample spacings and the
 RMS of those inlier distances.
 
-The best candidate then gets two more steps (``rigid_alternative`` and the
-polish, :func:`polish_map`): the rigid part of its map is refined too and kept
+Two more steps are available for the best candidate, off by default
+(``AlignmentParams(rigid_alternative=True, polish_points=1000)``; on PSB segments
+with 1 % vertex noise they raise known-motion recovery from 28 % to 42 %, but cost
+2 points with sample noise and about 15 ms more per cross-mesh pair, see
+BENCHMARKS.md): ``rigid_alternative`` and the polish, :func:`polish_map`. The
+rigid part of its map is refined too and kept
 when it fits at least as well — between two copies of a surface whose whitenings
 disagree (a rough copy's variances and axes are not the original's) the stretch
 of the whitened map is error, not shape — and one fine ICP pass on more samples,
@@ -340,10 +344,10 @@ class AlignmentParams:
     icp_iterations: int = 30
     fine_correspondence: float = 2.5
     icp_type: str = "ICP"
-    rigid_alternative: bool = True
+    rigid_alternative: bool = False
     rigid_preference: float = 0.0
     rigid_max_stretch: float = 0.15
-    polish_points: int = 1000
+    polish_points: int = 0
     polish_iterations: int = 60
     polish_epsilon: float = 1e-5
     polish_top: int = 1

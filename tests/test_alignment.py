@@ -265,12 +265,13 @@ def wedge():
 @pytest.mark.parametrize("seed", range(4))
 def test_a_rough_rotated_copy_is_recovered_within_two_degrees(wedge, seed):
     # The target's whitening is that of the rough surface: its frame is off and
-    # its variances differ from the source's, so the whitened map stretches.
+    # its variances differ from the source's, so the whitened map stretches; the
+    # rigid alternative and the polish (opt-in) remove it.
     v, f = wedge
     rough, rot, shift, size = _rough_copy(v, f, seed)
     rng = np.random.default_rng(seed)
     src, tgt = segment_cloud(v, f, None, rng), segment_cloud(rough, f, None, rng)
-    a = align_clouds(src, tgt, AlignmentParams(), rng)
+    a = align_clouds(src, tgt, AlignmentParams(rigid_alternative=True, polish_points=1000), rng)
     assert a.ok
     u, _, vt = np.linalg.svd(a.matrix[:3, :3])
     assert np.degrees(Rotation.from_matrix((u @ vt) @ rot.T).magnitude()) < 2.0
@@ -296,8 +297,8 @@ def test_the_rigid_alternative_and_the_polish_make_a_rough_copy_more_accurate(we
     # Without them the stretch of the two whitenings stays in the map.
     v, f = wedge
     errors = {}
-    for name, params in (("old", AlignmentParams(rigid_alternative=False, polish_points=0)),
-                         ("new", AlignmentParams())):
+    for name, params in (("old", AlignmentParams()),
+                         ("new", AlignmentParams(rigid_alternative=True, polish_points=1000))):
         worst = []
         for seed in range(4):
             rough, rot, shift, size = _rough_copy(v, f, seed)
@@ -317,7 +318,7 @@ def test_polish_map_converges_from_a_few_degrees_off(handle):
     off[:3, :3] = Rotation.from_rotvec([0.0, np.radians(3.0), 0.0]).as_matrix()
     c = src.whitening.centroid
     off[:3, 3] = c - off[:3, :3] @ c
-    fixed = polish_map(src, tgt, off)
+    fixed = polish_map(src, tgt, off, AlignmentParams(polish_points=1000))
     pts = v[np.unique(f[faces])]
     size = np.linalg.norm(np.ptp(pts, axis=0))
     assert np.abs(pts @ fixed[:3, :3].T + fixed[:3, 3] - pts).max() < 0.01 * size
