@@ -18,8 +18,12 @@ The model is a logistic regression on those features, standardized
 (:meth:`ConfidenceModel.fit`, scikit-learn). :data:`DEFAULT` holds the one fitted
 on the nine shared PSB categories by ``benchmarks/confidence.py``, which also
 reports its calibration with each category left out of the fit and picks the
-threshold: the lowest score above which transfers worked at least 98 % of the time
-in every left-out evaluation pooled.
+threshold: the lowest score above which the pooled left-out transfers worked at
+least a target share of the time (90 % for the shipped one; 98 % is out of reach
+with these features). The scores are calibrated — in every tenth of the score
+range the share that worked is within 3 points of the mean score — but they do not
+separate: what makes a transferred grasp lose its robustness is mostly not in the
+transfer's fit.
 """
 
 from __future__ import annotations
@@ -171,12 +175,16 @@ def calibration(scores: np.ndarray, worked: np.ndarray, bins: int = 10) -> list[
     return out
 
 
-#: Fitted by ``python benchmarks/confidence.py`` (see BENCHMARKS.md) on the
-#: experiment's transfers; its threshold is the left-out evaluations' 98 % cut.
+#: Fitted by ``python benchmarks/confidence.py RUN --target 0.9`` on the 93,573
+#: successful transfers of ``segxfer experiment --categories cup,glasses,plier,
+#: bearing,airplane,table,teddy,fish,fourleg --sources 5 --grasps 50 --seed 0
+#: --replan`` (2026-12-17, BENCHMARKS.md). Its threshold is the lowest score above
+#: which the left-out categories' transfers worked 90 % of the time (10 % of the
+#: transfers score above it); no cut reaches 98 %: the best-scoring tenth works 90 %.
 DEFAULT = ConfidenceModel(
-    coef=(0.496773, 1.533947, -0.581431, -0.450377, -0.195387, -0.104195),
-    intercept=2.129086,
-    mean=(0.836203, 1.064529, 0.43934, 0.307443, 0.318578, 0.139863),
-    scale=(0.16589, 2.179995, 0.376667, 0.10748, 0.465925, 0.346845),
-    threshold=0.9999,
+    coef=(0.251588, 0.730107, -0.838135, -0.167281, -0.246606, -0.014554),
+    intercept=1.141602,
+    mean=(0.71672, 0.393962, 0.393238, 0.346379, 0.462516, 0.100659),
+    scale=(0.178063, 1.144629, 0.43106, 0.094952, 0.498593, 0.300877),
+    threshold=0.8918,
 )
