@@ -369,40 +369,19 @@ def _limbed_body(n_limbs: int = 4) -> Candidates:
     candidate's closest match on an identical mesh is itself (D = 1).
     """
     k = n_limbs + 3
-    area = np.array([0.01, 0.19] + [0.1] * n_limbs + [0.4])
-    length, ratio = np.zeros((k, k)), np.zeros((k, k))
-
-    def link(a, b, ell, r):
-        length[a, b] = length[b, a] = ell
-        ratio[a, b] = ratio[b, a] = r
-
-    link(0, 1, 0.1, 0.25)
-    link(1, k - 1, 0.5, 0.4)
-    for i in range(2, 2 + n_limbs):
-        link(i, k - 1, 0.4, 0.4)
-    cost = length * ratio
+    area = [0.01, 0.19] + [0.1] * n_limbs + [0.4]
+    links = [(0, 1, 0.1, 0.25), (1, k - 1, 0.5, 0.4)]
+    links += [(i, k - 1, 0.4, 0.4) for i in range(2, 2 + n_limbs)]
     rows = list(np.eye(k, dtype=bool))
     grown = np.eye(k, dtype=bool)[k - 1]
     for i in [*range(2, 2 + n_limbs), 1]:
         grown = grown.copy()
         grown[i] = True
         rows.append(grown)
-    member = np.array(rows)
-    stats = union_statistics(
-        member, cost, length, area, np.zeros((k, 3)), np.tile(np.eye(3), (k, 1, 1))
-    )
-    c = len(member)
+    c = len(rows)
     d2 = np.zeros((c, 3, c))
     d2[np.arange(c), :, np.arange(c)] = 1.0
-    labels = np.arange(k)
-    return Candidates(
-        initial_labels=labels, base_labels=labels, membership=member,
-        base_cost=cost, base_length=length, base_area=area,
-        base_first=np.zeros((k, 3)), base_second=np.tile(np.eye(3), (k, 1, 1)),
-        area=stats.area, perimeter=stats.perimeter, cut_cost=stats.cut_cost,
-        centroids=stats.centroids, eigenvalues=np.ones((c, 3)), axes=stats.axes,
-        d2=d2, mesh_area=1.0,
-    )  # fmt: skip
+    return _hand_built(area, links, rows, d2)
 
 
 def test_sharp_eq8_collapses_a_limbed_body_to_tip_and_rest():
