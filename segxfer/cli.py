@@ -414,7 +414,7 @@ def experiment(
     replan: Annotated[bool, typer.Option("--replan", help="Also re-plan every transferred grasp locally.")] = False,
     longest: Annotated[float, typer.Option(help="Longest oriented-bounding-box extent, metres.")] = 0.15,
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Processes for the segmentation.")] = 1,
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Processes for the segmentation and the alignments.")] = 1,
     resume: Annotated[bool, typer.Option("--resume", help="Keep categories an earlier run finished.")] = False,
     contacts: Annotated[
         str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")

@@ -108,7 +108,8 @@ class ExperimentConfig:
     longest_extent : float
         Metres; every mesh is scaled so its oriented bounding box's longest side is this.
     jobs : int
-        Processes for the segmentation.
+        Processes for the segmentation and for the alignments the transfers
+        need before any fallback (the results do not depend on it).
     repair : int
         Nearby lines tried when a mapped line fails (``contacts="jaws"`` only;
         0 = off). Success rates are reported with and without the repaired ones.
@@ -240,6 +241,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                              contacts=config.contacts, repair=config.repair,
                              closure=config.robustness.friction_mean if config.closure else None,
                              max_offset=config.max_offset)
+        if config.jobs > 1:  # the same alignments as serial calls (prefetch's contract), sooner
+            tr.prefetch(_planned_pairs(tr, grasps, source_names, method), n_jobs=config.jobs)
         results = []
         for k, name in enumerate(source_names):
             progress(cat.name, f"transfer ({method})", k, len(source_names))
@@ -312,6 +315,16 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         "segments_per_mesh": float(np.mean([len(s.segments) for s in seg.meshes])),
         "clusters": int(clusters.max() + 1), "seconds": timing, "records": records,
     }
+
+
+def _planned_pairs(tr: GraspTransferer, grasps: dict, source_names: Sequence[str], method: str) -> list[tuple]:
+    """The (source, target) pairs the transfers of ``grasps`` will align before any fallback."""
+    pairs = []
+    for name in source_names:
+        segments = {None} if method == "full" else {tr.segment_of(name, g) for g in grasps[name]}
+        for seg in sorted(segments, key=lambda x: -1 if x is None else x):
+            pairs += [((name, seg), t) for t in tr.targets_for(name, seg, method)]
+    return pairs
 
 
 def _transfer_indexed(tr: GraspTransferer, grasps: Sequence, source: str, method: str,

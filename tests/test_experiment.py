@@ -135,3 +135,14 @@ def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
 def test_config_is_validated():
     with pytest.raises(ParameterError, match="sources"):
         ExperimentConfig(sources=0)
+
+
+def test_parallel_alignments_give_the_serial_records(run, tmp_path):
+    # The module's run used --jobs 1; two processes prefetch the alignments.
+    out, _ = run
+    res = runner.invoke(app, [*ARGS, "--categories", "mug", "--out", str(tmp_path), "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    serial = json.loads((out / "categories" / "mug.json").read_text())["records"]
+    parallel = json.loads((tmp_path / "categories" / "mug.json").read_text())["records"]
+    keys = ("method", "source", "grasp", "target", "target_segment", "ok", "reason", "lcp", "r_transfer")
+    assert [tuple(r[k] for k in keys) for r in parallel] == [tuple(r[k] for k in keys) for r in serial]
