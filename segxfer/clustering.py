@@ -834,11 +834,8 @@ def cluster_segments(
         per_mesh = typical_counts(result.labels, mesh_index, g)
         capped = replace(result, per_mesh=per_mesh)
         labels = capped.predict(X, mesh_index)
-        if not np.array_equal(labels, result.labels):
-            log.info("per-mesh caps moved %d segments to another cluster", int((labels != result.labels).sum()))
-            result = _renumbered(capped, labels)
-        else:
-            result = capped
+        log.info("per-mesh caps moved %d segments to another cluster", int((labels != result.labels).sum()))
+        result = _renumbered(capped, labels)  # unchanged when the numbering still holds
         result = replace(result, labels=result.predict(X, mesh_index))
     log.info(
         "clustered %d segments into %d of %d clusters (%s, %s, %s axes, reg %.3g): sizes %s",

@@ -313,7 +313,6 @@ class GraspTransferer:
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._targets: dict[tuple, _Target] = {}
         self._alignments: dict[tuple, Alignment] = {}
-        self._normals: dict[Hashable, np.ndarray] = {}
 
     # -- caches ---------------------------------------------------------------
     def cloud(self, mesh: Hashable, segment: int | None) -> SegmentCloud:
@@ -546,9 +545,7 @@ class GraspTransferer:
             return None
         d = np.linalg.norm(np.asarray(tgt.descriptors) - np.asarray(src.descriptors)[segment], axis=1)
         d[[s for s in exclude if 0 <= s < len(d)]] = np.inf
-        present = np.zeros(len(d), dtype=bool)
-        present[np.unique(tgt.labels)[np.unique(tgt.labels) < len(d)]] = True
-        d[~present] = np.inf
+        d[~np.isin(np.arange(len(d)), tgt.labels)] = np.inf  # no faces: no segment
         best = int(np.argmin(d))
         return best if np.isfinite(d[best]) else None
 
@@ -562,10 +559,13 @@ class GraspTransferer:
         """Transfers onto the nearest segment of each mesh a grasp did not reach, unless tried."""
         needs = self._unserved(len(grasps), source_mesh, per_grasp, by_segment=True)
         jobs: dict[tuple, list[int]] = {}
+        nearest: dict[tuple, int | None] = {}
         for key, idx in needs.items():
             for i in idx:
                 seg = self.segment_of(source_mesh, grasps[i]) if source_segment is None else source_segment
-                near = self.nearest_segment(source_mesh, seg, key)
+                if (seg, key) not in nearest:
+                    nearest[(seg, key)] = self.nearest_segment(source_mesh, seg, key)
+                near = nearest[(seg, key)]
                 tried = {r.target_segment for r in per_grasp.get(i, []) if r.target_mesh == key}
                 # Only a segment nearer than every one tried: when the cluster's segment
                 # there failed and is the nearest, any other is another part.
@@ -623,7 +623,7 @@ class GraspTransferer:
         else:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
-        normals = self._face_normals(target[0])
+        normals = self._whole_mesh(target[0]).face_normals
         out = []
         for k, (g, (reason, pick, repaired)) in enumerate(zip(grasps, picks, strict=True)):
             secs = (time.perf_counter() - start) / n
@@ -668,14 +668,14 @@ class GraspTransferer:
             )
         return out
 
-    def _face_normals(self, mesh: Hashable) -> np.ndarray:
-        """(m, 3) float64 outward unit face normals of a mesh (cached)."""
-        if mesh not in self._normals:
+    def _whole_mesh(self, mesh: Hashable) -> trimesh.Trimesh:
+        """The whole mesh as a trimesh (the caller's ``surface`` when given; cached)."""
+        if mesh not in self._whole:
             m = self.meshes[mesh]
-            tri = np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)]
-            n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            self._normals[mesh] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        return self._normals[mesh]
+            self._whole[mesh] = (
+                m.surface if m.surface is not None else trimesh.Trimesh(m.vertices, m.faces, process=False)
+            )
+        return self._whole[mesh]
 
     def _segment_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
         """Per line ``mapped (n, 2, 3)``: (reason, ((face, point), (face, point))) on the target segment."""
@@ -699,12 +699,7 @@ class GraspTransferer:
         """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``);
         ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``)."""
         mesh_key, segment = target
-        if mesh_key not in self._whole:
-            m = self.meshes[mesh_key]
-            self._whole[mesh_key] = (
-                m.surface if m.surface is not None else trimesh.Trimesh(m.vertices, m.faces, process=False)
-            )
-        whole = self._whole[mesh_key]
+        whole = self._whole_mesh(mesh_key)
         d = mapped[:, 1] - mapped[:, 0]
         # Centre the jaws on the material the line crosses nearest the mapped contacts
         # (the entering and leaving crossings of the whole mesh, as for "segment"),
@@ -776,11 +771,9 @@ class GraspTransferer:
             cost.append(shift + angle)
         jaws = close_jaws(whole, np.concatenate(cand_c), np.concatenate(cand_a), self.gripper.max_opening,
                           self.gripper.min_opening)
-        good = jaws.ok & self._in_closure(jaws)
-        if self.max_offset is not None and widths is not None:
-            good &= self._near_mapped(jaws.points, np.repeat(mapped[failed], m, axis=0),
-                                      np.repeat(np.asarray(widths)[failed], m))
-        good = good.reshape(len(failed), m)
+        near = self._near_mapped(jaws.points, np.repeat(mapped[failed], m, axis=0),
+                                 None if widths is None else np.repeat(np.asarray(widths)[failed], m))
+        good = (jaws.ok & self._in_closure(jaws) & near).reshape(len(failed), m)
         faces = jaws.faces.reshape(len(failed), m, 2)
         points = jaws.points.reshape(len(failed), m, 2, 3)
         both = np.ones_like(good)

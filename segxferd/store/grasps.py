@@ -65,7 +65,7 @@ __all__ = [
     "grasp_row_to_library",
     "library_to_row_values",
     "mesh_segment_ids",
-    "served_meshes",
+    "stored_transfers",
     "surface_tolerance",
     "write_transfers",
 ]
@@ -716,43 +716,35 @@ def _finite_or_none(value: float | None) -> float | None:
     return value if math.isfinite(value) else None
 
 
-def existing_transfer_keys(
+def stored_transfers(
     session: Session, source_grasp_ids: Sequence[int]
-) -> set[tuple[int, int, int | None, str]]:
-    """``(source_grasp_id, target_mesh_id, target_segment_id, method)`` already stored."""
-    out: set[tuple[int, int, int | None, str]] = set()
+) -> dict[tuple[int, int, int | None, str], bool]:
+    """``{(source_grasp_id, target_mesh_id, target_segment_id, method): succeeded}`` of
+    the stored transfers of these sources."""
+    out: dict[tuple[int, int, int | None, str], bool] = {}
     ids = sorted(set(int(i) for i in source_grasp_ids))
     for start in range(0, len(ids), 500):
         chunk = ids[start : start + 500]
         out.update(
-            (int(a), int(b), None if c is None else int(c), str(d))
-            for a, b, c, d in session.execute(
+            ((int(a), int(b), None if c is None else int(c), str(d)), reason is None)
+            for a, b, c, d, reason in session.execute(
                 select(
                     Transfer.source_grasp_id,
                     Transfer.target_mesh_id,
                     Transfer.target_segment_id,
                     Transfer.method,
+                    Transfer.reason,
                 ).where(Transfer.source_grasp_id.in_(chunk))
             )
         )
     return out
 
 
-def served_meshes(session: Session, source_grasp_ids: Sequence[int]) -> set[tuple[int, int]]:
-    """``(source_grasp_id, target_mesh_id)`` pairs with a stored successful transfer."""
-    out: set[tuple[int, int]] = set()
-    ids = sorted(set(int(i) for i in source_grasp_ids))
-    for start in range(0, len(ids), 500):
-        chunk = ids[start : start + 500]
-        out.update(
-            (int(a), int(b))
-            for a, b in session.execute(
-                select(Transfer.source_grasp_id, Transfer.target_mesh_id)
-                .where(Transfer.source_grasp_id.in_(chunk), Transfer.reason.is_(None))
-                .distinct()
-            )
-        )
-    return out
+def existing_transfer_keys(
+    session: Session, source_grasp_ids: Sequence[int]
+) -> set[tuple[int, int, int | None, str]]:
+    """``(source_grasp_id, target_mesh_id, target_segment_id, method)`` already stored."""
+    return set(stored_transfers(session, source_grasp_ids))
 
 
 def write_transfers(

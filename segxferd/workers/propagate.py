@@ -68,10 +68,9 @@ from segxferd.store.grasps import (
     CategoryParamsError,
     GraspParams,
     TransferRecord,
-    existing_transfer_keys,
     grasp_params,
     grasp_row_to_library,
-    served_meshes,
+    stored_transfers,
     write_transfers,
 )
 from segxferd.store.labels import inherit_labels
@@ -397,8 +396,9 @@ def _load_category(
             src.segment_id = sid if sid >= 0 else None
         sources.append(src)
     ids = [s.id for s in sources]
-    existing = existing_transfer_keys(session, ids)
-    served = served_meshes(session, ids) if params.fallback is not None else set()
+    stored = stored_transfers(session, ids)  # one read: the keys, and which meshes have a grasp
+    existing = set(stored)
+    served = {(key[0], key[1]) for key, ok in stored.items() if ok}
     return _Plan(category_id, params, sources, meshes, existing, geometry, served)
 
 
