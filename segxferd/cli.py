@@ -334,14 +334,21 @@ def worker_cmd(
 
     from segxferd.settings import Settings
     from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+    from segxferd.store.jobs import JobKind
     from segxferd.workers.runner import make_worker
 
+    selected = [k.strip() for item in kinds or [] for k in item.split(",") if k.strip()]
+    unknown = sorted(set(selected) - {k.value for k in JobKind})
+    if unknown:
+        raise typer.BadParameter(
+            f"unknown job kind {unknown[0]!r} (known: {', '.join(k.value for k in JobKind)})",
+            param_hint="--kinds",
+        )
     _log_to_stderr(log_level)
     settings = Settings()
     engine = make_engine(settings.database_url)
     try:
         upgrade(engine)
-        selected = [k.strip() for item in kinds or [] for k in item.split(",") if k.strip()]
         extra: dict[str, Any] = {"kinds": selected} if selected else {}
         w = make_worker(make_sessionmaker(engine), settings, **extra)
         stop = threading.Event()

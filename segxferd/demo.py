@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from segxfer.datasets.synthetic import SyntheticMesh, make_category
 from segxferd.settings import Settings
 from segxferd.store.db import make_read_sessionmaker, session_scope
-from segxferd.store.jobs import enqueue
+from segxferd.store.jobs import SampleGrasps, SegmentCategory, enqueue
 from segxferd.store.models import Category, CategoryStatus
 from segxferd.store.repo import add_mesh, create_category
 
@@ -208,18 +208,17 @@ def load_demo(factory: sessionmaker[Session], settings: Settings | None = None) 
             {"seed": 0, "robustness": {"n_samples": 20}},
         )
         meshes = [add_mesh(session, category, name, data, "off") for name, data in demo_files()]
-        enqueue(session, "segment_category", {"category_id": category.id})
+        enqueue(session, SegmentCategory(category_id=category.id))
         enqueue(
             session,
-            "sample_grasps",
-            {
-                "mesh_id": meshes[0].id,
-                "n": 10,
-                "seed": 0,
-                "propagate": True,
-                "replan": False,
-                "category_id": category.id,
-            },
+            SampleGrasps(
+                mesh_id=meshes[0].id,
+                n=10,
+                seed=0,
+                propagate=True,
+                replan=False,
+                category_id=category.id,
+            ),
             max_attempts=6,
         )
         log.info("demo category %r loaded with %d meshes", DEMO_CATEGORY, len(meshes))

@@ -15,12 +15,13 @@ from segxfer.transfer import TransferMesh
 from segxferd.store.alignments import alignment_key, load_alignments
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import add_grasps, grasp_params
+from segxferd.store.jobs import PAYLOADS, JobKind
 from segxferd.store.models import Category, GraspKind, Job, JobStatus, Mesh, SegmentAlignment
 from segxferd.store.repo import add_mesh, create_category
+from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
 from segxferd.workers import Worker, enqueue
 from segxferd.workers.align import cluster_pairs
 from segxferd.workers.handlers import make_handlers
-from segxferd.workers.propagate import load_mesh_data, segment_id_map, segments_by_mesh
 
 pytest_plugins = ["_db"]
 
@@ -37,7 +38,7 @@ def _run(factory: SM, kind: str, payload: dict | None) -> Job:
                 .order_by(Job.id)
             ).first()
         else:
-            job_id = enqueue(s, kind, payload).id
+            job_id = enqueue(s, PAYLOADS[JobKind(kind)](**payload)).id
     assert Worker(factory, make_handlers(factory), kinds=[kind]).run(max_jobs=1) == 1
     with factory() as s:
         return s.get(Job, job_id)

@@ -287,6 +287,8 @@ def test_cli_worker_and_db_upgrade(settings, mugs, monkeypatch, tmp_path):
         assert result.exit_code == 0, result.output
         assert "1 job(s) processed" in result.output
         assert api.job(job).status == "succeeded"
+    unknown = runner.invoke(cli.app, ["worker", "--max-jobs", "1", "--kinds", "segment,add_mesh"])
+    assert unknown.exit_code == 2 and "unknown job kind 'segment'" in unknown.output
 
 
 def test_serve_and_worker_log_the_service_messages_to_stderr():

@@ -56,7 +56,7 @@ from segxferd.store.db import (
     session_scope,
     upgrade,
 )
-from segxferd.store.jobs import enqueue
+from segxferd.store.jobs import SegmentCategory, enqueue
 from segxferd.store.models import (
     Cluster,
     ClusterModel,
@@ -435,8 +435,8 @@ def test_worker_killed_mid_job_is_redelivered(
         cat = create_category(s, "mugs", {"seed": 0, "segmentation": {"d2_samples": SLOW_D2}})
         for name, data in mug_off(3, 1200):
             add_mesh(s, cat, name, data, "off")
-        payload = {"category_id": cat.id}
-        job_id = enqueue(s, "segment_category", payload).id
+        payload = SegmentCategory(category_id=cat.id)
+        job_id = enqueue(s, payload).id
     env = _env(db_url, tmp_path, SEGXFER_LEASE_SECONDS="2")
 
     # Worker A claims the job; killed once it reported progress, before the end.
@@ -473,7 +473,7 @@ def test_worker_killed_mid_job_is_redelivered(
 
     # The same payload again, as a new job run in this process: the same row counts.
     with session_scope(factory) as s:
-        again_id = enqueue(s, "segment_category", payload).id
+        again_id = enqueue(s, payload).id
     worker = make_worker(factory, Settings(database_url=db_url), poll_interval=0.1)
     assert worker.run_once()
     again = _job(factory, again_id)

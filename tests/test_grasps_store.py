@@ -29,6 +29,7 @@ from segxferd.store.grasps import (
     surface_tolerance,
     write_transfers,
 )
+from segxferd.store.jobs import SampleGrasps
 from segxferd.store.models import Grasp, GraspKind, Job, Mesh, Transfer
 from segxferd.store.repo import add_mesh, create_category, mesh_geometry
 from segxferd.workers import enqueue
@@ -306,7 +307,7 @@ def test_write_transfers_is_idempotent_and_job_grasps_cascade(
 ) -> None:
     mesh_id = _mesh(factory, mug)
     with session_scope(factory) as s:
-        job_id = enqueue(s, "sample_grasps", {"mesh_id": mesh_id, "n": 1}).id
+        job_id = enqueue(s, SampleGrasps(mesh_id=mesh_id, n=1)).id
         (src,) = add_grasps(s, s.get(Mesh, mesh_id), [handle_line], "sampled", job_id=job_id)
         v, f = mesh_geometry(s.get(Mesh, mesh_id))
         g = grasp_from_spec(handle_line, v, f, GRIPPER)

@@ -25,9 +25,9 @@ from segxferd.workers import (
     cancel,
     claim,
     complete,
-    enqueue,
     fail,
     heartbeat,
+    insert_job,
 )
 
 pytest_plugins = ["_db"]
@@ -37,7 +37,7 @@ SM = sessionmaker[Session]
 
 def _enqueue(factory: SM, kind: str = "echo", payload: dict | None = None, **kw) -> int:
     with session_scope(factory) as s:
-        return enqueue(s, kind, payload if payload is not None else {}, **kw).id
+        return insert_job(s, kind, payload if payload is not None else {}, **kw).id
 
 
 def _job(factory: SM, job_id: int) -> Job:
@@ -60,7 +60,7 @@ def _wait_for(cond, timeout: float = 5.0) -> None:
 
 def test_enqueue_claim_heartbeat_complete(factory: SM) -> None:
     with session_scope(factory) as s:
-        job = enqueue(s, "echo", {"x": [1, 2]}, max_attempts=5)
+        job = insert_job(s, "echo", {"x": [1, 2]}, max_attempts=5)
         assert job.id is not None and job.status == JobStatus.QUEUED
         job_id = job.id
     before = utcnow()
@@ -99,7 +99,7 @@ def test_enqueue_claim_heartbeat_complete(factory: SM) -> None:
 
 def test_enqueue_is_in_the_callers_transaction(factory: SM) -> None:
     with pytest.raises(RuntimeError), session_scope(factory) as s:
-        enqueue(s, "echo", {})
+        insert_job(s, "echo", {})
         raise RuntimeError("roll back")
     assert claim(factory, "w1") is None
     with factory() as s:
@@ -109,7 +109,7 @@ def test_enqueue_is_in_the_callers_transaction(factory: SM) -> None:
 def test_concurrent_claims_take_each_job_once(factory: SM) -> None:
     n_jobs, n_threads = 40, 6
     with session_scope(factory) as s:
-        ids = {enqueue(s, "echo", {"i": i}).id for i in range(n_jobs)}
+        ids = {insert_job(s, "echo", {"i": i}).id for i in range(n_jobs)}
     claimed: dict[str, list[int]] = {}
     errors: list[BaseException] = []
     barrier = threading.Barrier(n_threads)

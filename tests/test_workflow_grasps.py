@@ -35,7 +35,7 @@ from segxferd.store.models import (
     Transfer,
 )
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
-from segxferd.workers import Worker, enqueue
+from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
 
 pytest_plugins = ["_db"]
@@ -64,7 +64,7 @@ def mug_files(mugs) -> list[tuple[str, bytes]]:
 
 def _run(factory: SM, kind: str, payload: dict, settings: Settings | None = None, **kw) -> Job:
     with session_scope(factory) as s:
-        job_id = enqueue(s, kind, payload, **kw).id
+        job_id = insert_job(s, kind, payload, **kw).id
     return _run_id(factory, job_id, settings)
 
 

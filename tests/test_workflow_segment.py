@@ -38,7 +38,7 @@ from segxferd.store.repo import (
     load_category_meshes,
     load_category_reference,
 )
-from segxferd.workers import Worker, enqueue
+from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
 
 pytest_plugins = ["_db"]
@@ -66,7 +66,7 @@ def _upload(factory: SM, files: list[tuple[str, bytes]]) -> int:
 
 def _run_job(factory: SM, payload: dict, **kw) -> Job:
     with session_scope(factory) as s:
-        job_id = enqueue(s, "segment_category", payload, **kw).id
+        job_id = insert_job(s, "segment_category", payload, **kw).id
     # Only this kind: segment_category queues an align_category job behind itself.
     worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=["segment_category"])
     assert worker.run(max_jobs=1) == 1

@@ -1,24 +1,168 @@
-"""The producer side of the job queue: enqueue and cancel, in the caller's transaction.
+"""The job contract and the producer side of the queue: job kinds, their payloads,
+enqueue and cancel, in the caller's transaction.
 
-The API and any other producer use these; the worker side (claim, heartbeat,
-complete, fail and the :class:`~segxferd.workers.queue.Worker` loop) lives in
-:mod:`segxferd.workers.queue`, which re-exports both.
+Every job the service runs has a kind (:class:`JobKind`) and a payload model
+(:data:`PAYLOADS`): a frozen, strict pydantic model whose fields are the job's
+inputs, bounded. A producer builds the model (``SegmentCategory(category_id=3)``)
+and :func:`enqueue` stores it; the worker validates the stored JSON against the
+same model before the handler runs (:func:`parse_payload`), so a handler never
+re-checks its payload and a row that does not validate fails at once, naming the
+field.
+
+The worker side (claim, heartbeat, complete, fail and the
+:class:`~segxferd.workers.queue.Worker` loop) lives in :mod:`segxferd.workers.queue`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from datetime import datetime
-from typing import Any
+from enum import StrEnum
+from typing import Annotated, Any, ClassVar
 
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import update
 from sqlalchemy.orm import Session
 
 from segxferd.store.models import Job, JobStatus, utcnow
 
-__all__ = ["cancel", "enqueue"]
+__all__ = [
+    "MAX_GRASP_IDS",
+    "MAX_SAMPLES",
+    "PAYLOADS",
+    "AddMesh",
+    "AlignCategory",
+    "InvalidJobPayload",
+    "JobKind",
+    "JobPayload",
+    "PropagateGrasps",
+    "SampleGrasps",
+    "SegmentCategory",
+    "cancel",
+    "enqueue",
+    "insert_job",
+    "parse_payload",
+]
 
 _KIND_MAX = 64  # jobs.kind is VARCHAR(64)
+
+#: Most grasps one ``sample_grasps`` job may sample.
+MAX_SAMPLES = 1000
+#: Most grasps one ``propagate_grasps`` job may propagate.
+MAX_GRASP_IDS = 10_000
+
+
+class JobKind(StrEnum):
+    """The kinds of job the service's workers run (``jobs.kind``)."""
+
+    #: Segment and cluster every mesh of a category (:mod:`segxferd.workers.segment`).
+    SEGMENT_CATEGORY = "segment_category"
+    #: Register every same-cluster segment pair of a category (:mod:`segxferd.workers.align`).
+    ALIGN_CATEGORY = "align_category"
+    #: Segment one mesh uploaded to a processed category, transfer grasps onto it
+    #: (:mod:`segxferd.workers.add_mesh`).
+    ADD_MESH = "add_mesh"
+    #: Sample antipodal grasps on a mesh, optionally propagate them
+    #: (:mod:`segxferd.workers.sample`).
+    SAMPLE_GRASPS = "sample_grasps"
+    #: Transfer original grasps to every matching segment (:mod:`segxferd.workers.propagate`).
+    PROPAGATE_GRASPS = "propagate_grasps"
+
+
+#: A row id: a strict positive integer (JSON booleans and strings are refused).
+RowId = Annotated[int, Field(strict=True, ge=1)]
+
+
+class JobPayload(BaseModel):
+    """The base of every payload model: frozen, strict, no unknown keys."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    #: The kind of job this payload is for (set by each subclass).
+    kind: ClassVar[str]
+
+
+class SegmentCategory(JobPayload):
+    """``segment_category``: ``force`` re-segments a category that is already ready
+    (and deletes its transferred grasps, whose transfers went with the old segments)."""
+
+    kind: ClassVar[str] = JobKind.SEGMENT_CATEGORY
+    category_id: RowId
+    force: bool = False
+
+
+class AlignCategory(JobPayload):
+    """``align_category``: the category whose same-cluster segment pairs to register."""
+
+    kind: ClassVar[str] = JobKind.ALIGN_CATEGORY
+    category_id: RowId
+
+
+class AddMesh(JobPayload):
+    """``add_mesh``: the new mesh; ``category_id`` (as the API sends) must be its
+    category; ``replan`` re-plans the grasps transferred onto it."""
+
+    kind: ClassVar[str] = JobKind.ADD_MESH
+    mesh_id: RowId
+    category_id: RowId | None = None
+    replan: bool = False
+
+
+class SampleGrasps(JobPayload):
+    """``sample_grasps``: up to ``n`` grasps on the mesh, seeded by ``seed`` (default:
+    the category's) and the mesh id; ``propagate`` them, re-``replan`` the transfers."""
+
+    kind: ClassVar[str] = JobKind.SAMPLE_GRASPS
+    mesh_id: RowId
+    n: int = Field(ge=1, le=MAX_SAMPLES)
+    seed: int | None = Field(default=None, ge=0)
+    propagate: bool = False
+    replan: bool = False
+    category_id: RowId | None = None
+
+
+class PropagateGrasps(JobPayload):
+    """``propagate_grasps``: original grasps (of one category when ``category_id`` is
+    given) to transfer; ``replan`` re-plans every successful transfer."""
+
+    kind: ClassVar[str] = JobKind.PROPAGATE_GRASPS
+    grasp_ids: list[RowId] = Field(min_length=1, max_length=MAX_GRASP_IDS)
+    replan: bool = False
+    category_id: RowId | None = None
+
+
+#: The payload model of each job kind.
+PAYLOADS: dict[JobKind, type[JobPayload]] = {
+    model.kind: model  # type: ignore[misc]
+    for model in (SegmentCategory, AlignCategory, AddMesh, SampleGrasps, PropagateGrasps)
+}
+
+
+class InvalidJobPayload(ValueError):
+    """A stored payload does not validate against its kind's model; the message names
+    the kind and the first bad field (``sample_grasps payload field 'n': ...``)."""
+
+
+def parse_payload(kind: str, data: Mapping[str, Any]) -> JobPayload:
+    """The payload model of a stored job (``kind`` one of :class:`JobKind`).
+
+    Raises
+    ------
+    InvalidJobPayload
+        Unknown kind, or a field missing, of the wrong type or out of bounds.
+    """
+    try:
+        model = PAYLOADS[JobKind(kind)]
+    except ValueError:
+        raise InvalidJobPayload(f"unknown job kind {kind!r}") from None
+    try:
+        return model.model_validate(dict(data))
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "payload"
+        raise InvalidJobPayload(
+            f"{kind} payload field {where!r}: {first['msg']} (got {first.get('input')!r})"
+        ) from None
 
 
 def _now(now: datetime | None) -> datetime:
@@ -31,18 +175,43 @@ def _now(now: datetime | None) -> datetime:
 
 def enqueue(
     session: Session,
+    payload: JobPayload,
+    *,
+    max_attempts: int = 3,
+    run_after: datetime | None = None,
+) -> Job:
+    """Queue the job ``payload`` describes (its kind from its model), in the caller's
+    transaction, flushed (so ``job.id`` is set).
+
+    Nothing is committed: the job becomes visible to workers when the caller commits,
+    together with whatever else the transaction wrote (and disappears on rollback).
+    ``run_after`` (timezone-aware, default now) delays the first claim.
+    """
+    if not isinstance(payload, JobPayload):
+        raise TypeError(f"expected a JobPayload model, got {type(payload).__name__}")
+    return insert_job(
+        session,
+        payload.kind,
+        payload.model_dump(mode="json"),
+        max_attempts=max_attempts,
+        run_after=run_after,
+    )
+
+
+def insert_job(
+    session: Session,
     kind: str,
     payload: Mapping[str, Any],
     *,
     max_attempts: int = 3,
     run_after: datetime | None = None,
 ) -> Job:
-    """Add a queued job in the caller's transaction and flush it (so ``job.id`` is set).
+    """The queue's untyped insert: a ``queued`` row of any ``kind`` with a JSON
+    ``payload``, as :func:`enqueue` writes it.
 
-    Nothing is committed: the job becomes visible to workers when the caller commits,
-    together with whatever else the transaction wrote (and disappears on rollback).
-    ``payload`` must be JSON-serialisable; ``run_after`` (timezone-aware, default now)
-    delays the first claim.
+    For the queue itself (its tests run handlers of their own kinds) and for rows a
+    producer cannot build from a model (a test of what a worker does with a stored
+    payload that no longer validates); the service's producers use :func:`enqueue`.
     """
     if not kind or len(kind) > _KIND_MAX:
         raise ValueError(f"kind must be 1..{_KIND_MAX} characters, got {kind!r}")
@@ -50,7 +219,7 @@ def enqueue(
         raise ValueError(f"max_attempts must be >= 1, got {max_attempts}")
     now = utcnow()
     job = Job(
-        kind=kind,
+        kind=str(kind),
         payload=dict(payload),
         status=JobStatus.QUEUED,
         attempts=0,

@@ -17,6 +17,7 @@ from segxferd.workers.queue import (
     enqueue,
     fail,
     heartbeat,
+    insert_job,
 )
 
 __all__ = [
@@ -32,4 +33,5 @@ __all__ = [
     "enqueue",
     "fail",
     "heartbeat",
+    "insert_job",
 ]

@@ -1,7 +1,7 @@
 """The ``add_mesh`` job: a mesh uploaded to an already processed category.
 
-Payload ``{"mesh_id": int}`` (optional ``"replan": bool``, default false; a
-``category_id`` key, as the API sends, is checked against the mesh's). The category
+Payload :class:`~segxferd.store.jobs.AddMesh` (``mesh_id``, ``replan``; ``category_id``,
+as the API sends, checked against the mesh's). The category
 must be ``ready`` — segmented and clustered by a ``segment_category`` job — else the
 job fails for good (the API queues ``segment_category`` instead for a pending one).
 
@@ -44,6 +44,7 @@ from segxfer.segmentation import SegmentationParams, segment_mesh_against
 from segxfer.selection import CategoryReference
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
+from segxferd.store.jobs import AddMesh
 from segxferd.store.models import (
     CategoryStatus,
     Cluster,
@@ -61,30 +62,14 @@ from segxferd.store.repo import (
     get_mesh,
     load_category_reference,
 )
+from segxferd.store.segmentations import write_mesh_segmentation
 from segxferd.workers.propagate import propagate
 from segxferd.workers.queue import JobContext, PermanentJobError
 
-__all__ = ["KIND", "add_mesh"]
+__all__ = ["add_mesh"]
 
 log = logging.getLogger(__name__)
 
-#: The job kind.
-KIND = "add_mesh"
-
-
-def _payload(payload: dict[str, Any]) -> tuple[int, bool, int | None]:
-    mesh_id = payload.get("mesh_id")
-    if isinstance(mesh_id, bool) or not isinstance(mesh_id, int):
-        raise PermanentJobError(f"payload needs an integer 'mesh_id', got {mesh_id!r}")
-    replan = payload.get("replan", False)
-    if not isinstance(replan, bool):
-        raise PermanentJobError(f"payload 'replan' must be a boolean, got {replan!r}")
-    category_id = payload.get("category_id")
-    if category_id is not None and (
-        isinstance(category_id, bool) or not isinstance(category_id, int)
-    ):
-        raise PermanentJobError(f"payload 'category_id' must be an integer, got {category_id!r}")
-    return mesh_id, replan, category_id
 
 
 def _segmentation_params(
@@ -100,20 +85,23 @@ def _segmentation_params(
 
 
 def add_mesh(
-    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+    ctx: JobContext,
+    payload: AddMesh,
+    factory: sessionmaker[Session],
+    settings: Settings | None = None,
 ) -> dict[str, Any]:
     """The ``add_mesh`` handler (see the module notes).
 
     Raises
     ------
     PermanentJobError
-        Bad payload, unknown mesh, a category that is not ready (a
+        Unknown mesh (or not of the payload's category), a category that is not ready (a
         ``segment_category`` job must run first), no stored candidates or mixture to
         classify against, bad segmentation parameters.
     ValueError
         The category's clusters changed while the job ran (retried).
     """
-    mesh_id, replan, payload_category = _payload(dict(ctx.payload))
+    mesh_id, replan, payload_category = payload.mesh_id, payload.replan, payload.category_id
     ctx.progress(0.0, f"adding mesh {mesh_id}")
 
     # Read what the geometry needs; no transaction is held while it runs.
@@ -175,7 +163,7 @@ def add_mesh(
         ).mesh_arrays(0)
         ctx.progress(0.4, f"writing the segmentation of mesh {mesh_id}")
         with session_scope(factory) as session:
-            _write_segmentation(
+            write_mesh_segmentation(
                 session,
                 mesh_id,
                 category_id,
@@ -269,65 +257,3 @@ def _merge(parts: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _write_segmentation(
-    session: Session,
-    mesh_id: int,
-    category_id: int,
-    mseg: Any,
-    predicted: np.ndarray,
-    candidates: dict[str, np.ndarray],
-    reference: CategoryReference,
-    params: dict[str, Any],
-) -> None:
-    """Step b's rows, in the caller's transaction; nothing if a segmentation exists."""
-    # Lock the mesh row (Postgres) so concurrent runs serialise, then re-check.
-    session.execute(select(Mesh.id).where(Mesh.id == mesh_id).with_for_update()).one_or_none()
-    if session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id)) is not None:
-        log.info("mesh %d was segmented meanwhile; keeping that segmentation", mesh_id)
-        return
-    clusters = dict(
-        session.execute(
-            select(Cluster.index, Cluster.id).where(Cluster.category_id == category_id)
-        ).all()
-    )
-    missing = sorted({int(c) for c in predicted} - set(clusters))
-    if missing:
-        raise ValueError(
-            f"category {category_id}: clusters {missing} vanished while mesh {mesh_id} was "
-            "classified (the category was re-segmented); run the job again"
-        )
-    segments = [
-        Segment(
-            index=j,
-            area=s.area,
-            perimeter=s.perimeter,
-            cut_cost=s.cut_cost,
-            eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
-            descriptor=np.asarray(s.descriptor, dtype=np.float64),
-            cluster_id=clusters[int(predicted[j])],
-        )
-        for j, s in enumerate(mseg.segments)
-    ]
-    labels = np.asarray(mseg.labels, dtype=np.int64)
-    row = Segmentation(
-        mesh_id=mesh_id,
-        labels=labels,
-        params=params,
-        segments=segments,
-        candidates=candidates,
-        eta_r=reference.eta_r,
-        sigma_d=reference.sigma_d if np.isfinite(reference.sigma_d) else None,
-    )
-    session.add(row)
-    session.flush()
-    # Original grasps added before the mesh was segmented get their segment (c1's face).
-    ids = [s.id for s in row.segments]
-    for grasp in session.scalars(
-        select(Grasp).where(
-            Grasp.mesh_id == mesh_id,
-            Grasp.kind != GraspKind.TRANSFERRED,
-            Grasp.segment_id.is_(None),
-        )
-    ):
-        grasp.segment_id = ids[int(labels[grasp.c1_face])]
-    session.flush()

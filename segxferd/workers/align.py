@@ -20,14 +20,11 @@ from segxferd.settings import Settings
 from segxferd.store.alignments import load_alignments, store_alignments
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import CategoryParamsError, grasp_params
+from segxferd.store.jobs import AlignCategory
 from segxferd.store.repo import CategoryNotFoundError, get_category
+from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
 from segxferd.workers.fanout import fanout
-from segxferd.workers.propagate import (
-    check_category_ready,
-    load_mesh_data,
-    segment_id_map,
-    segments_by_mesh,
-)
+from segxferd.workers.propagate import check_category_ready
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = ["align_category", "cluster_pairs"]
@@ -48,16 +45,17 @@ def cluster_pairs(cluster_of: dict[tuple[int, int], int]) -> list[tuple[tuple, t
 
 
 def align_category(
-    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+    ctx: JobContext,
+    payload: AlignCategory,
+    factory: sessionmaker[Session],
+    settings: Settings | None = None,
 ) -> dict[str, Any]:
-    """Align every same-cluster segment pair of a category (payload
-    ``{"category_id": int}``) and store the alignments.
+    """Align every same-cluster segment pair of the category ``payload.category_id``
+    and store the alignments.
 
     Returns ``{"pairs", "stored_before", "computed", "stored"}``.
     """
-    category_id = ctx.payload.get("category_id")
-    if isinstance(category_id, bool) or not isinstance(category_id, int):
-        raise PermanentJobError(f"payload needs an integer 'category_id', got {category_id!r}")
+    category_id = payload.category_id
     with factory() as session:
         try:
             category = get_category(session, category_id)

@@ -1,8 +1,7 @@
 """The ``propagate_grasps`` job: transfer original grasps to every matching segment.
 
-Payload ``{"grasp_ids": [int, ...], "replan": bool}`` (``replan`` optional, default
-false; a ``category_id`` key, as the API sends, is checked against the grasps'). For
-the original grasps (kind ``human``/``sampled``/``imported``), in their categories:
+Payload :class:`~segxferd.store.jobs.PropagateGrasps` (``grasp_ids``, ``replan``, and
+``category_id``, as the API sends, checked against the grasps'). For the original grasps (kind ``human``/``sampled``/``imported``), in their categories:
 
 a. robustness of those whose robustness is NULL (:func:`segxfer.robustness.grasp_robustness`
    on :func:`~segxferd.store.repo.mesh_geometry`, seeded by the category seed and the
@@ -47,14 +46,14 @@ import dataclasses
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import trimesh
 from sqlalchemy import select, update
-from sqlalchemy.orm import Session, sessionmaker, undefer
+from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.confidence import DEFAULT as CONFIDENCE
 from segxfer.grasp import Grasp as LibraryGrasp
@@ -73,6 +72,7 @@ from segxferd.store.grasps import (
     stored_transfers,
     write_transfers,
 )
+from segxferd.store.jobs import PropagateGrasps
 from segxferd.store.labels import inherit_labels
 from segxferd.store.models import (
     Category,
@@ -80,15 +80,18 @@ from segxferd.store.models import (
     Grasp,
     GraspKind,
     Mesh,
-    Segment,
     Segmentation,
 )
-from segxferd.store.repo import mesh_geometry
+from segxferd.store.segmentations import (
+    MeshData,
+    load_mesh_data,
+    segment_id_map,
+    segments_by_mesh,
+)
 from segxferd.workers.fanout import fanout
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = [
-    "KIND",
     "METHOD",
     "CategoryNotReadyError",
     "Progress",
@@ -100,8 +103,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: The job kind.
-KIND = "propagate_grasps"
 #: Transfers are between matching segments (the paper's method) …
 METHOD = "segment"
 #: … with the whole-mesh transfer as the fallback (``params.transfer.fallback``).
@@ -150,28 +151,20 @@ def _noop(fraction: float, message: str) -> None:
 
 
 def propagate_grasps(
-    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+    ctx: JobContext,
+    payload: PropagateGrasps,
+    factory: sessionmaker[Session],
+    settings: Settings | None = None,
 ) -> dict[str, Any]:
-    """The ``propagate_grasps`` handler: validate the payload, run :func:`propagate`."""
-    payload = ctx.payload
-    ids = payload.get("grasp_ids")
-    if (
-        not isinstance(ids, list)
-        or not ids
-        or any(isinstance(i, bool) or not isinstance(i, int) for i in ids)
-    ):
-        raise PermanentJobError(
-            f"payload needs 'grasp_ids', a non-empty list of integers, got {ids!r}"
-        )
-    replan = payload.get("replan", False)
-    if not isinstance(replan, bool):
-        raise PermanentJobError(f"payload 'replan' must be a boolean, got {replan!r}")
-    category_id = payload.get("category_id")
-    if category_id is not None and (
-        isinstance(category_id, bool) or not isinstance(category_id, int)
-    ):
-        raise PermanentJobError(f"payload 'category_id' must be an integer, got {category_id!r}")
-    return propagate(factory, ids, replan, settings, progress=ctx.progress, category_id=category_id)
+    """The ``propagate_grasps`` handler: :func:`propagate` of the payload's grasps."""
+    return propagate(
+        factory,
+        payload.grasp_ids,
+        payload.replan,
+        settings,
+        progress=ctx.progress,
+        category_id=payload.category_id,
+    )
 
 
 # --------------------------------------------------------------------------- snapshot
@@ -191,23 +184,6 @@ class _Source:
     stored_segment_id: int | None = None
 
 
-@dataclass(eq=False)
-class _MeshData:
-    """A segmented mesh: metres, labels, and per segment index its row and cluster ids."""
-
-    vertices: np.ndarray  # (n, 3) float64, metres
-    faces: np.ndarray  # (m, 3) int64
-    labels: np.ndarray  # (m,) int64
-    segment_ids: np.ndarray  # (s,) int64 row id per segment index (-1: none)
-    cluster_ids: np.ndarray  # (s,) int64 cluster row id per segment index (-1: unclustered)
-    descriptors: np.ndarray | None = None  # (s, d) float64 D2 descriptor per segment index
-    _trimesh: trimesh.Trimesh | None = field(default=None, repr=False)
-
-    @property
-    def trimesh(self) -> trimesh.Trimesh:
-        if self._trimesh is None:
-            self._trimesh = trimesh.Trimesh(self.vertices, self.faces, process=False)
-        return self._trimesh
 
 
 @dataclass(eq=False)
@@ -217,7 +193,7 @@ class _Plan:
     category_id: int
     params: GraspParams
     sources: list[_Source]
-    meshes: dict[int, _MeshData]
+    meshes: dict[int, MeshData]
     existing: set[tuple[int, int, int | None, str]]
     source_meshes: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     served: set[tuple[int, int]] = field(default_factory=set)  # (source id, mesh id) with a grasp
@@ -265,84 +241,10 @@ def _load(
     return plans
 
 
-def segments_by_mesh(session: Session, category_id: int) -> dict[int, list[tuple[int, int, int]]]:
-    """Per segmented mesh of the category: ``(segment index, segment id, cluster id or -1)``."""
-    out: dict[int, list[tuple[int, int, int]]] = {}
-    for mesh_id, index, segment_id, cluster_id in session.execute(
-        select(Segmentation.mesh_id, Segment.index, Segment.id, Segment.cluster_id)
-        .join(Segment, Segment.segmentation_id == Segmentation.id)
-        .join(Mesh, Mesh.id == Segmentation.mesh_id)
-        .where(Mesh.category_id == category_id)
-    ):
-        out.setdefault(int(mesh_id), []).append(
-            (int(index), int(segment_id), -1 if cluster_id is None else int(cluster_id))
-        )
-    return out
 
 
-def load_mesh_data(
-    session: Session,
-    mesh_ids: set[int],
-    segments: Mapping[int, list[tuple[int, int, int]]],
-) -> tuple[dict[int, _MeshData], dict[int, tuple[np.ndarray, np.ndarray]]]:
-    """The segmented meshes among ``mesh_ids`` (metres, labels, segment and cluster
-    ids; ``segments`` from :func:`segments_by_mesh`) and every one's geometry."""
-    mesh_rows = session.scalars(
-        select(Mesh)
-        .where(Mesh.id.in_(mesh_ids))
-        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
-        .order_by(Mesh.id)
-    ).all()
-    all_labels = dict(
-        session.execute(
-            select(Segmentation.mesh_id, Segmentation.labels).where(
-                Segmentation.mesh_id.in_(mesh_ids)
-            )
-        ).all()
-    )
-    descriptors: dict[int, dict[int, np.ndarray]] = {}
-    for mesh_id, index, descriptor in session.execute(
-        select(Segmentation.mesh_id, Segment.index, Segment.descriptor)
-        .join(Segment, Segment.segmentation_id == Segmentation.id)
-        .where(Segmentation.mesh_id.in_(mesh_ids))
-    ):
-        descriptors.setdefault(int(mesh_id), {})[int(index)] = np.asarray(
-            descriptor, dtype=np.float64
-        )
-    meshes: dict[int, _MeshData] = {}
-    geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for m in mesh_rows:
-        vertices, faces = mesh_geometry(m)
-        geometry[m.id] = (vertices, faces)
-        if m.id not in all_labels or m.id not in segments:
-            continue
-        labels = np.asarray(all_labels[m.id], dtype=np.int64)
-        n = max(int(labels.max()) + 1, max(i for i, _, _ in segments[m.id]) + 1)
-        segment_ids = np.full(n, -1, dtype=np.int64)
-        cluster_ids = np.full(n, -1, dtype=np.int64)
-        for i, s, c in segments[m.id]:
-            segment_ids[i], cluster_ids[i] = s, c
-        meshes[m.id] = _MeshData(
-            vertices,
-            faces,
-            labels,
-            segment_ids,
-            cluster_ids,
-            _descriptor_matrix(descriptors.get(m.id), n),
-        )
-    return meshes, geometry
 
 
-def _descriptor_matrix(by_index: Mapping[int, np.ndarray] | None, n: int) -> np.ndarray | None:
-    """(n, d) float64 descriptors by segment index (rows of missing segments +inf), or None."""
-    if not by_index:
-        return None
-    d = len(next(iter(by_index.values())))
-    out = np.full((n, d), np.inf)
-    for i, row in by_index.items():
-        if i < n and len(row) == d:
-            out[i] = row
-    return out
 
 
 def _load_category(
@@ -419,7 +321,7 @@ class _Outcome:
     computed_alignments: int = 0
 
 
-def _segment_id(mesh: _MeshData, index: int | None) -> int | None:
+def _segment_id(mesh: MeshData, index: int | None) -> int | None:
     if index is None:
         return None
     sid = int(mesh.segment_ids[index])
@@ -719,14 +621,6 @@ def _fallbacks(
     return out
 
 
-def segment_id_map(meshes: Mapping[int, _MeshData]) -> dict[tuple[int, int], int]:
-    """``{(mesh id, segment index): segment row id}`` of loaded meshes."""
-    return {
-        (int(mesh_id), idx): int(sid)
-        for mesh_id, m in meshes.items()
-        for idx, sid in enumerate(m.segment_ids)
-        if sid >= 0
-    }
 
 
 # --------------------------------------------------------------------------- propagate

@@ -37,7 +37,7 @@ from typing import Any
 from sqlalchemy import String, and_, cast, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
-from segxferd.store.jobs import cancel, enqueue
+from segxferd.store.jobs import cancel, enqueue, insert_job
 from segxferd.store.models import Job, JobStatus, utcnow
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "enqueue",
     "fail",
     "heartbeat",
+    "insert_job",
 ]
 
 log = logging.getLogger(__name__)

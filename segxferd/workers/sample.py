@@ -1,8 +1,8 @@
 """The ``sample_grasps`` job: antipodal grasps on one mesh, optionally propagated.
 
-Payload ``{"mesh_id": int, "n": int (1..1000), "seed": int, "propagate": bool,
-"replan": bool}`` (``seed`` defaults to the category's, ``propagate`` and ``replan``
-to false; a ``category_id`` key, as the API sends, is checked against the mesh's).
+Payload :class:`~segxferd.store.jobs.SampleGrasps` (``mesh_id``, ``n`` in 1..1000,
+``seed`` default the category's, ``propagate``, ``replan``; ``category_id``, as the
+API sends, checked against the mesh's).
 
 Samples up to ``n`` grasps with :func:`segxfer.sampling.sample_antipodal_grasps`
 (the category's ``sampler`` and ``gripper`` parameters, seeded by ``seed`` and the mesh
@@ -39,57 +39,38 @@ from segxferd.store.grasps import (
     grasp_from_spec,
     grasp_params,
 )
+from segxferd.store.jobs import SampleGrasps
 from segxferd.store.models import GraspKind
 from segxferd.store.repo import MeshNotFoundError, get_mesh, mesh_geometry
 from segxferd.workers.propagate import check_category_ready, propagate, seeded
 from segxferd.workers.queue import JobContext, PermanentJobError
 
-__all__ = ["KIND", "MAX_SAMPLES", "sample_grasps"]
+__all__ = ["sample_grasps"]
 
 log = logging.getLogger(__name__)
 
-#: The job kind.
-KIND = "sample_grasps"
-#: Most grasps one job may sample.
-MAX_SAMPLES = 1000
 
 _SAMPLE_R = 4  # seed tag of the samples' robustness
 
 
-def _int(payload: dict[str, Any], key: str, default: int | None = None) -> int:
-    value = payload.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise PermanentJobError(f"payload needs an integer {key!r}, got {value!r}")
-    return value
-
-
-def _bool(payload: dict[str, Any], key: str) -> bool:
-    value = payload.get(key, False)
-    if not isinstance(value, bool):
-        raise PermanentJobError(f"payload {key!r} must be a boolean, got {value!r}")
-    return value
-
-
 def sample_grasps(
-    ctx: JobContext, factory: sessionmaker[Session], settings: Settings | None = None
+    ctx: JobContext,
+    payload: SampleGrasps,
+    factory: sessionmaker[Session],
+    settings: Settings | None = None,
 ) -> dict[str, Any]:
     """The ``sample_grasps`` handler (see the module notes).
 
     Raises
     ------
     PermanentJobError
-        Bad payload (``n`` outside 1..1000, wrong types), unknown mesh, bad category
+        Unknown mesh, a payload ``category_id`` that is not the mesh's, bad category
         parameters, or ``propagate`` on a category whose segmentation failed.
     CategoryNotReadyError
         ``propagate`` while the category is still being segmented (retried).
     """
-    payload = dict(ctx.payload)
-    mesh_id = _int(payload, "mesh_id")
-    n = _int(payload, "n")
-    if not 1 <= n <= MAX_SAMPLES:
-        raise PermanentJobError(f"payload 'n' must be in 1..{MAX_SAMPLES}, got {n}")
-    do_propagate = _bool(payload, "propagate")
-    replan = _bool(payload, "replan")
+    mesh_id, n = payload.mesh_id, payload.n
+    do_propagate, replan = payload.propagate, payload.replan
 
     with factory() as session:
         try:
@@ -97,9 +78,9 @@ def sample_grasps(
         except MeshNotFoundError as exc:
             raise PermanentJobError(str(exc)) from exc
         category = mesh.category
-        if "category_id" in payload and _int(payload, "category_id") != category.id:
+        if payload.category_id is not None and payload.category_id != category.id:
             raise PermanentJobError(
-                f"payload category_id {payload['category_id']} is not mesh {mesh_id}'s "
+                f"payload category_id {payload.category_id} is not mesh {mesh_id}'s "
                 f"category {category.id}"
             )
         if do_propagate:
@@ -109,9 +90,7 @@ def sample_grasps(
         except CategoryParamsError as exc:
             raise PermanentJobError(f"category {category.id}: {exc}") from exc
         vertices, faces = mesh_geometry(mesh)
-    seed = _int(payload, "seed", params.seed)
-    if seed < 0:
-        raise PermanentJobError(f"payload 'seed' must be >= 0, got {seed}")
+    seed = params.seed if payload.seed is None else payload.seed
 
     # Geometry, outside any transaction.
     ctx.progress(0.0, f"sampling {n} grasps on mesh {mesh_id}")

@@ -26,7 +26,7 @@ from segxferd.api.schemas import (
     TransferRequest,
 )
 from segxferd.store.grasps import GraspInputError, add_grasps
-from segxferd.store.jobs import enqueue
+from segxferd.store.jobs import PropagateGrasps, SampleGrasps, enqueue
 from segxferd.store.labels import GraspNotFoundError, add_grasp_label
 from segxferd.store.models import CategoryStatus, Grasp, GraspKind, Label, Transfer
 from segxferd.store.queries import (
@@ -96,12 +96,11 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
             if body.propagate:
                 job = enqueue(
                     session,
-                    "propagate_grasps",
-                    {
-                        "grasp_ids": [r.id for r in rows],
-                        "replan": body.replan,
-                        "category_id": mesh.category_id,
-                    },
+                    PropagateGrasps(
+                        grasp_ids=[r.id for r in rows],
+                        replan=body.replan,
+                        category_id=mesh.category_id,
+                    ),
                 )
             ids = [r.id for r in rows]
         with session.begin():
@@ -127,15 +126,14 @@ def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResp
             _check_ready(session, mesh.category_id, f"sampling grasps on mesh {mesh_id}")
             job = enqueue(
                 session,
-                "sample_grasps",
-                {
-                    "mesh_id": mesh_id,
-                    "n": body.n,
-                    "seed": body.seed,
-                    "propagate": body.propagate,
-                    "replan": body.replan,
-                    "category_id": mesh.category_id,
-                },
+                SampleGrasps(
+                    mesh_id=mesh_id,
+                    n=body.n,
+                    seed=body.seed,
+                    propagate=body.propagate,
+                    replan=body.replan,
+                    category_id=mesh.category_id,
+                ),
             )
             out = job_out(job)
         return _job_response(out)
@@ -162,8 +160,9 @@ def transfer(grasp_id: int, body: TransferRequest, db: SessionFactoryDep) -> JSO
             _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
             job = enqueue(
                 session,
-                "propagate_grasps",
-                {"grasp_ids": [grasp_id], "replan": body.replan, "category_id": mesh.category_id},
+                PropagateGrasps(
+                    grasp_ids=[grasp_id], replan=body.replan, category_id=mesh.category_id
+                ),
             )
             out = job_out(job)
         return _job_response(out)

@@ -23,7 +23,7 @@ from segxferd.api.schemas import (
     UploadOut,
 )
 from segxferd.api.uploads import collect_mesh_files
-from segxferd.store.jobs import enqueue
+from segxferd.store.jobs import AddMesh, JobKind, SegmentCategory, enqueue
 from segxferd.store.models import (
     Category,
     CategoryStatus,
@@ -59,7 +59,7 @@ def _pending_segment_job(session: Session, category_id: int) -> Job | None:
     return session.scalars(
         select(Job)
         .where(
-            Job.kind == "segment_category",
+            Job.kind == JobKind.SEGMENT_CATEGORY,
             # A running job notices the new meshes when it writes and reruns itself.
             Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
             Job.payload["category_id"].as_integer() == category_id,
@@ -75,13 +75,13 @@ def _jobs_for(session: Session, category: Category, new: list[Mesh]) -> list[Job
         return []
     if category.status == CategoryStatus.READY:
         return [
-            enqueue(session, "add_mesh", {"mesh_id": m.id, "category_id": category.id}) for m in new
+            enqueue(session, AddMesh(mesh_id=m.id, category_id=category.id)) for m in new
         ]
     queued = _pending_segment_job(session, category.id)
     if queued is not None:
         return [queued]
     category.status = CategoryStatus.PENDING
-    return [enqueue(session, "segment_category", {"category_id": category.id})]
+    return [enqueue(session, SegmentCategory(category_id=category.id))]
 
 
 @router.post(
