@@ -22,12 +22,14 @@ import trimesh
 from sqlalchemy import event, func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from segxferd.errors import Invalid
 from segxferd.store.db import session_scope
 from segxferd.store.labels import (
     ClusterNotFoundError,
     GraspNotFoundError,
     LabelError,
     LabelNotFoundError,
+    PropagatedLabelError,
     add_cluster_label,
     add_grasp_label,
     inherit_labels,
@@ -307,7 +309,9 @@ def test_errors(factory: SM) -> None:
         direct = add_grasp_label(s, ids["O"], "pour").id
         copy = s.scalars(select(Label.id).where(Label.grasp_id == ids["C1"])).one()
     with factory() as s:
-        with pytest.raises(LabelError, match=rf"label {copy} was propagated from label {direct}"):
+        with pytest.raises(
+            PropagatedLabelError, match=rf"label {copy} was propagated from label {direct}"
+        ):
             remove_label(s, copy)
         with pytest.raises(LabelNotFoundError, match="label 999999 not found"):
             remove_label(s, 999999)
@@ -332,7 +336,7 @@ def test_errors(factory: SM) -> None:
                 add_grasp_label(s, ids["O"], bad)
             with pytest.raises(LabelError, match=re.escape(reason)):
                 add_cluster_label(s, ids["k0"], bad)
-        assert issubclass(LabelError, ValueError)
+        assert issubclass(LabelError, Invalid)
         assert validate_label_name(" x" * 50) == ("x " * 50).strip()
         assert validate_label_name("y" * 100) == "y" * 100
         assert validate_label_name("verser 注ぐ") == "verser 注ぐ"

@@ -2,8 +2,9 @@
 
 A body is ``{"type", "title", "status", "detail", "instance"}`` plus extension members
 where they help (``errors`` for request validation, ``file`` for a rejected upload).
-Raise :class:`Problem` in a route; the handlers below also turn the store's and the
-library's typed errors into problems, so a route never formats an error itself.
+A route or the store raises a :class:`segxferd.errors.ServiceError`; one handler here
+answers every one with its status and type, so a route never formats an error itself.
+Anything else that escapes a route is a bug: ``500``, logged.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from segxferd.errors import ServiceError
+
 __all__ = ["PROBLEM_TYPE_BASE", "Problem", "install_problem_handlers", "problem_response"]
 
 log = logging.getLogger(__name__)
@@ -26,16 +29,13 @@ PROBLEM_TYPE_BASE = "https://segxfer.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
 
 
-class Problem(Exception):
-    """An error answered as problem+json: ``status``, a short ``slug`` naming its type,
-    a human ``detail`` and optional extension members."""
+class Problem(ServiceError):
+    """A :class:`ServiceError` whose ``status`` and ``slug`` are given per instance."""
 
     def __init__(self, status: int, slug: str, detail: str, **extensions: Any):
-        super().__init__(detail)
-        self.status = int(status)
-        self.slug = slug
-        self.detail = detail
-        self.extensions = extensions
+        super().__init__(detail, **extensions)
+        self.status = int(status)  # type: ignore[misc]
+        self.slug = slug  # type: ignore[misc]
 
 
 def problem_response(
@@ -77,10 +77,9 @@ def install_problem_handlers(app: FastAPI) -> None:
     from sqlalchemy.exc import IntegrityError
 
     from segxfer.errors import MeshError
-    from segxferd.store.queries import CursorError
 
-    @app.exception_handler(Problem)
-    async def _problem(request: Request, exc: Problem) -> JSONResponse:
+    @app.exception_handler(ServiceError)
+    async def _service(request: Request, exc: ServiceError) -> JSONResponse:
         return problem_response(
             exc.status, exc.slug, exc.detail, request.url.path, **exc.extensions
         )
@@ -103,17 +102,9 @@ def install_problem_handlers(app: FastAPI) -> None:
             headers=getattr(exc, "headers", None),
         )
 
-    @app.exception_handler(LookupError)
-    async def _missing(request: Request, exc: LookupError) -> JSONResponse:
-        return problem_response(404, "not-found", str(exc), request.url.path)
-
     @app.exception_handler(MeshError)
     async def _mesh(request: Request, exc: MeshError) -> JSONResponse:
         return problem_response(422, "invalid-mesh", str(exc), request.url.path)
-
-    @app.exception_handler(CursorError)
-    async def _cursor(request: Request, exc: CursorError) -> JSONResponse:
-        return problem_response(400, "invalid-cursor", str(exc), request.url.path)
 
     @app.exception_handler(IntegrityError)
     async def _conflict(request: Request, exc: IntegrityError) -> JSONResponse:

@@ -48,6 +48,7 @@ from segxfer.replan import ReplanParams
 from segxfer.robustness import RobustnessParams
 from segxfer.sampling import SamplerParams
 from segxfer.transfer import FALLBACKS, GraspTransferer
+from segxferd.errors import CategoryParamsError, GraspInputError
 from segxferd.store.models import Grasp, GraspKind, Mesh, Segment, Segmentation, Transfer
 from segxferd.store.repo import mesh_geometry
 
@@ -91,18 +92,6 @@ DEFAULT_MAX_OFFSET: float | None = None
 
 
 # --------------------------------------------------------------------------- parameters
-
-
-class CategoryParamsError(ValueError):
-    """A category parameter is invalid; ``field`` names it (``"transfer.repair"``).
-
-    A job that meets one fails for good (retrying cannot fix the category's params).
-    """
-
-    def __init__(self, field: str, reason: str):
-        self.field = field
-        self.reason = reason
-        super().__init__(f"params.{field}: {reason}")
 
 
 @dataclass(frozen=True)
@@ -275,33 +264,6 @@ def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
 
 
 # --------------------------------------------------------------------------- specs
-
-
-class GraspInputError(ValueError):
-    """A grasp spec is invalid.
-
-    Attributes
-    ----------
-    index : int or None
-        Which grasp of a batch (None for a single spec).
-    field : str
-        The offending field of the spec: ``"axis"``, ``"center"``, ``"width"``,
-        ``"contacts[0].point"``, ``"contacts[1].barycentric"``, ``"c1"`` (jaw 1 of a
-        center/axis grasp) …
-    reason : str
-        What is wrong, in words a user can act on.
-    """
-
-    def __init__(self, field: str, reason: str, index: int | None = None):
-        self.index = index
-        self.field = field
-        self.reason = reason
-        where = field if index is None else f"grasps[{index}].{field}"
-        super().__init__(f"{where}: {reason}")
-
-    def at(self, index: int) -> GraspInputError:
-        """The same error for grasp ``index`` of a batch."""
-        return GraspInputError(self.field, self.reason, index)
 
 
 def surface_tolerance(vertices: np.ndarray) -> float:

@@ -46,6 +46,13 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, aliased, selectinload
 
+from segxferd.errors import (
+    ClusterNotFoundError,
+    GraspNotFoundError,
+    LabelError,
+    LabelNotFoundError,
+    PropagatedLabelError,
+)
 from segxferd.store.models import (
     Cluster,
     Grasp,
@@ -63,6 +70,7 @@ __all__ = [
     "GraspNotFoundError",
     "LabelError",
     "LabelNotFoundError",
+    "PropagatedLabelError",
     "add_cluster_label",
     "add_grasp_label",
     "get_label",
@@ -85,34 +93,6 @@ _CHUNK = 500
 _LABELS = Label.__table__
 _E = TypeVar("_E", LabelKind, LabelTarget)
 _COPY_COLUMNS = ["target", "grasp_id", "name", "kind", "origin_label_id", "created_at"]
-
-
-class LabelError(ValueError):
-    """A label request that cannot be carried out; the message says why."""
-
-
-class LabelNotFoundError(LookupError):
-    """No label has the given id; the message names it."""
-
-    def __init__(self, label_id: int):
-        self.label_id = label_id
-        super().__init__(f"label {label_id} not found")
-
-
-class GraspNotFoundError(LookupError):
-    """No grasp has the given id; the message names it."""
-
-    def __init__(self, grasp_id: int):
-        self.grasp_id = grasp_id
-        super().__init__(f"grasp {grasp_id} not found")
-
-
-class ClusterNotFoundError(LookupError):
-    """No cluster has the given id; the message names it."""
-
-    def __init__(self, cluster_id: int):
-        self.cluster_id = cluster_id
-        super().__init__(f"cluster {cluster_id} not found")
 
 
 def validate_label_name(name: str) -> str:
@@ -412,15 +392,12 @@ def inherit_labels(session: Session, grasp_ids: Sequence[int]) -> int:
 def remove_label(session: Session, label_id: int) -> int:
     """Delete a direct label and every copy propagated from it; rows deleted (itself incl.).
 
-    Raises :class:`LabelNotFoundError`, or :class:`LabelError` for a propagated copy
-    (remove its origin instead).
+    Raises :class:`LabelNotFoundError`, or :class:`PropagatedLabelError` for a
+    propagated copy (remove its origin instead).
     """
     label = get_label(session, label_id)
     if label.origin_label_id is not None:
-        raise LabelError(
-            f"label {label_id} was propagated from label {label.origin_label_id}; "
-            f"remove label {label.origin_label_id} instead"
-        )
+        raise PropagatedLabelError(label_id, label.origin_label_id)
     session.flush()
     copies = session.execute(
         delete(Label)

@@ -39,6 +39,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Session
 
+from segxferd.errors import CursorError
 from segxferd.store.arrays import load_stacked
 from segxferd.store.models import (
     Category,
@@ -71,10 +72,6 @@ __all__ = [
 
 #: Sort key standing in for NULL robustness: below every real value in [0, 1].
 _NULL_ROBUSTNESS = -1.0
-
-
-class CursorError(ValueError):
-    """A pagination cursor that this service did not produce (or for another list)."""
 
 
 def encode_cursor(robustness: float | None, grasp_id: int) -> str:

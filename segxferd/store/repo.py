@@ -19,6 +19,12 @@ from sqlalchemy.orm import Session, undefer
 from segxfer.mesh import load_mesh
 from segxfer.scale import oriented_extents
 from segxfer.selection import CategoryReference
+from segxferd.errors import (
+    CategoryNotFoundError,
+    MeshNotFoundError,
+    ReferenceMismatchError,
+    ReferenceNotFoundError,
+)
 from segxferd.store.models import Category, Mesh, Segmentation
 
 __all__ = [
@@ -36,39 +42,6 @@ __all__ = [
     "mesh_geometry",
     "mesh_scale",
 ]
-
-
-class CategoryNotFoundError(LookupError):
-    """No category has the given id; the message names it."""
-
-    def __init__(self, category_id: int):
-        self.category_id = category_id
-        super().__init__(f"category {category_id} not found")
-
-
-class MeshNotFoundError(LookupError):
-    """No mesh has the given id; the message names it."""
-
-    def __init__(self, mesh_id: int):
-        self.mesh_id = mesh_id
-        super().__init__(f"mesh {mesh_id} not found")
-
-
-class ReferenceNotFoundError(LookupError):
-    """A category has no segmentation with stored candidates to segment against."""
-
-    def __init__(self, category_id: int, exclude_mesh_id: int | None = None):
-        self.category_id = category_id
-        self.exclude_mesh_id = exclude_mesh_id
-        but = "" if exclude_mesh_id is None else f" other than mesh {exclude_mesh_id}'s"
-        super().__init__(
-            f"category {category_id} has no segmentation with stored candidates{but}: "
-            "run its segment_category job first"
-        )
-
-
-class ReferenceMismatchError(ValueError):
-    """A category's stored segmentations disagree on ``eta_r``/``sigma_d`` (or lack them)."""
 
 
 def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any]) -> float:

@@ -60,6 +60,7 @@ from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.replan import replan_grasp
 from segxfer.robustness import grasp_robustness
 from segxfer.transfer import GraspTransferer, TransferMesh, TransferResult
+from segxferd.errors import CategoryNotReadyError
 from segxferd.settings import Settings
 from segxferd.store.alignments import load_alignments, store_alignments
 from segxferd.store.db import session_scope
@@ -113,10 +114,6 @@ Progress = Callable[[float, str], None]
 
 # Seed tags: one stream per random step, so no two steps share samples.
 _SOURCE_R, _TRANSFER_R, _REPLAN, _FALLBACK_R, _FALLBACK_REPLAN = 1, 2, 3, 4, 5
-
-
-class CategoryNotReadyError(RuntimeError):
-    """The category is still being segmented (pending/processing): retried later."""
 
 
 def seeded(seed: int, *parts: int) -> np.random.Generator:

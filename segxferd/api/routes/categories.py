@@ -12,7 +12,6 @@ from segxferd.api.convert import category_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
-from segxferd.store.grasps import CategoryParamsError
 from segxferd.store.models import Cluster, Label, Segment
 from segxferd.store.params import validate_category_params
 from segxferd.store.queries import category_counts, category_rows, decode_id_cursor
@@ -32,10 +31,7 @@ router = APIRouter(prefix="/v1/categories", tags=["categories"])
     },
 )
 def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
-    try:
-        validate_category_params(body.params)
-    except CategoryParamsError as exc:
-        raise Problem(422, "invalid-params", str(exc), field=f"params.{exc.field}") from exc
+    validate_category_params(body.params)
     with db() as session:
         try:
             with session.begin():

@@ -25,9 +25,10 @@ from segxferd.api.schemas import (
     TransferOut,
     TransferRequest,
 )
-from segxferd.store.grasps import GraspInputError, add_grasps
+from segxferd.errors import GraspNotFoundError
+from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PropagateGrasps, SampleGrasps, enqueue
-from segxferd.store.labels import GraspNotFoundError, add_grasp_label
+from segxferd.store.labels import add_grasp_label
 from segxferd.store.models import CategoryStatus, Grasp, GraspKind, Label, Transfer
 from segxferd.store.queries import (
     GraspFilter,
@@ -78,17 +79,7 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
             if body.propagate:
                 _check_ready(session, mesh.category_id, f"propagating grasps of mesh {mesh_id}")
             specs = [g.model_dump() for g in body.grasps]
-            try:
-                rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
-            except GraspInputError as exc:
-                raise Problem(
-                    422,
-                    "invalid-grasp",
-                    str(exc),
-                    index=exc.index,
-                    field=exc.field,
-                    reason=exc.reason,
-                ) from exc
+            rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
             for row in rows:
                 for name in body.labels:
                     add_grasp_label(session, row.id, name)

@@ -11,16 +11,12 @@ from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.problems import Problem
 from segxferd.api.schemas import JobOut, Page
+from segxferd.errors import JobNotFoundError
 from segxferd.store.jobs import cancel as cancel_job
 from segxferd.store.models import Job, JobStatus
 from segxferd.store.queries import decode_id_cursor
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
-
-
-class JobNotFound(LookupError):
-    def __init__(self, job_id: int):
-        super().__init__(f"job {job_id} not found")
 
 
 @router.get("", response_model=Page[JobOut], summary="List jobs, newest first")
@@ -60,7 +56,7 @@ def get(job_id: int, db: ReadSessionFactoryDep) -> JobOut:
     with db() as session:
         job = session.get(Job, job_id)
         if job is None:
-            raise JobNotFound(job_id)
+            raise JobNotFoundError(job_id)
         return job_out(job)
 
 
@@ -75,7 +71,7 @@ def cancel(job_id: int, db: SessionFactoryDep) -> JobOut:
         with session.begin():
             job = session.get(Job, job_id)
             if job is None:
-                raise JobNotFound(job_id)
+                raise JobNotFoundError(job_id)
             if not cancel_job(session, job_id):
                 raise Problem(
                     409,

@@ -11,7 +11,6 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.problems import Problem
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
 from segxferd.store import labels as store
 from segxferd.store.models import Label, LabelKind, LabelTarget
@@ -25,10 +24,6 @@ def _created(session: Session, label: Label) -> LabelCreated:
     return LabelCreated(**label_out(label).model_dump(), propagated=int(n or 0))
 
 
-def _label_problem(exc: Exception) -> Problem:
-    return Problem(422, "invalid-label", str(exc))
-
-
 @router.post(
     "/v1/grasps/{grasp_id}/labels",
     response_model=LabelCreated,
@@ -38,10 +33,7 @@ def _label_problem(exc: Exception) -> Problem:
 def label_grasp(grasp_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
     with db() as session:
         with session.begin():
-            try:
-                label = store.add_grasp_label(session, grasp_id, body.name)
-            except store.LabelError as exc:
-                raise _label_problem(exc) from exc
+            label = store.add_grasp_label(session, grasp_id, body.name)
             return _created(session, label)
 
 
@@ -64,10 +56,7 @@ def grasp_labels(grasp_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
 def label_cluster(cluster_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
     with db() as session:
         with session.begin():
-            try:
-                label = store.add_cluster_label(session, cluster_id, body.name)
-            except store.LabelError as exc:
-                raise _label_problem(exc) from exc
+            label = store.add_cluster_label(session, cluster_id, body.name)
             return _created(session, label)
 
 
@@ -91,10 +80,7 @@ def cluster_labels(cluster_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]
 def remove(label_id: int, db: SessionFactoryDep) -> Response:
     with db() as session:
         with session.begin():
-            try:
-                store.remove_label(session, label_id)
-            except store.LabelError as exc:
-                raise Problem(409, "propagated-label", str(exc)) from exc
+            store.remove_label(session, label_id)
         return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

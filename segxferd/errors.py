@@ -1,0 +1,228 @@
+"""The service's errors: one base, :class:`ServiceError`, that knows how it is answered.
+
+Each class carries the HTTP ``status`` and the ``slug`` of the RFC 9457 problem
+``type`` it is answered with (``https://segxfer.dev/problems/<slug>``); an instance
+carries the ``detail`` (naming the field or row and the reason) and the extension
+members of the body. The API registers one handler for the base
+(:mod:`segxferd.api.problems`), so a store function or a route raises the typed error
+and never formats a response.
+
+Only these classes become 4xx answers. A built-in exception (``KeyError``,
+``ValueError``, ``LookupError`` ...) reaching the API is a bug and is answered ``500``:
+that is why none of these classes derives from one, and why the library's and the
+database's errors are converted where their meaning is known (see the routes).
+
+The module sits at the bottom of the service: the store, the API and the workers
+import it; it imports nothing of theirs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+__all__ = [
+    "CategoryNotFoundError",
+    "CategoryNotReadyError",
+    "CategoryParamsError",
+    "ClusterNotFoundError",
+    "Conflict",
+    "CursorError",
+    "GraspInputError",
+    "GraspNotFoundError",
+    "Invalid",
+    "JobNotFoundError",
+    "LabelError",
+    "LabelNotFoundError",
+    "MeshNotFoundError",
+    "NotFound",
+    "PropagatedLabelError",
+    "ReferenceMismatchError",
+    "ReferenceNotFoundError",
+    "ServiceError",
+]
+
+
+class ServiceError(Exception):
+    """An error answered as a problem: ``status`` and ``slug`` come from the class,
+    ``detail`` (the message) and ``extensions`` (extra body members) from the instance."""
+
+    status: ClassVar[int] = 500
+    slug: ClassVar[str] = "internal"
+
+    def __init__(self, detail: str, **extensions: Any) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.extensions = extensions
+
+
+# --------------------------------------------------------------------------- families
+
+
+class NotFound(ServiceError):
+    """Something the request names does not exist (404)."""
+
+    status = 404
+    slug = "not-found"
+
+
+class Conflict(ServiceError):
+    """The request conflicts with the stored state (409): retry after it changes."""
+
+    status = 409
+    slug = "conflict"
+
+
+class Invalid(ServiceError):
+    """The request itself is wrong (422 unless a subclass says otherwise)."""
+
+    status = 422
+    slug = "invalid"
+
+
+# --------------------------------------------------------------------------- 404
+
+
+class _RowNotFound(NotFound):
+    """No ``noun`` row has the given id: ``"mesh 7 not found"``; ``<noun>_id`` holds it."""
+
+    noun: ClassVar[str]
+
+    def __init__(self, row_id: int) -> None:
+        setattr(self, f"{self.noun}_id", row_id)
+        super().__init__(f"{self.noun} {row_id} not found")
+
+
+class CategoryNotFoundError(_RowNotFound):
+    noun = "category"
+    category_id: int
+
+
+class MeshNotFoundError(_RowNotFound):
+    noun = "mesh"
+    mesh_id: int
+
+
+class GraspNotFoundError(_RowNotFound):
+    noun = "grasp"
+    grasp_id: int
+
+
+class ClusterNotFoundError(_RowNotFound):
+    noun = "cluster"
+    cluster_id: int
+
+
+class LabelNotFoundError(_RowNotFound):
+    noun = "label"
+    label_id: int
+
+
+class JobNotFoundError(_RowNotFound):
+    noun = "job"
+    job_id: int
+
+
+class ReferenceNotFoundError(NotFound):
+    """A category has no segmentation with stored candidates to segment against."""
+
+    def __init__(self, category_id: int, exclude_mesh_id: int | None = None) -> None:
+        self.category_id = category_id
+        self.exclude_mesh_id = exclude_mesh_id
+        but = "" if exclude_mesh_id is None else f" other than mesh {exclude_mesh_id}'s"
+        super().__init__(
+            f"category {category_id} has no segmentation with stored candidates{but}: "
+            "run its segment_category job first"
+        )
+
+
+# --------------------------------------------------------------------------- 409
+
+
+class CategoryNotReadyError(Conflict):
+    """The category is not ``ready`` (segmented and clustered) for what was asked.
+
+    A job that meets one while the category is pending or processing is retried later.
+    """
+
+    slug = "not-ready"
+
+
+class ReferenceMismatchError(Conflict):
+    """A category's stored segmentations disagree on ``eta_r``/``sigma_d`` (or lack them)."""
+
+    slug = "reference-mismatch"
+
+
+class PropagatedLabelError(Conflict):
+    """A propagated label copy cannot be removed by itself: remove its origin."""
+
+    slug = "propagated-label"
+
+    def __init__(self, label_id: int, origin_label_id: int) -> None:
+        self.label_id = label_id
+        self.origin_label_id = origin_label_id
+        super().__init__(
+            f"label {label_id} was propagated from label {origin_label_id}; "
+            f"remove label {origin_label_id} instead"
+        )
+
+
+# --------------------------------------------------------------------------- 4xx input
+
+
+class CursorError(Invalid):
+    """A pagination cursor that this service did not produce (or for another list)."""
+
+    status = 400
+    slug = "invalid-cursor"
+
+
+class CategoryParamsError(Invalid):
+    """A category parameter is invalid; ``field`` names it (``"transfer.repair"``).
+
+    A job that meets one fails for good (retrying cannot fix the category's params).
+    The body's ``field`` member is the request's path to it, ``"params.transfer.repair"``.
+    """
+
+    slug = "invalid-params"
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field = field
+        self.reason = reason
+        super().__init__(f"params.{field}: {reason}", field=f"params.{field}")
+
+
+class GraspInputError(Invalid):
+    """A grasp spec is invalid; the body names ``index``, ``field`` and ``reason``.
+
+    Attributes
+    ----------
+    index : int or None
+        Which grasp of a batch (None for a single spec).
+    field : str
+        The offending field of the spec: ``"axis"``, ``"center"``, ``"width"``,
+        ``"contacts[0].point"``, ``"contacts[1].barycentric"``, ``"c1"`` (jaw 1 of a
+        center/axis grasp) …
+    reason : str
+        What is wrong, in words a user can act on.
+    """
+
+    slug = "invalid-grasp"
+
+    def __init__(self, field: str, reason: str, index: int | None = None) -> None:
+        self.index = index
+        self.field = field
+        self.reason = reason
+        where = field if index is None else f"grasps[{index}].{field}"
+        super().__init__(f"{where}: {reason}", index=index, field=field, reason=reason)
+
+    def at(self, index: int) -> GraspInputError:
+        """The same error for grasp ``index`` of a batch."""
+        return GraspInputError(self.field, self.reason, index)
+
+
+class LabelError(Invalid):
+    """A label request that cannot be carried out (a bad name, kind or target); the
+    message says why."""
+
+    slug = "invalid-label"

@@ -1,0 +1,119 @@
+"""How the API answers errors: every :class:`segxferd.errors.ServiceError` with its own
+status and problem type, and anything else (a built-in ``KeyError`` or ``LookupError``
+included) as a 500, never as a 4xx."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from _apihelpers import make_settings
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from segxferd import errors
+from segxferd.api.app import create_app
+
+PROBLEM = "application/problem+json"
+
+#: One instance of every concrete service error, with the status and slug it answers.
+CASES: list[tuple[errors.ServiceError, int, str]] = [
+    (errors.CategoryNotFoundError(7), 404, "not-found"),
+    (errors.MeshNotFoundError(7), 404, "not-found"),
+    (errors.GraspNotFoundError(7), 404, "not-found"),
+    (errors.ClusterNotFoundError(7), 404, "not-found"),
+    (errors.LabelNotFoundError(7), 404, "not-found"),
+    (errors.JobNotFoundError(7), 404, "not-found"),
+    (errors.ReferenceNotFoundError(7, 3), 404, "not-found"),
+    (errors.CategoryNotReadyError("category 7 is pending, not ready"), 409, "not-ready"),
+    (errors.ReferenceMismatchError("category 7: eta_r differs"), 409, "reference-mismatch"),
+    (errors.PropagatedLabelError(8, 7), 409, "propagated-label"),
+    (errors.CursorError("cursor 'x' is not a cursor of this list"), 400, "invalid-cursor"),
+    (errors.CategoryParamsError("seed", "must be >= 0"), 422, "invalid-params"),
+    (errors.GraspInputError("axis", "not a unit vector", 2), 422, "invalid-grasp"),
+    (errors.LabelError("label name must not be empty"), 422, "invalid-label"),
+]
+
+FAMILIES = (errors.NotFound, errors.Conflict, errors.Invalid)
+
+
+def _concrete(cls: type) -> set[type]:
+    out = set()
+    for sub in cls.__subclasses__():
+        out |= _concrete(sub)
+        public = sub.__module__ == errors.__name__ and not sub.__name__.startswith("_")
+        if public and sub not in FAMILIES:
+            out.add(sub)
+    return out
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory: pytest.TempPathFactory) -> FastAPI:
+    """The real app (its middleware and handlers) with routes that raise on demand."""
+    app = create_app(make_settings(tmp_path_factory.mktemp("errors")), migrate=False)
+
+    @app.get("/raise/{index}")
+    def raise_case(index: int) -> None:
+        raise CASES[index][0]
+
+    @app.get("/raise-builtin/{name}")
+    def raise_builtin(name: str) -> None:
+        raise {"KeyError": KeyError("robustness"), "LookupError": LookupError("x")}[name]
+
+    return app
+
+
+@pytest.fixture(scope="module")
+def client(app: FastAPI) -> Iterator[TestClient]:
+    with TestClient(app, raise_server_exceptions=False) as c:
+        yield c
+
+
+def test_every_service_error_class_has_a_case() -> None:
+    assert _concrete(errors.ServiceError) == {type(e) for e, _, _ in CASES}
+    for exc, _, _ in CASES:
+        assert not isinstance(exc, LookupError | ValueError | RuntimeError), type(exc)
+        assert isinstance(exc, FAMILIES), type(exc)
+
+
+@pytest.mark.parametrize(
+    ("index", "status", "slug"),
+    [(i, s, g) for i, (_, s, g) in enumerate(CASES)],
+    ids=[type(e).__name__ for e, _, _ in CASES],
+)
+def test_a_service_error_is_its_status_and_type(client: TestClient, index, status, slug) -> None:
+    exc = CASES[index][0]
+    resp = client.get(f"/raise/{index}")
+    assert resp.status_code == status, resp.text
+    assert resp.headers["content-type"].startswith(PROBLEM)
+    body = resp.json()
+    assert body["type"] == f"https://segxfer.dev/problems/{slug}"
+    assert body["status"] == status and body["detail"] == str(exc) and body["title"]
+    assert body["instance"] == f"/raise/{index}"
+    for key, value in exc.extensions.items():
+        assert body[key] == value
+
+
+def test_extension_members_name_the_field() -> None:
+    assert errors.GraspInputError("axis", "bad", 2).extensions == {
+        "index": 2,
+        "field": "axis",
+        "reason": "bad",
+    }
+    params = errors.CategoryParamsError("transfer.repair", "must be >= 0")
+    assert params.field == "transfer.repair" and params.extensions == {
+        "field": "params.transfer.repair"
+    }
+    assert str(params) == "params.transfer.repair: must be >= 0"
+    assert errors.GraspNotFoundError(5).grasp_id == 5
+    assert str(errors.JobNotFoundError(5)) == "job 5 not found"
+
+
+@pytest.mark.parametrize("name", ["KeyError", "LookupError"])
+def test_a_builtin_lookup_error_is_500_not_404(client: TestClient, name: str) -> None:
+    resp = client.get(f"/raise-builtin/{name}")
+    assert resp.status_code == 500, resp.text
+    assert resp.headers["content-type"].startswith(PROBLEM)
+    body = resp.json()
+    assert body["type"] == "https://segxfer.dev/problems/internal"
+    assert "robustness" not in body["detail"]
