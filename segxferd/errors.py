@@ -21,24 +21,38 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 __all__ = [
+    "CategoryExistsError",
     "CategoryNotFoundError",
     "CategoryNotReadyError",
     "CategoryParamsError",
     "ClusterNotFoundError",
     "Conflict",
     "CursorError",
+    "DatabaseNotReadyError",
+    "EmptyUploadError",
     "GraspInputError",
     "GraspNotFoundError",
     "Invalid",
+    "InvalidArchiveError",
+    "InvalidMeshError",
+    "JobFinishedError",
     "JobNotFoundError",
     "LabelError",
     "LabelNotFoundError",
     "MeshNotFoundError",
     "NotFound",
+    "NotSegmentedError",
     "PropagatedLabelError",
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
     "ServiceError",
+    "TooLargeError",
+    "TooManyFacesError",
+    "TooManyFilesError",
+    "TransferredGraspError",
+    "Unavailable",
+    "UnsafeArchiveError",
+    "UnsupportedFileTypeError",
 ]
 
 
@@ -77,6 +91,13 @@ class Invalid(ServiceError):
 
     status = 422
     slug = "invalid"
+
+
+class Unavailable(ServiceError):
+    """The service cannot answer now (503): retry later."""
+
+    status = 503
+    slug = "unavailable"
 
 
 # --------------------------------------------------------------------------- 404
@@ -138,6 +159,14 @@ class ReferenceNotFoundError(NotFound):
 # --------------------------------------------------------------------------- 409
 
 
+class CategoryExistsError(Conflict):
+    """A category with that name exists; the body's ``field`` is ``"name"``."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        super().__init__(f"a category named {name!r} already exists", field="name")
+
+
 class CategoryNotReadyError(Conflict):
     """The category is not ``ready`` (segmented and clustered) for what was asked.
 
@@ -151,6 +180,26 @@ class ReferenceMismatchError(Conflict):
     """A category's stored segmentations disagree on ``eta_r``/``sigma_d`` (or lack them)."""
 
     slug = "reference-mismatch"
+
+
+class NotSegmentedError(Conflict):
+    """The mesh has no segmentation yet (its category's job has not written one)."""
+
+    slug = "not-segmented"
+
+    def __init__(self, mesh_id: int) -> None:
+        self.mesh_id = mesh_id
+        super().__init__(f"mesh {mesh_id} is not segmented yet (see its category's jobs)")
+
+
+class JobFinishedError(Conflict):
+    """A job that already finished cannot be cancelled."""
+
+    slug = "job-finished"
+
+    def __init__(self, job_id: int, status: str) -> None:
+        self.job_id = job_id
+        super().__init__(f"job {job_id} already {status}; nothing to cancel")
 
 
 class PropagatedLabelError(Conflict):
@@ -226,3 +275,83 @@ class LabelError(Invalid):
     message says why."""
 
     slug = "invalid-label"
+
+
+class TransferredGraspError(Invalid):
+    """Only an original grasp is (re-)transferred, not one transferred from it."""
+
+    slug = "transferred-grasp"
+
+    def __init__(self, grasp_id: int, parent_id: int, root_id: int) -> None:
+        self.grasp_id = grasp_id
+        super().__init__(
+            f"grasp {grasp_id} was itself transferred from grasp {parent_id}; "
+            f"transfer its original, grasp {root_id}"
+        )
+
+
+# --------------------------------------------------------------------------- uploads
+# The detail names the file (a zip member as ``archive.zip/member``) and the limit;
+# the body's ``file`` member names the file where there is one.
+
+
+class InvalidMeshError(Invalid):
+    """A file that is not a valid mesh (from :class:`segxfer.errors.MeshError`)."""
+
+    slug = "invalid-mesh"
+
+
+class InvalidArchiveError(Invalid):
+    """A zip that cannot be read or unpacked."""
+
+    slug = "invalid-archive"
+
+
+class EmptyUploadError(Invalid):
+    """An upload with no mesh file in it."""
+
+    slug = "empty-upload"
+
+
+class UnsafeArchiveError(Invalid):
+    """A zip member whose path could leave the archive (absolute, ``..``, non-POSIX)."""
+
+    status = 400
+    slug = "unsafe-archive"
+
+
+class TooLargeError(Invalid):
+    """A file (or the request body) over its byte limit."""
+
+    status = 413
+    slug = "too-large"
+
+
+class TooManyFilesError(Invalid):
+    """More mesh files in one upload than ``SEGXFER_MAX_FILES``."""
+
+    status = 413
+    slug = "too-many-files"
+
+
+class TooManyFacesError(Invalid):
+    """A mesh with more faces than ``SEGXFER_MAX_FACES``."""
+
+    status = 413
+    slug = "too-many-faces"
+
+
+class UnsupportedFileTypeError(Invalid):
+    """A file that is neither a supported mesh format nor a zip."""
+
+    status = 415
+    slug = "unsupported-file-type"
+
+
+# --------------------------------------------------------------------------- 503
+
+
+class DatabaseNotReadyError(Unavailable):
+    """The database is unreachable or its schema is not at the migrations' head."""
+
+    slug = "not-ready"

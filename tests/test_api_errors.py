@@ -1,6 +1,6 @@
 """How the API answers errors: every :class:`segxferd.errors.ServiceError` with its own
-status and problem type, and anything else (a built-in ``KeyError`` or ``LookupError``
-included) as a 500, never as a 4xx."""
+status and problem type, and anything else (a built-in ``KeyError`` or ``LookupError``,
+a library or database error no route converted) as a 500, never as a 4xx."""
 
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ import pytest
 from _apihelpers import make_settings
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from sqlalchemy.exc import IntegrityError
 
+from segxfer.errors import MeshError
 from segxferd import errors
 from segxferd.api.app import create_app
 
@@ -32,9 +34,31 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.CategoryParamsError("seed", "must be >= 0"), 422, "invalid-params"),
     (errors.GraspInputError("axis", "not a unit vector", 2), 422, "invalid-grasp"),
     (errors.LabelError("label name must not be empty"), 422, "invalid-label"),
+    (errors.CategoryExistsError("mugs"), 409, "conflict"),
+    (errors.NotSegmentedError(7), 409, "not-segmented"),
+    (errors.JobFinishedError(7, "succeeded"), 409, "job-finished"),
+    (errors.TransferredGraspError(9, 8, 7), 422, "transferred-grasp"),
+    (errors.InvalidMeshError("a.off: not a mesh", file="a.off"), 422, "invalid-mesh"),
+    (errors.InvalidArchiveError("a.zip: unreadable", file="a.zip"), 422, "invalid-archive"),
+    (errors.EmptyUploadError("the upload holds no mesh files"), 422, "empty-upload"),
+    (errors.UnsafeArchiveError("a.zip: '..'", file="a.zip/../x"), 400, "unsafe-archive"),
+    (errors.TooLargeError("a.off: over the limit", file="a.off"), 413, "too-large"),
+    (errors.TooManyFilesError("more than 2 mesh files"), 413, "too-many-files"),
+    (errors.TooManyFacesError("a.off: 9 faces", file="a.off"), 413, "too-many-faces"),
+    (errors.UnsupportedFileTypeError("a.doc: no", file="a.doc"), 415, "unsupported-file-type"),
+    (errors.DatabaseNotReadyError("database unreachable"), 503, "not-ready"),
 ]
 
-FAMILIES = (errors.NotFound, errors.Conflict, errors.Invalid)
+#: Errors no handler answers as a 4xx: a route that meets one did not expect it.
+UNCONVERTED: dict[str, Exception] = {
+    "KeyError": KeyError("robustness"),
+    "LookupError": LookupError("robustness"),
+    "ValueError": ValueError("robustness"),
+    "MeshError": MeshError("robustness.off", "the stored mesh no longer loads"),
+    "IntegrityError": IntegrityError("INSERT robustness", {}, Exception("NOT NULL")),
+}
+
+FAMILIES = (errors.NotFound, errors.Conflict, errors.Invalid, errors.Unavailable)
 
 
 def _concrete(cls: type) -> set[type]:
@@ -56,9 +80,9 @@ def app(tmp_path_factory: pytest.TempPathFactory) -> FastAPI:
     def raise_case(index: int) -> None:
         raise CASES[index][0]
 
-    @app.get("/raise-builtin/{name}")
-    def raise_builtin(name: str) -> None:
-        raise {"KeyError": KeyError("robustness"), "LookupError": LookupError("x")}[name]
+    @app.get("/raise-other/{name}")
+    def raise_other(name: str) -> None:
+        raise UNCONVERTED[name]
 
     return app
 
@@ -107,11 +131,12 @@ def test_extension_members_name_the_field() -> None:
     assert str(params) == "params.transfer.repair: must be >= 0"
     assert errors.GraspNotFoundError(5).grasp_id == 5
     assert str(errors.JobNotFoundError(5)) == "job 5 not found"
+    assert errors.CategoryExistsError("mugs").extensions == {"field": "name"}
 
 
-@pytest.mark.parametrize("name", ["KeyError", "LookupError"])
-def test_a_builtin_lookup_error_is_500_not_404(client: TestClient, name: str) -> None:
-    resp = client.get(f"/raise-builtin/{name}")
+@pytest.mark.parametrize("name", list(UNCONVERTED))
+def test_an_unconverted_error_is_500_not_4xx(client: TestClient, name: str) -> None:
+    resp = client.get(f"/raise-other/{name}")
     assert resp.status_code == 500, resp.text
     assert resp.headers["content-type"].startswith(PROBLEM)
     body = resp.json()

@@ -6,6 +6,7 @@ import json
 from typing import Any
 
 from segxferd.api.problems import MEDIA_TYPE, PROBLEM_TYPE_BASE
+from segxferd.errors import TooLargeError
 
 __all__ = ["BodyLimitMiddleware"]
 
@@ -64,7 +65,7 @@ class BodyLimitMiddleware:
     async def _refuse(self, scope: dict, send: Any, size: int) -> None:
         body = json.dumps(
             {
-                "type": PROBLEM_TYPE_BASE + "too-large",
+                "type": PROBLEM_TYPE_BASE + TooLargeError.slug,
                 "title": "Content Too Large",
                 "status": 413,
                 "detail": f"request body of {size} bytes or more exceeds the limit of "

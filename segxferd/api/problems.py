@@ -20,22 +20,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from segxferd.errors import ServiceError
 
-__all__ = ["PROBLEM_TYPE_BASE", "Problem", "install_problem_handlers", "problem_response"]
+__all__ = ["PROBLEM_TYPE_BASE", "install_problem_handlers", "problem_response"]
 
 log = logging.getLogger(__name__)
 
 #: Base of the ``type`` URIs (documented in the README's API section).
 PROBLEM_TYPE_BASE = "https://segxfer.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
-
-
-class Problem(ServiceError):
-    """A :class:`ServiceError` whose ``status`` and ``slug`` are given per instance."""
-
-    def __init__(self, status: int, slug: str, detail: str, **extensions: Any):
-        super().__init__(detail, **extensions)
-        self.status = int(status)  # type: ignore[misc]
-        self.slug = slug  # type: ignore[misc]
 
 
 def problem_response(
@@ -73,10 +64,14 @@ def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
 
 
 def install_problem_handlers(app: FastAPI) -> None:
-    """Register the exception handlers that answer problem+json."""
-    from sqlalchemy.exc import IntegrityError
+    """Register the exception handlers that answer problem+json.
 
-    from segxfer.errors import MeshError
+    The library's errors (:class:`segxfer.errors.MeshError` ...) and the database's
+    (:class:`sqlalchemy.exc.IntegrityError`) have no handler: a route converts the
+    ones it expects into a :class:`ServiceError` where it knows what they mean (the
+    uploaded file a mesh error names, the unique category name), and one it did not
+    expect — a stored mesh that no longer loads, a constraint a bug broke — is a 500.
+    """
 
     @app.exception_handler(ServiceError)
     async def _service(request: Request, exc: ServiceError) -> JSONResponse:
@@ -100,17 +95,6 @@ def install_problem_handlers(app: FastAPI) -> None:
             str(exc.detail),
             request.url.path,
             headers=getattr(exc, "headers", None),
-        )
-
-    @app.exception_handler(MeshError)
-    async def _mesh(request: Request, exc: MeshError) -> JSONResponse:
-        return problem_response(422, "invalid-mesh", str(exc), request.url.path)
-
-    @app.exception_handler(IntegrityError)
-    async def _conflict(request: Request, exc: IntegrityError) -> JSONResponse:
-        log.info("integrity error on %s: %s", request.url.path, exc.orig)
-        return problem_response(
-            409, "conflict", "the request conflicts with stored data", request.url.path
         )
 
     @app.exception_handler(Exception)

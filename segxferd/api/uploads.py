@@ -11,7 +11,14 @@ from dataclasses import dataclass
 from fastapi import UploadFile
 
 from segxfer.mesh import SUPPORTED_FILE_TYPES
-from segxferd.api.problems import Problem
+from segxferd.errors import (
+    EmptyUploadError,
+    InvalidArchiveError,
+    TooLargeError,
+    TooManyFilesError,
+    UnsafeArchiveError,
+    UnsupportedFileTypeError,
+)
 from segxferd.settings import Settings
 
 __all__ = ["MeshFile", "collect_mesh_files", "file_type_of"]
@@ -36,9 +43,7 @@ def file_type_of(name: str) -> str | None:
 def _read_limited(upload: UploadFile, limit: int) -> bytes:
     data = upload.file.read(limit + 1)
     if len(data) > limit:
-        raise Problem(
-            413,
-            "too-large",
+        raise TooLargeError(
             f"{upload.filename}: larger than the limit of {limit} bytes per file "
             "(SEGXFER_MAX_FILE_BYTES)",
             file=upload.filename,
@@ -49,17 +54,13 @@ def _read_limited(upload: UploadFile, limit: int) -> bytes:
 def _safe_member(archive: str, member: str) -> str:
     """The normalised member path, or a 400 for a path that could leave the archive."""
     if "\\" in member or member.startswith("/") or (len(member) > 1 and member[1] == ":"):
-        raise Problem(
-            400,
-            "unsafe-archive",
+        raise UnsafeArchiveError(
             f"{archive}: member {member!r} has an absolute or non-POSIX path",
             file=f"{archive}/{member}",
         )
     parts = member.split("/")
     if ".." in parts:
-        raise Problem(
-            400,
-            "unsafe-archive",
+        raise UnsafeArchiveError(
             f"{archive}: member {member!r} points outside the archive ('..')",
             file=f"{archive}/{member}",
         )
@@ -70,9 +71,7 @@ def _expand_zip(name: str, data: bytes, settings: Settings) -> list[MeshFile]:
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
     except zipfile.BadZipFile as exc:
-        raise Problem(
-            422, "invalid-archive", f"{name}: not a readable zip archive", file=name
-        ) from exc
+        raise InvalidArchiveError(f"{name}: not a readable zip archive", file=name) from exc
     out: list[MeshFile] = []
     with archive:
         for info in archive.infolist():
@@ -86,16 +85,12 @@ def _expand_zip(name: str, data: bytes, settings: Settings) -> list[MeshFile]:
             label = f"{name}/{member}"
             file_type = file_type_of(member)
             if file_type is None:
-                raise Problem(
-                    415,
-                    "unsupported-file-type",
+                raise UnsupportedFileTypeError(
                     f"{label}: not a mesh file (supported: {', '.join(SUPPORTED_FILE_TYPES)})",
                     file=label,
                 )
             if info.file_size > settings.max_file_bytes:
-                raise Problem(
-                    413,
-                    "too-large",
+                raise TooLargeError(
                     f"{label}: {info.file_size} bytes unpacked, over the limit of "
                     f"{settings.max_file_bytes} bytes per file (SEGXFER_MAX_FILE_BYTES)",
                     file=label,
@@ -104,13 +99,11 @@ def _expand_zip(name: str, data: bytes, settings: Settings) -> list[MeshFile]:
                 with archive.open(info) as fh:
                     content = fh.read(settings.max_file_bytes + 1)
             except (zipfile.BadZipFile, OSError, RuntimeError, NotImplementedError) as exc:
-                raise Problem(
-                    422, "invalid-archive", f"{label}: cannot be unpacked ({exc})", file=label
+                raise InvalidArchiveError(
+                    f"{label}: cannot be unpacked ({exc})", file=label
                 ) from exc
             if len(content) > settings.max_file_bytes:
-                raise Problem(
-                    413,
-                    "too-large",
+                raise TooLargeError(
                     f"{label}: over the limit of {settings.max_file_bytes} bytes per file",
                     file=label,
                 )
@@ -123,9 +116,9 @@ def _expand_zip(name: str, data: bytes, settings: Settings) -> list[MeshFile]:
 def collect_mesh_files(uploads: list[UploadFile], settings: Settings) -> list[MeshFile]:
     """Every mesh file of an upload, in order; a zip contributes its members.
 
-    Raises :class:`Problem` (nothing read is kept): 400 an unsafe zip member path,
-    413 a file or the count over its limit, 415 a file that is not a mesh or zip,
-    422 an unreadable zip or an empty upload.
+    Raises a :class:`~segxferd.errors.ServiceError` (nothing read is kept): 400 an
+    unsafe zip member path, 413 a file or the count over its limit, 415 a file that is
+    not a mesh or zip, 422 an unreadable zip or an empty upload.
     """
     files: list[MeshFile] = []
     for upload in uploads:
@@ -136,28 +129,22 @@ def collect_mesh_files(uploads: list[UploadFile], settings: Settings) -> list[Me
         else:
             file_type = file_type_of(name)
             if file_type is None:
-                raise Problem(
-                    415,
-                    "unsupported-file-type",
+                raise UnsupportedFileTypeError(
                     f"{name}: not a mesh file or zip (supported: "
                     f"{', '.join(SUPPORTED_FILE_TYPES)}, zip)",
                     file=name,
                 )
             if len(data) > settings.max_file_bytes:
-                raise Problem(
-                    413,
-                    "too-large",
+                raise TooLargeError(
                     f"{name}: {len(data)} bytes, over the limit of {settings.max_file_bytes} "
                     "bytes per file (SEGXFER_MAX_FILE_BYTES)",
                     file=name,
                 )
             files.append(MeshFile(name, data, file_type))
         if len(files) > settings.max_files:
-            raise Problem(
-                413,
-                "too-many-files",
+            raise TooManyFilesError(
                 f"more than {settings.max_files} mesh files in one upload (SEGXFER_MAX_FILES)",
             )
     if not files:
-        raise Problem(422, "empty-upload", "the upload holds no mesh files")
+        raise EmptyUploadError("the upload holds no mesh files")
     return files

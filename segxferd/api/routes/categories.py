@@ -10,8 +10,8 @@ from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.problems import Problem
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
+from segxferd.errors import CategoryExistsError
 from segxferd.store.models import Cluster, Label, Segment
 from segxferd.store.params import validate_category_params
 from segxferd.store.queries import category_counts, category_rows, decode_id_cursor
@@ -37,10 +37,8 @@ def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
             with session.begin():
                 category = create_category(session, body.name, body.params)
                 out = category_out(category, category_counts(session, category.id))
-        except IntegrityError as exc:
-            raise Problem(
-                409, "conflict", f"a category named {body.name!r} already exists", field="name"
-            ) from exc
+        except IntegrityError as exc:  # the unique name: the one conflict a create can meet
+            raise CategoryExistsError(body.name) from exc
         return out
 
 

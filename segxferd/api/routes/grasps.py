@@ -14,7 +14,6 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     GraspDetail,
     GraspOut,
@@ -25,7 +24,7 @@ from segxferd.api.schemas import (
     TransferOut,
     TransferRequest,
 )
-from segxferd.errors import GraspNotFoundError
+from segxferd.errors import CategoryNotReadyError, GraspNotFoundError, TransferredGraspError
 from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PropagateGrasps, SampleGrasps, enqueue
 from segxferd.store.labels import add_grasp_label
@@ -48,11 +47,9 @@ Kind = Literal["human", "sampled", "imported", "transferred"]
 def _check_ready(session: Session, category_id: int, what: str) -> None:
     category = get_category(session, category_id)
     if category.status != CategoryStatus.READY:
-        raise Problem(
-            409,
-            "not-ready",
+        raise CategoryNotReadyError(
             f"{what}: category {category_id} is {category.status.value}, not ready "
-            "(wait for its segment_category job)",
+            "(wait for its segment_category job)"
         )
 
 
@@ -141,12 +138,7 @@ def transfer(grasp_id: int, body: TransferRequest, db: SessionFactoryDep) -> JSO
         with session.begin():
             grasp = _grasp_row(session, grasp_id)
             if grasp.kind == GraspKind.TRANSFERRED:
-                raise Problem(
-                    422,
-                    "transferred-grasp",
-                    f"grasp {grasp_id} was itself transferred from grasp {grasp.parent_id}; "
-                    f"transfer its original, grasp {grasp.root_id}",
-                )
+                raise TransferredGraspError(grasp_id, grasp.parent_id, grasp.root_id)
             mesh = get_mesh(session, grasp.mesh_id)
             _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
             job = enqueue(

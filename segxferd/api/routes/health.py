@@ -10,7 +10,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
-from segxferd.api.problems import problem_response
+from segxferd.errors import DatabaseNotReadyError
 from segxferd.store.db import alembic_config
 
 router = APIRouter(tags=["health"])
@@ -33,14 +33,10 @@ def readyz(request: Request) -> Any:
             conn.execute(text("SELECT 1"))
             current = MigrationContext.configure(conn).get_current_revision()
     except Exception as exc:  # any driver error means not ready
-        return problem_response(
-            503, "not-ready", f"database unreachable: {type(exc).__name__}", "/readyz"
-        )
+        raise DatabaseNotReadyError(f"database unreachable: {type(exc).__name__}") from exc
     head = ScriptDirectory.from_config(alembic_config()).get_current_head()
     if current != head:
-        return problem_response(
-            503, "not-ready", f"database schema at {current}, expected {head}", "/readyz"
-        )
+        raise DatabaseNotReadyError(f"database schema at {current}, expected {head}")
     return JSONResponse(
         {"status": "ready", "database": engine.url.get_backend_name(), "schema": head}
     )

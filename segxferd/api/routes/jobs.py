@@ -9,9 +9,8 @@ from sqlalchemy import select
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.problems import Problem
 from segxferd.api.schemas import JobOut, Page
-from segxferd.errors import JobNotFoundError
+from segxferd.errors import JobFinishedError, JobNotFoundError
 from segxferd.store.jobs import cancel as cancel_job
 from segxferd.store.models import Job, JobStatus
 from segxferd.store.queries import decode_id_cursor
@@ -73,10 +72,6 @@ def cancel(job_id: int, db: SessionFactoryDep) -> JobOut:
             if job is None:
                 raise JobNotFoundError(job_id)
             if not cancel_job(session, job_id):
-                raise Problem(
-                    409,
-                    "job-finished",
-                    f"job {job_id} already {job.status.value}; nothing to cancel",
-                )
+                raise JobFinishedError(job_id, job.status.value)
             session.refresh(job)
             return job_out(job)

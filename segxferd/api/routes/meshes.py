@@ -13,7 +13,6 @@ from sqlalchemy.orm import Session, undefer
 from segxfer.errors import MeshError
 from segxferd.api.convert import job_out, mesh_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.problems import Problem
 from segxferd.api.schemas import (
     MeshOut,
     Page,
@@ -23,6 +22,7 @@ from segxferd.api.schemas import (
     UploadOut,
 )
 from segxferd.api.uploads import collect_mesh_files
+from segxferd.errors import InvalidMeshError, NotSegmentedError, TooManyFacesError
 from segxferd.store.jobs import AddMesh, JobKind, SegmentCategory, enqueue
 from segxferd.store.models import (
     Category,
@@ -115,12 +115,10 @@ def upload(
             for f in mesh_files:
                 try:
                     row = add_mesh(session, category, f.name, f.data, f.file_type)
-                except MeshError as exc:
-                    raise Problem(422, "invalid-mesh", f"{f.name}: {exc}", file=f.name) from exc
+                except MeshError as exc:  # the client's file, named: the library says why
+                    raise InvalidMeshError(f"{f.name}: {exc}", file=f.name) from exc
                 if row.n_faces > settings.max_faces:
-                    raise Problem(
-                        413,
-                        "too-many-faces",
+                    raise TooManyFacesError(
                         f"{f.name}: {row.n_faces} faces, over the limit of {settings.max_faces} "
                         "(SEGXFER_MAX_FACES)",
                         file=f.name,
@@ -207,9 +205,7 @@ def _segmentation(session: Session, mesh_id: int) -> Segmentation:
     get_mesh(session, mesh_id)
     seg = session.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one_or_none()
     if seg is None:
-        raise Problem(
-            409, "not-segmented", f"mesh {mesh_id} is not segmented yet (see its category's jobs)"
-        )
+        raise NotSegmentedError(mesh_id)
     return seg
 
 
