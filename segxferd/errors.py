@@ -170,10 +170,21 @@ class CategoryExistsError(Conflict):
 class CategoryNotReadyError(Conflict):
     """The category is not ``ready`` (segmented and clustered) for what was asked.
 
-    A job that meets one while the category is pending or processing is retried later.
+    ``category_status`` is its status; a job that meets one while the category is
+    ``pending`` or ``processing`` is retried later (``retryable``), one on a ``failed``
+    category fails for good.
     """
 
     slug = "not-ready"
+
+    def __init__(self, detail: str, category_status: str, **extensions: Any) -> None:
+        self.category_status = category_status
+        super().__init__(detail, **extensions)
+
+    @property
+    def retryable(self) -> bool:
+        """Whether waiting can help: the category's segmentation has not failed."""
+        return self.category_status != "failed"
 
 
 class ReferenceMismatchError(Conflict):

@@ -14,9 +14,10 @@ from segxfer.datasets.synthetic import make_category
 from segxfer.transfer import TransferMesh
 from segxferd.store.alignments import alignment_key, load_alignments
 from segxferd.store.db import session_scope
-from segxferd.store.grasps import add_grasps, grasp_params
+from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PAYLOADS, JobKind
 from segxferd.store.models import Category, GraspKind, Job, JobStatus, Mesh, SegmentAlignment
+from segxferd.store.params import category_params
 from segxferd.store.repo import add_mesh, create_category
 from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
 from segxferd.workers import Worker, enqueue
@@ -66,7 +67,7 @@ def category(factory: SM, mugs) -> int:
 
 def _loaded(factory: SM, cat_id: int):
     with factory() as s:
-        params = grasp_params(s.get(Category, cat_id).params)
+        params = category_params(s.get(Category, cat_id).params)
         segments = segments_by_mesh(s, cat_id)
         meshes, _ = load_mesh_data(s, set(segments), segments)
     transferer = params.transferer(

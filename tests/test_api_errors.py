@@ -27,7 +27,7 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.LabelNotFoundError(7), 404, "not-found"),
     (errors.JobNotFoundError(7), 404, "not-found"),
     (errors.ReferenceNotFoundError(7, 3), 404, "not-found"),
-    (errors.CategoryNotReadyError("category 7 is pending, not ready"), 409, "not-ready"),
+    (errors.CategoryNotReadyError("category 7 is pending, not ready", "pending"), 409, "not-ready"),
     (errors.ReferenceMismatchError("category 7: eta_r differs"), 409, "reference-mismatch"),
     (errors.PropagatedLabelError(8, 7), 409, "propagated-label"),
     (errors.CursorError("cursor 'x' is not a cursor of this list"), 400, "invalid-cursor"),

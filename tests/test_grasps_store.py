@@ -17,13 +17,11 @@ from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.grasp import GripperSpec
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
-    CategoryParamsError,
     GraspInputError,
     TransferRecord,
     add_grasps,
     delete_job_grasps,
     grasp_from_spec,
-    grasp_params,
     grasp_row_to_library,
     library_to_row_values,
     surface_tolerance,
@@ -184,66 +182,6 @@ def test_width_over_max_opening(mug) -> None:
 )
 def test_bad_specs_name_the_field(mug, spec, field) -> None:
     assert _err(spec, mug).field == field
-
-
-# --------------------------------------------------------------------------- params
-
-
-def test_grasp_params_defaults_and_overrides() -> None:
-    p = grasp_params({})
-    assert p.seed == 0 and p.gripper == GripperSpec()
-    assert p.transfer == {"contacts": "jaws", "repair": 64, "closure": 0.5} and p.contacts == "jaws"
-    p = grasp_params(
-        {
-            "seed": 4,
-            "gripper": {"max_opening": 0.1},
-            "robustness": {"n_samples": 10},
-            "transfer": {"contacts": "segment", "alignment": {"super4pcs": False}},
-            "replan": {"n_candidates": 4},
-            "sampler": {"friction": 0.3},
-        }
-    )
-    assert p.seed == 4 and p.gripper.max_opening == 0.1 and p.robustness.n_samples == 10
-    assert p.transfer["contacts"] == "segment" and p.transfer["repair"] == 0
-    assert p.transfer["params"].super4pcs is False
-    assert p.replan.n_candidates == 4 and p.sampler.friction == 0.3
-    tr = p.transferer({})
-    assert tr.contacts == "segment" and tr.seed == 4 and tr.gripper.max_opening == 0.1
-    assert tr.closure is None and p.fallback == "nearest"
-    # closure: the robustness model's mean friction; fallbacks by name, null = none.
-    p = grasp_params({"robustness": {"friction_mean": 0.4},
-                      "transfer": {"closure": True, "fallback": "nearest"}})
-    assert p.transferer({}).closure == 0.4 and p.fallback == "nearest"
-    assert grasp_params({"transfer": {"closure": False, "fallback": None}}).transferer({}).closure is None
-    assert grasp_params({"transfer": {"fallback": None}}).fallback is None
-    assert grasp_params({"transfer": {"max_offset": 1.5}}).transferer({}).max_offset == 1.5
-
-
-@pytest.mark.parametrize(
-    ("params", "field"),
-    [
-        ({"seed": -1}, "seed"),
-        ({"gripper": {"max_opening": -1}}, "gripper"),
-        ({"gripper": "big"}, "gripper"),
-        ({"robustness": {"n_samples": 0}}, "robustness"),
-        ({"robustness": {"samples": 3}}, "robustness.samples"),
-        ({"transfer": {"contacts": "magic"}}, "transfer"),
-        ({"transfer": {"contacts": "segment", "repair": 4}}, "transfer"),
-        ({"transfer": {"n_points": 3}}, "transfer.n_points"),
-        ({"transfer": {"alignment": {"delta": -1}}}, "transfer.alignment"),
-        ({"transfer": {"closure": 0.5}}, "transfer.closure"),
-        ({"transfer": {"contacts": "segment", "closure": True}}, "transfer"),
-        ({"transfer": {"fallback": "closest"}}, "transfer.fallback"),
-        ({"transfer": {"max_offset": 0}}, "transfer.max_offset"),
-        ({"transfer": {"max_offset": "far"}}, "transfer.max_offset"),
-        ({"replan": {"radius": -1}}, "replan"),
-        ({"sampler": {"friction": 0}}, "sampler"),
-    ],
-)
-def test_bad_params_name_the_field(params, field) -> None:
-    with pytest.raises(CategoryParamsError) as info:
-        grasp_params(params)
-    assert info.value.field == field and str(info.value).startswith(f"params.{field}: ")
 
 
 # --------------------------------------------------------------------------- rows

@@ -23,6 +23,7 @@ from segxferd.store.grasps import add_grasps
 from segxferd.store.labels import add_grasp_label
 from segxferd.store.models import (
     Category,
+    CategoryStatus,
     Grasp,
     GraspKind,
     Job,
@@ -371,12 +372,21 @@ def test_add_mesh_job(factory: SM, mug_files) -> None:
 
 
 def test_add_mesh_needs_a_processed_category(factory: SM, mug_files) -> None:
+    # One readiness rule for every job (store.workflows.ensure_ready): a pending
+    # category is waited for (retried with backoff), a failed one fails the job for good.
     with session_scope(factory) as s:
         cat = create_category(s, "mugs", PARAMS)
-        mesh_id = add_mesh(s, cat, *mug_files[0], "off").id
+        cat_id, mesh_id = cat.id, add_mesh(s, cat, *mug_files[0], "off").id
+    job = _run(factory, "add_mesh", {"mesh_id": mesh_id}, max_attempts=3)
+    assert job.status == JobStatus.QUEUED and job.attempts == 1
+    assert "is pending, not ready" in job.error and "segment_category job must finish" in job.error
+    with session_scope(factory) as s:
+        failed = s.get(Category, cat_id)
+        failed.status, failed.error = CategoryStatus.FAILED, "no meshes"
     job = _run(factory, "add_mesh", {"mesh_id": mesh_id}, max_attempts=3)
     assert job.status == JobStatus.FAILED and job.attempts == 1
-    assert "segment_category job must run first" in job.error
+    assert "is failed, not ready" in job.error and "its last one failed: no meshes" in job.error
+    assert _count(factory, Segmentation) == 0
 
 
 def test_prefetch_matches_serial_alignments(mugs) -> None:

@@ -17,22 +17,19 @@ absent. Every error is a :class:`GraspInputError`
 naming the grasp of a batch and the field, e.g. ``grasps[2].axis: not a unit vector
 (norm 0.93)``; a batch is checked whole before anything is added.
 
-Category parameters for grasps (``Category.params``, all optional) are parsed in one
-place, :func:`grasp_params`: ``"seed"``, ``"gripper"``, ``"robustness"``,
-``"transfer"``, ``"replan"``, ``"sampler"``; a bad value raises
-:class:`CategoryParamsError` naming it.
+The gripper a spec is checked with is the category's
+(:func:`segxferd.store.params.category_params`).
 
 Every function acts in the caller's transaction (flushes, never commits).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from numbers import Integral, Real
+from dataclasses import dataclass
+from numbers import Integral
 from typing import Any
 
 import numpy as np
@@ -40,29 +37,21 @@ import trimesh
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from segxfer.alignment import AlignmentParams
-from segxfer.errors import ParameterError
 from segxfer.grasp import AXIS_ATOL, Contact, GraspError, GripperSpec
 from segxfer.grasp import Grasp as LibraryGrasp
-from segxfer.replan import ReplanParams
-from segxfer.robustness import RobustnessParams
-from segxfer.sampling import SamplerParams
-from segxfer.transfer import FALLBACKS, GraspTransferer
-from segxferd.errors import CategoryParamsError, GraspInputError
+from segxferd.errors import GraspInputError
 from segxferd.store.models import Grasp, GraspKind, Mesh, Segment, Segmentation, Transfer
+from segxferd.store.params import category_params
 from segxferd.store.repo import mesh_geometry
 
 __all__ = [
     "ADDABLE_KINDS",
-    "CategoryParamsError",
     "GraspInputError",
-    "GraspParams",
     "TransferRecord",
     "add_grasps",
     "delete_job_grasps",
     "existing_transfer_keys",
     "grasp_from_spec",
-    "grasp_params",
     "grasp_row_to_library",
     "library_to_row_values",
     "mesh_segment_ids",
@@ -80,188 +69,6 @@ ADDABLE_KINDS = frozenset({GraspKind.HUMAN, GraspKind.IMPORTED, GraspKind.SAMPLE
 SURFACE_RTOL = 1e-4
 #: … or this many metres, whichever is larger.
 SURFACE_ATOL = 1e-5
-
-#: The transfer setting of the paper's experiment (:class:`segxfer.experiment.ExperimentConfig`).
-DEFAULT_TRANSFER = {"contacts": "jaws", "repair": 64}
-#: … and its fallback for the meshes a grasp's cluster does not reach …
-DEFAULT_FALLBACK = "nearest"
-#: … and whether a transferred grasp must be in force closure (``transfer.closure``).
-DEFAULT_CLOSURE = True
-#: … and how far (source widths) its contacts may lie from the mapped ones (``transfer.max_offset``).
-DEFAULT_MAX_OFFSET: float | None = None
-
-
-# --------------------------------------------------------------------------- parameters
-
-
-@dataclass(frozen=True)
-class GraspParams:
-    """The grasp-side parameters of a category, parsed and checked.
-
-    Attributes
-    ----------
-    seed : int
-        ``params["seed"]`` (default 0): every random step of the grasp jobs derives
-        its seed from it and from row ids, so a re-run gives the same values.
-    gripper : GripperSpec
-        ``params["gripper"]`` (:meth:`GripperSpec.from_dict`).
-    robustness : RobustnessParams
-        ``params["robustness"]`` (its keyword arguments).
-    transfer : dict
-        Keyword arguments of :class:`segxfer.transfer.GraspTransferer` besides the
-        meshes, gripper and seed: ``contacts`` (default ``"jaws"``), ``repair``
-        (default 64 with ``"jaws"``, 0 with ``"segment"``), optional ``n_points``,
-        ``repair_radius``, ``repair_angle``, ``params`` (an
-        :class:`~segxfer.alignment.AlignmentParams` from ``params["transfer"]["alignment"]``)
-        and ``closure``: with ``params["transfer"]["closure"]`` true, a transferred grasp
-        must be in force closure at the robustness model's mean friction (the repair
-        seeks the nearest line whose grasp is); ``max_offset``: its contacts at most
-        that many source widths from the mapped ones (``params["transfer"]["max_offset"]``).
-    fallback : {"full", "nearest", None}
-        ``params["transfer"]["fallback"]`` (default ``"nearest"``, as the experiment):
-        onto every mesh an original grasp's cluster gave no working grasp, its
-        whole-mesh transfer, or (``"nearest"``) first the transfer onto that mesh's
-        segment nearest in D2 and then the whole mesh
-        (:meth:`segxfer.transfer.GraspTransferer.transfer`); ``null`` is the
-        paper's segment method alone.
-    replan : ReplanParams
-        ``params["replan"]``.
-    sampler : SamplerParams
-        ``params["sampler"]``.
-    """
-
-    seed: int = 0
-    gripper: GripperSpec = field(default_factory=GripperSpec)
-    robustness: RobustnessParams = field(default_factory=RobustnessParams)
-    transfer: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_TRANSFER))
-    fallback: str | None = DEFAULT_FALLBACK
-    replan: ReplanParams = field(default_factory=ReplanParams)
-    sampler: SamplerParams = field(default_factory=SamplerParams)
-
-    @property
-    def contacts(self) -> str:
-        """The transfer's contact rule, ``"jaws"`` or ``"segment"``."""
-        return str(self.transfer["contacts"])
-
-    def transferer(self, meshes: Mapping[Any, Any]) -> GraspTransferer:
-        """A :class:`GraspTransferer` over ``meshes`` with these parameters."""
-        return GraspTransferer(dict(meshes), gripper=self.gripper, seed=self.seed, **self.transfer)
-
-
-def _section(params: Mapping[str, Any], name: str) -> dict[str, Any]:
-    value = params.get(name)
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise CategoryParamsError(name, f"must be an object, got {type(value).__name__}")
-    return dict(value)
-
-
-def _dataclass_params(name: str, cls: type, values: Mapping[str, Any]) -> Any:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise CategoryParamsError(
-            f"{name}.{unknown[0]}", f"unknown key (known: {', '.join(sorted(known))})"
-        )
-    try:
-        return cls(**values)
-    except (ParameterError, TypeError, ValueError) as exc:
-        raise CategoryParamsError(name, str(exc)) from None
-
-
-def grasp_params(params: Mapping[str, Any] | None) -> GraspParams:
-    """Parse a category's grasp parameters (``Category.params``); defaults for what is missing.
-
-    Raises
-    ------
-    CategoryParamsError
-        A value of the wrong type or out of range, or an unknown key; the field is
-        named (``params.robustness.n_samples: ...``).
-    """
-    params = dict(params or {})
-    seed = params.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
-        raise CategoryParamsError("seed", f"must be a non-negative integer, got {seed!r}")
-    try:
-        gripper = GripperSpec.from_dict(_section(params, "gripper"))
-    except (ParameterError, TypeError) as exc:
-        raise CategoryParamsError("gripper", str(exc)) from None
-    robustness = _dataclass_params("robustness", RobustnessParams, _section(params, "robustness"))
-    replan = _dataclass_params("replan", ReplanParams, _section(params, "replan"))
-    sampler = _dataclass_params("sampler", SamplerParams, _section(params, "sampler"))
-
-    raw = _section(params, "transfer")
-    allowed = {
-        "contacts",
-        "repair",
-        "repair_radius",
-        "repair_angle",
-        "n_points",
-        "alignment",
-        "fallback",
-        "closure",
-        "max_offset",
-    }
-    unknown = sorted(set(raw) - allowed)
-    if unknown:
-        raise CategoryParamsError(
-            f"transfer.{unknown[0]}", f"unknown key (known: {', '.join(sorted(allowed))})"
-        )
-    transfer: dict[str, Any] = {"contacts": raw.get("contacts", DEFAULT_TRANSFER["contacts"])}
-    default_repair = DEFAULT_TRANSFER["repair"] if transfer["contacts"] == "jaws" else 0
-    transfer["repair"] = raw.get("repair", default_repair)
-    for key in ("repair_radius", "repair_angle", "n_points"):
-        if key in raw:
-            transfer[key] = raw[key]
-    if "n_points" in transfer:
-        n_points = transfer["n_points"]
-        if isinstance(n_points, bool) or not isinstance(n_points, Integral) or n_points < 10:
-            raise CategoryParamsError(
-                "transfer.n_points", f"must be an integer >= 10, got {n_points!r}"
-            )
-    for key in ("repair_radius", "repair_angle"):
-        value = transfer.get(key, 0.0)
-        if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
-            raise CategoryParamsError(f"transfer.{key}", f"must be a finite number, got {value!r}")
-    if "alignment" in raw:
-        alignment = raw["alignment"]
-        if not isinstance(alignment, Mapping):
-            raise CategoryParamsError("transfer.alignment", "must be an object")
-        transfer["params"] = _dataclass_params("transfer.alignment", AlignmentParams, alignment)
-    closure = raw.get("closure", DEFAULT_CLOSURE if transfer["contacts"] == "jaws" else False)
-    if not isinstance(closure, bool):
-        raise CategoryParamsError("transfer.closure", f"must be true or false, got {closure!r}")
-    if closure:
-        transfer["closure"] = robustness.friction_mean
-    max_offset = raw.get(
-        "max_offset", DEFAULT_MAX_OFFSET if transfer["contacts"] == "jaws" else None
-    )
-    if max_offset is not None:
-        if isinstance(max_offset, bool) or not isinstance(max_offset, Real) or not max_offset > 0:
-            raise CategoryParamsError(
-                "transfer.max_offset", f"must be a positive number or null, got {max_offset!r}"
-            )
-        transfer["max_offset"] = float(max_offset)
-    fallback = raw.get("fallback", DEFAULT_FALLBACK)
-    if fallback not in FALLBACKS:
-        raise CategoryParamsError(
-            "transfer.fallback", f"must be one of {list(FALLBACKS)} (null: none), got {fallback!r}"
-        )
-    try:  # the transferer's own checks (contact rule, repair needs jaws, ranges)
-        GraspTransferer({}, gripper=gripper, seed=int(seed), **transfer)
-    except (ParameterError, TypeError) as exc:
-        raise CategoryParamsError("transfer", str(exc)) from None
-    return GraspParams(
-        seed=int(seed),
-        gripper=gripper,
-        robustness=robustness,
-        transfer=transfer,
-        fallback=fallback,
-        replan=replan,
-        sampler=sampler,
-    )
-
 
 # --------------------------------------------------------------------------- specs
 
@@ -538,7 +345,7 @@ def add_grasps(
     kind : GraspKind or str
         ``human``, ``imported`` or ``sampled``.
     gripper : GripperSpec, optional
-        Default: the category's (:func:`grasp_params`).
+        Default: the category's (:func:`~segxferd.store.params.category_params`).
     job_id : int, optional
         The job that creates them (sampled grasps), so a re-run can replace them.
 
@@ -565,7 +372,7 @@ def add_grasps(
     if isinstance(specs, (str, bytes, Mapping)) or not isinstance(specs, Sequence):
         raise TypeError(f"specs must be a sequence of mappings, got {type(specs).__name__}")
     if gripper is None:
-        gripper = grasp_params(mesh.category.params).gripper
+        gripper = category_params(mesh.category.params).gripper
     vertices, faces = mesh_geometry(mesh)
     surface = _Surface(vertices, faces)
     grasps = []

@@ -63,6 +63,7 @@ from segxferd.store.models import (
     UTCDateTime,
     utcnow,
 )
+from segxferd.store.repo import get_grasp
 
 __all__ = [
     "MAX_NAME_LENGTH",
@@ -75,9 +76,11 @@ __all__ = [
     "add_grasp_label",
     "get_label",
     "inherit_labels",
+    "label_names_of",
     "labels_of_cluster",
     "labels_of_grasp",
     "list_labels",
+    "propagated_count",
     "remove_label",
     "validate_label_name",
 ]
@@ -117,13 +120,6 @@ def validate_label_name(name: str) -> str:
 # ---------------------------------------------------------------------- lookups
 
 
-def _grasp(session: Session, grasp_id: int) -> Grasp:
-    grasp = session.get(Grasp, grasp_id)
-    if grasp is None:
-        raise GraspNotFoundError(grasp_id)
-    return grasp
-
-
 def _cluster(session: Session, cluster_id: int) -> Cluster:
     cluster = session.get(Cluster, cluster_id)
     if cluster is None:
@@ -144,7 +140,7 @@ def labels_of_grasp(session: Session, grasp_id: int) -> list[Label]:
 
     Raises :class:`GraspNotFoundError` for an unknown grasp.
     """
-    _grasp(session, grasp_id)
+    get_grasp(session, grasp_id)
     return list(
         session.scalars(
             select(Label)
@@ -161,6 +157,23 @@ def labels_of_cluster(session: Session, cluster_id: int) -> list[Label]:
     return list(
         session.scalars(select(Label).where(Label.cluster_id == cluster_id).order_by(Label.id))
     )
+
+
+def label_names_of(session: Session, grasp_ids: Sequence[int]) -> dict[int, list[str]]:
+    """``{grasp id: sorted distinct label names}`` for every id in ``grasp_ids``."""
+    names: dict[int, set[str]] = {int(i): set() for i in grasp_ids}
+    for ids in _chunks(names):
+        for grasp_id, name in session.execute(
+            select(Label.grasp_id, Label.name).where(Label.grasp_id.in_(ids))
+        ):
+            names[grasp_id].add(name)
+    return {i: sorted(n) for i, n in names.items()}
+
+
+def propagated_count(session: Session, label_id: int) -> int:
+    """How many copies of the label its propagation made."""
+    n = session.scalar(select(func.count(Label.id)).where(Label.origin_label_id == label_id))
+    return int(n or 0)
 
 
 def list_labels(
@@ -276,7 +289,7 @@ def add_grasp_label(session: Session, grasp_id: int, name: str) -> Label:
     :class:`GraspNotFoundError` or :class:`LabelError` (bad name).
     """
     name = validate_label_name(name)
-    grasp = _grasp(session, grasp_id)
+    grasp = get_grasp(session, grasp_id)
     label, created = _add_direct(
         session,
         Label(target=LabelTarget.GRASP, grasp_id=grasp.id, name=name, kind=LabelKind.TASK),

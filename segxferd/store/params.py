@@ -1,23 +1,69 @@
-"""Checking a category's parameters when it is created, not when its first job runs.
+"""A category's parameters, parsed and bounded once: :class:`CategoryParams`.
 
-A category's ``params`` override library defaults (see the README). A bad value
-would otherwise surface only as a failed job minutes later; the API checks them at
-``POST /v1/categories`` and answers 422 naming the field.
+``Category.params`` (JSON, every key optional) overrides the library defaults for
+every job on the category::
+
+    {"seed": 0,                    # every random step derives its seed from it
+     "physical_size": 0.12,        # or "scale": metres per file unit (not both)
+     "segmentation": {...},        # SegmentationParams
+     "clustering": {...},          # cluster_segments keywords
+     "gripper": {...},             # GripperSpec
+     "robustness": {...},          # RobustnessParams
+     "transfer": {...},            # contacts, repair, closure, fallback, max_offset, alignment…
+     "replan": {...},              # ReplanParams
+     "sampler": {...}}             # SamplerParams
+
+:func:`category_params` parses them into one frozen :class:`CategoryParams` (the
+library's parameter objects, checked by their own constructors) and refuses, with a
+:class:`CategoryParamsError` naming the field, an unknown key, a wrong type, a
+non-finite number or a value outside :data:`BOUNDS` (sizes that drive a job's memory
+and time: ``segmentation.d2_samples`` of 10⁹ would take a worker's memory before its
+first progress report). The API calls it when a category is created (422 naming the
+field); every job calls it when it reads the category (a bad stored value fails the
+job for good).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass, field
+from numbers import Integral, Real
+from types import MappingProxyType
 from typing import Any
 
+import numpy as np
+
+from segxfer.alignment import AlignmentParams
 from segxfer.clustering import cluster_segments
 from segxfer.errors import ParameterError
+from segxfer.grasp import GripperSpec
+from segxfer.replan import ReplanParams
+from segxfer.robustness import RobustnessParams
+from segxfer.sampling import SamplerParams
 from segxfer.segmentation import SegmentationParams
-from segxferd.store.grasps import CategoryParamsError, grasp_params
+from segxfer.transfer import FALLBACKS, GraspTransferer
+from segxferd.errors import CategoryParamsError
+from segxferd.store.models import Category
 
-__all__ = ["KNOWN_PARAMS", "validate_category_params"]
+__all__ = [
+    "BOUNDS",
+    "DEFAULT_CLOSURE",
+    "DEFAULT_FALLBACK",
+    "DEFAULT_MAX_OFFSET",
+    "DEFAULT_TRANSFER",
+    "KNOWN_PARAMS",
+    "CategoryParams",
+    "CategoryParamsError",
+    "category_params",
+    "params_of",
+    "seeded",
+    "segmentation_used",
+    "size_params",
+    "validate_category_params",
+]
 
 #: Top-level keys of ``Category.params``.
 KNOWN_PARAMS = (
@@ -33,53 +79,338 @@ KNOWN_PARAMS = (
     "sampler",
 )
 
+#: The transfer setting of the paper's experiment (:class:`segxfer.experiment.ExperimentConfig`).
+DEFAULT_TRANSFER = MappingProxyType({"contacts": "jaws", "repair": 64})
+#: … and its fallback for the meshes a grasp's cluster does not reach …
+DEFAULT_FALLBACK = "nearest"
+#: … and whether a transferred grasp must be in force closure (``transfer.closure``).
+DEFAULT_CLOSURE = True
+#: … and how far (source widths) its contacts may lie from the mapped ones (``transfer.max_offset``).
+DEFAULT_MAX_OFFSET: float | None = None
+
+#: Inclusive ``(low, high)`` of the numbers that size a job's work, by dotted field.
+#: Generous (well above every default and the paper's values); what they refuse would
+#: take a worker's memory or hours of CPU.
+BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {
+        "seed": (0, 2**63 - 1),
+        "physical_size": (1e-6, 1e3),
+        "scale": (1e-9, 1e9),
+        "segmentation.k": (1, 64),
+        "segmentation.d2_samples": (100, 200_000),
+        "segmentation.d2_bins": (4, 1024),
+        "clustering.n_clusters": (1, 256),
+        "clustering.n_components": (1, 384),
+        "clustering.n_init": (1, 50),
+        "clustering.max_iter": (1, 10_000),
+        "robustness.n_samples": (1, 1000),
+        "replan.n_candidates": (1, 1000),
+        "sampler.candidates_per_grasp": (1, 100),
+        "sampler.max_rounds": (1, 100),
+        "transfer.repair": (0, 1024),
+        "transfer.n_points": (10, 20_000),
+        "transfer.alignment.score_points": (10, 20_000),
+        "transfer.alignment.icp_points": (10, 20_000),
+        "transfer.alignment.icp_iterations": (1, 1000),
+        "transfer.alignment.refine_top": (1, 100),
+        "transfer.alignment.polish_points": (0, 20_000),
+        "transfer.alignment.polish_iterations": (0, 10_000),
+        "transfer.alignment.s4pcs_samples": (10, 10_000),
+        "transfer.alignment.s4pcs_max_bases": (1, 1000),
+        "transfer.alignment.s4pcs_max_time": (0, 3600),
+    }
+)
+
 #: ``cluster_segments`` keywords a category may set (the data and seed come from the job).
 _CLUSTERING_KEYS = frozenset(inspect.signature(cluster_segments).parameters) - {
     "X",
     "mesh_index",
     "seed",
 }
+#: ``params["transfer"]`` keys.
+_TRANSFER_KEYS = frozenset(
+    {
+        "contacts",
+        "repair",
+        "repair_radius",
+        "repair_angle",
+        "n_points",
+        "alignment",
+        "fallback",
+        "closure",
+        "max_offset",
+    }
+)
 
 
-def _positive(name: str, value: Any) -> None:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not math.isfinite(value)
-        or value <= 0
-    ):
-        raise CategoryParamsError(name, f"must be a positive number of metres, got {value!r}")
+@dataclass(frozen=True)
+class CategoryParams:
+    """A category's parameters, parsed and checked (:func:`category_params`).
+
+    Attributes
+    ----------
+    seed : int
+        ``params["seed"]`` (default 0): every random step of the jobs derives its seed
+        from it and from row ids (:func:`seeded`), so a re-run gives the same values.
+    physical_size, scale : float or None
+        Metres of every mesh's longest oriented extent, or metres per file unit
+        (:func:`segxferd.store.repo.mesh_scale`); both None: the files are in metres.
+    segmentation : SegmentationParams
+        ``params["segmentation"]``.
+    clustering : Mapping
+        Keyword arguments of :func:`segxfer.clustering.cluster_segments` (read-only).
+    gripper : GripperSpec
+        ``params["gripper"]`` (:meth:`GripperSpec.from_dict`).
+    robustness : RobustnessParams
+        ``params["robustness"]``.
+    transfer : Mapping
+        Keyword arguments of :class:`segxfer.transfer.GraspTransferer` besides the
+        meshes, gripper and seed (read-only): ``contacts`` (default ``"jaws"``),
+        ``repair`` (default 64 with ``"jaws"``, 0 with ``"segment"``), optional
+        ``n_points``, ``repair_radius``, ``repair_angle``, ``params`` (an
+        :class:`~segxfer.alignment.AlignmentParams` from ``transfer.alignment``),
+        ``closure`` (with ``transfer.closure`` true, the default with jaws: a
+        transferred grasp must be in force closure at the robustness model's mean
+        friction) and ``max_offset`` (its contacts at most that many source widths
+        from the mapped ones).
+    fallback : {"nearest", "full", None}
+        ``transfer.fallback`` (default ``"nearest"``, as the experiment): onto every
+        mesh an original grasp's cluster gave no working grasp, first the transfer
+        onto that mesh's segment nearest in D2, then the whole mesh; ``"full"`` the
+        whole mesh only; ``null`` the paper's segment method alone.
+    replan : ReplanParams
+        ``params["replan"]``.
+    sampler : SamplerParams
+        ``params["sampler"]``.
+    """
+
+    seed: int = 0
+    physical_size: float | None = None
+    scale: float | None = None
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    clustering: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    gripper: GripperSpec = field(default_factory=GripperSpec)
+    robustness: RobustnessParams = field(default_factory=RobustnessParams)
+    transfer: Mapping[str, Any] = field(
+        default_factory=lambda: MappingProxyType({**DEFAULT_TRANSFER, "closure": 0.5})
+    )
+    fallback: str | None = DEFAULT_FALLBACK
+    replan: ReplanParams = field(default_factory=ReplanParams)
+    sampler: SamplerParams = field(default_factory=SamplerParams)
+
+    @property
+    def contacts(self) -> str:
+        """The transfer's contact rule, ``"jaws"`` or ``"segment"``."""
+        return str(self.transfer["contacts"])
+
+    def transferer(self, meshes: Mapping[Any, Any]) -> GraspTransferer:
+        """A :class:`~segxfer.transfer.GraspTransferer` over ``meshes`` (id →
+        :class:`~segxfer.transfer.TransferMesh`) with these parameters."""
+        return GraspTransferer(dict(meshes), gripper=self.gripper, seed=self.seed, **self.transfer)
 
 
-def _mapping(params: Mapping[str, Any], name: str) -> dict[str, Any]:
-    value = params.get(name, {})
+def seeded(seed: int, *parts: int) -> np.random.Generator:
+    """A generator seeded by a category ``seed`` and integer ``parts`` (a step's tag,
+    row ids): one independent stream per (step, rows), the same on every re-run."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), *(int(p) for p in parts)]))
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _section(params: Mapping[str, Any], name: str) -> dict[str, Any]:
+    value = params.get(name)
+    if value is None:
+        return {}
     if not isinstance(value, Mapping):
         raise CategoryParamsError(name, f"must be an object, got {type(value).__name__}")
     return dict(value)
 
 
-def validate_category_params(params: Mapping[str, Any]) -> None:
-    """Raise :class:`~segxferd.store.grasps.CategoryParamsError` (``field``, ``reason``)
-    for an unknown key or a value the jobs would refuse."""
-    unknown = sorted(set(params) - set(KNOWN_PARAMS))
+def _check_numbers(prefix: str, values: Mapping[str, Any]) -> None:
+    """Finite numbers, and within :data:`BOUNDS` where a bound is set."""
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            continue  # a nested section: checked on its own
+        if isinstance(value, bool) or not isinstance(value, Real):
+            continue  # not a number: the parameter object's constructor checks the type
+        if not math.isfinite(value):
+            raise CategoryParamsError(name, f"must be a finite number, got {value!r}")
+        if name in BOUNDS:
+            low, high = BOUNDS[name]
+            if not low <= value <= high:
+                raise CategoryParamsError(name, f"must be in [{low:g}, {high:g}], got {value!r}")
+
+
+def _known(name: str, values: Mapping[str, Any], known: frozenset[str] | set[str]) -> None:
+    """Refuse a key not in ``known`` (``name`` the section, ``""`` the top level)."""
+    unknown = sorted(set(values) - set(known))
     if unknown:
-        raise CategoryParamsError(unknown[0], f"unknown key (known: {', '.join(KNOWN_PARAMS)})")
+        raise CategoryParamsError(
+            f"{name}.{unknown[0]}" if name else unknown[0],
+            f"unknown key (known: {', '.join(sorted(known))})",
+        )
+
+
+def _dataclass_params(name: str, cls: type, values: Mapping[str, Any]) -> Any:
+    _known(name, values, {f.name for f in dataclasses.fields(cls)})
+    _check_numbers(f"{name}.", values)
+    try:
+        return cls(**values)
+    except (ParameterError, TypeError, ValueError) as exc:
+        raise CategoryParamsError(name, str(exc)) from None
+
+
+def _integer(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
+        raise CategoryParamsError(name, f"must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def size_params(params: Mapping[str, Any] | None) -> tuple[float | None, float | None]:
+    """``(physical_size, scale)`` of a category's parameters, checked (None: not set);
+    what storing a mesh needs, without the rest."""
+    params = dict(params or {})
     if "physical_size" in params and "scale" in params:
         raise CategoryParamsError("scale", "give physical_size or scale, not both")
+    out: list[float | None] = []
     for name in ("physical_size", "scale"):
-        if name in params:
-            _positive(name, params[name])
-    segmentation = _mapping(params, "segmentation")
-    try:
-        SegmentationParams(**segmentation)
-    except TypeError as exc:
-        raise CategoryParamsError("segmentation", str(exc)) from None
-    except (ParameterError, ValueError) as exc:
-        raise CategoryParamsError("segmentation", str(exc)) from None
-    clustering = _mapping(params, "clustering")
-    bad = sorted(set(clustering) - _CLUSTERING_KEYS)
-    if bad:
-        raise CategoryParamsError(
-            f"clustering.{bad[0]}", f"unknown key (known: {', '.join(sorted(_CLUSTERING_KEYS))})"
+        value = params.get(name)
+        if value is None:
+            out.append(None)
+            continue
+        if isinstance(value, bool) or not isinstance(value, Real) or not value > 0:
+            raise CategoryParamsError(name, f"must be a positive number of metres, got {value!r}")
+        _check_numbers("", {name: value})
+        out.append(float(value))
+    return out[0], out[1]
+
+
+def _transfer(
+    raw: Mapping[str, Any], gripper: GripperSpec, robustness: RobustnessParams, seed: int
+) -> tuple[dict[str, Any], str | None]:
+    """``transfer`` keyword arguments of the transferer, and the fallback."""
+    _known("transfer", raw, _TRANSFER_KEYS)
+    _check_numbers("transfer.", raw)
+    transfer: dict[str, Any] = {"contacts": raw.get("contacts", DEFAULT_TRANSFER["contacts"])}
+    jaws = transfer["contacts"] == "jaws"
+    transfer["repair"] = raw.get("repair", DEFAULT_TRANSFER["repair"] if jaws else 0)
+    for key in ("repair_radius", "repair_angle", "n_points"):
+        if key in raw:
+            transfer[key] = raw[key]
+    if "n_points" in transfer:
+        _integer("transfer.n_points", transfer["n_points"], 10)
+    for key in ("repair_radius", "repair_angle"):
+        value = transfer.get(key, 0.0)
+        if isinstance(value, bool) or not isinstance(value, Real):
+            raise CategoryParamsError(f"transfer.{key}", f"must be a finite number, got {value!r}")
+    if "alignment" in raw:
+        if not isinstance(raw["alignment"], Mapping):
+            raise CategoryParamsError("transfer.alignment", "must be an object")
+        transfer["params"] = _dataclass_params(
+            "transfer.alignment", AlignmentParams, raw["alignment"]
         )
-    grasp_params(params)
+    closure = raw.get("closure", DEFAULT_CLOSURE if jaws else False)
+    if not isinstance(closure, bool):
+        raise CategoryParamsError("transfer.closure", f"must be true or false, got {closure!r}")
+    if closure:
+        transfer["closure"] = robustness.friction_mean
+    max_offset = raw.get("max_offset", DEFAULT_MAX_OFFSET if jaws else None)
+    if max_offset is not None:
+        if isinstance(max_offset, bool) or not isinstance(max_offset, Real) or not max_offset > 0:
+            raise CategoryParamsError(
+                "transfer.max_offset", f"must be a positive number or null, got {max_offset!r}"
+            )
+        transfer["max_offset"] = float(max_offset)
+    fallback = raw.get("fallback", DEFAULT_FALLBACK)
+    if fallback not in FALLBACKS:
+        raise CategoryParamsError(
+            "transfer.fallback", f"must be one of {list(FALLBACKS)} (null: none), got {fallback!r}"
+        )
+    try:  # the transferer's own checks (contact rule, repair needs jaws, ranges)
+        GraspTransferer({}, gripper=gripper, seed=seed, **transfer)
+    except (ParameterError, TypeError) as exc:
+        raise CategoryParamsError("transfer", str(exc)) from None
+    return transfer, fallback
+
+
+def category_params(params: Mapping[str, Any] | None) -> CategoryParams:
+    """Parse a category's parameters (``Category.params``); defaults for what is missing.
+
+    Raises
+    ------
+    CategoryParamsError
+        An unknown key, a value of the wrong type, non-finite, out of :data:`BOUNDS`
+        or refused by the library; the field is named (``params.robustness.n_samples: …``).
+    """
+    params = dict(params or {})
+    _known("", params, set(KNOWN_PARAMS))
+    seed = _integer("seed", params.get("seed", 0), 0)
+    _check_numbers("", {"seed": seed})
+    physical_size, scale = size_params(params)
+    segmentation = _dataclass_params(
+        "segmentation", SegmentationParams, _section(params, "segmentation")
+    )
+    clustering = _section(params, "clustering")
+    _known("clustering", clustering, _CLUSTERING_KEYS)
+    _check_numbers("clustering.", clustering)
+    try:
+        gripper = GripperSpec.from_dict(_section(params, "gripper"))
+    except (ParameterError, TypeError) as exc:
+        raise CategoryParamsError("gripper", str(exc)) from None
+    robustness = _dataclass_params("robustness", RobustnessParams, _section(params, "robustness"))
+    replan = _dataclass_params("replan", ReplanParams, _section(params, "replan"))
+    sampler = _dataclass_params("sampler", SamplerParams, _section(params, "sampler"))
+    transfer, fallback = _transfer(_section(params, "transfer"), gripper, robustness, seed)
+    return CategoryParams(
+        seed=seed,
+        physical_size=physical_size,
+        scale=scale,
+        segmentation=segmentation,
+        clustering=MappingProxyType(clustering),
+        gripper=gripper,
+        robustness=robustness,
+        transfer=MappingProxyType(transfer),
+        fallback=fallback,
+        replan=replan,
+        sampler=sampler,
+    )
+
+
+def params_of(category: Category) -> CategoryParams:
+    """The parsed parameters of a stored category (:func:`category_params`); a
+    :class:`CategoryParamsError` also names the category."""
+    try:
+        return category_params(category.params)
+    except CategoryParamsError as exc:
+        raise CategoryParamsError(exc.field, f"{exc.reason} (category {category.id})") from None
+
+
+def validate_category_params(params: Mapping[str, Any]) -> None:
+    """Raise :class:`CategoryParamsError` for parameters the jobs would refuse (the
+    API's check at ``POST /v1/categories``)."""
+    category_params(params)
+
+
+def segmentation_used(
+    stored: Mapping[str, Any] | None, params: CategoryParams
+) -> tuple[SegmentationParams, int]:
+    """The segmentation parameters and seed a category's meshes were segmented with:
+    those recorded in a stored segmentation's ``params`` (``stored``), else the
+    category's (a later mesh is segmented as the others were, even after the
+    library's defaults changed).
+
+    Raises
+    ------
+    CategoryParamsError
+        The stored values are refused by the library (``params.segmentation``).
+    """
+    stored = dict(stored or {})
+    if "segmentation" not in stored:
+        return params.segmentation, int(stored.get("seed", params.seed))
+    values = stored["segmentation"] or {}
+    try:
+        return SegmentationParams(**dict(values)), int(stored.get("seed", params.seed))
+    except (ParameterError, TypeError, ValueError) as exc:
+        raise CategoryParamsError("segmentation", f"as stored: {exc}") from None

@@ -56,18 +56,23 @@ from segxferd.store.models import (
 )
 
 __all__ = [
+    "ClusterMembers",
     "CursorError",
     "GraspFilter",
     "GraspPage",
+    "category_clusters",
     "category_counts",
     "decode_cursor",
     "decode_id_cursor",
     "encode_cursor",
     "grasp_dicts",
+    "job_rows",
     "lineage_descendants",
     "list_grasps",
+    "mesh_rows",
     "provenance_up",
     "transfer_dict",
+    "transfers_from",
 ]
 
 #: Sort key standing in for NULL robustness: below every real value in [0, 1].
@@ -418,3 +423,84 @@ def category_rows(
     more = len(rows) > limit
     rows = rows[:limit]
     return rows, (rows[-1].id if more else None)
+
+
+def mesh_rows(
+    session: Session, category_id: int, *, limit: int, after_id: int | None = None
+) -> tuple[list[Mesh], int | None]:
+    """A category's meshes in id order after ``after_id``; and the next ``after_id`` or None."""
+    q = select(Mesh).where(Mesh.category_id == category_id).order_by(Mesh.id).limit(limit + 1)
+    if after_id is not None:
+        q = q.where(Mesh.id > after_id)
+    rows = list(session.scalars(q))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return rows, (rows[-1].id if more else None)
+
+
+def job_rows(
+    session: Session,
+    *,
+    limit: int,
+    before_id: int | None = None,
+    status: JobStatus | None = None,
+    kind: str | None = None,
+    category_id: int | None = None,
+) -> tuple[list[Job], int | None]:
+    """Jobs newest first (ids below ``before_id``), filtered by ``status``, ``kind`` and
+    the payload's ``category_id``; and the next ``before_id`` or None."""
+    q = select(Job).order_by(Job.id.desc()).limit(limit + 1)
+    if status is not None:
+        q = q.where(Job.status == status)
+    if kind is not None:
+        q = q.where(Job.kind == kind)
+    if category_id is not None:
+        q = q.where(Job.payload["category_id"].as_integer() == category_id)
+    if before_id is not None:
+        q = q.where(Job.id < before_id)
+    rows = list(session.scalars(q))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return rows, (rows[-1].id if more else None)
+
+
+def transfers_from(session: Session, grasp_id: int) -> list[Transfer]:
+    """Every transfer attempted from a grasp, failures included, in id order."""
+    return list(
+        session.scalars(
+            select(Transfer).where(Transfer.source_grasp_id == grasp_id).order_by(Transfer.id)
+        )
+    )
+
+
+@dataclass(frozen=True)
+class ClusterMembers:
+    """A cluster row with the ids of its segments and its labels (id order)."""
+
+    cluster: Cluster
+    segment_ids: list[int]
+    labels: list[Label]
+
+
+def category_clusters(session: Session, category_id: int) -> list[ClusterMembers]:
+    """The clusters of a category in index order, each with its segments and labels."""
+    rows = list(
+        session.scalars(
+            select(Cluster).where(Cluster.category_id == category_id).order_by(Cluster.index)
+        )
+    )
+    ids = [c.id for c in rows]
+    members: dict[int, list[int]] = {i: [] for i in ids}
+    labels: dict[int, list[Label]] = {i: [] for i in ids}
+    if ids:
+        for seg_id, cluster_id in session.execute(
+            select(Segment.id, Segment.cluster_id)
+            .where(Segment.cluster_id.in_(ids))
+            .order_by(Segment.id)
+        ):
+            members[cluster_id].append(seg_id)
+        for label in session.scalars(
+            select(Label).where(Label.cluster_id.in_(ids)).order_by(Label.id)
+        ):
+            labels[label.cluster_id].append(label)
+    return [ClusterMembers(c, members[c.id], labels[c.id]) for c in rows]

@@ -21,11 +21,13 @@ from segxfer.scale import oriented_extents
 from segxfer.selection import CategoryReference
 from segxferd.errors import (
     CategoryNotFoundError,
+    GraspNotFoundError,
     MeshNotFoundError,
     ReferenceMismatchError,
     ReferenceNotFoundError,
 )
-from segxferd.store.models import Category, Mesh, Segmentation
+from segxferd.store.models import Category, Grasp, Mesh, Segmentation
+from segxferd.store.params import size_params
 
 __all__ = [
     "CategoryNotFoundError",
@@ -33,10 +35,13 @@ __all__ = [
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
     "add_mesh",
+    "category_mesh_ids",
     "check_mesh",
     "create_category",
     "get_category",
+    "get_grasp",
     "get_mesh",
+    "get_mesh_file",
     "load_category_meshes",
     "load_category_reference",
     "mesh_geometry",
@@ -44,18 +49,19 @@ __all__ = [
 ]
 
 
-def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any]) -> float:
+def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any] | None) -> float:
     """Metres per file unit of a mesh of a category with ``params``.
 
     ``params["physical_size"]`` (metres): scale every mesh so the longest extent of its
     oriented bounding box is that long (the paper's experiment uses 0.15 m); else
-    ``params["scale"]`` (metres per unit, default 1: the files are in metres).
+    ``params["scale"]`` (metres per unit, default 1: the files are in metres); both
+    checked by :func:`segxferd.store.params.size_params`.
     ``vertices`` ``(n, 3) float64`` in file units.
     """
-    size = params.get("physical_size")
-    if size is not None:
-        return float(size) / float(oriented_extents(vertices)[0])
-    return float(params.get("scale", 1.0))
+    physical_size, scale = size_params(params)
+    if physical_size is not None:
+        return physical_size / float(oriented_extents(vertices)[0])
+    return 1.0 if scale is None else scale
 
 
 def mesh_geometry(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -97,6 +103,29 @@ def get_mesh(session: Session, mesh_id: int) -> Mesh:
     if mesh is None:
         raise MeshNotFoundError(mesh_id)
     return mesh
+
+
+def get_mesh_file(session: Session, mesh_id: int) -> Mesh:
+    """The mesh with its uploaded file (``data``) loaded; raises :class:`MeshNotFoundError`."""
+    mesh = session.scalars(
+        select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.data))
+    ).one_or_none()
+    if mesh is None:
+        raise MeshNotFoundError(mesh_id)
+    return mesh
+
+
+def get_grasp(session: Session, grasp_id: int) -> Grasp:
+    """The grasp with ``grasp_id``; raises :class:`GraspNotFoundError`."""
+    grasp = session.get(Grasp, grasp_id)
+    if grasp is None:
+        raise GraspNotFoundError(grasp_id)
+    return grasp
+
+
+def category_mesh_ids(session: Session, category_id: int) -> set[int]:
+    """The ids of the category's meshes."""
+    return set(session.scalars(select(Mesh.id).where(Mesh.category_id == category_id)))
 
 
 def check_mesh(session: Session, mesh_id: int) -> None:
@@ -143,7 +172,7 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
         n_faces=len(faces),
         bbox_min=vertices.min(axis=0),
         bbox_max=vertices.max(axis=0),
-        scale=mesh_scale(vertices, category.params or {}),
+        scale=mesh_scale(vertices, category.params),
         units="m",
         data=data,
         vertices=vertices,

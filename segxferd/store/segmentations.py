@@ -9,7 +9,7 @@ delivered again writes the same rows.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session, undefer
 from segxfer.clustering import SegmentClusters
 from segxfer.segmentation import CategorySegmentation, MeshSegmentation
 from segxfer.selection import CategoryReference
+from segxferd.errors import CategoryNotFoundError, NotSegmentedError
 from segxferd.store.models import (
     Category,
     CategoryStatus,
@@ -33,14 +34,18 @@ from segxferd.store.models import (
     Segmentation,
     Transfer,
 )
-from segxferd.store.repo import CategoryNotFoundError, mesh_geometry
+from segxferd.store.repo import get_mesh, mesh_geometry
 
 __all__ = [
     "MeshData",
     "delete_transferred_grasps",
+    "get_segmentation",
+    "input_face_labels",
     "load_mesh_data",
     "replace_category_results",
     "segment_id_map",
+    "segment_rows",
+    "segmented_mesh_ids",
     "segments_by_mesh",
     "stored_counts",
     "write_mesh_segmentation",
@@ -361,3 +366,52 @@ def write_mesh_segmentation(
     ):
         grasp.segment_id = ids[int(labels[grasp.c1_face])]
     session.flush()
+
+
+def segmented_mesh_ids(session: Session, mesh_ids: Sequence[int]) -> set[int]:
+    """Which of ``mesh_ids`` have a segmentation."""
+    if not mesh_ids:
+        return set()
+    return set(
+        session.scalars(select(Segmentation.mesh_id).where(Segmentation.mesh_id.in_(mesh_ids)))
+    )
+
+
+def get_segmentation(session: Session, mesh_id: int) -> Segmentation:
+    """The segmentation of a mesh.
+
+    Raises
+    ------
+    MeshNotFoundError, NotSegmentedError
+        No such mesh; the mesh is not segmented yet.
+    """
+    get_mesh(session, mesh_id)
+    seg = session.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one_or_none()
+    if seg is None:
+        raise NotSegmentedError(mesh_id)
+    return seg
+
+
+def input_face_labels(session: Session, mesh_id: int, labels: np.ndarray) -> np.ndarray | None:
+    """Per face of the uploaded file, the segment label of the stored face it became
+    (``-1`` for a face dropped as degenerate): ``(n_input_faces,) int64``; None when
+    the file's faces were stored as they were. ``labels`` ``(m,) int64`` per stored face."""
+    mesh = session.scalars(
+        select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.input_face_index))
+    ).one()
+    if mesh.input_face_index is None or mesh.n_input_faces is None:
+        return None
+    per_input = np.full(mesh.n_input_faces, -1, dtype=np.int64)
+    per_input[np.asarray(mesh.input_face_index, dtype=np.int64)] = labels
+    return per_input
+
+
+def segment_rows(session: Session, segmentation: Segmentation) -> list[Segment]:
+    """The segments of a segmentation in index order."""
+    return list(
+        session.scalars(
+            select(Segment)
+            .where(Segment.segmentation_id == segmentation.id)
+            .order_by(Segment.index)
+        )
+    )

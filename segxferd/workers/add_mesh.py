@@ -2,8 +2,10 @@
 
 Payload :class:`~segxferd.store.jobs.AddMesh` (``mesh_id``, ``replan``; ``category_id``,
 as the API sends, checked against the mesh's). The category
-must be ``ready`` — segmented and clustered by a ``segment_category`` job — else the
-job fails for good (the API queues ``segment_category`` instead for a pending one).
+must be ``ready`` — segmented and clustered by a ``segment_category`` job
+(:func:`segxferd.store.workflows.ensure_ready`: retried while it is pending or
+processing, failed for good when its segmentation failed; the API queues
+``segment_category`` instead for a category that is not ready).
 
 a. Segment the mesh against the category
    (:func:`segxfer.segmentation.segment_mesh_against`, the category's stored
@@ -40,13 +42,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.clustering import SegmentClusters
 from segxfer.errors import ParameterError
-from segxfer.segmentation import SegmentationParams, segment_mesh_against
+from segxfer.segmentation import segment_mesh_against
 from segxfer.selection import CategoryReference
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
 from segxferd.store.jobs import AddMesh
 from segxferd.store.models import (
-    CategoryStatus,
     Cluster,
     ClusterModel,
     Grasp,
@@ -55,14 +56,13 @@ from segxferd.store.models import (
     Segment,
     Segmentation,
 )
+from segxferd.store.params import params_of, segmentation_used
 from segxferd.store.repo import (
-    MeshNotFoundError,
-    ReferenceMismatchError,
-    ReferenceNotFoundError,
     get_mesh,
     load_category_reference,
 )
 from segxferd.store.segmentations import write_mesh_segmentation
+from segxferd.store.workflows import ensure_ready
 from segxferd.workers.propagate import propagate
 from segxferd.workers.queue import JobContext, PermanentJobError
 
@@ -70,18 +70,6 @@ __all__ = ["add_mesh"]
 
 log = logging.getLogger(__name__)
 
-
-
-def _segmentation_params(
-    stored: dict[str, Any], category_params: dict[str, Any]
-) -> tuple[SegmentationParams, int]:
-    """The parameters and seed the category's meshes were segmented with."""
-    values = stored.get("segmentation", category_params.get("segmentation", {}))
-    seed = stored.get("seed", category_params.get("seed", 0))
-    try:
-        return SegmentationParams(**dict(values or {})), int(seed)
-    except (ParameterError, TypeError, ValueError) as exc:
-        raise PermanentJobError(f"segmentation parameters: {exc}") from exc
 
 
 def add_mesh(
@@ -95,9 +83,12 @@ def add_mesh(
     Raises
     ------
     PermanentJobError
-        Unknown mesh (or not of the payload's category), a category that is not ready (a
-        ``segment_category`` job must run first), no stored candidates or mixture to
-        classify against, bad segmentation parameters.
+        Unknown mesh (or not of the payload's category), a category whose segmentation
+        failed, no stored candidates or mixture to classify against, bad segmentation
+        parameters.
+    CategoryNotReadyError
+        The category is pending or processing (retried: its ``segment_category`` job
+        segments this mesh with the others).
     ValueError
         The category's clusters changed while the job ran (retried).
     """
@@ -106,22 +97,14 @@ def add_mesh(
 
     # Read what the geometry needs; no transaction is held while it runs.
     with factory() as session:
-        try:
-            mesh = get_mesh(session, mesh_id)
-        except MeshNotFoundError as exc:
-            raise PermanentJobError(str(exc)) from exc
+        mesh = get_mesh(session, mesh_id)
         category = mesh.category
         if payload_category is not None and payload_category != category.id:
             raise PermanentJobError(
                 f"payload category_id {payload_category} is not mesh {mesh_id}'s "
                 f"category {category.id}"
             )
-        if category.status != CategoryStatus.READY:
-            raise PermanentJobError(
-                f"category {category.id} is {CategoryStatus(category.status).value}, not "
-                f"ready: a segment_category job must run first (it segments mesh {mesh_id} "
-                "with the others)"
-            )
+        ensure_ready(category, f"adding mesh {mesh_id}")
         category_id = category.id
         existing = session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id))
         if existing is None:
@@ -129,7 +112,7 @@ def add_mesh(
                 reference, reference_ids = load_category_reference(
                     session, category_id, exclude_mesh_id=mesh_id
                 )
-            except (ReferenceNotFoundError, ReferenceMismatchError, ParameterError) as exc:
+            except ParameterError as exc:  # the stored candidates do not fit together
                 raise PermanentJobError(str(exc)) from exc
             model = session.scalars(
                 select(ClusterModel).where(ClusterModel.category_id == category_id)
@@ -142,7 +125,7 @@ def add_mesh(
             stored = session.scalar(
                 select(Segmentation.params).where(Segmentation.mesh_id == reference_ids[0])
             )
-            seg_params, seed = _segmentation_params(dict(stored or {}), dict(category.params or {}))
+            seg_params, seed = segmentation_used(stored, params_of(category))
             vertices = np.asarray(mesh.vertices, dtype=np.float64)
             faces = np.asarray(mesh.faces, dtype=np.int64)
 

@@ -19,13 +19,13 @@ from segxfer.transfer import TransferMesh
 from segxferd.settings import Settings
 from segxferd.store.alignments import load_alignments, store_alignments
 from segxferd.store.db import session_scope
-from segxferd.store.grasps import CategoryParamsError, grasp_params
 from segxferd.store.jobs import AlignCategory
-from segxferd.store.repo import CategoryNotFoundError, get_category
+from segxferd.store.params import params_of
+from segxferd.store.repo import get_category
 from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
+from segxferd.store.workflows import ensure_ready
 from segxferd.workers.fanout import fanout
-from segxferd.workers.propagate import check_category_ready
-from segxferd.workers.queue import JobContext, PermanentJobError
+from segxferd.workers.queue import JobContext
 
 __all__ = ["align_category", "cluster_pairs"]
 
@@ -57,15 +57,9 @@ def align_category(
     """
     category_id = payload.category_id
     with factory() as session:
-        try:
-            category = get_category(session, category_id)
-        except CategoryNotFoundError as exc:
-            raise PermanentJobError(str(exc)) from exc
-        check_category_ready(category, "aligning segments")
-        try:
-            params = grasp_params(category.params)
-        except CategoryParamsError as exc:
-            raise PermanentJobError(f"category {category_id}: {exc}") from exc
+        category = get_category(session, category_id)
+        ensure_ready(category, "aligning segments")
+        params = params_of(category)
         segments = segments_by_mesh(session, category_id)
         meshes, _ = load_mesh_data(session, set(segments), segments)
     transferer = params.transferer(

@@ -4,7 +4,11 @@
 :class:`~segxferd.workers.queue.Worker`. Before a job's function runs, its stored
 payload is validated against the kind's model (:func:`segxferd.store.jobs.parse_payload`);
 a payload that does not validate fails the job at once (:class:`PermanentJobError`,
-the field named), so no job re-checks its own payload.
+the field named), so no job re-checks its own payload. A
+:class:`~segxferd.errors.ServiceError` a job raises (a row that is not there, a
+category parameter the library refuses) fails it at once too, except a
+:class:`~segxferd.errors.CategoryNotReadyError` for a category whose segmentation is
+still pending or running, which is retried with backoff.
 
 Every job is idempotent (jobs are delivered at least once): each replaces its own
 previous output in one transaction, so a re-run leaves the same rows, not more, and a
@@ -22,6 +26,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from segxferd.errors import CategoryNotReadyError, ServiceError
 from segxferd.settings import Settings
 from segxferd.store.jobs import InvalidJobPayload, JobKind, JobPayload, parse_payload
 from segxferd.workers.add_mesh import add_mesh
@@ -72,4 +77,11 @@ def _run(
         payload: JobPayload = parse_payload(kind, ctx.payload)
     except InvalidJobPayload as exc:
         raise PermanentJobError(str(exc)) from None
-    return job(ctx, payload, factory, settings)
+    try:
+        return job(ctx, payload, factory, settings)
+    except CategoryNotReadyError as exc:
+        if exc.retryable:
+            raise  # retried with backoff: the category's segmentation is still running
+        raise PermanentJobError(str(exc)) from exc
+    except ServiceError as exc:  # a missing row, invalid stored params: retrying cannot help
+        raise PermanentJobError(str(exc)) from exc

@@ -60,15 +60,11 @@ from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.replan import replan_grasp
 from segxfer.robustness import grasp_robustness
 from segxfer.transfer import GraspTransferer, TransferMesh, TransferResult
-from segxferd.errors import CategoryNotReadyError
 from segxferd.settings import Settings
 from segxferd.store.alignments import load_alignments, store_alignments
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
-    CategoryParamsError,
-    GraspParams,
     TransferRecord,
-    grasp_params,
     grasp_row_to_library,
     stored_transfers,
     write_transfers,
@@ -77,29 +73,27 @@ from segxferd.store.jobs import PropagateGrasps
 from segxferd.store.labels import inherit_labels
 from segxferd.store.models import (
     Category,
-    CategoryStatus,
     Grasp,
     GraspKind,
     Mesh,
     Segmentation,
 )
+from segxferd.store.params import CategoryParams, params_of, seeded
 from segxferd.store.segmentations import (
     MeshData,
     load_mesh_data,
     segment_id_map,
     segments_by_mesh,
 )
+from segxferd.store.workflows import ensure_ready
 from segxferd.workers.fanout import fanout
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = [
     "METHOD",
-    "CategoryNotReadyError",
     "Progress",
-    "check_category_ready",
     "propagate",
     "propagate_grasps",
-    "seeded",
 ]
 
 log = logging.getLogger(__name__)
@@ -114,30 +108,6 @@ Progress = Callable[[float, str], None]
 
 # Seed tags: one stream per random step, so no two steps share samples.
 _SOURCE_R, _TRANSFER_R, _REPLAN, _FALLBACK_R, _FALLBACK_REPLAN = 1, 2, 3, 4, 5
-
-
-def seeded(seed: int, *parts: int) -> np.random.Generator:
-    """A generator seeded by the category ``seed`` and integer ``parts`` (tag, row ids)."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), *(int(p) for p in parts)]))
-
-
-def check_category_ready(category: Category, doing: str) -> None:
-    """Raise unless ``category`` is ``ready`` (segmented and clustered).
-
-    ``failed``: :class:`PermanentJobError`; ``pending``/``processing``:
-    :class:`CategoryNotReadyError` (retried with backoff, e.g. while a queued
-    ``segment_category`` job runs).
-    """
-    status = CategoryStatus(category.status)
-    if status == CategoryStatus.READY:
-        return
-    message = (
-        f"category {category.id} is {status.value}, not ready: {doing} needs a "
-        "segment_category job to finish first"
-    )
-    if status == CategoryStatus.FAILED:
-        raise PermanentJobError(f"{message} (its last one failed: {category.error})")
-    raise CategoryNotReadyError(message)
 
 
 def _noop(fraction: float, message: str) -> None:
@@ -181,14 +151,12 @@ class _Source:
     stored_segment_id: int | None = None
 
 
-
-
 @dataclass(eq=False)
 class _Plan:
     """One category's share of the job."""
 
     category_id: int
-    params: GraspParams
+    params: CategoryParams
     sources: list[_Source]
     meshes: dict[int, MeshData]
     existing: set[tuple[int, int, int | None, str]]
@@ -229,25 +197,16 @@ def _load(
     plans = []
     for cat_id, cat_rows in sorted(by_category.items()):
         category = session.get(Category, cat_id)
-        check_category_ready(category, "propagating grasps")
-        try:
-            params = grasp_params(category.params)
-        except CategoryParamsError as exc:
-            raise PermanentJobError(f"category {cat_id}: {exc}") from exc
+        ensure_ready(category, "propagating grasps")
+        params = params_of(category)
         plans.append(_load_category(session, cat_id, params, cat_rows, target_mesh_id))
     return plans
-
-
-
-
-
-
 
 
 def _load_category(
     session: Session,
     category_id: int,
-    params: GraspParams,
+    params: CategoryParams,
     rows: list[Grasp],
     target_mesh_id: int | None,
 ) -> _Plan:
@@ -616,8 +575,6 @@ def _fallbacks(
             sum(res.ok for _, res in out),
         )
     return out
-
-
 
 
 # --------------------------------------------------------------------------- propagate

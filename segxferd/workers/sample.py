@@ -32,17 +32,17 @@ from segxfer.sampling import sample_antipodal_grasps
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
-    CategoryParamsError,
     GraspInputError,
     add_grasps,
     delete_job_grasps,
     grasp_from_spec,
-    grasp_params,
 )
 from segxferd.store.jobs import SampleGrasps
 from segxferd.store.models import GraspKind
-from segxferd.store.repo import MeshNotFoundError, get_mesh, mesh_geometry
-from segxferd.workers.propagate import check_category_ready, propagate, seeded
+from segxferd.store.params import params_of, seeded
+from segxferd.store.repo import get_mesh, mesh_geometry
+from segxferd.store.workflows import ensure_ready
+from segxferd.workers.propagate import propagate
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = ["sample_grasps"]
@@ -73,10 +73,7 @@ def sample_grasps(
     do_propagate, replan = payload.propagate, payload.replan
 
     with factory() as session:
-        try:
-            mesh = get_mesh(session, mesh_id)
-        except MeshNotFoundError as exc:
-            raise PermanentJobError(str(exc)) from exc
+        mesh = get_mesh(session, mesh_id)
         category = mesh.category
         if payload.category_id is not None and payload.category_id != category.id:
             raise PermanentJobError(
@@ -84,11 +81,8 @@ def sample_grasps(
                 f"category {category.id}"
             )
         if do_propagate:
-            check_category_ready(category, f"sampling and propagating grasps on mesh {mesh_id}")
-        try:
-            params = grasp_params(category.params)
-        except CategoryParamsError as exc:
-            raise PermanentJobError(f"category {category.id}: {exc}") from exc
+            ensure_ready(category, f"sampling and propagating grasps on mesh {mesh_id}")
+        params = params_of(category)
         vertices, faces = mesh_geometry(mesh)
     seed = params.seed if payload.seed is None else payload.seed
 
@@ -122,10 +116,7 @@ def sample_grasps(
     ctx.progress(0.2, f"storing {len(specs)} sampled grasps")
 
     with session_scope(factory) as session:
-        try:
-            mesh = get_mesh(session, mesh_id)
-        except MeshNotFoundError as exc:
-            raise PermanentJobError(str(exc)) from exc
+        mesh = get_mesh(session, mesh_id)
         replaced = delete_job_grasps(session, ctx.job_id)
         rows = add_grasps(
             session, mesh, specs, GraspKind.SAMPLED, gripper=params.gripper, job_id=ctx.job_id

@@ -11,18 +11,18 @@ then queues ``align_category``.
 from __future__ import annotations
 
 import logging
-from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.clustering import cluster_segments, segment_vectors
-from segxfer.segmentation import SegmentationParams
 from segxfer.segmentation import segment_category as _segment_meshes
+from segxferd.errors import ServiceError
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
 from segxferd.store.jobs import AlignCategory, SegmentCategory, enqueue
 from segxferd.store.models import Category, CategoryStatus
-from segxferd.store.repo import CategoryNotFoundError, get_category, load_category_meshes
+from segxferd.store.params import category_params
+from segxferd.store.repo import get_category, load_category_meshes
 from segxferd.store.segmentations import (
     delete_transferred_grasps,
     replace_category_results,
@@ -47,11 +47,10 @@ def segment_category(
 ) -> dict[str, int]:
     """Segment and cluster every mesh of the category ``payload.category_id``.
 
-    Runs :func:`segxfer.segmentation.segment_category` (parameters from
-    ``category.params["segmentation"]``, seed ``category.params["seed"]``, default 0;
-    per-mesh candidates fanned out with :func:`segxferd.workers.fanout.fanout`) and
-    :func:`segxfer.clustering.cluster_segments` (keyword overrides from
-    ``category.params["clustering"]``), then, in one transaction, replaces the
+    Runs :func:`segxfer.segmentation.segment_category` (the category's
+    ``segmentation`` parameters and ``seed``; per-mesh candidates fanned out with
+    :func:`segxferd.workers.fanout.fanout`) and
+    :func:`segxfer.clustering.cluster_segments` (its ``clustering`` keywords), then, in one transaction, replaces the
     category's segmentations, segments, clusters and cluster model and sets its status
     to ``ready``. The category is ``processing`` while it runs and ``failed`` (with
     ``error``) when the job fails for good.
@@ -68,15 +67,15 @@ def segment_category(
     Raises
     ------
     PermanentJobError
-        The category does not exist (the message names the id) or has no meshes:
-        failed at once, not retried.
+        The category does not exist (the message names the id), has invalid
+        parameters or has no meshes: failed at once, not retried.
     ValueError
         The category's meshes changed while it ran (retried: the rerun recomputes).
     """
     category_id, force = payload.category_id, payload.force
     try:
         return _segment_category(ctx, factory, settings, category_id, force)
-    except PermanentJobError as exc:
+    except (PermanentJobError, ServiceError) as exc:  # both fail the job for good
         _mark_failed(factory, category_id, str(exc))
         raise
     except Exception as exc:
@@ -104,11 +103,8 @@ def _segment_category(
 ) -> dict[str, int]:
     # Read, then release the connection: the geometry below holds no transaction.
     with session_scope(factory) as session:
-        try:
-            category = get_category(session, category_id)
-        except CategoryNotFoundError as exc:
-            raise PermanentJobError(str(exc)) from exc
-        params: dict[str, Any] = dict(category.params or {})
+        category = get_category(session, category_id)
+        params = category_params(category.params)
         rows = load_category_meshes(session, category_id)
         mesh_ids = [m.id for m in rows]
         arrays = [(m.vertices, m.faces) for m in rows]
@@ -122,9 +118,8 @@ def _segment_category(
         category.status = CategoryStatus.PROCESSING
         category.error = None
 
-    seg_params = SegmentationParams(**params.get("segmentation", {}))
-    seed = int(params.get("seed", 0))
-    cluster_kwargs = dict(params.get("clustering", {}))
+    seg_params, seed = params.segmentation, params.seed
+    cluster_kwargs = dict(params.clustering)
     n = len(arrays)
     done = 0
 

@@ -5,16 +5,19 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Query, status
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.errors import CategoryExistsError
-from segxferd.store.models import Cluster, Label, Segment
 from segxferd.store.params import validate_category_params
-from segxferd.store.queries import category_counts, category_rows, decode_id_cursor
+from segxferd.store.queries import (
+    category_clusters,
+    category_counts,
+    category_rows,
+    decode_id_cursor,
+)
 from segxferd.store.repo import create_category, get_category
 
 router = APIRouter(prefix="/v1/categories", tags=["categories"])
@@ -80,31 +83,13 @@ def get(category_id: int, db: ReadSessionFactoryDep) -> CategoryOut:
 def clusters(category_id: int, db: ReadSessionFactoryDep) -> list[ClusterOut]:
     with db() as session:
         get_category(session, category_id)
-        rows = list(
-            session.scalars(
-                select(Cluster).where(Cluster.category_id == category_id).order_by(Cluster.index)
-            )
-        )
-        ids = [c.id for c in rows]
-        members: dict[int, list[int]] = {i: [] for i in ids}
-        for seg_id, cluster_id in session.execute(
-            select(Segment.id, Segment.cluster_id)
-            .where(Segment.cluster_id.in_(ids))
-            .order_by(Segment.id)
-        ):
-            members[cluster_id].append(seg_id)
-        labels: dict[int, list] = {i: [] for i in ids}
-        for label in session.scalars(
-            select(Label).where(Label.cluster_id.in_(ids)).order_by(Label.id)
-        ):
-            labels[label.cluster_id].append(label_out(label))
         return [
             ClusterOut(
-                id=c.id,
-                category_id=c.category_id,
-                index=c.index,
-                segment_ids=members[c.id],
-                labels=labels[c.id],
+                id=m.cluster.id,
+                category_id=m.cluster.category_id,
+                index=m.cluster.index,
+                segment_ids=m.segment_ids,
+                labels=[label_out(label) for label in m.labels],
             )
-            for c in rows
+            for m in category_clusters(session, category_id)
         ]

@@ -9,7 +9,6 @@ from typing import Annotated, Any, Literal
 import orjson
 from fastapi import APIRouter, Depends, Query, status
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
@@ -24,11 +23,9 @@ from segxferd.api.schemas import (
     TransferOut,
     TransferRequest,
 )
-from segxferd.errors import CategoryNotReadyError, GraspNotFoundError, TransferredGraspError
-from segxferd.store.grasps import add_grasps
-from segxferd.store.jobs import PropagateGrasps, SampleGrasps, enqueue
-from segxferd.store.labels import add_grasp_label
-from segxferd.store.models import CategoryStatus, Grasp, GraspKind, Label, Transfer
+from segxferd.errors import GraspNotFoundError
+from segxferd.store.labels import label_names_of
+from segxferd.store.models import GraspKind
 from segxferd.store.queries import (
     GraspFilter,
     get_grasp_dict,
@@ -36,21 +33,14 @@ from segxferd.store.queries import (
     list_grasps,
     provenance_up,
     transfer_dict,
+    transfers_from,
 )
-from segxferd.store.repo import check_mesh, get_category, get_mesh
+from segxferd.store.repo import check_mesh, get_category, get_grasp
+from segxferd.store.workflows import add_grasps_with_labels, queue_sampling, queue_transfer
 
 router = APIRouter(tags=["grasps"])
 
 Kind = Literal["human", "sampled", "imported", "transferred"]
-
-
-def _check_ready(session: Session, category_id: int, what: str) -> None:
-    category = get_category(session, category_id)
-    if category.status != CategoryStatus.READY:
-        raise CategoryNotReadyError(
-            f"{what}: category {category_id} is {category.status.value}, not ready "
-            "(wait for its segment_category job)"
-        )
 
 
 def _job_response(body: Any) -> JSONResponse:
@@ -72,24 +62,15 @@ def _job_response(body: Any) -> JSONResponse:
 def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
-            mesh = get_mesh(session, mesh_id)
-            if body.propagate:
-                _check_ready(session, mesh.category_id, f"propagating grasps of mesh {mesh_id}")
-            specs = [g.model_dump() for g in body.grasps]
-            rows = add_grasps(session, mesh, specs, GraspKind(body.kind))
-            for row in rows:
-                for name in body.labels:
-                    add_grasp_label(session, row.id, name)
-            job = None
-            if body.propagate:
-                job = enqueue(
-                    session,
-                    PropagateGrasps(
-                        grasp_ids=[r.id for r in rows],
-                        replan=body.replan,
-                        category_id=mesh.category_id,
-                    ),
-                )
+            rows, job = add_grasps_with_labels(
+                session,
+                mesh_id,
+                [g.model_dump() for g in body.grasps],
+                GraspKind(body.kind),
+                body.labels,
+                propagate=body.propagate,
+                replan=body.replan,
+            )
             ids = [r.id for r in rows]
         with session.begin():
             grasps = [
@@ -110,18 +91,8 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
 def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
-            mesh = get_mesh(session, mesh_id)
-            _check_ready(session, mesh.category_id, f"sampling grasps on mesh {mesh_id}")
-            job = enqueue(
-                session,
-                SampleGrasps(
-                    mesh_id=mesh_id,
-                    n=body.n,
-                    seed=body.seed,
-                    propagate=body.propagate,
-                    replan=body.replan,
-                    category_id=mesh.category_id,
-                ),
+            job = queue_sampling(
+                session, mesh_id, body.n, body.seed, propagate=body.propagate, replan=body.replan
             )
             out = job_out(job)
         return _job_response(out)
@@ -136,38 +107,14 @@ def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResp
 def transfer(grasp_id: int, body: TransferRequest, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
-            grasp = _grasp_row(session, grasp_id)
-            if grasp.kind == GraspKind.TRANSFERRED:
-                raise TransferredGraspError(grasp_id, grasp.parent_id, grasp.root_id)
-            mesh = get_mesh(session, grasp.mesh_id)
-            _check_ready(session, mesh.category_id, f"transferring grasp {grasp_id}")
-            job = enqueue(
-                session,
-                PropagateGrasps(
-                    grasp_ids=[grasp_id], replan=body.replan, category_id=mesh.category_id
-                ),
-            )
-            out = job_out(job)
+            out = job_out(queue_transfer(session, grasp_id, replan=body.replan))
         return _job_response(out)
 
 
-def _grasp_row(session: Session, grasp_id: int) -> Grasp:
-    grasp = session.get(Grasp, grasp_id)
-    if grasp is None:
-        raise GraspNotFoundError(grasp_id)
-    return grasp
-
-
 def _with_labels(session: Session, items: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    ids = [d["id"] for d in items]
-    names: dict[int, set[str]] = {i: set() for i in ids}
-    if ids:
-        for gid, name in session.execute(
-            select(Label.grasp_id, Label.name).where(Label.grasp_id.in_(ids))
-        ):
-            names[gid].add(name)
+    names = label_names_of(session, [d["id"] for d in items])
     for d in items:
-        d["labels"] = sorted(names[d["id"]])
+        d["labels"] = names[d["id"]]
     return items
 
 
@@ -201,11 +148,8 @@ def get(
 )
 def transfers(grasp_id: int, db: ReadSessionFactoryDep) -> list[TransferOut]:
     with db() as session:
-        _grasp_row(session, grasp_id)
-        rows = session.scalars(
-            select(Transfer).where(Transfer.source_grasp_id == grasp_id).order_by(Transfer.id)
-        )
-        return [TransferOut(**transfer_dict(t)) for t in rows]
+        get_grasp(session, grasp_id)
+        return [TransferOut(**transfer_dict(t)) for t in transfers_from(session, grasp_id)]
 
 
 def _page(session: Session, with_labels: bool, **kwargs: Any) -> tuple[Response, bool]:

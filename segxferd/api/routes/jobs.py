@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
-from sqlalchemy import select
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
@@ -13,7 +12,7 @@ from segxferd.api.schemas import JobOut, Page
 from segxferd.errors import JobFinishedError, JobNotFoundError
 from segxferd.store.jobs import cancel as cancel_job
 from segxferd.store.models import Job, JobStatus
-from segxferd.store.queries import decode_id_cursor
+from segxferd.store.queries import decode_id_cursor, job_rows
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -32,21 +31,17 @@ def list_jobs(
 ) -> Page[JobOut]:
     after_id = decode_id_cursor(cursor)
     with db() as session:
-        q = select(Job).order_by(Job.id.desc())
-        if status is not None:
-            q = q.where(Job.status == JobStatus(status))
-        if kind is not None:
-            q = q.where(Job.kind == kind)
-        if category is not None:
-            q = q.where(Job.payload["category_id"].as_integer() == category)
-        if after_id is not None:
-            q = q.where(Job.id < after_id)
-        limit = min(limit, settings.page_limit)
-        rows = list(session.scalars(q.limit(limit + 1)))
-        more = len(rows) > limit
-        rows = rows[:limit]
+        rows, before = job_rows(
+            session,
+            limit=min(limit, settings.page_limit),
+            before_id=after_id,
+            status=JobStatus(status) if status is not None else None,
+            kind=kind,
+            category_id=category,
+        )
         return Page(
-            items=[job_out(j) for j in rows], next_cursor=str(rows[-1].id) if more else None
+            items=[job_out(j) for j in rows],
+            next_cursor=str(before) if before is not None else None,
         )
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Response, status
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
@@ -20,8 +19,9 @@ router = APIRouter(tags=["labels"])
 
 
 def _created(session: Session, label: Label) -> LabelCreated:
-    n = session.scalar(select(func.count(Label.id)).where(Label.origin_label_id == label.id))
-    return LabelCreated(**label_out(label).model_dump(), propagated=int(n or 0))
+    return LabelCreated(
+        **label_out(label).model_dump(), propagated=store.propagated_count(session, label.id)
+    )
 
 
 @router.post(

@@ -7,8 +7,6 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, File, Query, Response, UploadFile, status
 from fastapi.responses import JSONResponse
-from sqlalchemy import select
-from sqlalchemy.orm import Session, undefer
 
 from segxfer.errors import MeshError
 from segxferd.api.convert import job_out, mesh_out
@@ -22,19 +20,23 @@ from segxferd.api.schemas import (
     UploadOut,
 )
 from segxferd.api.uploads import collect_mesh_files
-from segxferd.errors import InvalidMeshError, NotSegmentedError, TooManyFacesError
-from segxferd.store.jobs import AddMesh, JobKind, SegmentCategory, enqueue
-from segxferd.store.models import (
-    Category,
-    CategoryStatus,
-    Job,
-    JobStatus,
-    Mesh,
-    Segment,
-    Segmentation,
+from segxferd.errors import InvalidMeshError, TooManyFacesError
+from segxferd.store.models import Mesh
+from segxferd.store.queries import decode_id_cursor, mesh_rows
+from segxferd.store.repo import (
+    add_mesh,
+    category_mesh_ids,
+    get_category,
+    get_mesh,
+    get_mesh_file,
 )
-from segxferd.store.queries import decode_id_cursor
-from segxferd.store.repo import add_mesh, get_category, get_mesh
+from segxferd.store.segmentations import (
+    get_segmentation,
+    input_face_labels,
+    segment_rows,
+    segmented_mesh_ids,
+)
+from segxferd.store.workflows import jobs_for_new_meshes
 
 router = APIRouter(tags=["meshes"])
 
@@ -45,43 +47,6 @@ _MEDIA_TYPES = {
     "stl": "model/stl",
     "glb": "model/gltf-binary",
 }
-
-
-def _segmented_ids(session: Session, mesh_ids: list[int]) -> set[int]:
-    if not mesh_ids:
-        return set()
-    return set(
-        session.scalars(select(Segmentation.mesh_id).where(Segmentation.mesh_id.in_(mesh_ids)))
-    )
-
-
-def _pending_segment_job(session: Session, category_id: int) -> Job | None:
-    return session.scalars(
-        select(Job)
-        .where(
-            Job.kind == JobKind.SEGMENT_CATEGORY,
-            # A running job notices the new meshes when it writes and reruns itself.
-            Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
-            Job.payload["category_id"].as_integer() == category_id,
-        )
-        .order_by(Job.id)
-    ).first()
-
-
-def _jobs_for(session: Session, category: Category, new: list[Mesh]) -> list[Job]:
-    """What processes newly stored meshes: per-mesh ``add_mesh`` jobs in a processed
-    category, else one ``segment_category`` job (reusing a queued one)."""
-    if not new:
-        return []
-    if category.status == CategoryStatus.READY:
-        return [
-            enqueue(session, AddMesh(mesh_id=m.id, category_id=category.id)) for m in new
-        ]
-    queued = _pending_segment_job(session, category.id)
-    if queued is not None:
-        return [queued]
-    category.status = CategoryStatus.PENDING
-    return [enqueue(session, SegmentCategory(category_id=category.id))]
 
 
 @router.post(
@@ -109,7 +74,7 @@ def upload(
         uploaded: list[UploadedMesh] = []
         with session.begin():  # all or nothing: any bad file rolls every row back
             category = get_category(session, category_id)
-            known = set(session.scalars(select(Mesh.id).where(Mesh.category_id == category_id)))
+            known = category_mesh_ids(session, category_id)
             new: list[Mesh] = []
             rows: list[Mesh] = []
             for f in mesh_files:
@@ -126,8 +91,8 @@ def upload(
                 rows.append(row)
                 if row.id not in known and all(row.id != m.id for m in new):
                     new.append(row)
-            jobs = _jobs_for(session, category, new)
-            segmented = _segmented_ids(session, [r.id for r in rows])
+            jobs = jobs_for_new_meshes(session, category, new)
+            segmented = segmented_mesh_ids(session, [r.id for r in rows])
             new_ids = {m.id for m in new}
             seen: set[int] = set()
             for row in rows:
@@ -154,17 +119,13 @@ def list_meshes(
     after_id = decode_id_cursor(cursor)
     with db() as session:
         get_category(session, category_id)
-        q = select(Mesh).where(Mesh.category_id == category_id).order_by(Mesh.id)
-        if after_id is not None:
-            q = q.where(Mesh.id > after_id)
-        limit = min(limit, settings.page_limit)
-        rows = list(session.scalars(q.limit(limit + 1)))
-        more = len(rows) > limit
-        rows = rows[:limit]
-        seg = _segmented_ids(session, [m.id for m in rows])
+        rows, after = mesh_rows(
+            session, category_id, limit=min(limit, settings.page_limit), after_id=after_id
+        )
+        seg = segmented_mesh_ids(session, [m.id for m in rows])
         return Page(
             items=[mesh_out(m, m.id in seg) for m in rows],
-            next_cursor=str(rows[-1].id) if more else None,
+            next_cursor=str(after) if after is not None else None,
         )
 
 
@@ -172,7 +133,7 @@ def list_meshes(
 def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
     with db() as session:
         mesh = get_mesh(session, mesh_id)
-        return mesh_out(mesh, bool(_segmented_ids(session, [mesh_id])))
+        return mesh_out(mesh, bool(segmented_mesh_ids(session, [mesh_id])))
 
 
 @router.get(
@@ -183,11 +144,7 @@ def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
 )
 def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
-        mesh = session.scalars(
-            select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.data))
-        ).one_or_none()
-        if mesh is None:
-            get_mesh(session, mesh_id)  # raises the 404
+        mesh = get_mesh_file(session, mesh_id)
         filename = mesh.name.rsplit("/", 1)[-1]
         if not filename.lower().endswith("." + mesh.format):
             filename = f"{filename}.{mesh.format}"
@@ -201,14 +158,6 @@ def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
         )
 
 
-def _segmentation(session: Session, mesh_id: int) -> Segmentation:
-    get_mesh(session, mesh_id)
-    seg = session.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one_or_none()
-    if seg is None:
-        raise NotSegmentedError(mesh_id)
-    return seg
-
-
 @router.get(
     "/v1/meshes/{mesh_id}/segmentation",
     response_model=SegmentationOut,
@@ -217,21 +166,14 @@ def _segmentation(session: Session, mesh_id: int) -> Segmentation:
 )
 def segmentation(mesh_id: int, db: ReadSessionFactoryDep) -> SegmentationOut:
     with db() as session:
-        seg = _segmentation(session, mesh_id)
-        mesh = session.scalars(
-            select(Mesh).where(Mesh.id == mesh_id).options(undefer(Mesh.input_face_index))
-        ).one()
+        seg = get_segmentation(session, mesh_id)
         labels = np.asarray(seg.labels, dtype=np.int64)
-        input_labels = None
-        if mesh.input_face_index is not None and mesh.n_input_faces is not None:
-            per_input = np.full(mesh.n_input_faces, -1, dtype=np.int64)
-            per_input[np.asarray(mesh.input_face_index, dtype=np.int64)] = labels
-            input_labels = per_input.tolist()
+        per_input = input_face_labels(session, mesh_id, labels)
         return SegmentationOut(
             mesh_id=mesh_id,
             n_segments=int(labels.max()) + 1 if len(labels) else 0,
             labels=labels.tolist(),
-            input_labels=input_labels,
+            input_labels=per_input.tolist() if per_input is not None else None,
         )
 
 
@@ -243,11 +185,9 @@ def segmentation(mesh_id: int, db: ReadSessionFactoryDep) -> SegmentationOut:
 )
 def segments(mesh_id: int, db: ReadSessionFactoryDep) -> list[SegmentOut]:
     with db() as session:
-        seg = _segmentation(session, mesh_id)
+        seg = get_segmentation(session, mesh_id)
         counts = np.bincount(np.asarray(seg.labels, dtype=np.int64))
-        rows = session.scalars(
-            select(Segment).where(Segment.segmentation_id == seg.id).order_by(Segment.index)
-        )
+        rows = segment_rows(session, seg)
         return [
             SegmentOut(
                 id=s.id,
