@@ -245,34 +245,21 @@ def replace_category_results(
     )
 
     reference = seg.reference()
-    sigma_d = reference.sigma_d if np.isfinite(reference.sigma_d) else None
     cluster_rows = [Cluster(category_id=category_id, index=i) for i in range(clusters.n_clusters)]
     session.add_all(cluster_rows)
     row = 0
     for i, (mesh_id, mesh_seg) in enumerate(zip(mesh_ids, seg.meshes, strict=True)):
-        segments = []
-        for j, s in enumerate(mesh_seg.segments):
-            segments.append(
-                Segment(
-                    index=j,
-                    area=s.area,
-                    perimeter=s.perimeter,
-                    cut_cost=s.cut_cost,
-                    eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
-                    descriptor=np.asarray(s.descriptor, dtype=np.float64),
-                    cluster=cluster_rows[int(clusters.labels[row])],
-                )
-            )
-            row += 1
+        n = len(mesh_seg.segments)
+        labels = clusters.labels[row : row + n]
+        row += n
         session.add(
-            Segmentation(
-                mesh_id=mesh_id,
-                labels=np.asarray(mesh_seg.labels, dtype=np.int64),
-                params=seg_params,
-                segments=segments,
-                candidates=reference.mesh_arrays(i),
-                eta_r=reference.eta_r,
-                sigma_d=sigma_d,
+            _segmentation_row(
+                mesh_id,
+                mesh_seg,
+                [cluster_rows[int(c)] for c in labels],
+                reference.mesh_arrays(i),
+                reference,
+                seg_params,
             )
         )
     session.add(
@@ -291,6 +278,40 @@ def replace_category_results(
     )
     category.status = CategoryStatus.READY
     session.flush()
+
+
+def _segmentation_row(
+    mesh_id: int,
+    mesh_seg: MeshSegmentation,
+    clusters: Sequence[Cluster],
+    candidates: Mapping[str, np.ndarray],
+    reference: CategoryReference,
+    params: Mapping[str, Any],
+) -> Segmentation:
+    """A mesh's ``Segmentation`` row with its ``Segment`` rows (``clusters[j]`` the
+    cluster of segment ``j``). A NaN ``sigma_d`` (a category of one mesh) is stored as
+    NULL on every backend (SQLite cannot hold NaN)."""
+    segments = [
+        Segment(
+            index=j,
+            area=s.area,
+            perimeter=s.perimeter,
+            cut_cost=s.cut_cost,
+            eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
+            descriptor=np.asarray(s.descriptor, dtype=np.float64),
+            cluster=cluster,
+        )
+        for j, (s, cluster) in enumerate(zip(mesh_seg.segments, clusters, strict=True))
+    ]
+    return Segmentation(
+        mesh_id=mesh_id,
+        labels=np.asarray(mesh_seg.labels, dtype=np.int64),
+        params=dict(params),
+        segments=segments,
+        candidates=dict(candidates),
+        eta_r=reference.eta_r,
+        sigma_d=reference.sigma_d if np.isfinite(reference.sigma_d) else None,
+    )
 
 
 def write_mesh_segmentation(
@@ -320,39 +341,19 @@ def write_mesh_segmentation(
     if session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id)) is not None:
         log.info("mesh %d was segmented meanwhile; keeping that segmentation", mesh_id)
         return
-    clusters = dict(
-        session.execute(
-            select(Cluster.index, Cluster.id).where(Cluster.category_id == category_id)
-        ).all()
-    )
+    clusters = {
+        c.index: c
+        for c in session.scalars(select(Cluster).where(Cluster.category_id == category_id))
+    }
     missing = sorted({int(c) for c in predicted} - set(clusters))
     if missing:
         raise ValueError(
             f"category {category_id}: clusters {missing} vanished while mesh {mesh_id} was "
             "classified (the category was re-segmented); run the job again"
         )
-    segments = [
-        Segment(
-            index=j,
-            area=s.area,
-            perimeter=s.perimeter,
-            cut_cost=s.cut_cost,
-            eigenvalues=np.asarray(s.eigenvalues, dtype=np.float64),
-            descriptor=np.asarray(s.descriptor, dtype=np.float64),
-            cluster_id=clusters[int(predicted[j])],
-        )
-        for j, s in enumerate(mseg.segments)
-    ]
-    labels = np.asarray(mseg.labels, dtype=np.int64)
-    row = Segmentation(
-        mesh_id=mesh_id,
-        labels=labels,
-        params=params,
-        segments=segments,
-        candidates=candidates,
-        eta_r=reference.eta_r,
-        sigma_d=reference.sigma_d if np.isfinite(reference.sigma_d) else None,
-    )
+    cluster_of = [clusters[int(c)] for c in predicted]
+    row = _segmentation_row(mesh_id, mseg, cluster_of, candidates, reference, params)
+    labels = np.asarray(row.labels, dtype=np.int64)
     session.add(row)
     session.flush()
     # Original grasps added before the mesh was segmented get their segment (c1's face).
