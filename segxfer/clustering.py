@@ -109,6 +109,7 @@ import numpy as np
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
+from segxfer._validation import check_int_seed
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -777,8 +778,7 @@ def cluster_segments(
             raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
     if not isinstance(tol, numbers.Real) or not np.isfinite(tol) or tol < 0:
         raise ParameterError(f"tol must be a finite number >= 0, got {tol!r}")
-    if not _is_int(seed) or seed < 0:
-        raise ParameterError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = check_int_seed(seed)
 
     # Preprocessing, fitted on X.
     center = scale = pca_mean = pca_components = None

@@ -97,6 +97,7 @@ import scipy.sparse as sp
 from scipy.cluster.vq import kmeans2
 from scipy.sparse.csgraph import dijkstra
 
+from segxfer._validation import check_seed
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -637,10 +638,8 @@ def kmeans_centroid_baseline(
         or not 1 <= n_segments <= m
     ):
         raise ParameterError(f"n_segments must be an integer in 1..{m}, got {n_segments!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer | np.random.Generator):
-        raise ParameterError(f"seed must be an int or a numpy Generator, got {seed!r}")
+    rng = check_seed(seed)
     centroids = v[f].mean(axis=1)
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(int(seed))
     seed_kw = {"rng": rng} if _KMEANS_TAKES_RNG else {"seed": rng}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

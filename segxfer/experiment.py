@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from segxfer._validation import check_int_seed
 from segxfer.alignment import AlignmentParams
 from segxfer.errors import ParameterError
 from segxfer.grasp import GripperSpec
@@ -171,8 +172,7 @@ class ExperimentConfig:
 
         if self.fallback not in FALLBACKS:
             raise ParameterError(f"ExperimentConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
-        if not (isinstance(self.seed, int) and self.seed >= 0):
-            raise ParameterError(f"ExperimentConfig.seed must be a non-negative integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", check_int_seed(self.seed, "ExperimentConfig.seed"))
 
     def as_dict(self) -> dict:
         """JSON-friendly; ``jobs`` omitted (results do not depend on it)."""

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from segxfer._validation import check_seed
 from segxfer.errors import ParameterError
 from segxfer.grasp import Contact, Grasp, GraspError, GripperSpec
 from segxfer.jaws import close_jaws, lines_near
@@ -115,7 +116,7 @@ def replan_grasp(
     ReplanResult
     """
     params = params or ReplanParams()
-    rng = np.random.default_rng(seed)
+    rng = check_seed(seed)
     center, axis = np.asarray(grasp.center, dtype=np.float64), np.asarray(grasp.axis, dtype=np.float64)
     k = params.n_candidates
     near_c, near_a = lines_near(center, axis, params.radius, params.max_angle, k, rng)
@@ -129,13 +130,13 @@ def replan_grasp(
         on[np.asarray(segment_faces, dtype=np.int64)] = True
         keep[1:] &= on[np.maximum(jaws.faces[1:], 0)].all(axis=1)
     idx = np.flatnonzero(keep)
-    select_seed, check_seed = (int(x) for x in rng.integers(2**63 - 1, size=2))
+    select_seed, recheck_seed = (int(x) for x in rng.integers(2**63 - 1, size=2))
     r = robustness(mesh, centers[idx], axes[idx], gripper, robustness_params, seed=select_seed)
     best = int(np.argmax(r))  # ties keep the earliest: the original first
     # The maximum of many noisy estimates is biased upwards: judge the winner
     # against the original on fresh samples, and keep it only if it still wins.
     pick = [0] if best == 0 else [0, int(idx[best])]
-    fresh = robustness(mesh, centers[pick], axes[pick], gripper, robustness_params, seed=check_seed)
+    fresh = robustness(mesh, centers[pick], axes[pick], gripper, robustness_params, seed=recheck_seed)
     before = float(fresh[0])
     if best == 0 or fresh[1] <= before:
         return ReplanResult(grasp, before, before, len(idx) - 1)

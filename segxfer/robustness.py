@@ -61,6 +61,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
+from segxfer._validation import check_seed
 from segxfer.errors import ParameterError
 from segxfer.grasp import Grasp, GripperSpec
 from segxfer.jaws import close_jaws
@@ -221,14 +222,6 @@ def _lines(name: str, value: Any) -> np.ndarray:
     return a
 
 
-def _generator(seed: Any) -> np.random.Generator:
-    if isinstance(seed, np.random.Generator):
-        return seed
-    if isinstance(seed, bool) or not isinstance(seed, Integral) or seed < 0:
-        raise ParameterError(f"seed must be a non-negative integer or a Generator, got {seed!r}")
-    return np.random.default_rng(int(seed))
-
-
 def _params(params: Any) -> RobustnessParams:
     if params is None:
         return RobustnessParams()
@@ -277,7 +270,7 @@ def robustness(
     a = _lines("axes", axes)
     if len(c) != len(a):
         raise ParameterError(f"centers and axes differ in length: {len(c)} vs {len(a)}")
-    rng = _generator(seed)
+    rng = check_seed(seed)
     s = params.n_samples
     # One fixed draw layout, whatever the sigmas, so switching one perturbation off
     # leaves the others' samples unchanged.

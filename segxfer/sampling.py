@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from segxfer._validation import check_seed
 from segxfer.errors import ParameterError
 from segxfer.grasp import Grasp, GraspError, GripperSpec
 from segxfer.jaws import close_jaws, first_hits
@@ -280,9 +281,7 @@ def _check_inputs(
     params = SamplerParams() if params is None else params
     if not isinstance(params, SamplerParams):
         raise ParameterError(f"params must be a SamplerParams, got {type(params).__name__}")
-    if isinstance(seed, bool) or not isinstance(seed, Integral | np.random.Generator):
-        raise ParameterError(f"seed must be an int or a numpy Generator, got {seed!r}")
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(int(seed))
+    rng = check_seed(seed)
     m = len(mesh.faces)
     if faces is None:
         subset = np.arange(m, dtype=np.int64)

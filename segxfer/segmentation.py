@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from joblib import Parallel, delayed
 
+from segxfer._validation import check_int_seed
 from segxfer.candidates import Candidates, generate_candidates, union_d2
 from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError
@@ -303,7 +304,7 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
 
 def _mesh_seeds(seed: int, n: int) -> list[list[np.random.SeedSequence]]:
     """Per mesh ``i``, two seeds (candidates' D2, merged segments' D2) spawned from ``seed``."""
-    return [ms.spawn(2) for ms in np.random.SeedSequence(seed).spawn(n)]
+    return [ms.spawn(2) for ms in np.random.SeedSequence(check_int_seed(seed)).spawn(n)]
 
 
 def _labels_of_groups(base_labels: np.ndarray, groups: np.ndarray) -> np.ndarray:

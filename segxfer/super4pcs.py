@@ -67,6 +67,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
+from segxfer._validation import check_seed
 from segxfer.errors import ParameterError
 from segxfer.rigid import as_matrix, kabsch_batch, lcp_score
 
@@ -178,16 +179,6 @@ def _normals(name: str, N, n: int) -> np.ndarray:
     if not np.all(np.isfinite(norm)) or np.any(norm <= 0):
         raise ParameterError(f"{name} must be finite and non-zero")
     return N / norm[:, None]
-
-
-def _rng(rng) -> np.random.Generator:
-    if rng is None:
-        return np.random.default_rng(0)
-    if isinstance(rng, np.random.Generator):
-        return rng
-    if isinstance(rng, int | np.integer) and not isinstance(rng, bool):
-        return np.random.default_rng(int(rng))
-    raise ParameterError(f"rng must be a numpy.random.Generator, an int seed or None, got {rng!r}")
 
 
 # ------------------------------------------------------------------------- sampling
@@ -661,7 +652,7 @@ def super4pcs(
         original does (coarse: about the sample spacing).
     rng : numpy.random.Generator or int, optional
         Randomness of the sampling and base selection (a Generator, or an int
-        seed); None means seed 0. The result is a deterministic function of the
+        seed >= 0); None means seed 0. The result is a deterministic function of the
         inputs and the generator's state unless ``max_time`` cuts the search.
 
     Returns
@@ -720,7 +711,7 @@ def super4pcs(
         NP = _normals("normals_source", normals_source, len(P))
         NQ = _normals("normals_target", normals_target, len(Q))
     n_samples, max_bases, refine_iterations = int(n_samples), int(max_bases), int(refine_iterations)
-    rng = _rng(rng)
+    rng = check_seed(0 if rng is None else rng, "rng")
 
     # Samples, scales and tolerances.
     ip = _uniform_sample(P, n_samples, rng)

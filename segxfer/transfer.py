@@ -45,6 +45,7 @@ import numpy as np
 import trimesh
 from joblib import Parallel, delayed
 
+from segxfer._validation import check_int_seed
 from segxfer.alignment import Alignment, AlignmentParams, SegmentCloud, align_clouds, segment_cloud
 from segxfer.errors import ParameterError
 from segxfer.grasp import (
@@ -307,7 +308,7 @@ class GraspTransferer:
         self.gripper = gripper or GripperSpec()
         self.params = params or AlignmentParams()
         self.n_points = n_points
-        self.seed = seed
+        self.seed = check_int_seed(seed)
         self.contacts = contacts
         self._whole: dict[Hashable, trimesh.Trimesh] = {}
         self._clouds: dict[tuple, SegmentCloud] = {}

@@ -70,6 +70,7 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from segxfer._validation import check_int_seed, check_seed
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -1412,14 +1413,10 @@ def make_mesh(kind: str, rng: np.random.Generator | int, **overrides: Any) -> Sy
         Unknown kind, unknown parameter, value out of range, bad seed.
     """
     kind = _check_kind(kind)
-    if isinstance(rng, bool) or not isinstance(rng, (int, np.integer, np.random.Generator)):
-        raise ParameterError(f"rng must be a numpy.random.Generator or an int seed, got {rng!r}")
-    if not isinstance(rng, np.random.Generator):
-        if rng < 0:
-            raise ParameterError(f"seed must be non-negative, got {rng}")
+    generator = check_seed(rng, "rng")
+    if generator is not rng:
         overrides.setdefault("name", f"{kind}_{int(rng):03d}")
-        rng = np.random.default_rng(int(rng))
-    return CATEGORIES[kind](rng, **overrides)
+    return CATEGORIES[kind](generator, **overrides)
 
 
 def make_category(
@@ -1433,12 +1430,11 @@ def make_category(
     kind = _check_kind(kind)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ParameterError(f"n must be a non-negative integer, got {n!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ParameterError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = check_int_seed(seed)
     target_faces = _check_target_faces(target_faces)
     return [
         CATEGORIES[kind](
-            np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(i,))),
+            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i,))),
             target_faces=target_faces,
             name=f"{kind}_{i:03d}",
         )

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from segxfer._validation import check_int_seed
 from segxfer.alignment import AlignmentParams
 from segxfer.clustering import cluster_segments
 from segxfer.errors import ParameterError
@@ -346,7 +347,10 @@ def category_params(params: Mapping[str, Any] | None) -> CategoryParams:
     """
     params = dict(params or {})
     _known("", params, set(KNOWN_PARAMS))
-    seed = _integer("seed", params.get("seed", 0), 0)
+    try:
+        seed = check_int_seed(params.get("seed", 0))
+    except ParameterError as exc:
+        raise CategoryParamsError("seed", str(exc)) from None
     _check_numbers("", {"seed": seed})
     physical_size, scale = size_params(params)
     segmentation = _dataclass_params(
