@@ -97,7 +97,7 @@ import scipy.sparse as sp
 from scipy.cluster.vq import kmeans2
 from scipy.sparse.csgraph import dijkstra
 
-from segxfer._validation import check_seed
+from segxfer._validation import as_points, check_seed
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -168,11 +168,7 @@ def _check_weighting(weighting: str) -> None:
 
 
 def _as_vertices_faces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    v = np.asarray(vertices, dtype=np.float64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ParameterError(f"vertices must have shape (n, 3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ParameterError("vertices must be finite (found NaN or inf)")
+    v = as_points(vertices, "vertices")
     f = np.asarray(faces)
     if f.ndim != 2 or f.shape[1] != 3:
         raise ParameterError(f"faces must have shape (m, 3), got {f.shape}")

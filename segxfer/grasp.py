@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from segxfer._validation import as_points, frozen, vector3
 from segxfer.errors import ParameterError, SegxferError
 from segxfer.jaws import first_hits
 
@@ -214,18 +215,9 @@ class GripperSpec:
 # ------------------------------------------------------------------ array helpers
 
 
-def _frozen(array: np.ndarray) -> np.ndarray:
-    array.setflags(write=False)
-    return array
-
-
 def _mesh_arrays(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
     """Check and convert ``(n, 3) float64`` vertices and ``(m, 3) int64`` faces."""
-    v = np.asarray(vertices, dtype=np.float64)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ParameterError(f"vertices must have shape (n, 3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ParameterError("vertices must be finite (found NaN or inf)")
+    v = as_points(vertices, "vertices")
     f = np.asarray(faces)
     if f.ndim != 2 or f.shape[1] != 3:
         raise ParameterError(f"faces must have shape (m, 3), got {f.shape}")
@@ -254,24 +246,6 @@ def _face_ids(face_ids: Any, n_faces: int) -> np.ndarray:
     if ids.size and (ids.min() < 0 or ids.max() >= n_faces):
         raise ParameterError(f"face_ids must lie in 0..{n_faces - 1}")
     return ids
-
-
-def _points(name: str, points: Any, n: int) -> np.ndarray:
-    p = np.asarray(points, dtype=np.float64)
-    if p.shape != (n, 3):
-        raise ParameterError(f"{name} must have shape ({n}, 3), got {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ParameterError(f"{name} must be finite (found NaN or inf)")
-    return p
-
-
-def _vector3(name: str, value: Any) -> np.ndarray:
-    v = np.asarray(value, dtype=np.float64)
-    if v.shape != (3,):
-        raise ParameterError(f"{name} must have shape (3,), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ParameterError(f"{name} must be finite, got {v.tolist()}")
-    return v
 
 
 def _barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -335,7 +309,7 @@ def barycentric_of(
     """
     v, f = _mesh_arrays(vertices, faces)
     ids = _face_ids(face_ids, len(f))
-    p = _points("points", points, len(ids))
+    p = as_points(points, "points", n=len(ids))
     bary = _barycentric(v[f[ids]], p)
     bad = np.isnan(bary).any(axis=1)
     if np.any(bad):
@@ -370,7 +344,7 @@ def contacts_from_barycentric(
     """
     v, f = _mesh_arrays(vertices, faces)
     ids = _face_ids(face_ids, len(f))
-    b = _points("bary", bary, len(ids))
+    b = as_points(bary, "bary", n=len(ids))
     return np.einsum("nk,nkj->nj", b, v[f[ids]])
 
 
@@ -427,9 +401,9 @@ class Contact:
         if bary.shape != (3,) or not np.all(np.isfinite(bary)):
             raise GraspError("barycentric", f"must be 3 finite numbers, got {bary.tolist()}")
         _check_barycentric("barycentric", bary)
-        object.__setattr__(self, "point", _frozen(point))
+        object.__setattr__(self, "point", frozen(point))
         object.__setattr__(self, "face", int(face))
-        object.__setattr__(self, "barycentric", _frozen(bary))
+        object.__setattr__(self, "barycentric", frozen(bary))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Contact):
@@ -482,7 +456,7 @@ class Contact:
             tolerance from the triangle.
         """
         v, f = _mesh_arrays(vertices, faces)
-        p = _vector3("point", point)
+        p = vector3(point, "point")
         if isinstance(face, bool) or not isinstance(face, Integral):
             raise GraspError("face", f"must be an integer, got {face!r}")
         if not 0 <= face < len(f):
@@ -732,8 +706,8 @@ class Grasp:
         if not isinstance(mesh, trimesh.Trimesh):
             raise ParameterError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
         _check_gripper(gripper)
-        center = _vector3("center", center)
-        axis = _vector3("axis", axis)
+        center = vector3(center, "center")
+        axis = vector3(axis, "axis")
         norm = float(np.linalg.norm(axis))
         if abs(norm - 1.0) > AXIS_ATOL:
             raise GraspError("axis", f"must be a unit vector, has norm {norm!r}")
@@ -853,7 +827,7 @@ class Grasp:
             if np.linalg.norm(z) < _FALLBACK_NORM:
                 z = _orthogonal_part(np.array([0.0, 1.0, 0.0]), x)
         else:
-            a = _vector3("approach", approach)
+            a = vector3(approach, "approach")
             z = _orthogonal_part(a, x)
             if not np.linalg.norm(z) > 1e-6 * np.linalg.norm(a):
                 raise GraspError("approach", "is zero or parallel to the grasp axis")

@@ -80,6 +80,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from segxfer._validation import frozen
 from segxfer.errors import (
     MeshError,
     MeshFormatError,
@@ -146,9 +147,9 @@ class Mesh:
     _input_to_kept: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        vertices = _frozen(np.array(self.vertices, dtype=np.float64).reshape(-1, 3))
-        faces = _frozen(np.array(self.faces, dtype=np.int64).reshape(-1, 3))
-        index = _frozen(np.array(self.input_face_index, dtype=np.int64).reshape(-1))
+        vertices = frozen(np.array(self.vertices, dtype=np.float64).reshape(-1, 3))
+        faces = frozen(np.array(self.faces, dtype=np.int64).reshape(-1, 3))
+        index = frozen(np.array(self.input_face_index, dtype=np.int64).reshape(-1))
         if len(index) != len(faces):
             raise MeshError(
                 self.source,
@@ -182,7 +183,7 @@ class Mesh:
                 )
             if len(mapping) and (mapping.min() < 0 or mapping.max() >= len(faces)):
                 raise MeshError(self.source, f"_input_to_kept is outside 0..{len(faces) - 1}")
-        object.__setattr__(self, "_input_to_kept", _frozen(mapping))
+        object.__setattr__(self, "_input_to_kept", frozen(mapping))
 
     def __repr__(self) -> str:
         return (
@@ -196,7 +197,7 @@ class Mesh:
     @cached_property
     def face_areas(self) -> np.ndarray:
         """(m,) float64: area of each face."""
-        return _frozen(_triangle_areas(self.vertices, self.faces))
+        return frozen(_triangle_areas(self.vertices, self.faces))
 
     @cached_property
     def area(self) -> float:
@@ -207,19 +208,19 @@ class Mesh:
     def face_normals(self) -> np.ndarray:
         """(m, 3) float64: unit normal of each face (right-hand rule on its vertex order)."""
         cross = _triangle_cross(self.vertices, self.faces)
-        return _frozen(cross / np.linalg.norm(cross, axis=1, keepdims=True))
+        return frozen(cross / np.linalg.norm(cross, axis=1, keepdims=True))
 
     @cached_property
     def face_centroids(self) -> np.ndarray:
         """(m, 3) float64: mean of each face's three vertices."""
-        return _frozen(self.vertices[self.faces].mean(axis=1))
+        return frozen(self.vertices[self.faces].mean(axis=1))
 
     # ------------------------------------------------------------------ topology
 
     @cached_property
     def _adjacency(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         pairs, edges, unshared = _manifold_face_adjacency(self.faces, len(self.vertices))
-        return _frozen(pairs), _frozen(edges), _frozen(unshared)
+        return frozen(pairs), frozen(edges), frozen(unshared)
 
     @property
     def face_adjacency(self) -> np.ndarray:
@@ -695,12 +696,6 @@ def _as_face_array(faces: object, label: str) -> np.ndarray:
     if array.dtype.kind == "f" and np.all(np.isfinite(array)) and np.all(array == np.round(array)):
         return array.astype(np.int64)
     raise MeshFormatError(label, f"faces must hold integer vertex indices, got dtype {array.dtype}")
-
-
-def _frozen(array: np.ndarray) -> np.ndarray:
-    """Mark ``array`` read-only and return it."""
-    array.setflags(write=False)
-    return array
 
 
 # =========================================================================== geometry

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from segxfer._validation import as_points
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -30,14 +31,6 @@ __all__ = [
     "random_rotation",
     "rotation_angle",
 ]
-
-
-def _points(name: str, X, ndim: int = 2) -> np.ndarray:
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != ndim or X.shape[-1] != 3:
-        want = "(n, 3)" if ndim == 2 else "(b, k, 3)"
-        raise ParameterError(f"{name} must have shape {want}, got {X.shape}")
-    return X
 
 
 def _rotation(name: str, R) -> np.ndarray:
@@ -86,8 +79,8 @@ def kabsch_batch(
     Degenerate sets (fewer than three non-collinear points) have no unique
     rotation; a proper rotation is still returned, the one the SVD picks.
     """
-    P = _points("P", P, ndim=3)
-    Q = _points("Q", Q, ndim=3)
+    P = as_points(P, "P", batch=True, finite=False)
+    Q = as_points(Q, "Q", batch=True, finite=False)
     if P.shape != Q.shape:
         raise ParameterError(f"P and Q must have the same shape, got {P.shape} and {Q.shape}")
     b, k, _ = P.shape
@@ -144,8 +137,8 @@ def kabsch(
     t : (3,) float64
         Translation, with ``Q ≈ P @ R.T + t``.
     """
-    P = _points("P", P)
-    Q = _points("Q", Q)
+    P = as_points(P, "P", finite=False)
+    Q = as_points(Q, "Q", finite=False)
     if P.shape != Q.shape:
         raise ParameterError(f"P and Q must have the same shape, got {P.shape} and {Q.shape}")
     if weights is not None:
@@ -175,7 +168,7 @@ def apply(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
     """
     R = _rotation("R", R)
     t = _translation("t", t)
-    X = _points("X", X)
+    X = as_points(X, "X", finite=False)
     return np.matmul(X, np.swapaxes(R, -1, -2)) + t[..., None, :]
 
 
@@ -284,7 +277,7 @@ def lcp_score(X_transformed: np.ndarray, tree_Q: cKDTree, delta: float) -> tuple
     trimmed_rms : float
         RMS of those inlier distances; ``inf`` when there is no inlier.
     """
-    X = _points("X_transformed", X_transformed)
+    X = as_points(X_transformed, "X_transformed", finite=False)
     if len(X) == 0:
         raise ParameterError("lcp_score needs at least one point")
     if not (np.isfinite(delta) and delta > 0):

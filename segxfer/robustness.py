@@ -61,7 +61,7 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from segxfer._validation import check_seed
+from segxfer._validation import as_points, check_seed
 from segxfer.errors import ParameterError
 from segxfer.grasp import Grasp, GripperSpec
 from segxfer.jaws import close_jaws
@@ -211,17 +211,6 @@ class RobustnessParams:
 # -------------------------------------------------------------------- robustness
 
 
-def _lines(name: str, value: Any) -> np.ndarray:
-    a = np.asarray(value, dtype=np.float64)
-    if a.ndim == 1 and a.shape == (3,):
-        a = a[None]
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ParameterError(f"{name} must have shape (n, 3), got {a.shape}")
-    if not np.isfinite(a).all():
-        raise ParameterError(f"{name} must be finite (found NaN or inf)")
-    return a
-
-
 def _params(params: Any) -> RobustnessParams:
     if params is None:
         return RobustnessParams()
@@ -266,8 +255,8 @@ def robustness(
     params = _params(params)
     if not isinstance(gripper, GripperSpec):
         raise ParameterError(f"gripper must be a GripperSpec, got {type(gripper).__name__}")
-    c = _lines("centers", centers)
-    a = _lines("axes", axes)
+    c = as_points(centers, "centers", single=True)
+    a = as_points(axes, "axes", single=True)
     if len(c) != len(a):
         raise ParameterError(f"centers and axes differ in length: {len(c)} vs {len(a)}")
     rng = check_seed(seed)

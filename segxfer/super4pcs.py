@@ -67,7 +67,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
-from segxfer._validation import check_seed
+from segxfer._validation import as_points, check_seed
 from segxfer.errors import ParameterError
 from segxfer.rigid import as_matrix, kabsch_batch, lcp_score
 
@@ -161,20 +161,14 @@ class Super4PCSResult:
 
 
 def _cloud(name: str, X) -> np.ndarray:
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ParameterError(f"{name} must have shape (n, 3), got {X.shape}")
+    X = as_points(X, name)
     if len(X) < 4:
         raise ParameterError(f"{name} needs at least 4 points, got {len(X)}")
-    if not np.all(np.isfinite(X)):
-        raise ParameterError(f"{name} has non-finite coordinates")
     return X
 
 
 def _normals(name: str, N, n: int) -> np.ndarray:
-    N = np.asarray(N, dtype=np.float64)
-    if N.shape != (n, 3):
-        raise ParameterError(f"{name} must have shape ({n}, 3), got {N.shape}")
+    N = as_points(N, name, n=n, finite=False)
     norm = np.linalg.norm(N, axis=1)
     if not np.all(np.isfinite(norm)) or np.any(norm <= 0):
         raise ParameterError(f"{name} must be finite and non-zero")

@@ -70,7 +70,7 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from segxfer._validation import check_int_seed, check_seed
+from segxfer._validation import check_int_seed, check_seed, frozen
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -138,11 +138,9 @@ class SyntheticMesh:
             raise ParameterError(f"{self.name}: faces must be (m, 3), got {faces.shape}")
         if labels.shape != (len(faces),):
             raise ParameterError(f"{self.name}: labels must be ({len(faces)},), got {labels.shape}")
-        for array in (vertices, faces, labels):
-            array.flags.writeable = False
-        object.__setattr__(self, "vertices", vertices)
-        object.__setattr__(self, "faces", faces)
-        object.__setattr__(self, "labels", labels)
+        object.__setattr__(self, "vertices", frozen(vertices))
+        object.__setattr__(self, "faces", frozen(faces))
+        object.__setattr__(self, "labels", frozen(labels))
         object.__setattr__(self, "part_types", tuple(str(t) for t in self.part_types))
         object.__setattr__(self, "params", dict(self.params))
 
