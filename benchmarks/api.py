@@ -445,7 +445,7 @@ def _run_seconds(job: dict) -> float | None:
 def bench_propagation(client, mesh_id: int) -> dict:
     """Sample one grasp offline on the mesh (metres, as stored), add it, time its job."""
     from segxfer.grasp import GripperSpec
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
     from segxfer.sampling import SamplerParams, sample_antipodal_grasps
 
     mesh = client.get(f"/v1/meshes/{mesh_id}").json()

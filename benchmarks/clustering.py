@@ -203,7 +203,7 @@ def markdown_grid(rows: list, kinds, default_key) -> str:
 def psb_sizes(root, categories, jobs: int, seed: int) -> str:
     from segxfer.clustering import cluster_segments, segment_vectors
     from segxfer.datasets.psb import list_models
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
     from segxfer.segmentation import segment_category
 
     lines = ["| PSB category | meshes | segments/mesh | g | cluster sizes | seconds |", "|---|---|---|---|---|---|"]

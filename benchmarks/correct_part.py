@@ -55,7 +55,7 @@ def synthetic_category(kind: str, n: int, seed: int) -> tuple[CategoryInput, dic
 def psb_cups(root) -> tuple[CategoryInput, dict[str, np.ndarray], list[str]]:
     """PSB cups with handle/body per face from the human segmentations, and the left-out ids."""
     from segxfer.datasets.psb import list_models, load_human_segmentations
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
 
     names, vertices, faces, truth, left_out = [], [], [], {}, []
     for model in list_models(root, "cup"):

@@ -83,7 +83,7 @@ SYMMETRY_LCP_TOL = 0.02
 NEAR_MISS_DEG = 10.0
 #: Source files whose content decides the cached segmentation.
 _SEGMENTATION_SOURCES = ("segmentation.py", "candidates.py", "selection.py", "d2.py",
-                         "hierarchical.py", "fuzzy_cuts.py", "dual_graph.py", "mesh.py")
+                         "hierarchical.py", "fuzzy_cuts.py", "dual_graph.py", "mesh.py", "io.py")
 
 
 # ------------------------------------------------------------------------ segments
@@ -124,7 +124,7 @@ def load_category(root: Path, category: str, seed: int, jobs: int, cache_dir: Pa
                   want_human: bool) -> CategoryData:
     """Load a category's meshes and segment them with segxfer (or read the cached labels)."""
     from segxfer.datasets.psb import list_models, load_human_segmentations
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
     from segxfer.segmentation import SegmentationParams, segment_category
 
     models = list_models(root, category)

@@ -46,7 +46,7 @@ def run_one(root: Path, category: str, variant: str, jobs: int, seed: int) -> di
 
     from segxfer.datasets.psb import list_models, load_human_segmentations
     from segxfer.evaluate import mean_scores, score_against_references
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
     from segxfer.segmentation import SegmentationParams, mesh_candidates, segment_category
 
     models = list_models(root, category)

@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> None:
     import httpx
 
     from segxfer.datasets.psb import find_psb_root, list_models
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
 
     root = find_psb_root(args.psb)
     if root is None:

@@ -29,7 +29,8 @@ from rich.table import Table
 
 from segxfer import __version__
 from segxfer.errors import SegxferError
-from segxfer.mesh import SUPPORTED_FILE_TYPES, Mesh, load_mesh
+from segxfer.io import SUPPORTED_FILE_TYPES, load_mesh
+from segxfer.mesh import Mesh
 from segxfer.segfile import write_seg
 from segxfer.segmentation import CategorySegmentation, SegmentationParams, segment_category
 

@@ -10,7 +10,7 @@ One difference, for speed: on a watertight mesh, whether a jaw *starts inside*
 the object (the object is wider than the gripper there) is read from the
 orientation of the face its ray meets first, near or far — with outward normals
 a ray leaving the solid meets a back face — instead of a point-in-solid query.
-That needs consistently outward-wound faces, which :func:`segxfer.mesh.load_mesh`
+That needs consistently outward-wound faces, which :func:`segxfer.io.load_mesh`
 and the synthetic meshes guarantee. On open meshes the check is skipped, as in
 :meth:`~segxfer.grasp.Grasp.from_center_axis`.
 """

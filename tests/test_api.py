@@ -381,7 +381,7 @@ def _sampled_line(api: TestClient, mesh_id: int) -> tuple[list[float], list[floa
     import trimesh as tm
 
     from segxfer.grasp import GripperSpec
-    from segxfer.mesh import load_mesh
+    from segxfer.io import load_mesh
     from segxfer.sampling import sample_antipodal_grasps
 
     mesh = api.get(f"/v1/meshes/{mesh_id}").json()

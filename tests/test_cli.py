@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from segxfer.cli import app
 from segxfer.datasets.synthetic import make_category
-from segxfer.mesh import load_mesh
+from segxfer.io import load_mesh
 from segxfer.segfile import read_seg
 from segxfer.segmentation import SegmentationParams, segment_category
 

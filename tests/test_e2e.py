@@ -45,7 +45,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.grasp import GraspError, GripperSpec
-from segxfer.mesh import load_mesh
+from segxfer.io import load_mesh
 from segxfer.sampling import sample_antipodal_grasps
 from segxferd.service import make_worker
 from segxferd.settings import Settings

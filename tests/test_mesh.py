@@ -1,4 +1,5 @@
-"""Tests of segxfer.mesh on tiny hand-built meshes whose answers are known."""
+"""Tests of segxfer.io (the file readers) and segxfer.mesh (validation, topology) on tiny
+hand-built meshes whose answers are known."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from segxfer.errors import (
     MeshTopologyError,
     ParameterError,
 )
-from segxfer.mesh import SUPPORTED_FILE_TYPES, Mesh, load_mesh, mesh_from_arrays
+from segxfer.io import SUPPORTED_FILE_TYPES, load_mesh
+from segxfer.mesh import Mesh, mesh_from_arrays
 
 # ---------------------------------------------------------------------------- fixtures
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 from fastapi import UploadFile
 
-from segxfer.mesh import SUPPORTED_FILE_TYPES
+from segxfer.io import SUPPORTED_FILE_TYPES
 from segxferd.errors import (
     EmptyUploadError,
     InvalidArchiveError,

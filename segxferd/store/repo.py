@@ -16,7 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, undefer
 
-from segxfer.mesh import load_mesh
+from segxfer.io import load_mesh
 from segxfer.scale import oriented_extents
 from segxfer.selection import CategoryReference
 from segxferd.errors import (
@@ -143,7 +143,7 @@ def _find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:
 def add_mesh(session: Session, category: Category, name: str, data: bytes, file_type: str) -> Mesh:
     """Validate a mesh file and store it in ``category``; idempotent per content.
 
-    The bytes are parsed and validated with :func:`segxfer.mesh.load_mesh` first; a
+    The bytes are parsed and validated with :func:`segxfer.io.load_mesh` first; a
     :class:`segxfer.errors.MeshError` propagates unchanged and nothing is added. The
     mesh is content-addressed by the sha256 of ``data``: uploading the same bytes to
     the same category again returns the existing row (also when a concurrent upload
