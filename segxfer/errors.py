@@ -6,6 +6,16 @@ so a user segmenting a folder of meshes can tell which file failed and why.
 
 from __future__ import annotations
 
+__all__ = [
+    "MeshError",
+    "MeshFormatError",
+    "MeshGeometryError",
+    "MeshTopologyError",
+    "ParameterError",
+    "SegFileError",
+    "SegxferError",
+]
+
 
 class SegxferError(Exception):
     """Base class of every error segxfer raises on purpose."""
