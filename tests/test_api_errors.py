@@ -4,6 +4,8 @@ a library or database error no route converted) as a 500, never as a 4xx."""
 
 from __future__ import annotations
 
+import logging
+import re
 from collections.abc import Iterator
 
 import pytest
@@ -74,7 +76,8 @@ def _concrete(cls: type) -> set[type]:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory: pytest.TempPathFactory) -> FastAPI:
     """The real app (its middleware and handlers) with routes that raise on demand."""
-    app = create_app(make_settings(tmp_path_factory.mktemp("errors")), migrate=False)
+    settings = make_settings(tmp_path_factory.mktemp("errors"), max_upload_bytes=1000)
+    app = create_app(settings, migrate=False)
 
     @app.get("/raise/{index}")
     def raise_case(index: int) -> None:
@@ -142,3 +145,54 @@ def test_an_unconverted_error_is_500_not_4xx(client: TestClient, name: str) -> N
     body = resp.json()
     assert body["type"] == "https://segxfer.dev/problems/internal"
     assert "robustness" not in body["detail"]
+
+
+# --------------------------------------------------------------------------- request ids
+
+
+def _crash_records(caplog: pytest.LogCaptureFixture) -> list[logging.LogRecord]:
+    return [r for r in caplog.records if r.name == "segxferd.api.problems"]
+
+
+def test_an_unexpected_key_error_is_a_500_logged_with_the_request_id(
+    client: TestClient, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.ERROR, logger="segxferd.api.problems")
+    resp = client.get("/raise-other/KeyError", headers={"X-Request-ID": "req-42.a:b_c"})
+    assert resp.status_code == 500 and resp.headers["content-type"].startswith(PROBLEM)
+    body = resp.json()
+    assert body["type"] == "https://segxfer.dev/problems/internal"
+    assert body["request_id"] == "req-42.a:b_c"
+    assert resp.headers.get_list("X-Request-ID") == ["req-42.a:b_c"]
+    assert "robustness" not in resp.text  # the key is in the log, not in the answer
+    (record,) = _crash_records(caplog)
+    assert record.levelno == logging.ERROR and record.request_id == "req-42.a:b_c"
+    assert "req-42.a:b_c" in record.getMessage() and "/raise-other/KeyError" in record.getMessage()
+    assert record.exc_info is not None and record.exc_info[0] is KeyError
+
+
+@pytest.mark.parametrize(
+    "incoming", [None, "", "has space", "x" * 129, "line\u2028break", "a\tb", 'quote"d']
+)
+def test_a_missing_or_unsafe_request_id_is_replaced(
+    client: TestClient, caplog: pytest.LogCaptureFixture, incoming: str | None
+) -> None:
+    caplog.set_level(logging.ERROR, logger="segxferd.api.problems")
+    headers = {} if incoming is None else {"X-Request-ID": incoming.encode("utf-8")}
+    resp = client.get("/raise-other/KeyError", headers=headers)
+    rid = resp.json()["request_id"]
+    assert re.fullmatch("[0-9a-f]{32}", rid) and resp.headers["X-Request-ID"] == rid
+    assert [r.request_id for r in _crash_records(caplog)] == [rid]
+
+
+def test_every_response_carries_a_request_id(client: TestClient) -> None:
+    ok = client.get("/healthz", headers={"X-Request-ID": "abc"})
+    assert ok.status_code == 200 and ok.headers.get_list("X-Request-ID") == ["abc"]
+    missing = client.get("/raise/0")  # a service error: no request_id member, but the header
+    assert missing.status_code == 404 and "request_id" not in missing.json()
+    assert re.fullmatch("[0-9a-f]{32}", missing.headers["X-Request-ID"])
+    assert client.get("/nowhere").headers["X-Request-ID"]
+    too_big = client.post("/v1/categories", content=b"x" * 1001)  # the body limit's 413
+    assert too_big.status_code == 413 and too_big.headers["X-Request-ID"]
+    ids = {client.get("/healthz").headers["X-Request-ID"] for _ in range(3)}
+    assert len(ids) == 3

@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from segxfer import __version__
 from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.problems import install_problem_handlers
+from segxferd.api.request_id import RequestIdMiddleware
 from segxferd.api.routes import categories, grasps, health, jobs, labels, meshes
 from segxferd.settings import Settings
 from segxferd.store.db import make_engine, make_read_sessionmaker, make_sessionmaker, upgrade
@@ -121,6 +122,7 @@ def create_app(
     app.state.factory = factory
     app.state.read_factory = make_read_sessionmaker(engine)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
     install_problem_handlers(app)
     for module in (health, categories, meshes, grasps, labels, jobs):
         app.include_router(module.router)

@@ -4,7 +4,8 @@ A body is ``{"type", "title", "status", "detail", "instance"}`` plus extension m
 where they help (``errors`` for request validation, ``file`` for a rejected upload).
 A route or the store raises a :class:`segxferd.errors.ServiceError`; one handler here
 answers every one with its status and type, so a route never formats an error itself.
-Anything else that escapes a route is a bug: ``500``, logged.
+Anything else that escapes a route is a bug: ``500``, logged with the request id
+(:mod:`segxferd.api.request_id`), which the body names as ``request_id``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from segxferd.api.request_id import HEADER as REQUEST_ID_HEADER
+from segxferd.api.request_id import request_id
 from segxferd.errors import ServiceError
 
 __all__ = ["PROBLEM_TYPE_BASE", "install_problem_handlers", "problem_response"]
@@ -99,5 +102,20 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem_response(500, "internal", "internal server error", request.url.path)
+        rid = request_id(request.scope)
+        log.error(
+            "unhandled error on %s %s (request %s)",
+            request.method,
+            request.url.path,
+            rid,
+            exc_info=exc,
+            extra={"request_id": rid},
+        )
+        return problem_response(
+            500,
+            "internal",
+            "internal server error",
+            request.url.path,
+            headers={REQUEST_ID_HEADER: rid},
+            request_id=rid,
+        )
