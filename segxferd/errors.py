@@ -63,6 +63,13 @@ class ServiceError(Exception):
     status: ClassVar[int] = 500
     slug: ClassVar[str] = "internal"
 
+    def __init_subclass__(cls, *, status: int = 0, slug: str = "", **kwargs: Any) -> None:
+        """``class TooLargeError(Invalid, status=413, slug="too-large")``: a subclass
+        names what differs from its parent."""
+        super().__init_subclass__(**kwargs)
+        cls.status = status or cls.status
+        cls.slug = slug or cls.slug
+
     def __init__(self, detail: str, **extensions: Any) -> None:
         super().__init__(detail)
         self.detail = detail
@@ -72,32 +79,20 @@ class ServiceError(Exception):
 # --------------------------------------------------------------------------- families
 
 
-class NotFound(ServiceError):
+class NotFound(ServiceError, status=404, slug="not-found"):
     """Something the request names does not exist (404)."""
 
-    status = 404
-    slug = "not-found"
 
-
-class Conflict(ServiceError):
+class Conflict(ServiceError, status=409, slug="conflict"):
     """The request conflicts with the stored state (409): retry after it changes."""
 
-    status = 409
-    slug = "conflict"
 
-
-class Invalid(ServiceError):
+class Invalid(ServiceError, status=422, slug="invalid"):
     """The request itself is wrong (422 unless a subclass says otherwise)."""
 
-    status = 422
-    slug = "invalid"
 
-
-class Unavailable(ServiceError):
+class Unavailable(ServiceError, status=503, slug="unavailable"):
     """The service cannot answer now (503): retry later."""
-
-    status = 503
-    slug = "unavailable"
 
 
 # --------------------------------------------------------------------------- 404
@@ -108,38 +103,38 @@ class _RowNotFound(NotFound):
 
     noun: ClassVar[str]
 
+    def __init_subclass__(cls, *, noun: str = "", **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.noun = noun or getattr(cls, "noun", "")
+        if not cls.noun:
+            raise TypeError(f"{cls.__name__}: noun must name the missing row, got none")
+
     def __init__(self, row_id: int) -> None:
         setattr(self, f"{self.noun}_id", row_id)
         super().__init__(f"{self.noun} {row_id} not found")
 
 
-class CategoryNotFoundError(_RowNotFound):
-    noun = "category"
+class CategoryNotFoundError(_RowNotFound, noun="category"):
     category_id: int
 
 
-class MeshNotFoundError(_RowNotFound):
-    noun = "mesh"
+class MeshNotFoundError(_RowNotFound, noun="mesh"):
     mesh_id: int
 
 
-class GraspNotFoundError(_RowNotFound):
-    noun = "grasp"
+class GraspNotFoundError(_RowNotFound, noun="grasp"):
     grasp_id: int
 
 
-class ClusterNotFoundError(_RowNotFound):
-    noun = "cluster"
+class ClusterNotFoundError(_RowNotFound, noun="cluster"):
     cluster_id: int
 
 
-class LabelNotFoundError(_RowNotFound):
-    noun = "label"
+class LabelNotFoundError(_RowNotFound, noun="label"):
     label_id: int
 
 
-class JobNotFoundError(_RowNotFound):
-    noun = "job"
+class JobNotFoundError(_RowNotFound, noun="job"):
     job_id: int
 
 
@@ -167,15 +162,13 @@ class CategoryExistsError(Conflict):
         super().__init__(f"a category named {name!r} already exists", field="name")
 
 
-class CategoryNotReadyError(Conflict):
+class CategoryNotReadyError(Conflict, slug="not-ready"):
     """The category is not ``ready`` (segmented and clustered) for what was asked.
 
     ``category_status`` is its status; a job that meets one while the category is
     ``pending`` or ``processing`` is retried later (``retryable``), one on a ``failed``
     category fails for good.
     """
-
-    slug = "not-ready"
 
     def __init__(self, detail: str, category_status: str, **extensions: Any) -> None:
         self.category_status = category_status
@@ -187,36 +180,28 @@ class CategoryNotReadyError(Conflict):
         return self.category_status != "failed"
 
 
-class ReferenceMismatchError(Conflict):
+class ReferenceMismatchError(Conflict, slug="reference-mismatch"):
     """A category's stored segmentations disagree on ``eta_r``/``sigma_d`` (or lack them)."""
 
-    slug = "reference-mismatch"
 
-
-class NotSegmentedError(Conflict):
+class NotSegmentedError(Conflict, slug="not-segmented"):
     """The mesh has no segmentation yet (its category's job has not written one)."""
-
-    slug = "not-segmented"
 
     def __init__(self, mesh_id: int) -> None:
         self.mesh_id = mesh_id
         super().__init__(f"mesh {mesh_id} is not segmented yet (see its category's jobs)")
 
 
-class JobFinishedError(Conflict):
+class JobFinishedError(Conflict, slug="job-finished"):
     """A job that already finished cannot be cancelled."""
-
-    slug = "job-finished"
 
     def __init__(self, job_id: int, status: str) -> None:
         self.job_id = job_id
         super().__init__(f"job {job_id} already {status}; nothing to cancel")
 
 
-class PropagatedLabelError(Conflict):
+class PropagatedLabelError(Conflict, slug="propagated-label"):
     """A propagated label copy cannot be removed by itself: remove its origin."""
-
-    slug = "propagated-label"
 
     def __init__(self, label_id: int, origin_label_id: int) -> None:
         self.label_id = label_id
@@ -230,21 +215,16 @@ class PropagatedLabelError(Conflict):
 # --------------------------------------------------------------------------- 4xx input
 
 
-class CursorError(Invalid):
+class CursorError(Invalid, status=400, slug="invalid-cursor"):
     """A pagination cursor that this service did not produce (or for another list)."""
 
-    status = 400
-    slug = "invalid-cursor"
 
-
-class CategoryParamsError(Invalid):
+class CategoryParamsError(Invalid, slug="invalid-params"):
     """A category parameter is invalid; ``field`` names it (``"transfer.repair"``).
 
     A job that meets one fails for good (retrying cannot fix the category's params).
     The body's ``field`` member is the request's path to it, ``"params.transfer.repair"``.
     """
-
-    slug = "invalid-params"
 
     def __init__(self, field: str, reason: str) -> None:
         self.field = field
@@ -252,7 +232,7 @@ class CategoryParamsError(Invalid):
         super().__init__(f"params.{field}: {reason}", field=f"params.{field}")
 
 
-class GraspInputError(Invalid):
+class GraspInputError(Invalid, slug="invalid-grasp"):
     """A grasp spec is invalid; the body names ``index``, ``field`` and ``reason``.
 
     Attributes
@@ -267,8 +247,6 @@ class GraspInputError(Invalid):
         What is wrong, in words a user can act on.
     """
 
-    slug = "invalid-grasp"
-
     def __init__(self, field: str, reason: str, index: int | None = None) -> None:
         self.index = index
         self.field = field
@@ -281,17 +259,13 @@ class GraspInputError(Invalid):
         return GraspInputError(self.field, self.reason, index)
 
 
-class LabelError(Invalid):
+class LabelError(Invalid, slug="invalid-label"):
     """A label request that cannot be carried out (a bad name, kind or target); the
     message says why."""
 
-    slug = "invalid-label"
 
-
-class TransferredGraspError(Invalid):
+class TransferredGraspError(Invalid, slug="transferred-grasp"):
     """Only an original grasp is (re-)transferred, not one transferred from it."""
-
-    slug = "transferred-grasp"
 
     def __init__(self, grasp_id: int, parent_id: int, root_id: int) -> None:
         self.grasp_id = grasp_id
@@ -306,63 +280,40 @@ class TransferredGraspError(Invalid):
 # the body's ``file`` member names the file where there is one.
 
 
-class InvalidMeshError(Invalid):
+class InvalidMeshError(Invalid, slug="invalid-mesh"):
     """A file that is not a valid mesh (from :class:`segxfer.errors.MeshError`)."""
 
-    slug = "invalid-mesh"
 
-
-class InvalidArchiveError(Invalid):
+class InvalidArchiveError(Invalid, slug="invalid-archive"):
     """A zip that cannot be read or unpacked."""
 
-    slug = "invalid-archive"
 
-
-class EmptyUploadError(Invalid):
+class EmptyUploadError(Invalid, slug="empty-upload"):
     """An upload with no mesh file in it."""
 
-    slug = "empty-upload"
 
-
-class UnsafeArchiveError(Invalid):
+class UnsafeArchiveError(Invalid, status=400, slug="unsafe-archive"):
     """A zip member whose path could leave the archive (absolute, ``..``, non-POSIX)."""
 
-    status = 400
-    slug = "unsafe-archive"
 
-
-class TooLargeError(Invalid):
+class TooLargeError(Invalid, status=413, slug="too-large"):
     """A file (or the request body) over its byte limit."""
 
-    status = 413
-    slug = "too-large"
 
-
-class TooManyFilesError(Invalid):
+class TooManyFilesError(Invalid, status=413, slug="too-many-files"):
     """More mesh files in one upload than ``SEGXFER_MAX_FILES``."""
 
-    status = 413
-    slug = "too-many-files"
 
-
-class TooManyFacesError(Invalid):
+class TooManyFacesError(Invalid, status=413, slug="too-many-faces"):
     """A mesh with more faces than ``SEGXFER_MAX_FACES``."""
 
-    status = 413
-    slug = "too-many-faces"
 
-
-class UnsupportedFileTypeError(Invalid):
+class UnsupportedFileTypeError(Invalid, status=415, slug="unsupported-file-type"):
     """A file that is neither a supported mesh format nor a zip."""
-
-    status = 415
-    slug = "unsupported-file-type"
 
 
 # --------------------------------------------------------------------------- 503
 
 
-class DatabaseNotReadyError(Unavailable):
+class DatabaseNotReadyError(Unavailable, slug="not-ready"):
     """The database is unreachable or its schema is not at the migrations' head."""
-
-    slug = "not-ready"
