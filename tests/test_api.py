@@ -392,6 +392,18 @@ def _sampled_line(api: TestClient, mesh_id: int) -> tuple[list[float], list[floa
     return center.tolist(), axis.tolist(), float(width)
 
 
+def test_a_bad_label_on_new_grasps_is_a_422(api: TestClient) -> None:
+    """The store's LabelError (once a ValueError no handler took: a 500) names the reason."""
+    cat = _category(api)
+    m0 = api.post(f"/v1/categories/{cat}/meshes", files=_files(mug_off(1))).json()["meshes"][0]
+    center, axis, _ = _sampled_line(api, m0["id"])
+    body = {"grasps": [{"center": center, "axis": axis}], "propagate": False, "labels": ["po\nur"]}
+    problem = _problem(api.post(f"/v1/meshes/{m0['id']}/grasps", json=body), 422)
+    assert problem["type"].endswith("/invalid-label") and "U+000A" in problem["detail"]
+    with api.app.state.factory() as s:
+        assert s.scalar(select(func.count(Grasp.id))) == 0  # the grasp went with it
+
+
 def test_grasps_add_validate_query_page_and_label(api: TestClient) -> None:
     cat = _category(api, params={"seed": 0, "robustness": {"n_samples": 10}})
     meshes = api.post(f"/v1/categories/{cat}/meshes", files=_files(mug_off(3))).json()["meshes"]
