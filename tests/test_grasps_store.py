@@ -15,9 +15,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from segxfer.datasets.synthetic import make_category
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.grasp import GripperSpec
+from segxferd.errors import GraspInputError
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
-    GraspInputError,
     TransferRecord,
     add_grasps,
     delete_job_grasps,

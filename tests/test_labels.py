@@ -22,14 +22,16 @@ import trimesh
 from sqlalchemy import event, func, insert, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from segxferd.errors import Invalid
-from segxferd.store.db import session_scope
-from segxferd.store.labels import (
+from segxferd.errors import (
     ClusterNotFoundError,
     GraspNotFoundError,
+    Invalid,
     LabelError,
     LabelNotFoundError,
     PropagatedLabelError,
+)
+from segxferd.store.db import session_scope
+from segxferd.store.labels import (
     add_cluster_label,
     add_grasp_label,
     inherit_labels,

@@ -10,10 +10,10 @@ import pytest
 
 from segxfer.grasp import GripperSpec
 from segxfer.segmentation import SegmentationParams
+from segxferd.errors import CategoryParamsError
 from segxferd.store.params import (
     BOUNDS,
     CategoryParams,
-    CategoryParamsError,
     category_params,
     segmentation_used,
 )

@@ -8,6 +8,7 @@ import pytest
 from sqlalchemy import text
 from sqlalchemy.orm import Session, sessionmaker
 
+from segxferd.errors import CursorError
 from segxferd.store.db import session_scope
 from segxferd.store.models import (
     Category,
@@ -22,7 +23,6 @@ from segxferd.store.models import (
     Segmentation,
 )
 from segxferd.store.queries import (
-    CursorError,
     GraspFilter,
     decode_cursor,
     encode_cursor,

@@ -46,7 +46,6 @@ from segxferd.store.repo import mesh_geometry
 
 __all__ = [
     "ADDABLE_KINDS",
-    "GraspInputError",
     "TransferRecord",
     "add_grasps",
     "delete_job_grasps",

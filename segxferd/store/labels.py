@@ -48,7 +48,6 @@ from sqlalchemy.orm import Session, aliased, selectinload
 
 from segxferd.errors import (
     ClusterNotFoundError,
-    GraspNotFoundError,
     LabelError,
     LabelNotFoundError,
     PropagatedLabelError,
@@ -67,11 +66,6 @@ from segxferd.store.repo import get_grasp
 
 __all__ = [
     "MAX_NAME_LENGTH",
-    "ClusterNotFoundError",
-    "GraspNotFoundError",
-    "LabelError",
-    "LabelNotFoundError",
-    "PropagatedLabelError",
     "add_cluster_label",
     "add_grasp_label",
     "get_label",

@@ -57,7 +57,6 @@ __all__ = [
     "DEFAULT_TRANSFER",
     "KNOWN_PARAMS",
     "CategoryParams",
-    "CategoryParamsError",
     "category_params",
     "params_of",
     "seeded",

@@ -57,7 +57,6 @@ from segxferd.store.models import (
 
 __all__ = [
     "ClusterMembers",
-    "CursorError",
     "GraspFilter",
     "GraspPage",
     "category_clusters",

@@ -30,10 +30,6 @@ from segxferd.store.models import Category, Grasp, Mesh, Segmentation
 from segxferd.store.params import size_params
 
 __all__ = [
-    "CategoryNotFoundError",
-    "MeshNotFoundError",
-    "ReferenceMismatchError",
-    "ReferenceNotFoundError",
     "add_mesh",
     "category_mesh_ids",
     "check_mesh",

@@ -29,10 +29,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.robustness import grasp_robustness
 from segxfer.sampling import sample_antipodal_grasps
+from segxferd.errors import GraspInputError
 from segxferd.settings import Settings
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
-    GraspInputError,
     add_grasps,
     delete_job_grasps,
     grasp_from_spec,
