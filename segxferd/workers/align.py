@@ -1,8 +1,8 @@
 """The ``align_category`` job: register every pair of segments in one cluster, once.
 
-Queued by ``segment_category`` when it writes a new segmentation. DESIGN's "one
+Queued by ``segment_category`` when it writes a new segmentation. The rule "one
 alignment per (source segment, target segment) pair, cached and reused for every grasp
-on it", done ahead of time: afterwards a new grasp is propagated without registering
+on it" (docs/ARCHITECTURE.md, data flow step 3), done ahead of time: afterwards a new grasp is propagated without registering
 anything (the pair alignments dominated propagation). Pairs already stored with the
 same parameters are skipped, so a re-run adds nothing; propagation computes (and
 stores) whatever is still missing, so nothing depends on this job having run.

@@ -4,7 +4,8 @@ complete, fail with retry and backoff, cancel; and a :class:`Worker` loop.
 Delivery is **at least once**: a job whose worker dies (its lease expires without a
 heartbeat) is claimed again by another worker, so a handler may run more than once
 for the same job, possibly concurrently with a stalled earlier run. Handlers must be
-idempotent (re-running a job must give the same rows, not more rows; see DESIGN.md).
+idempotent (re-running a job must give the same rows, not more rows; see
+docs/ARCHITECTURE.md, "Jobs").
 
 Transactions:
 

@@ -1,7 +1,7 @@
 """segment_alignments: one stored alignment per (source segment, target segment) pair.
 
-DESIGN: "one alignment per (source segment, target segment) pair, cached and reused
-for every grasp on it". The ``align_category`` job fills it for every pair of segments
+The design rule "one alignment per (source segment, target segment) pair, cached and
+reused for every grasp on it" (docs/ARCHITECTURE.md, data flow step 3). The ``align_category`` job fills it for every pair of segments
 in one cluster once a category is segmented, and propagation adds the pairs it
 computes, so a new grasp is transferred without registering anything. ``params_key``
 names the alignment parameters, sample count and seed the row was computed with (a
