@@ -1,8 +1,8 @@
 """Small hand-built meshes and checks shared by the segmentation-core tests.
 
-Imported as a sibling module (``import _meshes``): pytest's default ``prepend``
-import mode puts ``tests/`` on ``sys.path`` because the folder has no
-``__init__.py``. ``conftest.py`` also exposes the common meshes as fixtures.
+Imported as ``from tests import _meshes`` (``tests`` is a package, so its folders
+``tests/segxfer`` and ``tests/segxferd`` cannot shadow the packages they test);
+``conftest.py`` also exposes the common meshes as fixtures.
 """
 
 from __future__ import annotations

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import os
 
-import _meshes
 import pytest
 from hypothesis import settings
 
 from segxfer.dual_graph import build_dual_graph
+from tests import _meshes
 
 # Property tests draw the same examples on every machine and every run (no example
 # database, a fixed derivation of examples from each test), so a fresh CI machine runs

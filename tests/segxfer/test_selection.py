@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import logging
 
-import _meshes
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -25,6 +24,7 @@ from segxfer.selection import (
     select_segments,
     solve_cover_lp,
 )
+from tests import _meshes
 
 GAMMA = float(np.log(4.0))
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import _meshes
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,6 +9,7 @@ from hypothesis import strategies as st
 
 from segxfer.errors import ParameterError
 from segxfer.hierarchical import agglomerate, initial_cut_costs, merge_saving
+from tests import _meshes
 
 # 2 x 3 grid of nodes      0 - 1 - 2
 #                          |   |   |

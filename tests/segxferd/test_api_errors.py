@@ -9,7 +9,6 @@ import re
 from collections.abc import Iterator
 
 import pytest
-from _apihelpers import make_settings
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.exc import IntegrityError
@@ -17,6 +16,7 @@ from sqlalchemy.exc import IntegrityError
 from segxfer.errors import MeshError
 from segxferd import errors
 from segxferd.api.app import create_app
+from tests.segxferd._apihelpers import make_settings
 
 PROBLEM = "application/problem+json"
 

@@ -30,7 +30,7 @@ from segxferd.workers import (
     insert_job,
 )
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 

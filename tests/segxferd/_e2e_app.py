@@ -1,8 +1,8 @@
 """The app the end-to-end tests serve: the API alone, without its in-process worker.
 
 :func:`segxferd.service.create_service` runs an in-process worker by default on SQLite
-and reads no environment switch to turn it off, so ``tests/test_e2e.py`` serves this
-factory (``uvicorn _e2e_app:app --factory --app-dir tests``) and runs its worker as a
+and reads no environment switch to turn it off, so ``tests/segxferd/test_e2e.py`` serves
+this factory (``uvicorn _e2e_app:app --factory --app-dir tests/segxferd``) and runs its worker as a
 separate process.
 """
 

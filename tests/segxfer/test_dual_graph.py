@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import _meshes
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -15,6 +14,7 @@ from segxfer.dual_graph import (
     face_adjacency,
 )
 from segxfer.errors import ParameterError
+from tests import _meshes
 
 TET_VERTICES = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=np.float64)
 # outward winding of the regular tetrahedron

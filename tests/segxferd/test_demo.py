@@ -21,7 +21,7 @@ from segxferd.store.models import Category, Mesh, Segment
 from segxferd.workers import Worker
 from segxferd.workers.handlers import make_handlers
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ server is unreachable).
   time (an API and workers started together) all succeed: ``segxferd.store.db.upgrade``
   serialises them (advisory lock on Postgres, ``BEGIN IMMEDIATE`` on SQLite).
 
-The server is ``tests/_e2e_app.py``'s factory: ``create_service`` would run an
+The server is ``tests/segxferd/_e2e_app.py``'s factory: ``create_service`` would run an
 in-process worker on SQLite and reads no setting to turn it off. Each process's output
 goes to a file in ``tmp_path``; its tail is printed at teardown (shown on failure).
 """
@@ -35,8 +35,6 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
-from _apihelpers import mug_off
-from _db import PG_URL
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, func, select
@@ -66,6 +64,8 @@ from segxferd.store.models import (
     Segmentation,
 )
 from segxferd.store.repo import add_mesh, create_category
+from tests.segxferd._apihelpers import mug_off
+from tests.segxferd._db import PG_URL
 
 T = TypeVar("T")
 
@@ -91,7 +91,7 @@ class Proc:
         self.service = service  # meant to run until stopped (not killed, not a one-off)
         self._out = log.open("wb")
         self.popen = subprocess.Popen(
-            argv, env=env, stdout=self._out, stderr=subprocess.STDOUT, cwd=TESTS.parent
+            argv, env=env, stdout=self._out, stderr=subprocess.STDOUT, cwd=TESTS.parents[1]
         )
 
     @property

@@ -54,7 +54,7 @@ from segxferd.store.models import (
     Segmentation,
 )
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 

@@ -29,7 +29,7 @@ from segxferd.store.queries import (
     list_grasps,
 )
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 
 def _mesh(session: Session, category: Category, name: str) -> Mesh:

@@ -12,7 +12,6 @@ generators are seeded, so the tests are deterministic anyway.
 
 from __future__ import annotations
 
-import _meshes
 import numpy as np
 import pytest
 import trimesh
@@ -29,6 +28,7 @@ from segxfer.d2 import (
     triangle_moments,
 )
 from segxfer.errors import ParameterError
+from tests import _meshes
 
 N = 10_000
 SAME = 2.5 * 2.0 / N

@@ -25,7 +25,7 @@ from segxferd.store.models import Job, JobStatus
 from segxferd.workers import Worker
 from segxferd.workers.handlers import JOBS, make_handlers
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 

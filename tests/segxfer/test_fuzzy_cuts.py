@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 
-import _meshes
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -22,6 +21,7 @@ from segxfer.fuzzy_cuts import (
     segment_adjacency,
 )
 from segxfer.hierarchical import agglomerate
+from tests import _meshes
 
 
 def square_labels(nx: int, ny: int, layout: list[list[int]]) -> np.ndarray:

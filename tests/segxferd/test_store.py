@@ -36,7 +36,7 @@ from segxferd.store.models import (
 )
 
 #: The shared ``engine``/``factory`` fixtures (SQLite file and fresh Postgres schema).
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 
 def _tables(engine: Engine) -> set[str]:

@@ -1,7 +1,7 @@
 """Fixtures for the API tests: the real app (with its lifespan: migrations run on start)
 on the shared SQLite/Postgres ``engine`` fixture, driven by Starlette's TestClient.
 
-Use with ``pytest_plugins = ["_db", "_api"]``; helpers are in ``_apihelpers``.
+Use with ``pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]``; helpers are in ``_apihelpers``.
 """
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from _apihelpers import make_settings
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine
 
 from segxferd.api.app import create_app
+from tests.segxferd._apihelpers import make_settings
 
 __all__ = ["api"]
 

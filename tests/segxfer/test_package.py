@@ -67,3 +67,26 @@ def test_import_segxfer_loads_only_the_errors():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["['segxfer',", "'segxfer.errors']"]
+
+
+def test_the_library_never_imports_the_service():
+    # The layering: segxfer imports none of segxferd (nor the service's database and
+    # HTTP stack), and so neither do its tests in tests/segxfer.
+    import ast
+    from pathlib import Path
+
+    forbidden = {"segxferd", "sqlalchemy", "fastapi", "alembic", "psycopg", "uvicorn"}
+    root = Path(__file__).resolve().parents[2]
+    files = sorted((root / "segxfer").rglob("*.py")) + sorted(Path(__file__).parent.glob("*.py"))
+    offenders = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            offenders += [f"{path.relative_to(root)}: {n}" for n in names
+                          if n.split(".")[0] in forbidden]
+    assert len(files) > 40 and offenders == []

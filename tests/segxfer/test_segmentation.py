@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import _meshes
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -15,6 +14,7 @@ from segxfer.dual_graph import build_dual_graph
 from segxfer.errors import ParameterError
 from segxfer.mesh import mesh_from_arrays
 from segxfer.segmentation import SegmentationParams, segment_category
+from tests import _meshes
 
 TET = (
     np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float),

@@ -5,8 +5,8 @@ Every test that uses :func:`engine` (or :func:`factory`) runs twice: on a SQLite
 server at 127.0.0.1:5432, trust auth), dropped afterwards. The Postgres case is skipped,
 with the reason shown, when the server is unreachable.
 
-Use from a test module with ``pytest_plugins = ["_db"]`` (``tests/`` is on ``sys.path``
-under pytest's default import mode); importing the fixtures by name would trip ruff's
+Use from a test module with ``pytest_plugins = ["tests.segxferd._db"]``; importing the
+fixtures by name would trip ruff's
 F811 on every test that takes them as arguments.
 """
 

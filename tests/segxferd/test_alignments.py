@@ -24,7 +24,7 @@ from segxferd.workers import Worker, enqueue
 from segxferd.workers.align import cluster_pairs
 from segxferd.workers.handlers import make_handlers
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 

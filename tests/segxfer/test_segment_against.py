@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import _meshes
 import numpy as np
 import pytest
 
@@ -31,6 +30,7 @@ from segxfer.selection import (
     concavity_weights,
     reference_weights,
 )
+from tests import _meshes
 
 PARAMS = SegmentationParams(d2_samples=2000, d2_bins=32)
 

@@ -11,14 +11,14 @@ import zipfile
 import numpy as np
 import pytest
 import trimesh
-from _apihelpers import make_settings, mug_off, run_jobs
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from segxferd.api.app import create_app
 from segxferd.store.models import Grasp, Job, Mesh
+from tests.segxferd._apihelpers import make_settings, mug_off, run_jobs
 
-pytest_plugins = ["_db", "_api"]
+pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 
 PROBLEM = "application/problem+json"
 

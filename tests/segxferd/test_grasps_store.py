@@ -32,7 +32,7 @@ from segxferd.store.models import Grasp, GraspKind, Job, Mesh, Transfer
 from segxferd.store.repo import add_mesh, create_category, mesh_geometry
 from segxferd.workers import enqueue
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 GRIPPER = GripperSpec()

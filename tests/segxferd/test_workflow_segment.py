@@ -41,7 +41,7 @@ from segxferd.store.repo import (
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
 
-pytest_plugins = ["_db"]
+pytest_plugins = ["tests.segxferd._db"]
 
 SM = sessionmaker[Session]
 

@@ -1,0 +1,1 @@
+"""Tests of the library, :mod:`segxfer`: no database, no HTTP."""

@@ -1,0 +1,1 @@
+"""Tests of the service, :mod:`segxferd`: SQLite and Postgres, HTTP, worker processes."""
