@@ -136,8 +136,13 @@ def score_one(
         )
     ari, hom, used, ari_pure = np.mean(scores, axis=0)
     worst = min(s[0] for s in scores)
-    return {"ari": float(ari), "homogeneity": float(hom), "used": float(used),
-            "worst": float(worst), "ari_pure": float(ari_pure)}
+    return {
+        "ari": float(ari),
+        "homogeneity": float(hom),
+        "used": float(used),
+        "worst": float(worst),
+        "ari_pure": float(ari_pure),
+    }
 
 
 def smallest_fitting_reg(data: dict) -> float:
@@ -146,9 +151,16 @@ def smallest_fitting_reg(data: dict) -> float:
 
     for reg in (0.0, *(10.0**e for e in range(-15, 0))):
         try:
-            cluster_segments(data["X"], mesh_index=data["mesh_index"], transform="none",
-                             n_components=None, covariance_type="full", reg_covar=reg,
-                             n_init=1, seed=data["seed"])
+            cluster_segments(
+                data["X"],
+                mesh_index=data["mesh_index"],
+                transform="none",
+                n_components=None,
+                covariance_type="full",
+                reg_covar=reg,
+                n_init=1,
+                seed=data["seed"],
+            )
         except ValueError:
             continue
         return reg
@@ -174,8 +186,14 @@ def summarize(scores: dict, kinds) -> dict:
         "homogeneity": float(np.mean([s["homogeneity"] for s in scores.values()])),
         "worst": float(min(s["worst"] for s in scores.values())),
         "used": float(np.mean([s["used"] for s in scores.values()])),
-        "ari_pure": float(np.mean([np.mean([s["ari_pure"] for (kk, _), s in scores.items() if kk == k])
-                                   for k in kinds])),
+        "ari_pure": float(
+            np.mean(
+                [
+                    np.mean([s["ari_pure"] for (kk, _), s in scores.items() if kk == k])
+                    for k in kinds
+                ]
+            )
+        ),
     }
 
 
@@ -184,7 +202,9 @@ def markdown_grid(rows: list, kinds, default_key) -> str:
         "| preprocessing | covariance | reg_covar | "
         + " | ".join(kinds)
         + " | mean ARI | worst | homogeneity | clusters used | mean ARI, pure segments |\n"
-        + "|---|---|---|" + "---|" * len(kinds) + "---|---|---|---|---|\n"
+        + "|---|---|---|"
+        + "---|" * len(kinds)
+        + "---|---|---|---|---|\n"
     )
     lines = []
     for key, s in rows:
@@ -206,7 +226,10 @@ def psb_sizes(root, categories, jobs: int, seed: int) -> str:
     from segxfer.io import load_mesh
     from segxfer.segmentation import segment_category
 
-    lines = ["| PSB category | meshes | segments/mesh | g | cluster sizes | seconds |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| PSB category | meshes | segments/mesh | g | cluster sizes | seconds |",
+        "|---|---|---|---|---|---|",
+    ]
     for cat in categories:
         start = time.perf_counter()
         meshes = [load_mesh(m.mesh_path) for m in list_models(root, cat)]
@@ -214,22 +237,29 @@ def psb_sizes(root, categories, jobs: int, seed: int) -> str:
         X, mesh_index, _ = segment_vectors(seg)
         c = cluster_segments(X, mesh_index=mesh_index, seed=seed)
         secs = time.perf_counter() - start
-        lines.append(f"| {cat} | {len(meshes)} | {seg.mean_segments:.2f} | {c.n_clusters} | "
-                     f"{sorted(c.cluster_sizes.tolist(), reverse=True)} | {secs:.0f} |")
+        lines.append(
+            f"| {cat} | {len(meshes)} | {seg.mean_segments:.2f} | {c.n_clusters} | "
+            f"{sorted(c.cluster_sizes.tolist(), reverse=True)} | {secs:.0f} |"
+        )
         log(f"# PSB {cat}: {secs:.0f} s")
     return "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--meshes", type=int, default=12, help="meshes per synthetic category")
-    parser.add_argument("--seeds", default="0,1,2", help="synthetic category seeds (also seed the segmentation)")
+    parser.add_argument(
+        "--seeds", default="0,1,2", help="synthetic category seeds (also seed the segmentation)"
+    )
     parser.add_argument("--gmm-seeds", type=int, default=1, help="mixture seeds per category")
     parser.add_argument("--kinds", default=",".join(KINDS))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--psb", default=None, help="PSB root (off/ and seg/Benchmark/)")
-    parser.add_argument("--psb-categories", default="",
-                        help="e.g. plier,glasses or all (default: none)")
+    parser.add_argument(
+        "--psb-categories", default="", help="e.g. plier,glasses or all (default: none)"
+    )
     args = parser.parse_args(argv)
 
     from joblib import Parallel, delayed
@@ -243,8 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     for kind, seed in itertools.product(kinds, seeds):
         d = make_dataset(kind, args.meshes, seed, args.jobs)
         datasets[(kind, seed)] = d
-        log(f"# {kind} seed {seed}: {len(d['X'])} segments, {d['segments_per_mesh']:.2f}/mesh "
-            f"({d['parts_per_mesh']:.0f} parts), purity min {d['purity'].min():.2f}, {d['seconds']:.1f} s")
+        log(
+            f"# {kind} seed {seed}: {len(d['X'])} segments, {d['segments_per_mesh']:.2f}/mesh "
+            f"({d['parts_per_mesh']:.0f} parts), purity min {d['purity'].min():.2f}, {d['seconds']:.1f} s"
+        )
     t_seg = time.perf_counter() - start
 
     defaults = cluster_segments.__kwdefaults__
@@ -252,8 +284,12 @@ def main(argv: list[str] | None = None) -> int:
     keys = []
     for prep, cov, reg in itertools.product(PREPROCESSINGS, COVARIANCES, REGS):
         keys.append((prep, cov, reg))
-        if (prep[1], prep[2], cov, reg) == (defaults["transform"], defaults["n_components"],
-                                            defaults["covariance_type"], defaults["reg_covar"]):
+        if (prep[1], prep[2], cov, reg) == (
+            defaults["transform"],
+            defaults["n_components"],
+            defaults["covariance_type"],
+            defaults["reg_covar"],
+        ):
             default_key = (prep, cov, reg)
     if default_key is None:  # the default is outside the grid: measure it too
         prep = ("default", defaults["transform"], defaults["n_components"])
@@ -279,7 +315,9 @@ def main(argv: list[str] | None = None) -> int:
         for key in (default_key, ((PREPROCESSINGS[0]), "full", 1e-6)):
             (_, transform, ncomp), cov, reg = key
             sc = {
-                dk: score_one(d, transform, ncomp, cov, reg, len(np.unique(d["types"])), args.gmm_seeds)
+                dk: score_one(
+                    d, transform, ncomp, cov, reg, len(np.unique(d["types"])), args.gmm_seeds
+                )
                 for dk, d in datasets.items()
             }
             oracle_rows.append((key, summarize(sc, kinds)))
@@ -289,17 +327,21 @@ def main(argv: list[str] | None = None) -> int:
     best_pure = max(eligible, key=lambda ks: ks[1]["mean"]) if eligible else None
     best_any = max(scored.items(), key=lambda ks: ks[1]["mean"])
 
-    print(f"date: {time.strftime('%Y-%m-%d')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}; {args.meshes} meshes per category, seeds {seeds}; "
-          f"segmentation {t_seg:.0f} s, clustering grid {t_grid:.0f} s\n")
+    print(
+        f"date: {time.strftime('%Y-%m-%d')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}; {args.meshes} meshes per category, seeds {seeds}; "
+        f"segmentation {t_seg:.0f} s, clustering grid {t_grid:.0f} s\n"
+    )
     print("Segmentation of the synthetic categories (majority part type per segment):\n")
     print("| category | seed | segments/mesh | parts/mesh | segments per type | min purity |")
     print("|---|---|---|---|---|---|")
     for (kind, seed), d in datasets.items():
         vals, cnts = np.unique(d["types"], return_counts=True)
         per_type = ", ".join(f"{v} {c}" for v, c in zip(vals, cnts, strict=True))
-        print(f"| {kind} | {seed} | {d['segments_per_mesh']:.2f} | {d['parts_per_mesh']:.0f} | "
-              f"{per_type} | {d['purity'].min():.2f} |")
+        print(
+            f"| {kind} | {seed} | {d['segments_per_mesh']:.2f} | {d['parts_per_mesh']:.0f} | "
+            f"{per_type} | {d['purity'].min():.2f} |"
+        )
     print()
     print("Key settings (ARI against part types, g = mean segments per mesh):\n")
     summary = [(default_key, scored[default_key])]
@@ -311,19 +353,26 @@ def main(argv: list[str] | None = None) -> int:
     regs = sorted(set(minimal.values()))
     print(
         f"| raw 384-d (paper, smallest fitting reg_covar: {', '.join(f'{r:g}' for r in regs)}) | full | "
-        f"min | " + " | ".join(f"{paper_s['per'][k]:.3f}" for k in kinds)
+        f"min | "
+        + " | ".join(f"{paper_s['per'][k]:.3f}" for k in kinds)
         + f" | {paper_s['mean']:.3f} | {paper_s['worst']:.2f} | {paper_s['homogeneity']:.3f} | {paper_s['used']:.1f} "
         f"| {paper_s['ari_pure']:.3f} |"
     )
     if best_pure:
-        print(f"\n- best mean ARI with homogeneity >= 0.9: {best_pure[0][0][0]}, {best_pure[0][1]}, "
-              f"reg_covar {best_pure[0][2]:g} ({best_pure[1]['mean']:.3f})")
-    print(f"- best mean ARI overall: {best_any[0][0][0]}, {best_any[0][1]}, reg_covar {best_any[0][2]:g} "
-          f"({best_any[1]['mean']:.3f}, homogeneity {best_any[1]['homogeneity']:.3f})")
+        print(
+            f"\n- best mean ARI with homogeneity >= 0.9: {best_pure[0][0][0]}, {best_pure[0][1]}, "
+            f"reg_covar {best_pure[0][2]:g} ({best_pure[1]['mean']:.3f})"
+        )
+    print(
+        f"- best mean ARI overall: {best_any[0][0][0]}, {best_any[0][1]}, reg_covar {best_any[0][2]:g} "
+        f"({best_any[1]['mean']:.3f}, homogeneity {best_any[1]['homogeneity']:.3f})"
+    )
     print()
     print("If g were the true number of part types (mug 2, pliers 3, table 2):\n")
     print(markdown_grid(oracle_rows, kinds, default_key))
-    print("All settings (g = mean segments per mesh; mean = mean over categories of the mean over seeds):\n")
+    print(
+        "All settings (g = mean segments per mesh; mean = mean over categories of the mean over seeds):\n"
+    )
     print(markdown_grid([(k, scored[k]) for k in keys], kinds, default_key))
 
     if args.psb_categories:

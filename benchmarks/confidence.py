@@ -33,7 +33,9 @@ def load(results: Path) -> list[dict]:
     """Per category: its result dict (records included), sorted by name."""
     files = sorted((results / "categories").glob("*.json"))
     if not files:
-        raise SystemExit(f"no {results}/categories/*.json: run `segxfer experiment --out {results}` first")
+        raise SystemExit(
+            f"no {results}/categories/*.json: run `segxfer experiment --out {results}` first"
+        )
     return [json.loads(f.read_text()) for f in files]
 
 
@@ -45,10 +47,17 @@ def table(records: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     missing = [k for k in ("offset", "force_closure") if ok and k not in ok[0]]
     if missing:
         raise SystemExit(f"these records have no {missing}: rerun the experiment with this version")
-    x = feature_matrix([r["lcp"] for r in ok], [r["offset"] for r in ok], [r["width_ratio"] for r in ok],
-                       [r["cone_angle"] for r in ok], [r["repaired"] for r in ok],
-                       [r["fallback"] is not None for r in ok])
-    y = works([r["force_closure"] for r in ok], [r["r_transfer"] for r in ok], [r["r_source"] for r in ok])
+    x = feature_matrix(
+        [r["lcp"] for r in ok],
+        [r["offset"] for r in ok],
+        [r["width_ratio"] for r in ok],
+        [r["cone_angle"] for r in ok],
+        [r["repaired"] for r in ok],
+        [r["fallback"] is not None for r in ok],
+    )
+    y = works(
+        [r["force_closure"] for r in ok], [r["r_transfer"] for r in ok], [r["r_source"] for r in ok]
+    )
     return x, y
 
 
@@ -70,7 +79,9 @@ def lowest_threshold(scores: np.ndarray, worked: np.ndarray, target: float) -> f
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("results", type=Path, help="an experiment's --out folder")
-    p.add_argument("--target", type=float, default=0.98, help="share that must work above the threshold")
+    p.add_argument(
+        "--target", type=float, default=0.98, help="share that must work above the threshold"
+    )
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
 
@@ -82,16 +93,22 @@ def main(argv: list[str] | None = None) -> None:
     held: dict[str, np.ndarray] = {}
     for name in data:
         rest = [data[o] for o in data if o != name]
-        model = ConfidenceModel.fit(np.concatenate([x for x, _ in rest]), np.concatenate([y for _, y in rest]))
+        model = ConfidenceModel.fit(
+            np.concatenate([x for x, _ in rest]), np.concatenate([y for _, y in rest])
+        )
         held[name] = model.score(data[name][0])
     scores = np.concatenate([held[n] for n in data])
     worked = np.concatenate([data[n][1] for n in data])
     cut = lowest_threshold(scores, worked, args.target)
 
-    print(f"# Transfer confidence — `python benchmarks/confidence.py {' '.join(argv or sys.argv[1:])}`\n")
-    print(f"{len(worked)} successful transfers of {len(data)} categories; {100 * worked.mean():.1f} % work "
-          f"(force closure and at least half the source's robustness). Threshold for "
-          f"{100 * args.target:.0f} % (left-out scores pooled): **{cut:.3f}**.\n")
+    print(
+        f"# Transfer confidence — `python benchmarks/confidence.py {' '.join(argv or sys.argv[1:])}`\n"
+    )
+    print(
+        f"{len(worked)} successful transfers of {len(data)} categories; {100 * worked.mean():.1f} % work "
+        f"(force closure and at least half the source's robustness). Threshold for "
+        f"{100 * args.target:.0f} % (left-out scores pooled): **{cut:.3f}**.\n"
+    )
     print("Cuts of the left-out scores: the lowest score above which transfers worked at least")
     print("this often, and the share of transfers above it:\n")
     print("| worked above | cut | transfers above |")
@@ -106,10 +123,14 @@ def main(argv: list[str] | None = None) -> None:
     print("|---|---|---|---|")
     for b in calibration(scores, worked):
         if b["n"]:
-            print(f"| {b['lo']:.1f}–{b['hi']:.1f} | {b['n']} | {b['mean_score']:.3f} | {100 * b['worked']:.1f} % |")
+            print(
+                f"| {b['lo']:.1f}–{b['hi']:.1f} | {b['n']} | {b['mean_score']:.3f} | {100 * b['worked']:.1f} % |"
+            )
     print("\nPer category (left out of the fit), method by method:\n")
-    print("| category | method | transfers | worked (all) | above threshold | worked above | coverage | "
-          "coverage, confident & working |")
+    print(
+        "| category | method | transfers | worked (all) | above threshold | worked above | coverage | "
+        "coverage, confident & working |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     rows = []
     for c in cats:
@@ -127,14 +148,28 @@ def main(argv: list[str] | None = None) -> None:
             cov_conf = coverage(strict, [c], method)["coverage"]
             n_above = int((confident & sel).sum())
             share = float(y[confident & sel].mean()) if n_above else None
-            rows.append({"category": name, "method": method, "transfers": int(sel.sum()),
-                         "worked": float(y[sel].mean()) if sel.any() else None, "above": n_above,
-                         "worked_above": share, "coverage": cov, "coverage_confident": cov_conf})
-            print(f"| {name} | {method} | {int(sel.sum())} | {100 * y[sel].mean():.1f} % | {n_above} | "
-                  + ("—" if share is None else f"{100 * share:.1f} %")
-                  + f" | {100 * cov:.1f} % | {100 * cov_conf:.1f} % |")
-    final = ConfidenceModel.fit(np.concatenate([x for x, _ in data.values()]),
-                                np.concatenate([y for _, y in data.values()]), threshold=round(cut, 4))
+            rows.append(
+                {
+                    "category": name,
+                    "method": method,
+                    "transfers": int(sel.sum()),
+                    "worked": float(y[sel].mean()) if sel.any() else None,
+                    "above": n_above,
+                    "worked_above": share,
+                    "coverage": cov,
+                    "coverage_confident": cov_conf,
+                }
+            )
+            print(
+                f"| {name} | {method} | {int(sel.sum())} | {100 * y[sel].mean():.1f} % | {n_above} | "
+                + ("—" if share is None else f"{100 * share:.1f} %")
+                + f" | {100 * cov:.1f} % | {100 * cov_conf:.1f} % |"
+            )
+    final = ConfidenceModel.fit(
+        np.concatenate([x for x, _ in data.values()]),
+        np.concatenate([y for _, y in data.values()]),
+        threshold=round(cut, 4),
+    )
     print("\nThe model fitted on every category (segxfer.confidence.DEFAULT):\n")
     print("```python")
     print("DEFAULT = ConfidenceModel(")
@@ -145,8 +180,17 @@ def main(argv: list[str] | None = None) -> None:
     print(f"    threshold={final.threshold},")
     print(")\n```")
     if args.json:
-        args.json.write_text(json.dumps({"threshold": cut, "cuts": {str(k): v for k, v in cuts.items()}, "rows": rows,
-                                         "calibration": calibration(scores, worked)}, indent=1))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "threshold": cut,
+                    "cuts": {str(k): v for k, v in cuts.items()},
+                    "rows": rows,
+                    "calibration": calibration(scores, worked),
+                },
+                indent=1,
+            )
+        )
 
 
 if __name__ == "__main__":

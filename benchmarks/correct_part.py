@@ -46,8 +46,9 @@ from segxfer.experiment import METHODS, CategoryInput, ExperimentConfig, run_cat
 def synthetic_category(kind: str, n: int, seed: int) -> tuple[CategoryInput, dict[str, np.ndarray]]:
     """The category and, per mesh, the part type of every face ((m,) str array)."""
     shapes = make_category(kind, n, seed=seed)
-    cat = CategoryInput(kind, [s.name for s in shapes], [s.vertices for s in shapes],
-                        [s.faces for s in shapes])
+    cat = CategoryInput(
+        kind, [s.name for s in shapes], [s.vertices for s in shapes], [s.faces for s in shapes]
+    )
     truth = {s.name: np.asarray(s.part_types, dtype=object)[s.labels] for s in shapes}
     return cat, truth
 
@@ -64,8 +65,10 @@ def psb_cups(root) -> tuple[CategoryInput, dict[str, np.ndarray], list[str]]:
         names.append(name)
         vertices.append(mesh.vertices)
         faces.append(mesh.faces)
-        human = [seg[mesh.input_face_index]
-                 for seg in load_human_segmentations(model, mesh.n_input_faces)]
+        human = [
+            seg[mesh.input_face_index]
+            for seg in load_human_segmentations(model, mesh.n_input_faces)
+        ]
         handle = minor_part_of_two(human, mesh.face_areas)
         if handle is None:
             left_out.append(name)
@@ -94,14 +97,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--synthetic", default="mug,pliers,table", help="kinds, comma-separated")
     parser.add_argument("--meshes", type=int, default=10, help="meshes per synthetic category")
-    parser.add_argument("--psb", default=None, help="PSB folder (default: $SEGXFER_PSB_DIR, ../shared)")
+    parser.add_argument(
+        "--psb", default=None, help="PSB folder (default: $SEGXFER_PSB_DIR, ../shared)"
+    )
     parser.add_argument("--no-psb", action="store_true", help="skip the PSB cups")
     parser.add_argument("--sources", type=int, default=3)
     parser.add_argument("--grasps", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args(argv)
-    config = ExperimentConfig(sources=args.sources, grasps=args.grasps, seed=args.seed, jobs=args.jobs)
+    config = ExperimentConfig(
+        sources=args.sources, grasps=args.grasps, seed=args.seed, jobs=args.jobs
+    )
 
     runs = []
     for kind in [k for k in args.synthetic.split(",") if k]:
@@ -112,8 +119,10 @@ def main(argv: list[str] | None = None) -> int:
 
         root = find_psb_root(args.psb)
         if root is None:
-            print("PSB data not found (--psb, $SEGXFER_PSB_DIR or ../shared/data/psb): cups skipped",
-                  file=sys.stderr)
+            print(
+                "PSB data not found (--psb, $SEGXFER_PSB_DIR or ../shared/data/psb): cups skipped",
+                file=sys.stderr,
+            )
         else:
             cat, truth, left_out = psb_cups(root)
             runs.append(("PSB cup (20)", cat, truth, left_out))
@@ -135,8 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         for method in METHODS:
             for part in parts:
                 n, good = judged.get((method, part), [0, 0])
-                share = f"**{100 * good / n:.1f} %**" if part == "handle" and n else (
-                    f"{100 * good / n:.1f} %" if n else "—")
+                share = (
+                    f"**{100 * good / n:.1f} %**"
+                    if part == "handle" and n
+                    else (f"{100 * good / n:.1f} %" if n else "—")
+                )
                 print(f"| {label} | {method} | {part} | {n} | {good} | {share} |")
         if left_out:
             print(f"| {label} | | (no two-part human segmentation: {', '.join(left_out)}) | | | |")

@@ -56,8 +56,13 @@ from __future__ import annotations
 import os
 
 # One thread everywhere: set before numpy (and its BLAS) is first imported.
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-             "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS"):
+for _var in (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
@@ -82,8 +87,17 @@ SYMMETRY_LCP_TOL = 0.02
 #: Failures within this rotation error are "near misses" (accuracy, not a wrong pose).
 NEAR_MISS_DEG = 10.0
 #: Source files whose content decides the cached segmentation.
-_SEGMENTATION_SOURCES = ("segmentation.py", "candidates.py", "selection.py", "d2.py",
-                         "hierarchical.py", "fuzzy_cuts.py", "dual_graph.py", "mesh.py", "io.py")
+_SEGMENTATION_SOURCES = (
+    "segmentation.py",
+    "candidates.py",
+    "selection.py",
+    "d2.py",
+    "hierarchical.py",
+    "fuzzy_cuts.py",
+    "dual_graph.py",
+    "mesh.py",
+    "io.py",
+)
 
 
 # ------------------------------------------------------------------------ segments
@@ -120,8 +134,9 @@ def _cache_key(category: str, models, seed: int, params: dict) -> str:
     return h.hexdigest()[:16]
 
 
-def load_category(root: Path, category: str, seed: int, jobs: int, cache_dir: Path | None,
-                  want_human: bool) -> CategoryData:
+def load_category(
+    root: Path, category: str, seed: int, jobs: int, cache_dir: Path | None, want_human: bool
+) -> CategoryData:
     """Load a category's meshes and segment them with segxfer (or read the cached labels)."""
     from segxfer.datasets.psb import list_models, load_human_segmentations
     from segxfer.io import load_mesh
@@ -168,8 +183,9 @@ def load_category(root: Path, category: str, seed: int, jobs: int, cache_dir: Pa
         for model, mesh in zip(models, meshes, strict=True):
             refs = load_human_segmentations(model, mesh.n_input_faces)
             human.append(np.asarray(refs[0])[mesh.input_face_index] if refs else None)
-    return CategoryData(category, [m.model_id for m in models], meshes, labels, descriptors,
-                        d2, eig, human, seconds)
+    return CategoryData(
+        category, [m.model_id for m in models], meshes, labels, descriptors, d2, eig, human, seconds
+    )
 
 
 def source_mesh_indices(n_meshes: int, k: int) -> list[int]:
@@ -280,19 +296,37 @@ def make_rigid_pair(mesh, face_ids, rng, n_points, noise, noise_mode, params, me
         with _NoisySamples(noise * size, rng) as patch:
             tgt = segment_cloud(moved, F, face_ids, rng, n_points)
         if patch.calls != 1:
-            raise RuntimeError("segment_cloud no longer samples through "
-                               "segxfer.alignment.sample_surface; --noise-mode samples needs updating")
+            raise RuntimeError(
+                "segment_cloud no longer samples through "
+                "segxfer.alignment.sample_surface; --noise-mode samples needs updating"
+            )
     # The true map from source to target coordinates, and the LCP it scores (as is and
     # after the same ICP refinement align_clouds applies).
     T_true = _rigid4(R0, t0)
     refined = refine_map(src, tgt, T_true, params)
-    true_lcp = max(score_map(src, tgt, T_true, params.delta)[0], score_map(src, tgt, refined, params.delta)[0])
+    true_lcp = max(
+        score_map(src, tgt, T_true, params.delta)[0], score_map(src, tgt, refined, params.delta)[0]
+    )
     # The oracle: align_clouds' refinement (ICP, then the polish) started from the true pose.
     oracle = polish_map(src, tgt, refined, params) if params.refine else T_true
     return RigidPair(
-        meta[0], meta[1], meta[2], meta[3], len(face_ids), size, src, tgt, V[vid], moved[vid],
-        np.searchsorted(vid, F[face_ids]), src.whitening.centroid, R0, t0, true_lcp,
-        max(src.whitening.ambiguity, tgt.whitening.ambiguity), oracle,
+        meta[0],
+        meta[1],
+        meta[2],
+        meta[3],
+        len(face_ids),
+        size,
+        src,
+        tgt,
+        V[vid],
+        moved[vid],
+        np.searchsorted(vid, F[face_ids]),
+        src.whitening.centroid,
+        R0,
+        t0,
+        true_lcp,
+        max(src.whitening.ambiguity, tgt.whitening.ambiguity),
+        oracle,
     )
 
 
@@ -323,16 +357,29 @@ def judge(pair: RigidPair, composite: np.ndarray, lcp: float) -> dict:
     else:
         surface = pair.surface_distance(mapped, np.random.default_rng(0))
         outcome = "symmetric" if surface <= MAX_ERROR_FRACTION and same_lcp else "fail"
-    return {"rotation_deg": rot, "max_error": float(err.max()), "mean_error": float(err.mean()),
-            "translation_error": trans, "surface_distance": surface, "lcp": float(lcp),
-            "true_lcp": pair.true_lcp, "outcome": outcome,
-            "near_miss": outcome == "fail" and rot < NEAR_MISS_DEG,
-            "equal_lcp_fail": outcome == "fail" and same_lcp}
+    return {
+        "rotation_deg": rot,
+        "max_error": float(err.max()),
+        "mean_error": float(err.mean()),
+        "translation_error": trans,
+        "surface_distance": surface,
+        "lcp": float(lcp),
+        "true_lcp": pair.true_lcp,
+        "outcome": outcome,
+        "near_miss": outcome == "fail" and rot < NEAR_MISS_DEG,
+        "equal_lcp_fail": outcome == "fail" and same_lcp,
+    }
 
 
 def _pair_meta(pair: RigidPair) -> dict:
-    return {"category": pair.category, "model": pair.model_id, "segment": pair.segment,
-            "trial": pair.trial, "faces": pair.n_faces, "ambiguity": pair.ambiguity}
+    return {
+        "category": pair.category,
+        "model": pair.model_id,
+        "segment": pair.segment,
+        "trial": pair.trial,
+        "faces": pair.n_faces,
+        "ambiguity": pair.ambiguity,
+    }
 
 
 # ------------------------------------------------------------------------ methods
@@ -374,8 +421,13 @@ def timed_align(src, tgt, params, rng, probe: _Super4PCSProbe):
     c0, t0 = time.process_time(), time.perf_counter()
     al = align_clouds(src, tgt, params, rng)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return al, {"path": al.path, "s4pcs_ran": probe.calls > 0, "s4pcs_ms": 1e3 * probe.seconds,
-                "ms": 1e3 * wall, "cpu_ms": 1e3 * cpu}
+    return al, {
+        "path": al.path,
+        "s4pcs_ran": probe.calls > 0,
+        "s4pcs_ms": 1e3 * probe.seconds,
+        "ms": 1e3 * wall,
+        "cpu_ms": 1e3 * cpu,
+    }
 
 
 def run_alignment(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
@@ -385,26 +437,44 @@ def run_alignment(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
     al, timing = timed_align(pair.src, pair.tgt, params, rng, probe)
     # Alignment.matrix is the affine map of Alignment.map_points (checked here).
     composite = al.matrix
-    if not np.allclose(al.map_points(pair.vertices[:5]),
-                       pair.vertices[:5] @ composite[:3, :3].T + composite[:3, 3]):
+    if not np.allclose(
+        al.map_points(pair.vertices[:5]), pair.vertices[:5] @ composite[:3, :3].T + composite[:3, 3]
+    ):
         raise AssertionError("Alignment.matrix differs from Alignment.map_points")
-    return {**_pair_meta(pair), **judge(pair, composite, al.lcp), **timing,
-            "oracle_outcome": oracle["outcome"], "oracle_rotation_deg": oracle["rotation_deg"],
-            "oracle_max_error": oracle["max_error"]}
+    return {
+        **_pair_meta(pair),
+        **judge(pair, composite, al.lcp),
+        **timing,
+        "oracle_outcome": oracle["outcome"],
+        "oracle_rotation_deg": oracle["rotation_deg"],
+        "oracle_max_error": oracle["max_error"],
+    }
 
 
 def run_super4pcs(pair: RigidPair, params, rng, probe: _Super4PCSProbe) -> dict:
     from segxfer.alignment import score_map
 
     c0, t0 = time.process_time(), time.perf_counter()
-    res = probe.original(pair.src.points, pair.tgt.points, overlap=params.s4pcs_overlap,
-                    delta=params.s4pcs_delta, n_samples=params.s4pcs_samples, rng=rng)
+    res = probe.original(
+        pair.src.points,
+        pair.tgt.points,
+        overlap=params.s4pcs_overlap,
+        delta=params.s4pcs_delta,
+        n_samples=params.s4pcs_samples,
+        rng=rng,
+    )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     T = _rigid4(res.R, res.t)
     composite = pair.tgt.whitening.inverse_matrix @ T @ pair.src.whitening.matrix
     lcp = score_map(pair.src, pair.tgt, composite, params.delta)[0]  # align_clouds' LCP
-    return {**_pair_meta(pair), **judge(pair, composite, lcp), "s4pcs_lcp": res.lcp,
-            "bases": res.n_bases_tried, "ms": 1e3 * wall, "cpu_ms": 1e3 * cpu}
+    return {
+        **_pair_meta(pair),
+        **judge(pair, composite, lcp),
+        "s4pcs_lcp": res.lcp,
+        "bases": res.n_bases_tried,
+        "ms": 1e3 * wall,
+        "cpu_ms": 1e3 * cpu,
+    }
 
 
 def run_open3d(pair: RigidPair, o3d, params, rng) -> dict:
@@ -418,7 +488,8 @@ def run_open3d(pair: RigidPair, o3d, params, rng) -> dict:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * voxel, max_nn=30))
         feat = reg.compute_fpfh_feature(
-            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=10 * voxel, max_nn=100))
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=10 * voxel, max_nn=100)
+        )
         return pc, feat
 
     c0, t0 = time.process_time(), time.perf_counter()
@@ -426,20 +497,34 @@ def run_open3d(pair: RigidPair, o3d, params, rng) -> dict:
     seed = int(rng.integers(2**31 - 1))
     o3d.utility.random.seed(seed)
     ransac = reg.registration_ransac_based_on_feature_matching(
-        ps, pt, fs, ft, True, 3 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-         reg.CorrespondenceCheckerBasedOnDistance(3 * voxel)],
+        ps,
+        pt,
+        fs,
+        ft,
+        True,
+        3 * voxel,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [
+            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            reg.CorrespondenceCheckerBasedOnDistance(3 * voxel),
+        ],
         reg.RANSACConvergenceCriteria(100000, 0.999),
     )
-    icp = reg.registration_icp(ps, pt, 0.5, ransac.transformation,
-                               reg.TransformationEstimationPointToPlane())
+    icp = reg.registration_icp(
+        ps, pt, 0.5, ransac.transformation, reg.TransformationEstimationPointToPlane()
+    )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     T = np.asarray(icp.transformation, dtype=np.float64).copy()
     T[:3, :3] = _polar_rotation(T[:3, :3])
     composite = pair.tgt.whitening.inverse_matrix @ T @ pair.src.whitening.matrix
     lcp = score_map(pair.src, pair.tgt, composite, params.delta)[0]
-    return {**_pair_meta(pair), **judge(pair, composite, lcp), "ms": 1e3 * wall,
-            "cpu_ms": 1e3 * cpu}
+    return {
+        **_pair_meta(pair),
+        **judge(pair, composite, lcp),
+        "ms": 1e3 * wall,
+        "cpu_ms": 1e3 * cpu,
+    }
 
 
 # ----------------------------------------------------------------- cross-mesh pairs
@@ -461,8 +546,9 @@ def cross_pairs(data: CategoryData, sources: list[int], seed: int) -> tuple[list
         for i in sources:
             for row in np.flatnonzero(mesh_index == i):
                 for other in np.flatnonzero((labels == labels[row]) & (mesh_index != i)):
-                    pairs.append((i, int(seg_index[row]), int(mesh_index[other]),
-                                  int(seg_index[other])))
+                    pairs.append(
+                        (i, int(seg_index[row]), int(mesh_index[other]), int(seg_index[other]))
+                    )
         return pairs, f"same cluster (cluster_segments, {len(np.unique(labels))} clusters)"
     from segxfer.d2 import d2_distance_matrix
 
@@ -508,30 +594,40 @@ def accuracy_rows(rows: list[dict], cats: list[str]) -> list[dict]:
         ok = sum(r["outcome"] == "ok" for r in sel)
         sym = sum(r["outcome"] == "symmetric" for r in sel)
         segs = {(r["category"], r["model"], r["segment"]) for r in sel}
-        sym_segs = {(r["category"], r["model"], r["segment"]) for r in sel
-                    if r["outcome"] == "symmetric"}
+        sym_segs = {
+            (r["category"], r["model"], r["segment"]) for r in sel if r["outcome"] == "symmetric"
+        }
         nonsym = [r for r in sel if (r["category"], r["model"], r["segment"]) not in sym_segs]
         good = [r for r in sel if r["outcome"] == "ok"]
-        out.append({
-            "category": cat, "segments": len(segs), "symmetric_segments": len(sym_segs),
-            "trials": n, "ok": ok, "symmetric": sym, "fail": n - ok - sym,
-            "near_miss": sum(r["near_miss"] for r in sel),
-            "equal_lcp_fail": sum(r["equal_lcp_fail"] for r in sel),
-            "success_all": ok / n,
-            "success_excluding_symmetric_outcomes": ok / (n - sym) if n > sym else None,
-            "nonsymmetric_segment_trials": len(nonsym),
-            "success_nonsymmetric_segments":
-                sum(r["outcome"] == "ok" for r in nonsym) / len(nonsym) if nonsym else None,
-            "within_2deg": sum(r["rotation_deg"] <= MAX_ROTATION_DEG for r in sel) / n,
-            "within_1pct": sum(r["max_error"] <= MAX_ERROR_FRACTION for r in sel) / n,
-            "rot_median_ok": _q([r["rotation_deg"] for r in good], 50),
-            "rot_p95_ok": _q([r["rotation_deg"] for r in good], 95),
-            "err_median_ok": _q([100 * r["max_error"] for r in good], 50),
-            "err_p95_ok": _q([100 * r["max_error"] for r in good], 95),
-            "trans_p95_ok": _q([100 * r["translation_error"] for r in good], 95),
-            "oracle_ok": sum(r.get("oracle_outcome") == "ok" for r in sel),
-            "oracle_symmetric": sum(r.get("oracle_outcome") == "symmetric" for r in sel),
-        })
+        out.append(
+            {
+                "category": cat,
+                "segments": len(segs),
+                "symmetric_segments": len(sym_segs),
+                "trials": n,
+                "ok": ok,
+                "symmetric": sym,
+                "fail": n - ok - sym,
+                "near_miss": sum(r["near_miss"] for r in sel),
+                "equal_lcp_fail": sum(r["equal_lcp_fail"] for r in sel),
+                "success_all": ok / n,
+                "success_excluding_symmetric_outcomes": ok / (n - sym) if n > sym else None,
+                "nonsymmetric_segment_trials": len(nonsym),
+                "success_nonsymmetric_segments": sum(r["outcome"] == "ok" for r in nonsym)
+                / len(nonsym)
+                if nonsym
+                else None,
+                "within_2deg": sum(r["rotation_deg"] <= MAX_ROTATION_DEG for r in sel) / n,
+                "within_1pct": sum(r["max_error"] <= MAX_ERROR_FRACTION for r in sel) / n,
+                "rot_median_ok": _q([r["rotation_deg"] for r in good], 50),
+                "rot_p95_ok": _q([r["rotation_deg"] for r in good], 95),
+                "err_median_ok": _q([100 * r["max_error"] for r in good], 50),
+                "err_p95_ok": _q([100 * r["max_error"] for r in good], 95),
+                "trans_p95_ok": _q([100 * r["translation_error"] for r in good], 95),
+                "oracle_ok": sum(r.get("oracle_outcome") == "ok" for r in sel),
+                "oracle_symmetric": sum(r.get("oracle_outcome") == "symmetric" for r in sel),
+            }
+        )
     return out
 
 
@@ -575,17 +671,28 @@ def timing_row(label: str, rows: list[dict], total: int | None = None) -> dict:
     frame_only = [r["ms"] for r in rows if not r["s4pcs_ran"]]
     with_s4 = [r["ms"] for r in rows if r["s4pcs_ran"]]
     return {
-        "pairs": label, "n": n, "of": total,
-        "frame": paths.count("frame"), "super4pcs": paths.count("super4pcs"),
-        "none": paths.count("none"), "s4pcs_ran": len(with_s4),
-        "median_ms": _q(ms, 50), "p95_ms": _q(ms, 95), "max_ms": _q(ms, 100),
+        "pairs": label,
+        "n": n,
+        "of": total,
+        "frame": paths.count("frame"),
+        "super4pcs": paths.count("super4pcs"),
+        "none": paths.count("none"),
+        "s4pcs_ran": len(with_s4),
+        "median_ms": _q(ms, 50),
+        "p95_ms": _q(ms, 95),
+        "max_ms": _q(ms, 100),
         "median_cpu_ms": _q([r["cpu_ms"] for r in rows], 50),
         "p95_cpu_ms": _q([r["cpu_ms"] for r in rows], 95),
-        "median_ms_frame_only": _q(frame_only, 50), "p95_ms_frame_only": _q(frame_only, 95),
-        "median_ms_s4pcs_ran": _q(with_s4, 50), "p95_ms_s4pcs_ran": _q(with_s4, 95),
+        "median_ms_frame_only": _q(frame_only, 50),
+        "p95_ms_frame_only": _q(frame_only, 95),
+        "median_ms_s4pcs_ran": _q(with_s4, 50),
+        "p95_ms_s4pcs_ran": _q(with_s4, 95),
         "s4pcs_time_share": sum(r["s4pcs_ms"] for r in rows) / sum(ms) if n else None,
-        "lcp_min": _q(lcp, 0), "lcp_p5": _q(lcp, 5), "lcp_p25": _q(lcp, 25),
-        "lcp_median": _q(lcp, 50), "lcp_p75": _q(lcp, 75),
+        "lcp_min": _q(lcp, 0),
+        "lcp_p5": _q(lcp, 5),
+        "lcp_p25": _q(lcp, 25),
+        "lcp_median": _q(lcp, 50),
+        "lcp_p75": _q(lcp, 75),
         "lcp_below_accept": sum(x < _accept_lcp() for x in lcp),
     }
 
@@ -641,14 +748,17 @@ def method_table(name: str, rows: list[dict], cats: list[str]) -> str:
 def failure_lines(rows: list[dict], kind: str, limit: int = 40) -> list[str]:
     bad = [r for r in rows if r["outcome"] != "ok"]
     out = []
-    for r in sorted(bad, key=lambda r: (r["outcome"], r["category"], r["model"], r["segment"]))[:limit]:
+    for r in sorted(bad, key=lambda r: (r["outcome"], r["category"], r["model"], r["segment"]))[
+        :limit
+    ]:
         out.append(
             f"  - {kind} {r['outcome']}: {r['category']} {r['model']} seg {r['segment']} "
             f"trial {r['trial']} ({r['faces']} faces, ambiguity {r['ambiguity']:.2f}): "
             f"rot {r['rotation_deg']:.1f}°, max err {100 * r['max_error']:.1f} %, "
             f"off-surface {100 * r['surface_distance']:.1f} %, "
             f"LCP {r['lcp']:.3f} vs true {r['true_lcp']:.3f}"
-            + (f", path {r['path']}" if "path" in r else "") + f", {r['ms']:.0f} ms"
+            + (f", path {r['path']}" if "path" in r else "")
+            + f", {r['ms']:.0f} ms"
         )
     if len(bad) > limit:
         out.append(f"  - ... {len(bad) - limit} more (see --json)")
@@ -659,38 +769,77 @@ def failure_lines(rows: list[dict], kind: str, limit: int = 40) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--psb", default=None, help="PSB root (off/ and seg/Benchmark/)")
     parser.add_argument("--categories", default=",".join(CATEGORIES))
-    parser.add_argument("--meshes-per-category", type=int, default=3,
-                        help="source meshes per category, spread over its 20 (default 3)")
-    parser.add_argument("--trials", type=int, default=3, help="random motions per segment (default 3)")
+    parser.add_argument(
+        "--meshes-per-category",
+        type=int,
+        default=3,
+        help="source meshes per category, spread over its 20 (default 3)",
+    )
+    parser.add_argument(
+        "--trials", type=int, default=3, help="random motions per segment (default 3)"
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--segments", choices=("segxfer", "human"), default="segxfer",
-                        help="segments of parts 1 and 3: segxfer's segmentation or the first human one")
+    parser.add_argument(
+        "--segments",
+        choices=("segxfer", "human"),
+        default="segxfer",
+        help="segments of parts 1 and 3: segxfer's segmentation or the first human one",
+    )
     parser.add_argument("--points", type=int, default=2000, help="samples per cloud (default 2000)")
-    parser.add_argument("--noise", type=float, default=0.01,
-                        help="noise sigma, fraction of the segment's bbox diagonal (default 0.01)")
-    parser.add_argument("--noise-mode", choices=("samples", "vertices"), default="samples",
-                        help="add the noise to the target's samples before whitening (default; the "
-                             "whitening is the exact moved surface's) or to the moved mesh vertices "
-                             "before sampling")
-    parser.add_argument("--jobs", type=int, default=2, help="processes for the segmentation (default 2)")
-    parser.add_argument("--core", type=int, default=0, help="CPU the timing is pinned to (default 0)")
-    parser.add_argument("--cache-dir", default="/tmp/segxfer-bench-registration",
-                        help="where segxfer's per-face labels are cached ('' to disable)")
-    parser.add_argument("--cross-pairs", type=int, default=30,
-                        help="cross-mesh pairs per category, a random subset (default 30)")
-    parser.add_argument("--cross-seconds", type=float, default=45.0,
-                        help="stop a category's cross-mesh pairs after this many seconds (default 45)")
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=0.01,
+        help="noise sigma, fraction of the segment's bbox diagonal (default 0.01)",
+    )
+    parser.add_argument(
+        "--noise-mode",
+        choices=("samples", "vertices"),
+        default="samples",
+        help="add the noise to the target's samples before whitening (default; the "
+        "whitening is the exact moved surface's) or to the moved mesh vertices "
+        "before sampling",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=2, help="processes for the segmentation (default 2)"
+    )
+    parser.add_argument(
+        "--core", type=int, default=0, help="CPU the timing is pinned to (default 0)"
+    )
+    parser.add_argument(
+        "--cache-dir",
+        default="/tmp/segxfer-bench-registration",
+        help="where segxfer's per-face labels are cached ('' to disable)",
+    )
+    parser.add_argument(
+        "--cross-pairs",
+        type=int,
+        default=30,
+        help="cross-mesh pairs per category, a random subset (default 30)",
+    )
+    parser.add_argument(
+        "--cross-seconds",
+        type=float,
+        default=45.0,
+        help="stop a category's cross-mesh pairs after this many seconds (default 45)",
+    )
     parser.add_argument("--no-cross", action="store_true", help="skip the cross-mesh pairs")
     parser.add_argument("--no-super4pcs", action="store_true", help="skip Super4PCS alone")
-    parser.add_argument("--align-params", default="{}",
-                        help='AlignmentParams overrides as JSON, e.g. \'{"super4pcs": false}\'')
+    parser.add_argument(
+        "--align-params",
+        default="{}",
+        help="AlignmentParams overrides as JSON, e.g. '{\"super4pcs\": false}'",
+    )
     parser.add_argument("--json", default=None, help="write all figures to this file")
     args = parser.parse_args(argv)
     command = "python benchmarks/registration.py" + "".join(
-        f" {shlex.quote(a)}" for a in (sys.argv[1:] if argv is None else argv))
+        f" {shlex.quote(a)}" for a in (sys.argv[1:] if argv is None else argv)
+    )
 
     from segxfer.datasets.psb import find_psb_root
 
@@ -711,13 +860,21 @@ def main(argv: list[str] | None = None) -> int:
     data: dict[str, CategoryData] = {}
     for cat in cats:
         t0 = time.perf_counter()
-        data[cat] = load_category(root, cat, args.seed, args.jobs, cache_dir, args.segments == "human")
+        data[cat] = load_category(
+            root, cat, args.seed, args.jobs, cache_dir, args.segments == "human"
+        )
         d = data[cat]
-        how = ("cached labels" if d.segmentation_seconds is None
-               else f"segmented in {d.segmentation_seconds:.1f} s")
-        print(f"# {cat}: {len(d.meshes)} meshes, {np.mean([len(x) for x in d.descriptors]):.2f} "
-              f"segxfer segments/mesh, {how} ({time.perf_counter() - t0:.1f} s)",
-              file=sys.stderr, flush=True)
+        how = (
+            "cached labels"
+            if d.segmentation_seconds is None
+            else f"segmented in {d.segmentation_seconds:.1f} s"
+        )
+        print(
+            f"# {cat}: {len(d.meshes)} meshes, {np.mean([len(x) for x in d.descriptors]):.2f} "
+            f"segxfer segments/mesh, {how} ({time.perf_counter() - t0:.1f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     pinned = None
     if hasattr(os, "sched_setaffinity"):
@@ -730,7 +887,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # ---- 1. rigid-motion pairs (clouds built beforehand)
     pairs: list[RigidPair] = []
-    sources = {cat: source_mesh_indices(len(data[cat].meshes), args.meshes_per_category) for cat in cats}
+    sources = {
+        cat: source_mesh_indices(len(data[cat].meshes), args.meshes_per_category) for cat in cats
+    }
     t_build = time.perf_counter()
     for ci, cat in enumerate(cats):
         d = data[cat]
@@ -745,11 +904,23 @@ def main(argv: list[str] | None = None) -> int:
                 face_ids = np.flatnonzero(lab == s)
                 for trial in range(args.trials):
                     rng = np.random.default_rng([args.seed, 0, ci, i, j, trial])
-                    pairs.append(make_rigid_pair(d.meshes[i], face_ids, rng, args.points, args.noise,
-                                                 args.noise_mode, params,
-                                                 (cat, d.model_ids[i], j, trial)))
-    print(f"# {len(pairs)} rigid-motion pairs built in {time.perf_counter() - t_build:.1f} s",
-          file=sys.stderr, flush=True)
+                    pairs.append(
+                        make_rigid_pair(
+                            d.meshes[i],
+                            face_ids,
+                            rng,
+                            args.points,
+                            args.noise,
+                            args.noise_mode,
+                            params,
+                            (cat, d.model_ids[i], j, trial),
+                        )
+                    )
+    print(
+        f"# {len(pairs)} rigid-motion pairs built in {time.perf_counter() - t_build:.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
 
     probe = _Super4PCSProbe()
     probe.install()
@@ -758,12 +929,16 @@ def main(argv: list[str] | None = None) -> int:
 
     def pair_rng(tag: int, p: RigidPair) -> np.random.Generator:
         return np.random.default_rng(
-            [args.seed, tag, cats.index(p.category), p.model_id, p.segment, p.trial])
+            [args.seed, tag, cats.index(p.category), p.model_id, p.segment, p.trial]
+        )
 
     t_run = time.perf_counter()
     rigid_rows = [run_alignment(p, params, pair_rng(1, p), probe) for p in pairs]
-    print(f"# align_clouds on rigid pairs: {time.perf_counter() - t_run:.1f} s",
-          file=sys.stderr, flush=True)
+    print(
+        f"# align_clouds on rigid pairs: {time.perf_counter() - t_run:.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
     load["after_rigid"] = os.getloadavg()
 
     # ---- 3. Super4PCS alone on the same pairs
@@ -771,8 +946,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_super4pcs:
         t_run = time.perf_counter()
         s4_rows = [run_super4pcs(p, params, pair_rng(2, p), probe) for p in pairs]
-        print(f"# super4pcs on rigid pairs: {time.perf_counter() - t_run:.1f} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"# super4pcs on rigid pairs: {time.perf_counter() - t_run:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
 
     # ---- 4. Open3D, when importable
     o3d_rows: list[dict] = []
@@ -783,8 +961,11 @@ def main(argv: list[str] | None = None) -> int:
     if o3d is not None:
         t_run = time.perf_counter()
         o3d_rows = [run_open3d(p, o3d, params, pair_rng(3, p)) for p in pairs]
-        print(f"# open3d on rigid pairs: {time.perf_counter() - t_run:.1f} s",
-              file=sys.stderr, flush=True)
+        print(
+            f"# open3d on rigid pairs: {time.perf_counter() - t_run:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
 
     # ---- 2b. cross-mesh pairs
     cross_rows: list[dict] = []
@@ -803,8 +984,9 @@ def main(argv: list[str] | None = None) -> int:
             for m, s in sorted(needed):
                 face_ids = np.flatnonzero(d.labels[m] == s)
                 rng = np.random.default_rng([args.seed, 4, ci, m, s])
-                clouds[m, s] = segment_cloud(d.meshes[m].vertices, d.meshes[m].faces, face_ids,
-                                             rng, args.points)
+                clouds[m, s] = segment_cloud(
+                    d.meshes[m].vertices, d.meshes[m].faces, face_ids, rng, args.points
+                )
             t_build = time.perf_counter() - t_build
             t_run = time.perf_counter()
             done = 0
@@ -813,14 +995,26 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 rng = np.random.default_rng([args.seed, 5, ci, a, b, c, e])
                 al, timing = timed_align(clouds[a, b], clouds[c, e], params, rng, probe)
-                cross_rows.append({"category": cat, "source": d.model_ids[a], "source_segment": b,
-                                   "target": d.model_ids[c], "target_segment": e, "lcp": al.lcp,
-                                   "rms": al.rms, **timing})
+                cross_rows.append(
+                    {
+                        "category": cat,
+                        "source": d.model_ids[a],
+                        "source_segment": b,
+                        "target": d.model_ids[c],
+                        "target_segment": e,
+                        "lcp": al.lcp,
+                        "rms": al.rms,
+                        **timing,
+                    }
+                )
                 done += 1
             cross_counts[cat] = (done, n_all)
-            print(f"# {cat}: {done} of {n_all} cross-mesh pairs ({pairing[cat]}), {len(clouds)} "
-                  f"clouds built in {t_build:.1f} s, aligned in {time.perf_counter() - t_run:.1f} s",
-                  file=sys.stderr, flush=True)
+            print(
+                f"# {cat}: {done} of {n_all} cross-mesh pairs ({pairing[cat]}), {len(clouds)} "
+                f"clouds built in {t_build:.1f} s, aligned in {time.perf_counter() - t_run:.1f} s",
+                file=sys.stderr,
+                flush=True,
+            )
     load["end"] = os.getloadavg()
 
     # ---- report
@@ -831,55 +1025,80 @@ def main(argv: list[str] | None = None) -> int:
     trows = [timing_row(f"rigid, {c}", [r for r in rigid_rows if r["category"] == c]) for c in cats]
     trows.append(timing_row("**rigid, all**", rigid_rows))
     if cross_rows:
-        trows += [timing_row(f"cross-mesh, {c}", [r for r in cross_rows if r["category"] == c],
-                             cross_counts[c][1]) for c in cats]
-        trows.append(timing_row("**cross-mesh, all**", cross_rows,
-                                sum(v[1] for v in cross_counts.values())))
-    src_desc = (", ".join(f"{c} {[data[c].model_ids[i] for i in sources[c]]}" for c in cats))
-    seg_desc = ("segxfer's segmentation (segment_category, SegmentationParams(), seed "
-                f"{args.seed})" if args.segments == "segxfer" else "the first human segmentation")
+        trows += [
+            timing_row(
+                f"cross-mesh, {c}",
+                [r for r in cross_rows if r["category"] == c],
+                cross_counts[c][1],
+            )
+            for c in cats
+        ]
+        trows.append(
+            timing_row("**cross-mesh, all**", cross_rows, sum(v[1] for v in cross_counts.values()))
+        )
+    src_desc = ", ".join(f"{c} {[data[c].model_ids[i] for i in sources[c]]}" for c in cats)
+    seg_desc = (
+        f"segxfer's segmentation (segment_category, SegmentationParams(), seed {args.seed})"
+        if args.segments == "segxfer"
+        else "the first human segmentation"
+    )
 
     def la(x):
         return "/".join(f"{v:.2f}" for v in x)
 
-    print(f"date: {time.strftime('%Y-%m-%d %H:%M')}; machine: {platform.machine()}, {os.cpu_count()} "
-          f"cores, Python {platform.python_version()}, numpy {numpy.__version__}, scipy "
-          f"{scipy.__version__}; command: `{command}`")
-    print(f"load average (1/5/15 min): start {la(load['start'])}, before timing "
-          f"{la(load['after_segmentation'])}, after rigid pairs {la(load['after_rigid'])}, "
-          f"end {la(load['end'])}; timing pinned to CPU {pinned if pinned else 'not pinned'}, "
-          f"OMP/OPENBLAS/MKL threads 1\n")
-    print(f"Segments: {seg_desc}; source meshes: {src_desc}. Clouds: {args.points} area-weighted "
-          f"samples each. Rigid-motion target: the segment moved by a uniform random rotation and a "
-          f"translation up to its size, resampled independently, Gaussian noise sigma = "
-          f"{100 * args.noise:g} % of the segment's bounding-box diagonal added "
-          + ("to the target's samples before whitening (the whitening is the exact moved surface's)"
-             if args.noise_mode == "samples" else "to the moved mesh vertices before sampling")
-          + f". Success (ok): rotation of the composite map's polar factor within "
-          f"{MAX_ROTATION_DEG:g}° and max vertex error (composite map of the noise-free vertices vs "
-          f"their true images) within {100 * MAX_ERROR_FRACTION:g} % of the segment's size. "
-          f"Symmetric: not ok, but every mapped vertex lies within {100 * MAX_ERROR_FRACTION:g} % of "
-          f"size of the true moved surface and the LCP is ≥ the true pose's (ICP-refined) − "
-          f"{SYMMETRY_LCP_TOL}: an equally good pose; a segment is symmetric when any of its trials "
-          f"is. Near miss: a failure within {NEAR_MISS_DEG:g}° (accuracy, not a wrong pose); equal LCP: "
-          f"a failure the LCP cannot tell from the true pose (≥ its LCP − {SYMMETRY_LCP_TOL}). Oracle: "
-          f"align_clouds' own refinement (refine_map, then polish_map) started from the true pose and "
-          f"judged the same way: what the refinement can reach on this noise with a perfect start.\n")
+    print(
+        f"date: {time.strftime('%Y-%m-%d %H:%M')}; machine: {platform.machine()}, {os.cpu_count()} "
+        f"cores, Python {platform.python_version()}, numpy {numpy.__version__}, scipy "
+        f"{scipy.__version__}; command: `{command}`"
+    )
+    print(
+        f"load average (1/5/15 min): start {la(load['start'])}, before timing "
+        f"{la(load['after_segmentation'])}, after rigid pairs {la(load['after_rigid'])}, "
+        f"end {la(load['end'])}; timing pinned to CPU {pinned if pinned else 'not pinned'}, "
+        f"OMP/OPENBLAS/MKL threads 1\n"
+    )
+    print(
+        f"Segments: {seg_desc}; source meshes: {src_desc}. Clouds: {args.points} area-weighted "
+        f"samples each. Rigid-motion target: the segment moved by a uniform random rotation and a "
+        f"translation up to its size, resampled independently, Gaussian noise sigma = "
+        f"{100 * args.noise:g} % of the segment's bounding-box diagonal added "
+        + (
+            "to the target's samples before whitening (the whitening is the exact moved surface's)"
+            if args.noise_mode == "samples"
+            else "to the moved mesh vertices before sampling"
+        )
+        + f". Success (ok): rotation of the composite map's polar factor within "
+        f"{MAX_ROTATION_DEG:g}° and max vertex error (composite map of the noise-free vertices vs "
+        f"their true images) within {100 * MAX_ERROR_FRACTION:g} % of the segment's size. "
+        f"Symmetric: not ok, but every mapped vertex lies within {100 * MAX_ERROR_FRACTION:g} % of "
+        f"size of the true moved surface and the LCP is ≥ the true pose's (ICP-refined) − "
+        f"{SYMMETRY_LCP_TOL}: an equally good pose; a segment is symmetric when any of its trials "
+        f"is. Near miss: a failure within {NEAR_MISS_DEG:g}° (accuracy, not a wrong pose); equal LCP: "
+        f"a failure the LCP cannot tell from the true pose (≥ its LCP − {SYMMETRY_LCP_TOL}). Oracle: "
+        f"align_clouds' own refinement (refine_map, then polish_map) started from the true pose and "
+        f"judged the same way: what the refinement can reach on this noise with a perfect start.\n"
+    )
     print("**1. Recovery of a known rigid motion, `align_clouds(src, tgt, AlignmentParams())`**\n")
     print(accuracy_table(acc) + "\n")
     print("**2. Time of one `align_clouds` call (clouds built beforehand, one core)**\n")
     if cross_rows:
-        print("Cross-mesh pairs (each segment of the source meshes against every segment of the "
-              "other meshes of its category it is paired with; a random subset, at most "
-              f"{args.cross_pairs} pairs or {args.cross_seconds:g} s per category; no ground truth, "
-              "so time and LCP only): " + "; ".join(f"{c}: {pairing[c]}" for c in cats) + ".\n")
+        print(
+            "Cross-mesh pairs (each segment of the source meshes against every segment of the "
+            "other meshes of its category it is paired with; a random subset, at most "
+            f"{args.cross_pairs} pairs or {args.cross_seconds:g} s per category; no ground truth, "
+            "so time and LCP only): " + "; ".join(f"{c}: {pairing[c]}" for c in cats) + ".\n"
+        )
     print(timing_table(trows) + "\n")
     if s4_rows:
-        print("**3. Super4PCS alone, `super4pcs(src.points, tgt.points)` (defaults = AlignmentParams' "
-              "s4pcs settings; its own trimmed ICP, no small_gicp refinement), same pairs**\n")
+        print(
+            "**3. Super4PCS alone, `super4pcs(src.points, tgt.points)` (defaults = AlignmentParams' "
+            "s4pcs settings; its own trimmed ICP, no small_gicp refinement), same pairs**\n"
+        )
         print(method_table("super4pcs", s4_rows, cats) + "\n")
     if o3d_rows:
-        print("**4. Open3D RANSAC + FPFH, then point-to-plane ICP (whitened clouds), same pairs**\n")
+        print(
+            "**4. Open3D RANSAC + FPFH, then point-to-plane ICP (whitened clouds), same pairs**\n"
+        )
         print(method_table("open3d", o3d_rows, cats) + "\n")
     else:
         print("**4. Open3D RANSAC + FPFH**: not run, open3d is not installed.\n")
@@ -889,15 +1108,19 @@ def main(argv: list[str] | None = None) -> int:
     t_c = next((t for t in trows if t["pairs"] == "**cross-mesh, all**"), None)
     print("| target | measured | |\n|---|---|---|")
     sn = tot["success_nonsymmetric_segments"]
-    print(f"| ≥ 99 % within 2° and 1 % of size | all trials {100 * tot['success_all']:.1f} %; "
-          f"non-symmetric segments {_share(sn)} ({tot['nonsymmetric_segment_trials']} trials) | "
-          f"{'met' if sn is not None and sn >= 0.99 else 'not met'} |")
+    print(
+        f"| ≥ 99 % within 2° and 1 % of size | all trials {100 * tot['success_all']:.1f} %; "
+        f"non-symmetric segments {_share(sn)} ({tot['nonsymmetric_segment_trials']} trials) | "
+        f"{'met' if sn is not None and sn >= 0.99 else 'not met'} |"
+    )
     for label, t in (("rigid pairs", t_r), ("cross-mesh pairs", t_c)):
         if t is None:
             continue
-        print(f"| median ≤ 30 ms, p95 ≤ 100 ms ({label}) | median {_fmt(t['median_ms'])} ms, p95 "
-              f"{_fmt(t['p95_ms'])} ms (CPU {_fmt(t['median_cpu_ms'])} / {_fmt(t['p95_cpu_ms'])}) | "
-              f"{'met' if t['median_ms'] <= 30 and t['p95_ms'] <= 100 else 'not met'} |")
+        print(
+            f"| median ≤ 30 ms, p95 ≤ 100 ms ({label}) | median {_fmt(t['median_ms'])} ms, p95 "
+            f"{_fmt(t['p95_ms'])} ms (CPU {_fmt(t['median_cpu_ms'])} / {_fmt(t['p95_cpu_ms'])}) | "
+            f"{'met' if t['median_ms'] <= 30 and t['p95_ms'] <= 100 else 'not met'} |"
+        )
     print()
     lines = failure_lines(rigid_rows, "align_clouds")
     if s4_rows:
@@ -906,11 +1129,25 @@ def main(argv: list[str] | None = None) -> int:
         print("Not-ok trials:")
         print("\n".join(lines))
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "command": command, "load": load, "pinned": pinned, "segments": args.segments,
-            "accuracy": acc, "timing": trows, "rigid": rigid_rows, "super4pcs": s4_rows,
-            "open3d": o3d_rows, "cross": cross_rows, "pairing": pairing,
-        }, indent=1, default=float))
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "command": command,
+                    "load": load,
+                    "pinned": pinned,
+                    "segments": args.segments,
+                    "accuracy": acc,
+                    "timing": trows,
+                    "rigid": rigid_rows,
+                    "super4pcs": s4_rows,
+                    "open3d": o3d_rows,
+                    "cross": cross_rows,
+                    "pairing": pairing,
+                },
+                indent=1,
+                default=float,
+            )
+        )
     return 0
 
 

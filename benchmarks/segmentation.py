@@ -36,7 +36,15 @@ import numpy as np
 #: The paper's four categories (``--categories paper``).
 PAPER_CATEGORIES = ("cup", "glasses", "plier", "bearing")
 VARIANTS = ("segxfer", "paper")
-METRICS = ("rand_index_error", "hamming", "hamming_rm", "hamming_rf", "cut_discrepancy", "gce", "lce")
+METRICS = (
+    "rand_index_error",
+    "hamming",
+    "hamming_rm",
+    "hamming_rf",
+    "cut_discrepancy",
+    "gce",
+    "lce",
+)
 
 
 def run_one(root: Path, category: str, variant: str, jobs: int, seed: int) -> dict:
@@ -69,10 +77,12 @@ def run_one(root: Path, category: str, variant: str, jobs: int, seed: int) -> di
     big = faces >= 29_000
     # Candidates of one 30k-face mesh, alone on one core (the parallel run above
     # shares the cores, so its per-mesh times are not this figure).
-    cand_secs = np.array([
-        mesh_candidates(m.vertices, m.faces, params, np.random.SeedSequence(seed))[1]
-        for m in [m for m, b in zip(meshes, big, strict=True) if b][:5]
-    ])
+    cand_secs = np.array(
+        [
+            mesh_candidates(m.vertices, m.faces, params, np.random.SeedSequence(seed))[1]
+            for m in [m for m, b in zip(meshes, big, strict=True) if b][:5]
+        ]
+    )
     self_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     child_kb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     return {
@@ -168,7 +178,9 @@ def markdown(rows: list[dict], humans: dict[str, dict]) -> str:
         )
         paper = [r["rand_index_error"] for r in mine if r["category"] in PAPER_CATEGORIES]
         if 0 < len(paper) < len(vals):
-            summary.append(f"mean 1 − RI over the paper's {len(paper)} categories, {v}: {np.mean(paper):.3f}")
+            summary.append(
+                f"mean 1 − RI over the paper's {len(paper)} categories, {v}: {np.mean(paper):.3f}"
+            )
     if humans:
         summary.append(
             f"mean 1 − RI, human vs human: {np.mean([h['rand_index_error'] for h in humans.values()]):.3f}"
@@ -177,7 +189,9 @@ def markdown(rows: list[dict], humans: dict[str, dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--psb", default=None, help="PSB root (off/ and seg/Benchmark/)")
     parser.add_argument(
         "--categories",
@@ -213,7 +227,19 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for cat in cats:
         for v in variants:
-            row = _subprocess(["--psb", str(root), "--one", cat, v, "--jobs", str(args.jobs), "--seed", str(args.seed)])
+            row = _subprocess(
+                [
+                    "--psb",
+                    str(root),
+                    "--one",
+                    cat,
+                    v,
+                    "--jobs",
+                    str(args.jobs),
+                    "--seed",
+                    str(args.seed),
+                ]
+            )
             rows.append(row)
             print(
                 f"# {cat:8s} {v:8s} 1-RI {row['rand_index_error']:.3f}  segs {row['segments_per_mesh']:.2f}  "
@@ -222,9 +248,15 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
                 flush=True,
             )
-    humans = {} if args.no_human else {c: _subprocess(["--psb", str(root), "--human-one", c]) for c in cats}
-    print(f"date: {time.strftime('%Y-%m-%d')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}; jobs={args.jobs}, seed={args.seed}\n")
+    humans = (
+        {}
+        if args.no_human
+        else {c: _subprocess(["--psb", str(root), "--human-one", c]) for c in cats}
+    )
+    print(
+        f"date: {time.strftime('%Y-%m-%d')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}; jobs={args.jobs}, seed={args.seed}\n"
+    )
     print(markdown(rows, humans))
     if args.json:
         Path(args.json).write_text(json.dumps({"rows": rows, "human": humans}, indent=2))

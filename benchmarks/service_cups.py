@@ -41,8 +41,9 @@ from benchmarks.api import _run_seconds, _wait_job, server, sqlite_service_env
 from benchmarks.correct_part import psb_cups
 
 
-def handle_grasps(vertices: np.ndarray, faces: np.ndarray, handle: np.ndarray, n: int,
-                  seed: int) -> list[dict]:
+def handle_grasps(
+    vertices: np.ndarray, faces: np.ndarray, handle: np.ndarray, n: int, seed: int
+) -> list[dict]:
     """Up to ``n`` grasp specs with both contacts on ``handle`` faces, most robust first.
 
     ``vertices (v, 3) float64`` in metres, ``faces (m, 3) int64``, ``handle (m,) bool``.
@@ -89,8 +90,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.source not in truth:
         raise SystemExit(f"cup {args.source} has no two-part human segmentation to find its handle")
     params = {"seed": args.seed, "physical_size": args.physical_size, **json.loads(args.params)}
-    files = [("files", (Path(m.mesh_path).name, Path(m.mesh_path).read_bytes(), "text/plain"))
-             for m in models.values()]
+    files = [
+        ("files", (Path(m.mesh_path).name, Path(m.mesh_path).read_bytes(), "text/plain"))
+        for m in models.values()
+    ]
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         env = sqlite_service_env(Path(tmp), args.n_jobs)
@@ -106,13 +109,22 @@ def main(argv: list[str] | None = None) -> None:
             mesh_of = {Path(m["name"]).stem: m for m in up.json()["meshes"]}
             src = mesh_of[args.source]
             stored = client.get(f"/v1/meshes/{src['id']}").json()
-            m = load_mesh(client.get(f"/v1/meshes/{src['id']}/file").content, file_type=stored["format"])
-            specs = handle_grasps(np.asarray(m.vertices) * stored["scale"], np.asarray(m.faces),
-                                  truth[args.source].astype(str) == "handle", args.grasps, args.seed)
+            m = load_mesh(
+                client.get(f"/v1/meshes/{src['id']}/file").content, file_type=stored["format"]
+            )
+            specs = handle_grasps(
+                np.asarray(m.vertices) * stored["scale"],
+                np.asarray(m.faces),
+                truth[args.source].astype(str) == "handle",
+                args.grasps,
+                args.seed,
+            )
             if not specs:
                 raise SystemExit(f"no antipodal grasp found on cup {args.source}'s handle")
-            added = client.post(f"/v1/meshes/{src['id']}/grasps",
-                                json={"grasps": specs, "propagate": True, "labels": ["pour"]})
+            added = client.post(
+                f"/v1/meshes/{src['id']}/grasps",
+                json={"grasps": specs, "propagate": True, "labels": ["pour"]},
+            )
             added.raise_for_status()
             prop = _wait_job(client, added.json()["job"]["id"], 1800)
             if prop["status"] != "succeeded":
@@ -124,46 +136,80 @@ def main(argv: list[str] | None = None) -> None:
                 per: dict[str, list] = {}
                 for t in client.get(f"/v1/grasps/{gid}/transfers").json():
                     name = name_of[t["target_mesh_id"]]
-                    entry = {"method": t["method"], "fallback": t["fallback"], "reason": t["reason"],
-                             "lcp": t["lcp"], "repaired": t["repaired"], "on_handle": None}
+                    entry = {
+                        "method": t["method"],
+                        "fallback": t["fallback"],
+                        "reason": t["reason"],
+                        "lcp": t["lcp"],
+                        "repaired": t["repaired"],
+                        "on_handle": None,
+                    }
                     if t["result_grasp_id"] is not None and name in truth:
-                        g = client.get(f"/v1/grasps/{t['result_grasp_id']}",
-                                       params={"provenance": "false"}).json()
+                        g = client.get(
+                            f"/v1/grasps/{t['result_grasp_id']}", params={"provenance": "false"}
+                        ).json()
                         faces = [c["face"] for c in g["contacts"]]
                         entry["on_handle"] = bool(all(truth[name][f] == "handle" for f in faces))
                     per.setdefault(name, []).append(entry)
                 outcome[gid] = per
-            seconds = {"segment_category": _run_seconds(job), "propagate_grasps": _run_seconds(prop),
-                       "wall": time.perf_counter() - start}
+            seconds = {
+                "segment_category": _run_seconds(job),
+                "propagate_grasps": _run_seconds(prop),
+                "wall": time.perf_counter() - start,
+            }
     judged = sorted((n for n in truth if n != args.source), key=int)
-    reached_by = {gid: {n for n in judged if any(e["on_handle"] for e in per.get(n, []))}
-                  for gid, per in outcome.items()}
+    reached_by = {
+        gid: {n for n in judged if any(e["on_handle"] for e in per.get(n, []))}
+        for gid, per in outcome.items()
+    }
     union = set().union(*reached_by.values())
-    print(f"# PSB cups through the service — {time.strftime('%Y-%m-%d')}, {platform.node()}, "
-          f"`python benchmarks/service_cups.py {' '.join(argv or sys.argv[1:])}`\n")
-    print(f"{len(sources)} handle grasps on cup {args.source}; {len(judged)} other cups with a "
-          f"two-part human segmentation (left out: {', '.join(left_out) or 'none'}); "
-          f"segment_category {seconds['segment_category']:.0f} s, propagation "
-          f"{seconds['propagate_grasps']:.1f} s\n")
+    print(
+        f"# PSB cups through the service — {time.strftime('%Y-%m-%d')}, {platform.node()}, "
+        f"`python benchmarks/service_cups.py {' '.join(argv or sys.argv[1:])}`\n"
+    )
+    print(
+        f"{len(sources)} handle grasps on cup {args.source}; {len(judged)} other cups with a "
+        f"two-part human segmentation (left out: {', '.join(left_out) or 'none'}); "
+        f"segment_category {seconds['segment_category']:.0f} s, propagation "
+        f"{seconds['propagate_grasps']:.1f} s\n"
+    )
     print("| source grasp | cups whose handle got it | via fallback |")
     print("|---|---|---|")
     for gid in sources:
-        via = sum(1 for n in reached_by[gid]
-                  if not any(e["on_handle"] and not e["fallback"] for e in outcome[gid].get(n, [])))
+        via = sum(
+            1
+            for n in reached_by[gid]
+            if not any(e["on_handle"] and not e["fallback"] for e in outcome[gid].get(n, []))
+        )
         print(f"| {gid} | {len(reached_by[gid])} of {len(judged)} | {via} |")
     print(f"| any of them | **{len(union)} of {len(judged)}** | |\n")
     for n in judged:
         if n in union:
             continue
         tries = [e for per in outcome.values() for e in per.get(n, [])]
-        said = ", ".join(
-            ("on the body" if e["reason"] is None else e["reason"])
-            + (" (fallback)" if e["fallback"] else "") for e in tries) or "no attempt"
+        said = (
+            ", ".join(
+                ("on the body" if e["reason"] is None else e["reason"])
+                + (" (fallback)" if e["fallback"] else "")
+                for e in tries
+            )
+            or "no attempt"
+        )
         print(f"- cup {n} not reached: {said}")
     if args.json:
-        args.json.write_text(json.dumps({"sources": sources, "outcome": {str(k): v for k, v in outcome.items()},
-                                         "reached": {str(k): sorted(v) for k, v in reached_by.items()},
-                                         "judged": judged, "seconds": seconds, "params": params}, indent=1))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "sources": sources,
+                    "outcome": {str(k): v for k, v in outcome.items()},
+                    "reached": {str(k): sorted(v) for k, v in reached_by.items()},
+                    "judged": judged,
+                    "seconds": seconds,
+                    "params": params,
+                },
+                indent=1,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -135,14 +135,23 @@ def run_transfers(meshes, grasps_by_source, method, params, gripper, seed, round
         for r in results:
             if not r.ok:
                 continue
-            back = tr.transfer(r.grasp, r.target_mesh, method=method,
-                               targets=[(r.source_mesh, r.source_segment)],
-                               source_segment=r.target_segment)
+            back = tr.transfer(
+                r.grasp,
+                r.target_mesh,
+                method=method,
+                targets=[(r.source_mesh, r.source_segment)],
+                source_segment=r.target_segment,
+            )
             if not back or not back[0].ok:
                 trips.append(None)
                 continue
             m = meshes[r.source_mesh]
-            a = np.array([r.source_grasp.c1.position(m.vertices, m.faces), r.source_grasp.c2.position(m.vertices, m.faces)])
+            a = np.array(
+                [
+                    r.source_grasp.c1.position(m.vertices, m.faces),
+                    r.source_grasp.c2.position(m.vertices, m.faces),
+                ]
+            )
             g = back[0].grasp
             b = np.array([g.c1.position(m.vertices, m.faces), g.c2.position(m.vertices, m.faces)])
             trips.append(float(np.linalg.norm(a - b, axis=1).max()) / sizes[r.source_mesh])
@@ -161,9 +170,17 @@ def summarize(label, results, align_ms, grasp_ms, correct=None, trips=None) -> d
     for r in results:
         if not r.ok:
             reasons[r.reason] = reasons.get(r.reason, 0) + 1
-    row = {"run": label, "transfers": n, "ok": len(ok), "ok_rate": len(ok) / n if n else float("nan"),
-           "reasons": reasons, "pairs": len(align_ms), "pair_ms_median": _q(align_ms, 50),
-           "pair_ms_p95": _q(align_ms, 95), "grasp_ms_median": _q(grasp_ms, 50)}
+    row = {
+        "run": label,
+        "transfers": n,
+        "ok": len(ok),
+        "ok_rate": len(ok) / n if n else float("nan"),
+        "reasons": reasons,
+        "pairs": len(align_ms),
+        "pair_ms_median": _q(align_ms, 50),
+        "pair_ms_p95": _q(align_ms, 95),
+        "grasp_ms_median": _q(grasp_ms, 50),
+    }
     if correct is not None:
         good = sum(correct(r) for r in ok)
         row["correct_of_ok"] = good / len(ok) if ok else float("nan")
@@ -172,19 +189,36 @@ def summarize(label, results, align_ms, grasp_ms, correct=None, trips=None) -> d
         done = [t for t in trips if t is not None]
         row["round_trip_median"] = _q(done, 50)
         row["round_trip_p90"] = _q(done, 90)
-        row["round_trip_within_2pct"] = (sum(t <= 0.02 for t in done) / len(trips)) if trips else float("nan")
+        row["round_trip_within_2pct"] = (
+            (sum(t <= 0.02 for t in done) / len(trips)) if trips else float("nan")
+        )
     return row
 
 
 def table(rows, extra) -> str:
-    head = ["run", "transfers", "ok", *[e[0] for e in extra], "failures", "pairs",
-            "ms / pair (median / p95)", "ms / grasp"]
+    head = [
+        "run",
+        "transfers",
+        "ok",
+        *[e[0] for e in extra],
+        "failures",
+        "pairs",
+        "ms / pair (median / p95)",
+        "ms / grasp",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         fails = ", ".join(f"{k} {v}" for k, v in sorted(r["reasons"].items())) or "—"
-        cells = [r["run"], str(r["transfers"]), f"{100 * r['ok_rate']:.1f} %",
-                 *[e[1](r) for e in extra], fails, str(r["pairs"]),
-                 f"{r['pair_ms_median']:.1f} / {r['pair_ms_p95']:.1f}", f"{r['grasp_ms_median']:.2f}"]
+        cells = [
+            r["run"],
+            str(r["transfers"]),
+            f"{100 * r['ok_rate']:.1f} %",
+            *[e[1](r) for e in extra],
+            fails,
+            str(r["pairs"]),
+            f"{r['pair_ms_median']:.1f} / {r['pair_ms_p95']:.1f}",
+            f"{r['grasp_ms_median']:.2f}",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -194,7 +228,10 @@ def configs(args):
 
     out = [("segment", "segxfer", AlignmentParams()), ("full", "segxfer", AlignmentParams())]
     if not args.no_paper:
-        out += [("segment", "paper", AlignmentParams.paper()), ("full", "paper", AlignmentParams.paper())]
+        out += [
+            ("segment", "paper", AlignmentParams.paper()),
+            ("full", "paper", AlignmentParams.paper()),
+        ]
     return out
 
 
@@ -208,16 +245,24 @@ def synthetic_part(args, gripper) -> list[dict]:
         if not kind:
             continue
         cat = make_category(kind, args.meshes, seed=args.seed)
-        seg = segment_category([(m.vertices, m.faces) for m in cat], SegmentationParams(), seed=args.seed,
-                               n_jobs=args.jobs)
+        seg = segment_category(
+            [(m.vertices, m.faces) for m in cat],
+            SegmentationParams(),
+            seed=args.seed,
+            n_jobs=args.jobs,
+        )
         labels = [np.asarray(s.labels) for s in seg.meshes]
         clusters = cluster(labels, seg, args.seed)
-        meshes = {m.name: TransferMesh(m.vertices, m.faces, lab, cl)
-                  for m, lab, cl in zip(cat, labels, clusters, strict=True)}
+        meshes = {
+            m.name: TransferMesh(m.vertices, m.faces, lab, cl)
+            for m, lab, cl in zip(cat, labels, clusters, strict=True)
+        }
         truth = {m.name: (m.labels, m.part_types) for m in cat}
         rng = np.random.default_rng([args.seed, 1])
-        grasps = {m.name: sample_grasps(m.vertices, m.faces, args.grasps, rng, gripper, m.labels)
-                  for m in cat[: args.sources]}
+        grasps = {
+            m.name: sample_grasps(m.vertices, m.faces, args.grasps, rng, gripper, m.labels)
+            for m in cat[: args.sources]
+        }
 
         def correct(r, truth=truth):
             sl, st = truth[r.source_mesh]
@@ -228,8 +273,12 @@ def synthetic_part(args, gripper) -> list[dict]:
         for method, variant, params in configs(args):
             res, ams, gms, _ = run_transfers(meshes, grasps, method, params, gripper, args.seed)
             rows.append(summarize(f"{kind}, {method}, {variant}", res, ams, gms, correct=correct))
-            print(f"# {rows[-1]['run']}: {rows[-1]['ok']}/{rows[-1]['transfers']} ok, "
-                  f"{rows[-1]['pairs']} pairs", file=sys.stderr, flush=True)
+            print(
+                f"# {rows[-1]['run']}: {rows[-1]['ok']}/{rows[-1]['transfers']} ok, "
+                f"{rows[-1]['pairs']} pairs",
+                file=sys.stderr,
+                flush=True,
+            )
     return rows
 
 
@@ -255,42 +304,63 @@ def psb_part(args, gripper) -> list[dict] | None:
         from segxfer.clustering import cluster_segments
 
         mesh_index = np.repeat(np.arange(len(counts)), counts)
-        lab = np.asarray(cluster_segments(np.concatenate(d.descriptors), mesh_index=mesh_index,
-                                          seed=args.seed).labels)
+        lab = np.asarray(
+            cluster_segments(
+                np.concatenate(d.descriptors), mesh_index=mesh_index, seed=args.seed
+            ).labels
+        )
         meshes = {}
         for i, m in enumerate(d.meshes):
             v = np.asarray(m.vertices, dtype=np.float64)
             v = (v - v.mean(axis=0)) * (PSB_DIAGONAL / np.linalg.norm(np.ptp(v, axis=0)))
-            meshes[d.model_ids[i]] = TransferMesh(v, np.asarray(m.faces), d.labels[i], lab[mesh_index == i])
+            meshes[d.model_ids[i]] = TransferMesh(
+                v, np.asarray(m.faces), d.labels[i], lab[mesh_index == i]
+            )
         rng = np.random.default_rng([args.seed, 2])
         src_ids = [d.model_ids[i] for i in source_mesh_indices(len(d.meshes), args.sources)]
-        grasps = {k: sample_grasps(meshes[k].vertices, meshes[k].faces, args.grasps, rng, gripper)
-                  for k in src_ids}
+        grasps = {
+            k: sample_grasps(meshes[k].vertices, meshes[k].faces, args.grasps, rng, gripper)
+            for k in src_ids
+        }
         for method, variant, params in configs(args):
             if variant == "paper" and args.no_paper_psb:
                 continue
-            res, ams, gms, trips = run_transfers(meshes, grasps, method, params, gripper, args.seed,
-                                                 round_trip=True)
+            res, ams, gms, trips = run_transfers(
+                meshes, grasps, method, params, gripper, args.seed, round_trip=True
+            )
             rows.append(summarize(f"{cat}, {method}, {variant}", res, ams, gms, trips=trips))
-            print(f"# {rows[-1]['run']}: {rows[-1]['ok']}/{rows[-1]['transfers']} ok, "
-                  f"{rows[-1]['pairs']} pairs", file=sys.stderr, flush=True)
+            print(
+                f"# {rows[-1]['run']}: {rows[-1]['ok']}/{rows[-1]['transfers']} ok, "
+                f"{rows[-1]['pairs']} pairs",
+                file=sys.stderr,
+                flush=True,
+            )
     return rows
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--synthetic", default=",".join(SYNTHETIC))
-    p.add_argument("--meshes", type=int, default=6, help="synthetic meshes per category (default 6)")
+    p.add_argument(
+        "--meshes", type=int, default=6, help="synthetic meshes per category (default 6)"
+    )
     p.add_argument("--psb", default=None)
     p.add_argument("--psb-categories", default=",".join(PSB))
     p.add_argument("--sources", type=int, default=2, help="source meshes per category (default 2)")
     p.add_argument("--grasps", type=int, default=20, help="grasps per source mesh (default 20)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--jobs", type=int, default=2, help="processes for the segmentation")
-    p.add_argument("--cache-dir", default="/tmp/segxfer-bench-registration",
-                   help="segmentation cache shared with benchmarks/registration.py ('' = none)")
+    p.add_argument(
+        "--cache-dir",
+        default="/tmp/segxfer-bench-registration",
+        help="segmentation cache shared with benchmarks/registration.py ('' = none)",
+    )
     p.add_argument("--no-paper", action="store_true", help="skip AlignmentParams.paper()")
-    p.add_argument("--no-paper-psb", action="store_true", help="skip the paper variant on PSB (slow)")
+    p.add_argument(
+        "--no-paper-psb", action="store_true", help="skip the paper variant on PSB (slow)"
+    )
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     from segxfer.grasp import GripperSpec
@@ -302,23 +372,56 @@ def main(argv=None) -> int:
     import numpy
     import scipy
 
-    print(f"date: {time.strftime('%Y-%m-%d %H:%M')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}, numpy {numpy.__version__}, scipy {scipy.__version__}; "
-          f"command: `python benchmarks/transfer.py{' ' + ' '.join(argv if argv is not None else sys.argv[1:])}`; "
-          f"total {time.perf_counter() - t0:.0f} s\n")
-    print(f"**Synthetic categories** ({args.meshes} meshes each, {args.grasps} grasps on each of "
-          f"{args.sources} source meshes; correct = both contacts on a part of the source part's type)\n")
-    print(table(syn, [("correct (of ok / of all)",
-                       lambda r: f"{100 * r['correct_of_ok']:.1f} % / {100 * r['correct_of_all']:.1f} %")]) + "\n")
+    print(
+        f"date: {time.strftime('%Y-%m-%d %H:%M')}; machine: {platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}, numpy {numpy.__version__}, scipy {scipy.__version__}; "
+        f"command: `python benchmarks/transfer.py{' ' + ' '.join(argv if argv is not None else sys.argv[1:])}`; "
+        f"total {time.perf_counter() - t0:.0f} s\n"
+    )
+    print(
+        f"**Synthetic categories** ({args.meshes} meshes each, {args.grasps} grasps on each of "
+        f"{args.sources} source meshes; correct = both contacts on a part of the source part's type)\n"
+    )
+    print(
+        table(
+            syn,
+            [
+                (
+                    "correct (of ok / of all)",
+                    lambda r: (
+                        f"{100 * r['correct_of_ok']:.1f} % / {100 * r['correct_of_all']:.1f} %"
+                    ),
+                )
+            ],
+        )
+        + "\n"
+    )
     if psb is not None:
-        print(f"**PSB categories** (20 meshes each, scaled to a {PSB_DIAGONAL} m diagonal; {args.grasps} grasps "
-              f"on each of {args.sources} source meshes; round trip = transfer back onto the source segment, "
-              "larger contact error / source diagonal)\n")
-        print(table(psb, [("round trip median / p90", lambda r: f"{100 * r['round_trip_median']:.1f} % / "
-                                                                 f"{100 * r['round_trip_p90']:.1f} %"),
-                          ("round trip ≤ 2 %", lambda r: f"{100 * r['round_trip_within_2pct']:.1f} %")]) + "\n")
+        print(
+            f"**PSB categories** (20 meshes each, scaled to a {PSB_DIAGONAL} m diagonal; {args.grasps} grasps "
+            f"on each of {args.sources} source meshes; round trip = transfer back onto the source segment, "
+            "larger contact error / source diagonal)\n"
+        )
+        print(
+            table(
+                psb,
+                [
+                    (
+                        "round trip median / p90",
+                        lambda r: (
+                            f"{100 * r['round_trip_median']:.1f} % / "
+                            f"{100 * r['round_trip_p90']:.1f} %"
+                        ),
+                    ),
+                    ("round trip ≤ 2 %", lambda r: f"{100 * r['round_trip_within_2pct']:.1f} %"),
+                ],
+            )
+            + "\n"
+        )
     if args.json:
-        Path(args.json).write_text(json.dumps({"synthetic": syn, "psb": psb}, indent=1, default=float))
+        Path(args.json).write_text(
+            json.dumps({"synthetic": syn, "psb": psb}, indent=1, default=float)
+        )
     return 0
 
 

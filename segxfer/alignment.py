@@ -228,7 +228,9 @@ def segment_cloud(
     """
     if n_points < 10:
         raise ParameterError(f"n_points must be >= 10, got {n_points}")
-    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)[face_ids if face_ids is not None else slice(None)]]
+    tri = np.asarray(vertices, dtype=np.float64)[
+        np.asarray(faces)[face_ids if face_ids is not None else slice(None)]
+    ]
     if len(tri) == 0:
         raise ParameterError("a segment needs at least one face")
     whitening = whitening_of_surface(tri)
@@ -239,7 +241,9 @@ def segment_cloud(
     dense = small_gicp.PointCloud((drawn - whitening.centroid) / whitening.size)
     dense_tree = small_gicp.KdTree(dense)
     small_gicp.estimate_normals_covariances(dense, dense_tree, 20)
-    return SegmentCloud(whitening, samples, whitening.apply(samples), tree, spacing, dense, dense_tree)
+    return SegmentCloud(
+        whitening, samples, whitening.apply(samples), tree, spacing, dense, dense_tree
+    )
 
 
 @dataclass(frozen=True)
@@ -369,11 +373,19 @@ class AlignmentParams:
         if not self.delta > 0:
             problems.append(f"delta={self.delta} (needs > 0)")
         if not 0 <= self.min_lcp <= self.accept_lcp <= 1:
-            problems.append(f"min_lcp={self.min_lcp}, accept_lcp={self.accept_lcp} (needs 0 <= min <= accept <= 1)")
+            problems.append(
+                f"min_lcp={self.min_lcp}, accept_lcp={self.accept_lcp} (needs 0 <= min <= accept <= 1)"
+            )
         if not 0 < self.sweep_degrees <= 90:
             problems.append(f"sweep_degrees={self.sweep_degrees} (needs 0 < s <= 90)")
-        for name in ("refine_top", "score_points", "icp_points", "icp_iterations", "s4pcs_samples",
-                     "s4pcs_max_bases"):
+        for name in (
+            "refine_top",
+            "score_points",
+            "icp_points",
+            "icp_iterations",
+            "s4pcs_samples",
+            "s4pcs_max_bases",
+        ):
             if getattr(self, name) < 1:
                 problems.append(f"{name}={getattr(self, name)} (needs >= 1)")
         if not self.frame_preference >= 0:
@@ -389,8 +401,10 @@ class AlignmentParams:
         if self.polish_iterations < 1:
             problems.append(f"polish_iterations={self.polish_iterations} (needs >= 1)")
         if not (self.icp_rotation_epsilon > 0 and self.icp_translation_epsilon > 0):
-            problems.append(f"icp_rotation_epsilon={self.icp_rotation_epsilon}, icp_translation_epsilon="
-                            f"{self.icp_translation_epsilon} (need > 0)")
+            problems.append(
+                f"icp_rotation_epsilon={self.icp_rotation_epsilon}, icp_translation_epsilon="
+                f"{self.icp_translation_epsilon} (need > 0)"
+            )
         if not self.max_correspondence > 0:
             problems.append(f"max_correspondence={self.max_correspondence} (needs > 0)")
         if self.icp_type not in ICP_TYPES:
@@ -406,9 +420,18 @@ class AlignmentParams:
         with its overlap 0.25 and 100 samples, no frame path and no extra ICP (the
         paper's delta of 0.002 whitened units is far below the sample spacing; the
         spacing-derived default is used instead)."""
-        base = cls(frame_path=False, always_super4pcs=True, refine=False, s4pcs_overlap=0.25,
-                   s4pcs_samples=100, s4pcs_max_bases=40, s4pcs_max_time=None, s4pcs_refine_iterations=10,
-                   rigid_alternative=False, polish_points=0)
+        base = cls(
+            frame_path=False,
+            always_super4pcs=True,
+            refine=False,
+            s4pcs_overlap=0.25,
+            s4pcs_samples=100,
+            s4pcs_max_bases=40,
+            s4pcs_max_time=None,
+            s4pcs_refine_iterations=10,
+            rigid_alternative=False,
+            polish_points=0,
+        )
         return replace(base, **overrides)
 
 
@@ -473,7 +496,13 @@ class Alignment:
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> Alignment:
         """The alignment stored by :meth:`to_arrays`; ParameterError naming a bad field."""
-        shapes = {"matrix": (4, 4), "rotation": (3, 3), "source": (5, 3), "target": (5, 3), "scores": (4,)}
+        shapes = {
+            "matrix": (4, 4),
+            "rotation": (3, 3),
+            "source": (5, 3),
+            "target": (5, 3),
+            "scores": (4,),
+        }
         for name, shape in shapes.items():
             if name not in arrays or np.shape(arrays[name]) != shape:
                 raise ParameterError(f"Alignment.{name} must be a {shape} array")
@@ -524,12 +553,22 @@ def frame_rotations(ambiguous_pairs: tuple[tuple[int, int], ...] = ()) -> np.nda
         p[[i, j]] = p[[j, i]]
         perms.append(p)
     if len(ambiguous_pairs) == 2:  # all three close: every permutation
-        perms = [np.eye(3)[list(order)] for order in
-                 ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))]
+        perms = [
+            np.eye(3)[list(order)]
+            for order in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+        ]
     out = []
     for p in perms:
-        for signs in ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1), (-1, 1, 1), (1, -1, 1),
-                      (1, 1, -1), (-1, -1, -1)):
+        for signs in (
+            (1, 1, 1),
+            (1, -1, -1),
+            (-1, 1, -1),
+            (-1, -1, 1),
+            (-1, 1, 1),
+            (1, -1, 1),
+            (1, 1, -1),
+            (-1, -1, -1),
+        ):
             r = np.diag(signs) @ p
             if np.linalg.det(r) > 0:
                 out.append(r)
@@ -565,7 +604,9 @@ def start_rotations(
     """
     base = Rotation.create_group("O").as_matrix() if all_permutations else frame_rotations()
     if len(ambiguous_pairs) >= 2:
-        extra = np.concatenate([Rotation.create_group("O").as_matrix(), Rotation.create_group("I").as_matrix()])
+        extra = np.concatenate(
+            [Rotation.create_group("O").as_matrix(), Rotation.create_group("I").as_matrix()]
+        )
     elif ambiguous_pairs:
         i, j = ambiguous_pairs[0]
         k = 3 - i - j
@@ -597,7 +638,11 @@ def _whitened_maps(src: SegmentCloud, tgt: SegmentCloud, rotations: np.ndarray) 
 
 
 def score_map(
-    src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, delta: float = 2.5, n_points: int | None = None
+    src: SegmentCloud,
+    tgt: SegmentCloud,
+    matrix: np.ndarray,
+    delta: float = 2.5,
+    n_points: int | None = None,
 ) -> tuple[float, float, float]:
     """How well an affine map puts the source samples onto the target surface.
 
@@ -633,7 +678,9 @@ def score_map(
     return float(inl.mean()), rms, float(np.mean(np.minimum(d, limit) ** 2) / limit**2)
 
 
-def _start_costs(src: SegmentCloud, tgt: SegmentCloud, maps: np.ndarray, params: AlignmentParams) -> np.ndarray:
+def _start_costs(
+    src: SegmentCloud, tgt: SegmentCloud, maps: np.ndarray, params: AlignmentParams
+) -> np.ndarray:
     """(r,) cost (see :func:`score_map`) of each map ``(r, 4, 4)`` on ``score_points``
     source samples, in one tree query."""
     pts = src.samples[: params.score_points]
@@ -643,9 +690,16 @@ def _start_costs(src: SegmentCloud, tgt: SegmentCloud, maps: np.ndarray, params:
     return (np.minimum(d.reshape(len(maps), -1), limit) ** 2).mean(axis=1) / limit**2
 
 
-def _icp(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams,
-         n_points: int, distances: tuple[float, ...], iterations: int,
-         epsilons: tuple[float, float] | None = None) -> np.ndarray:
+def _icp(
+    src: SegmentCloud,
+    tgt: SegmentCloud,
+    matrix: np.ndarray,
+    params: AlignmentParams,
+    n_points: int,
+    distances: tuple[float, ...],
+    iterations: int,
+    epsilons: tuple[float, float] | None = None,
+) -> np.ndarray:
     """Rigid ICP passes (one per correspondence distance, in the target's normalised
     frame) of the first ``n_points`` source samples mapped by ``matrix`` (4, 4) onto the
     target's dense cloud; returns ``correction @ matrix`` (4, 4) float64."""
@@ -678,7 +732,9 @@ def _icp(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: Align
     return np.linalg.inv(norm) @ t @ start
 
 
-def refine_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None) -> np.ndarray:
+def refine_map(
+    src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None
+) -> np.ndarray:
     """Rigid ICP correction of an affine source -> target map.
 
     The first ``icp_points`` source samples are mapped by ``matrix`` into the
@@ -705,7 +761,9 @@ def refine_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params:
     return _icp(src, tgt, matrix, params, params.icp_points, distances, params.icp_iterations)
 
 
-def polish_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None) -> np.ndarray:
+def polish_map(
+    src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params: AlignmentParams | None = None
+) -> np.ndarray:
     """The final refinement :func:`align_clouds` gives its winner: one fine ICP pass
     (correspondences within ``fine_correspondence`` target spacings) of the first
     ``polish_points`` source samples, run until it moves less than ``polish_epsilon``
@@ -733,8 +791,16 @@ def polish_map(src: SegmentCloud, tgt: SegmentCloud, matrix: np.ndarray, params:
     distance = params.fine_correspondence * tgt.spacing / tgt.size
     if distance <= 0:
         distance = params.max_correspondence
-    return _icp(src, tgt, matrix, params, params.polish_points, (distance,), params.polish_iterations,
-                (params.polish_epsilon, params.polish_epsilon))
+    return _icp(
+        src,
+        tgt,
+        matrix,
+        params,
+        params.polish_points,
+        (distance,),
+        params.polish_iterations,
+        (params.polish_epsilon, params.polish_epsilon),
+    )
 
 
 def rigid_part(src: SegmentCloud, matrix: np.ndarray) -> np.ndarray:
@@ -778,7 +844,9 @@ def align_clouds(
     rng = rng if rng is not None else np.random.default_rng(0)
     start = time.perf_counter()
     # (rank, score, matrix, rotation, path name, canonical) of every refined candidate
-    candidates: list[tuple[float, tuple[float, float, float], np.ndarray, np.ndarray, str, bool]] = []
+    candidates: list[
+        tuple[float, tuple[float, float, float], np.ndarray, np.ndarray, str, bool]
+    ] = []
 
     def rank_of(score: tuple[float, float, float], canonical: bool) -> float:
         return score[2] * (1.0 if canonical else 1.0 + params.frame_preference)
@@ -793,8 +861,12 @@ def align_clouds(
         return min(candidates, key=lambda c: c[0])[1][0] if candidates else 0.0
 
     if params.frame_path:
-        ambiguous = tuple(sorted(set(_ambiguous_pairs(src.whitening, params.ambiguity))
-                                 | set(_ambiguous_pairs(tgt.whitening, params.ambiguity))))
+        ambiguous = tuple(
+            sorted(
+                set(_ambiguous_pairs(src.whitening, params.ambiguity))
+                | set(_ambiguous_pairs(tgt.whitening, params.ambiguity))
+            )
+        )
         rots = start_rotations(ambiguous, params.sweep_degrees, params.all_permutations)
         maps = _whitened_maps(src, tgt, rots)
         costs = _start_costs(src, tgt, maps, params)
@@ -812,17 +884,24 @@ def align_clouds(
 
         ran = True
         res = super4pcs(
-            src.points, tgt.points,
-            overlap=params.s4pcs_overlap, delta=params.s4pcs_delta,
-            n_samples=params.s4pcs_samples, max_bases=params.s4pcs_max_bases, max_time=params.s4pcs_max_time,
-            refine_iterations=params.s4pcs_refine_iterations, rng=rng,
+            src.points,
+            tgt.points,
+            overlap=params.s4pcs_overlap,
+            delta=params.s4pcs_delta,
+            n_samples=params.s4pcs_samples,
+            max_bases=params.s4pcs_max_bases,
+            max_time=params.s4pcs_max_time,
+            refine_iterations=params.s4pcs_refine_iterations,
+            rng=rng,
         )
         m = np.eye(4)
         m[:3, :3], m[:3, 3] = res.R, res.t
         consider(res.R, tgt.whitening.inverse_matrix @ m @ src.whitening.matrix, "super4pcs", False)
     candidates.sort(key=lambda c: c[0])
     # The best few: their rigid part as an alternative, then the polish, then rank again.
-    for k, (_, score, matrix, rotation, name, canonical) in enumerate(candidates[: params.polish_top]):
+    for k, (_, score, matrix, rotation, name, canonical) in enumerate(
+        candidates[: params.polish_top]
+    ):
         sv = np.linalg.svd(matrix[:3, :3], compute_uv=False)
         if params.rigid_alternative and sv[0] <= (1.0 + params.rigid_max_stretch) * sv[-1]:
             rigid = rigid_part(src, matrix)

@@ -257,12 +257,20 @@ def base_sums(graph: DualGraph, labels: np.ndarray) -> tuple[np.ndarray, ...]:
     _, shared_length = segment_adjacency(graph.pairs, labels, graph.lengths)
     f_area, f_first, f_second = triangle_moments(graph.vertices, graph.faces)
     area = np.bincount(labels, weights=f_area, minlength=k)
-    first = np.stack([np.bincount(labels, weights=f_first[:, i], minlength=k) for i in range(3)], axis=1)
+    first = np.stack(
+        [np.bincount(labels, weights=f_first[:, i], minlength=k) for i in range(3)], axis=1
+    )
     flat = f_second.reshape(m, 9)
     second = np.stack(
         [np.bincount(labels, weights=flat[:, i], minlength=k) for i in range(9)], axis=1
     ).reshape(k, 3, 3)
-    return _pair_matrix(k, seg_pairs, shared_cost), _pair_matrix(k, seg_pairs, shared_length), area, first, second
+    return (
+        _pair_matrix(k, seg_pairs, shared_cost),
+        _pair_matrix(k, seg_pairs, shared_length),
+        area,
+        first,
+        second,
+    )
 
 
 def describe_segments(
@@ -299,7 +307,17 @@ def describe_segments(
     k = int(labels.max()) + 1
     groups = np.eye(k, dtype=bool)
     stats = union_statistics(groups, *base_sums(graph, labels))
-    d2 = union_d2(graph.vertices, graph.faces, labels, groups, stats, rng, d2_samples, d2_bins, d2_max_distance)
+    d2 = union_d2(
+        graph.vertices,
+        graph.faces,
+        labels,
+        groups,
+        stats,
+        rng,
+        d2_samples,
+        d2_bins,
+        d2_max_distance,
+    )
     return stats, d2
 
 

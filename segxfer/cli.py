@@ -79,11 +79,17 @@ def collect_inputs(paths: list[Path]) -> tuple[list[Path], list[tuple[str, str]]
     for path in paths:
         if path.is_dir():
             found = sorted(
-                p for p in path.iterdir()
+                p
+                for p in path.iterdir()
                 if p.is_file() and p.suffix.lower().lstrip(".") in SUPPORTED_FILE_TYPES
             )
             if not found:
-                problems.append((str(path), "folder holds no mesh files (" + ", ".join(SUPPORTED_FILE_TYPES) + ")"))
+                problems.append(
+                    (
+                        str(path),
+                        "folder holds no mesh files (" + ", ".join(SUPPORTED_FILE_TYPES) + ")",
+                    )
+                )
             files.extend(found)
         elif path.is_file():
             files.append(path)
@@ -104,10 +110,18 @@ def _progress(enabled: bool) -> Progress:
     )
 
 
-def _params(k, alpha, beta, lam, gamma, d2_samples, d2_bins, flat_merge, eta_floor, paper) -> SegmentationParams:
+def _params(
+    k, alpha, beta, lam, gamma, d2_samples, d2_bins, flat_merge, eta_floor, paper
+) -> SegmentationParams:
     if paper:
         return SegmentationParams.paper(
-            k=k, alpha=alpha, beta=beta, lam=lam, gamma=gamma, d2_samples=d2_samples, d2_bins=d2_bins
+            k=k,
+            alpha=alpha,
+            beta=beta,
+            lam=lam,
+            gamma=gamma,
+            d2_samples=d2_samples,
+            d2_bins=d2_bins,
         )
     return SegmentationParams(
         k=k,
@@ -164,31 +178,54 @@ def write_results(
 
 @app.command()
 def segment(
-    paths: Annotated[list[Path], typer.Argument(help="Mesh files or folders; all form one category.")],
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder for .seg files and summary.json.")],
-    k: Annotated[int, typer.Option(help="Segments after hierarchical clustering (2k-2 candidates).")] = _PAPER.k,
+    paths: Annotated[
+        list[Path], typer.Argument(help="Mesh files or folders; all form one category.")
+    ],
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder for .seg files and summary.json.")
+    ],
+    k: Annotated[
+        int, typer.Option(help="Segments after hierarchical clustering (2k-2 candidates).")
+    ] = _PAPER.k,
     alpha: Annotated[float, typer.Option(help="Concavity exponent of Eq. 1.")] = _PAPER.alpha,
-    beta: Annotated[float, typer.Option(help="Fuzzy-region fraction of Eq. 6 (0 = no refinement).")] = _PAPER.beta,
-    lam: Annotated[float, typer.Option("--lambda", help="Eigenvalue weight of the D2 distance.")] = _PAPER.lam,
+    beta: Annotated[
+        float, typer.Option(help="Fuzzy-region fraction of Eq. 6 (0 = no refinement).")
+    ] = _PAPER.beta,
+    lam: Annotated[
+        float, typer.Option("--lambda", help="Eigenvalue weight of the D2 distance.")
+    ] = _PAPER.lam,
     gamma: Annotated[float, typer.Option(help="Concavity strength of Eq. 8.")] = _PAPER.gamma,
-    d2_samples: Annotated[int, typer.Option(help="Point pairs per D2 histogram.")] = _PAPER.d2_samples,
+    d2_samples: Annotated[
+        int, typer.Option(help="Point pairs per D2 histogram.")
+    ] = _PAPER.d2_samples,
     d2_bins: Annotated[int, typer.Option(help="Bins per D2 histogram.")] = _PAPER.d2_bins,
     flat_merge: Annotated[
         float,
-        typer.Option(help="Merge segments across boundaries flatter than this (not in the paper; >= 1 disables)."),
+        typer.Option(
+            help="Merge segments across boundaries flatter than this (not in the paper; >= 1 disables)."
+        ),
     ] = SegmentationParams().flat_merge,
     eta_floor: Annotated[
-        float, typer.Option(help="Lower bound on Eq. 8's eta_r (not in the paper, which only avoids 0).")
+        float,
+        typer.Option(help="Lower bound on Eq. 8's eta_r (not in the paper, which only avoids 0)."),
     ] = SegmentationParams().eta_floor,
     paper: Annotated[
-        bool, typer.Option("--paper", help="The paper's Section IV exactly (no flat merge, eta floor 1e-3, closest match).")
+        bool,
+        typer.Option(
+            "--paper",
+            help="The paper's Section IV exactly (no flat merge, eta floor 1e-3, closest match).",
+        ),
     ] = False,
     seed: Annotated[int, typer.Option(help="Seed of the D2 sampling.")] = 0,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Worker processes (-1 = all cores).")] = 1,
+    jobs: Annotated[
+        int, typer.Option("--jobs", "-j", help="Worker processes (-1 = all cores).")
+    ] = 1,
 ) -> None:
     """Segment meshes jointly as one category; write NAME.seg per input and summary.json."""
     try:
-        params = _params(k, alpha, beta, lam, gamma, d2_samples, d2_bins, flat_merge, eta_floor, paper)
+        params = _params(
+            k, alpha, beta, lam, gamma, d2_samples, d2_bins, flat_merge, eta_floor, paper
+        )
     except SegxferError as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(2) from exc
@@ -231,9 +268,9 @@ def segment(
 
 @app.command()
 def demo(
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Where to save meshes, .seg files, summary.")] = Path(
-        "segxfer-demo"
-    ),
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Where to save meshes, .seg files, summary.")
+    ] = Path("segxfer-demo"),
     kind: Annotated[str, typer.Option(help="Synthetic category: mug, pliers or table.")] = "mug",
     n: Annotated[int, typer.Option(help="Meshes in the category.")] = 6,
     seed: Annotated[int, typer.Option(help="Seed of the shapes and of the segmentation.")] = 0,
@@ -256,7 +293,9 @@ def demo(
         meshes.append(mesh_from_arrays(shape.vertices, shape.faces, name=shape.name))
     with _progress(err.is_terminal) as bar:
         task = bar.add_task(f"segmenting {n} {kind}", total=len(meshes))
-        result = segment_category(meshes, seed=seed, n_jobs=jobs, progress=lambda k: bar.advance(task, k))
+        result = segment_category(
+            meshes, seed=seed, n_jobs=jobs, progress=lambda k: bar.advance(task, k)
+        )
     write_results(out_dir, [s.name for s in shapes], meshes, result, [], seed)
     table = Table(title=f"segxfer demo: {n} synthetic {kind} meshes, segmented jointly")
     for col in ("mesh", "faces", "parts (truth)", "segments", "1 - Rand index", "seconds"):
@@ -264,10 +303,16 @@ def demo(
     errors = []
     for shape, mesh, seg in zip(shapes, meshes, result.meshes, strict=True):
         labels = mesh.to_input_order(seg.labels)
-        ri = compare_segmentations(shape.vertices, shape.faces, labels, shape.labels).rand_index_error
+        ri = compare_segmentations(
+            shape.vertices, shape.faces, labels, shape.labels
+        ).rand_index_error
         errors.append(ri)
         table.add_row(
-            shape.name, str(len(shape.faces)), str(shape.n_parts), str(seg.n_segments), f"{ri:.3f}",
+            shape.name,
+            str(len(shape.faces)),
+            str(shape.n_parts),
+            str(seg.n_segments),
+            f"{ri:.3f}",
             f"{seg.seconds:.2f}",
         )
     out.print(table)
@@ -283,7 +328,9 @@ def _load_segmented(seg_dir: Path):
 
     summary_path = seg_dir / "summary.json"
     if not summary_path.is_file():
-        raise SegxferError(f"{seg_dir}: no summary.json (run `segxfer segment ... --out {seg_dir}` first)")
+        raise SegxferError(
+            f"{seg_dir}: no summary.json (run `segxfer segment ... --out {seg_dir}` first)"
+        )
     summary = json.loads(summary_path.read_text())
     out = {}
     for entry in summary["meshes"]:
@@ -302,7 +349,9 @@ def _parse_grasp(spec: dict, mesh: Mesh, gripper, where: str):
     tm = mesh.to_trimesh()
     if "center" in spec and "axis" in spec:
         axis = np.asarray(spec["axis"], dtype=np.float64)
-        return Grasp.from_center_axis(tm, np.asarray(spec["center"], dtype=np.float64), axis / np.linalg.norm(axis), gripper)
+        return Grasp.from_center_axis(
+            tm, np.asarray(spec["center"], dtype=np.float64), axis / np.linalg.norm(axis), gripper
+        )
     if "c1" in spec and "c2" in spec:
         pts = np.array([spec["c1"], spec["c2"]], dtype=np.float64).reshape(2, 3)
         _, _, tri = trimesh.proximity.closest_point(tm, pts)
@@ -310,7 +359,9 @@ def _parse_grasp(spec: dict, mesh: Mesh, gripper, where: str):
             Contact.on_face(mesh.vertices, mesh.faces, int(tri[0]), pts[0]),
             Contact.on_face(mesh.vertices, mesh.faces, int(tri[1]), pts[1]),
         )
-    raise SegxferError(f"{where}: a grasp needs 'center' and 'axis', or contact points 'c1' and 'c2'")
+    raise SegxferError(
+        f"{where}: a grasp needs 'center' and 'axis', or contact points 'c1' and 'c2'"
+    )
 
 
 def _grasp_json(grasp, mesh: Mesh) -> dict:
@@ -325,12 +376,25 @@ def _grasp_json(grasp, mesh: Mesh) -> dict:
 
 @app.command()
 def transfer(
-    seg_dir: Annotated[Path, typer.Argument(help="Output folder of `segxfer segment` (summary.json + .seg files).")],
-    grasps_file: Annotated[Path, typer.Argument(help="JSON grasps: {'grasps': [{'mesh', 'center', 'axis'} | {'mesh', 'c1', 'c2'}]}.")],
-    out_file: Annotated[Path, typer.Option("--out", "-o", help="Where to write the transferred grasps (JSON).")],
-    method: Annotated[str, typer.Option(help="segment (the paper's method) or full (whole-mesh baseline).")] = "segment",
+    seg_dir: Annotated[
+        Path, typer.Argument(help="Output folder of `segxfer segment` (summary.json + .seg files).")
+    ],
+    grasps_file: Annotated[
+        Path,
+        typer.Argument(
+            help="JSON grasps: {'grasps': [{'mesh', 'center', 'axis'} | {'mesh', 'c1', 'c2'}]}."
+        ),
+    ],
+    out_file: Annotated[
+        Path, typer.Option("--out", "-o", help="Where to write the transferred grasps (JSON).")
+    ],
+    method: Annotated[
+        str, typer.Option(help="segment (the paper's method) or full (whole-mesh baseline).")
+    ] = "segment",
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
-    clusters: Annotated[int, typer.Option(help="Segment clusters (0 = mean segments per mesh).")] = 0,
+    clusters: Annotated[
+        int, typer.Option(help="Segment clusters (0 = mean segments per mesh).")
+    ] = 0,
     seed: Annotated[int, typer.Option(help="Seed of sampling, clustering and registration.")] = 0,
 ) -> None:
     """Transfer grasps from their meshes onto the matching segments of every other mesh."""
@@ -352,7 +416,9 @@ def transfer(
         for i, (mesh, labels) in enumerate(loaded.values()):
             graph = build_dual_graph(mesh.vertices, mesh.faces, params.alpha)
             rng = np.random.default_rng([seed, i])
-            _, d2 = describe_segments(graph, labels, rng, params.d2_samples, params.d2_bins, params.d2_max_distance)
+            _, d2 = describe_segments(
+                graph, labels, rng, params.d2_samples, params.d2_bins, params.d2_max_distance
+            )
             vectors.append(d2.reshape(len(d2), -1))
             owner.append(np.full(len(d2), i))
         fitted = cluster_segments(
@@ -374,25 +440,35 @@ def transfer(
             grasp = _parse_grasp(item, loaded[name][0], gripper, where)
             for r in transferer.transfer(grasp, name, method=method):
                 target = loaded[r.target_mesh][0]
-                records.append({
-                    "grasp_id": item.get("id", k),
-                    "source_mesh": name,
-                    "target_mesh": r.target_mesh,
-                    "method": method,
-                    "ok": r.ok,
-                    "reason": r.reason,
-                    "source_segment": r.source_segment,
-                    "target_segment": r.target_segment,
-                    "source_grasp": _grasp_json(grasp, loaded[name][0]),
-                    "grasp": _grasp_json(r.grasp, target) if r.grasp is not None else None,
-                    "alignment": {"lcp": r.lcp, "rms": r.rms, "path": r.path, "transform": r.transform.tolist()},
-                })
+                records.append(
+                    {
+                        "grasp_id": item.get("id", k),
+                        "source_mesh": name,
+                        "target_mesh": r.target_mesh,
+                        "method": method,
+                        "ok": r.ok,
+                        "reason": r.reason,
+                        "source_segment": r.source_segment,
+                        "target_segment": r.target_segment,
+                        "source_grasp": _grasp_json(grasp, loaded[name][0]),
+                        "grasp": _grasp_json(r.grasp, target) if r.grasp is not None else None,
+                        "alignment": {
+                            "lcp": r.lcp,
+                            "rms": r.rms,
+                            "path": r.path,
+                            "transform": r.transform.tolist(),
+                        },
+                    }
+                )
     except (SegxferError, KeyError, json.JSONDecodeError) as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from exc
     out_file.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_file.with_suffix(out_file.suffix + ".tmp")
-    tmp.write_text(json.dumps({"method": method, "gripper": gripper.to_dict(), "transfers": records}, indent=1) + "\n")
+    tmp.write_text(
+        json.dumps({"method": method, "gripper": gripper.to_dict(), "transfers": records}, indent=1)
+        + "\n"
+    )
     tmp.replace(out_file)
     n_ok = sum(r["ok"] for r in records)
     out.print(f"{n_ok} of {len(records)} transfers succeeded ({method}) -> {out_file}")
@@ -400,40 +476,72 @@ def transfer(
 
 @app.command()
 def experiment(
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Output folder (results.json, report.md, figures).")],
+    out_dir: Annotated[
+        Path, typer.Option("--out", "-o", help="Output folder (results.json, report.md, figures).")
+    ],
     psb: Annotated[
-        Path | None, typer.Option(help="PSB root (off/ and seg/); default $SEGXFER_PSB_DIR or ../shared/data/psb.")
+        Path | None,
+        typer.Option(
+            help="PSB root (off/ and seg/); default $SEGXFER_PSB_DIR or ../shared/data/psb."
+        ),
     ] = None,
-    categories: Annotated[str, typer.Option(help="Comma-separated PSB categories.")] = "cup,glasses,plier,bearing",
+    categories: Annotated[
+        str, typer.Option(help="Comma-separated PSB categories.")
+    ] = "cup,glasses,plier,bearing",
     synthetic: Annotated[
-        str, typer.Option(help="Comma-separated synthetic categories (mug, pliers, table) instead of PSB.")
+        str,
+        typer.Option(
+            help="Comma-separated synthetic categories (mug, pliers, table) instead of PSB."
+        ),
     ] = "",
     meshes: Annotated[int, typer.Option(help="Meshes per synthetic category.")] = 6,
     sources: Annotated[int, typer.Option(help="Source meshes per category, drawn at random.")] = 5,
     grasps: Annotated[int, typer.Option(help="Grasps sampled on each source mesh.")] = 50,
     seed: Annotated[int, typer.Option(help="Seed of every random choice.")] = 0,
-    replan: Annotated[bool, typer.Option("--replan", help="Also re-plan every transferred grasp locally.")] = False,
-    longest: Annotated[float, typer.Option(help="Longest oriented-bounding-box extent, metres.")] = 0.15,
+    replan: Annotated[
+        bool, typer.Option("--replan", help="Also re-plan every transferred grasp locally.")
+    ] = False,
+    longest: Annotated[
+        float, typer.Option(help="Longest oriented-bounding-box extent, metres.")
+    ] = 0.15,
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="Processes for the segmentation and the alignments.")] = 1,
-    resume: Annotated[bool, typer.Option("--resume", help="Keep categories an earlier run finished.")] = False,
+    jobs: Annotated[
+        int, typer.Option("--jobs", "-j", help="Processes for the segmentation and the alignments.")
+    ] = 1,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Keep categories an earlier run finished.")
+    ] = False,
     contacts: Annotated[
-        str, typer.Option(help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone).")
+        str,
+        typer.Option(
+            help="Target contacts: jaws (closed on the target mesh) or segment (on the segment alone)."
+        ),
     ] = "jaws",
-    repair: Annotated[int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")] = 64,
+    repair: Annotated[
+        int, typer.Option(help="Nearby lines tried when a mapped line fails (0 = off).")
+    ] = 64,
     fallback: Annotated[
-        str, typer.Option(help="Segment method, onto every mesh its cluster did not reach: 'full' the "
-                               "whole-mesh transfer; 'nearest' first the segment nearest in D2, then the "
-                               "whole mesh; 'none' is the paper's method alone.")
+        str,
+        typer.Option(
+            help="Segment method, onto every mesh its cluster did not reach: 'full' the "
+            "whole-mesh transfer; 'nearest' first the segment nearest in D2, then the "
+            "whole mesh; 'none' is the paper's method alone."
+        ),
     ] = "nearest",
     closure: Annotated[
-        bool, typer.Option("--closure/--no-closure",
-                           help="A transferred grasp must be in force closure (the repair seeks one that is); "
-                                "--no-closure accepts any grasp the jaws close on, as the paper.")
+        bool,
+        typer.Option(
+            "--closure/--no-closure",
+            help="A transferred grasp must be in force closure (the repair seeks one that is); "
+            "--no-closure accepts any grasp the jaws close on, as the paper.",
+        ),
     ] = True,
     max_offset: Annotated[
-        float, typer.Option(help="A transferred grasp's contacts at most this many source widths from the "
-                                 "mapped ones (0 = no limit).")
+        float,
+        typer.Option(
+            help="A transferred grasp's contacts at most this many source widths from the "
+            "mapped ones (0 = no limit)."
+        ),
     ] = 0.0,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
@@ -441,12 +549,20 @@ def experiment(
     from segxfer.grasp import GripperSpec
 
     try:
-        config = ExperimentConfig(sources=sources, grasps=grasps, seed=seed, replan=replan,
-                                  longest_extent=longest, jobs=jobs, contacts=contacts,
-                                  repair=repair if contacts == "jaws" else 0,
-                                  fallback=None if fallback == "none" else fallback, closure=closure,
-                                  max_offset=max_offset or None,
-                                  gripper=GripperSpec(max_opening=max_opening))
+        config = ExperimentConfig(
+            sources=sources,
+            grasps=grasps,
+            seed=seed,
+            replan=replan,
+            longest_extent=longest,
+            jobs=jobs,
+            contacts=contacts,
+            repair=repair if contacts == "jaws" else 0,
+            fallback=None if fallback == "none" else fallback,
+            closure=closure,
+            max_offset=max_offset or None,
+            gripper=GripperSpec(max_opening=max_opening),
+        )
         if synthetic:
             from segxfer.datasets.synthetic import make_category
 
@@ -454,21 +570,31 @@ def experiment(
 
             def loader(name: str) -> CategoryInput:
                 shapes = make_category(name, meshes, seed=seed)
-                return CategoryInput(name, [s.name for s in shapes], [s.vertices for s in shapes],
-                                     [s.faces for s in shapes])
+                return CategoryInput(
+                    name,
+                    [s.name for s in shapes],
+                    [s.vertices for s in shapes],
+                    [s.faces for s in shapes],
+                )
         else:
             from segxfer.datasets.psb import find_psb_root, list_models
 
             root = find_psb_root(psb)
             if root is None:
-                raise SegxferError(f"PSB data not found at {psb or '$SEGXFER_PSB_DIR or ../shared/data/psb'}")
+                raise SegxferError(
+                    f"PSB data not found at {psb or '$SEGXFER_PSB_DIR or ../shared/data/psb'}"
+                )
             names = [c for c in categories.split(",") if c]
 
             def loader(name: str) -> CategoryInput:
                 models = list_models(root, name)
                 loaded = [load_mesh(m.mesh_path) for m in models]
-                return CategoryInput(name, [str(m.model_id) for m in models], [m.vertices for m in loaded],
-                                     [m.faces for m in loaded])
+                return CategoryInput(
+                    name,
+                    [str(m.model_id) for m in models],
+                    [m.vertices for m in loaded],
+                    [m.faces for m in loaded],
+                )
 
         with _progress(err.is_terminal) as bar:
             tasks: dict[tuple[str, str], int] = {}
@@ -479,7 +605,9 @@ def experiment(
                     tasks[key] = bar.add_task(f"{category}: {stage}", total=total)
                 bar.update(tasks[key], completed=done, total=total)
 
-            summary = run_experiment(loader, config, out_dir, names=names, resume=resume, progress=progress)
+            summary = run_experiment(
+                loader, config, out_dir, names=names, resume=resume, progress=progress
+            )
     except SegxferError as exc:
         err.print(f"[red]error:[/] {exc}")
         raise typer.Exit(1) from exc

@@ -463,8 +463,17 @@ class SegmentClusters:
             the arrays' shapes do not fit together.
         """
         required = (
-            "format_version", "n_clusters", "covariance_type", "transform", "reg_covar",
-            "reg_covar_absolute", "n_features", "converged", "n_iter", "lower_bound", *cls._ARRAYS,
+            "format_version",
+            "n_clusters",
+            "covariance_type",
+            "transform",
+            "reg_covar",
+            "reg_covar_absolute",
+            "n_features",
+            "converged",
+            "n_iter",
+            "lower_bound",
+            *cls._ARRAYS,
         )
         missing = [k for k in required if k not in arrays]
         if missing:
@@ -472,10 +481,14 @@ class SegmentClusters:
         version = int(arrays["format_version"])
         if version != _FORMAT_VERSION:
             raise ParameterError(f"arrays: format_version {version} is not {_FORMAT_VERSION}")
-        optional = {k: (np.asarray(arrays[k], dtype=np.float64) if k in arrays else None)
-                    for k in cls._OPTIONAL}
-        optional |= {k: (np.asarray(arrays[k], dtype=np.int64) if k in arrays else None)
-                     for k in cls._OPTIONAL_INT}
+        optional = {
+            k: (np.asarray(arrays[k], dtype=np.float64) if k in arrays else None)
+            for k in cls._OPTIONAL
+        }
+        optional |= {
+            k: (np.asarray(arrays[k], dtype=np.int64) if k in arrays else None)
+            for k in cls._OPTIONAL_INT
+        }
         result = cls(
             labels=np.asarray(arrays["labels"], dtype=np.int64),
             n_clusters=int(arrays["n_clusters"]),
@@ -499,7 +512,9 @@ class SegmentClusters:
     def _validate(self) -> None:
         g, d = self.n_clusters, self.n_features
         if self.covariance_type not in COVARIANCE_TYPES:
-            raise ParameterError(f"covariance_type must be one of {COVARIANCE_TYPES}, got {self.covariance_type!r}")
+            raise ParameterError(
+                f"covariance_type must be one of {COVARIANCE_TYPES}, got {self.covariance_type!r}"
+            )
         if self.transform not in TRANSFORMS:
             raise ParameterError(f"transform must be one of {TRANSFORMS}, got {self.transform!r}")
         if (self.pca_mean is None) != (self.pca_components is None):
@@ -588,7 +603,7 @@ def capped_assignment(log_resp: np.ndarray, caps: np.ndarray) -> np.ndarray:
         for c in over:
             members = np.flatnonzero(labels == c)
             order = members[np.argsort(-log_resp[members, c], kind="stable")]
-            for i in order[caps[c]:]:
+            for i in order[caps[c] :]:
                 refused[i, c] = True
                 options = np.where(refused[i], -np.inf, log_resp[i])
                 if np.isfinite(options.max()):
@@ -625,8 +640,11 @@ def _renumbered(result: SegmentClusters, labels: np.ndarray) -> SegmentClusters:
         weights=np.ascontiguousarray(result.weights[order]),
         means=np.ascontiguousarray(result.means[order]),
         covariances=result.covariances if tied else np.ascontiguousarray(result.covariances[order]),
-        precisions_cholesky=(result.precisions_cholesky if tied
-                             else np.ascontiguousarray(result.precisions_cholesky[order])),
+        precisions_cholesky=(
+            result.precisions_cholesky
+            if tied
+            else np.ascontiguousarray(result.precisions_cholesky[order])
+        ),
         per_mesh=None if result.per_mesh is None else result.per_mesh[order],
     )
 
@@ -653,9 +671,16 @@ def _fit_mixture(
             "diag": (np.full((1, p), var), np.full((1, p), 1.0 / np.sqrt(var))),
             "spherical": (np.full(1, var), np.full(1, 1.0 / np.sqrt(var))),
         }[covariance_type]
-        return {"weights": np.ones(1), "means": Z.copy(), "covariances": cov,
-                "precisions_cholesky": prec_chol, "labels": np.zeros(1, dtype=np.int64),
-                "converged": True, "n_iter": 0, "lower_bound": float("nan")}
+        return {
+            "weights": np.ones(1),
+            "means": Z.copy(),
+            "covariances": cov,
+            "precisions_cholesky": prec_chol,
+            "labels": np.zeros(1, dtype=np.int64),
+            "converged": True,
+            "n_iter": 0,
+            "lower_bound": float("nan"),
+        }
     gm = GaussianMixture(
         n_components=g,
         covariance_type=covariance_type,
@@ -677,12 +702,21 @@ def _fit_mixture(
             ) from exc
     if any(issubclass(w.category, ConvergenceWarning) for w in caught):
         log.warning(
-            "Gaussian mixture (g=%d, %s) did not converge in %d iterations", g, covariance_type, max_iter
+            "Gaussian mixture (g=%d, %s) did not converge in %d iterations",
+            g,
+            covariance_type,
+            max_iter,
         )
-    return {"weights": gm.weights_, "means": gm.means_, "covariances": gm.covariances_,
-            "precisions_cholesky": gm.precisions_cholesky_, "labels": gm.predict(Z),
-            "converged": bool(gm.converged_), "n_iter": int(gm.n_iter_),
-            "lower_bound": float(gm.lower_bound_)}
+    return {
+        "weights": gm.weights_,
+        "means": gm.means_,
+        "covariances": gm.covariances_,
+        "precisions_cholesky": gm.precisions_cholesky_,
+        "labels": gm.predict(Z),
+        "converged": bool(gm.converged_),
+        "n_iter": int(gm.n_iter_),
+        "lower_bound": float(gm.lower_bound_),
+    }
 
 
 def cluster_segments(
@@ -834,7 +868,10 @@ def cluster_segments(
         per_mesh = typical_counts(result.labels, mesh_index, g)
         capped = replace(result, per_mesh=per_mesh)
         labels = capped.predict(X, mesh_index)
-        log.info("per-mesh caps moved %d segments to another cluster", int((labels != result.labels).sum()))
+        log.info(
+            "per-mesh caps moved %d segments to another cluster",
+            int((labels != result.labels).sum()),
+        )
         result = _renumbered(capped, labels)  # unchanged when the numbering still holds
         result = replace(result, labels=result.predict(X, mesh_index))
     log.info(

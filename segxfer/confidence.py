@@ -35,7 +35,15 @@ import numpy as np
 
 from segxfer.errors import ParameterError
 
-__all__ = ["DEFAULT", "FEATURES", "ConfidenceModel", "calibration", "feature_matrix", "transfer_features", "works"]
+__all__ = [
+    "DEFAULT",
+    "FEATURES",
+    "ConfidenceModel",
+    "calibration",
+    "feature_matrix",
+    "transfer_features",
+    "works",
+]
 
 #: Columns of :func:`feature_matrix`.
 FEATURES = ("lcp", "offset", "log_width_ratio", "cone_angle", "repaired", "fallback")
@@ -57,14 +65,18 @@ def feature_matrix(
         As in :class:`segxfer.transfer.TransferResult` (successful transfers: finite).
     repaired, fallback : (n,) bool
     """
-    cols = [np.asarray(x, dtype=np.float64).reshape(-1) for x in (lcp, offset, width_ratio, cone_angle)]
+    cols = [
+        np.asarray(x, dtype=np.float64).reshape(-1) for x in (lcp, offset, width_ratio, cone_angle)
+    ]
     flags = [np.asarray(x, dtype=bool).reshape(-1).astype(np.float64) for x in (repaired, fallback)]
     n = {len(c) for c in cols + flags}
     if len(n) != 1:
         raise ParameterError(f"feature arrays differ in length: {sorted(n)}")
     lcp, offset, ratio, cone = cols
     if not all(np.isfinite(c).all() for c in cols):
-        raise ParameterError("features must be finite (confidence is for successful transfers only)")
+        raise ParameterError(
+            "features must be finite (confidence is for successful transfers only)"
+        )
     if (ratio <= 0).any():
         raise ParameterError("width_ratio must be positive")
     return np.column_stack([lcp, offset, np.abs(np.log(ratio)), cone, *flags])
@@ -74,7 +86,9 @@ def transfer_features(results: Sequence) -> np.ndarray:
     """(n, 6) float64 features of successful :class:`~segxfer.transfer.TransferResult`."""
     bad = [i for i, r in enumerate(results) if not r.ok]
     if bad:
-        raise ParameterError(f"results {bad[:5]} failed; confidence is for successful transfers only")
+        raise ParameterError(
+            f"results {bad[:5]} failed; confidence is for successful transfers only"
+        )
     return feature_matrix(
         [r.lcp for r in results],
         [r.offset for r in results],
@@ -89,7 +103,9 @@ def works(force_closure: np.ndarray, r_transfer: np.ndarray, r_source: np.ndarra
     """(n,) bool: the re-check — force closure at the grasp's own contacts and
     ``r_transfer >= r_source / 2`` (robustness, :mod:`segxfer.robustness`)."""
     fc = np.asarray(force_closure, dtype=bool)
-    return fc & (np.asarray(r_transfer, dtype=np.float64) >= 0.5 * np.asarray(r_source, dtype=np.float64))
+    return fc & (
+        np.asarray(r_transfer, dtype=np.float64) >= 0.5 * np.asarray(r_source, dtype=np.float64)
+    )
 
 
 @dataclass(frozen=True)
@@ -117,11 +133,15 @@ class ConfidenceModel:
         k = len(FEATURES)
         for name in ("coef", "mean", "scale"):
             if len(getattr(self, name)) != k:
-                raise ParameterError(f"ConfidenceModel.{name} needs {k} values, got {len(getattr(self, name))}")
+                raise ParameterError(
+                    f"ConfidenceModel.{name} needs {k} values, got {len(getattr(self, name))}"
+                )
         if not all(s > 0 for s in self.scale):
             raise ParameterError("ConfidenceModel.scale must be positive")
         if not 0.0 <= self.threshold <= 1.0:
-            raise ParameterError(f"ConfidenceModel.threshold must lie in [0, 1], got {self.threshold!r}")
+            raise ParameterError(
+                f"ConfidenceModel.threshold must lie in [0, 1], got {self.threshold!r}"
+            )
 
     def score(self, features: np.ndarray) -> np.ndarray:
         """(n,) float64 in (0, 1): predicted probability that each transfer works.
@@ -131,7 +151,9 @@ class ConfidenceModel:
         x = np.asarray(features, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != len(FEATURES):
             raise ParameterError(f"features must have shape (n, {len(FEATURES)}), got {x.shape}")
-        z = (x - np.asarray(self.mean)) / np.asarray(self.scale) @ np.asarray(self.coef) + self.intercept
+        z = (x - np.asarray(self.mean)) / np.asarray(self.scale) @ np.asarray(
+            self.coef
+        ) + self.intercept
         return 1.0 / (1.0 + np.exp(-z))
 
     def score_results(self, results: Sequence) -> np.ndarray:
@@ -139,22 +161,31 @@ class ConfidenceModel:
         return self.score(transfer_features(results))
 
     @classmethod
-    def fit(cls, features: np.ndarray, worked: np.ndarray, threshold: float = 0.5, C: float = 1.0) -> ConfidenceModel:
+    def fit(
+        cls, features: np.ndarray, worked: np.ndarray, threshold: float = 0.5, C: float = 1.0
+    ) -> ConfidenceModel:
         """Fit on ``features (n, 6) float64`` and ``worked (n,) bool`` (L2 logistic regression)."""
         from sklearn.linear_model import LogisticRegression
 
         x = np.asarray(features, dtype=np.float64)
         y = np.asarray(worked, dtype=bool)
         if x.ndim != 2 or x.shape != (len(y), len(FEATURES)):
-            raise ParameterError(f"need features (n, {len(FEATURES)}) and worked (n,), got {x.shape} and {y.shape}")
+            raise ParameterError(
+                f"need features (n, {len(FEATURES)}) and worked (n,), got {x.shape} and {y.shape}"
+            )
         if y.all() or not y.any():
             raise ParameterError("need transfers that worked and transfers that did not")
         mean = x.mean(axis=0)
         scale = x.std(axis=0)
         scale = np.where(scale > 1e-12, scale, 1.0)
         lr = LogisticRegression(C=C, max_iter=1000).fit((x - mean) / scale, y)
-        return cls(tuple(float(c) for c in lr.coef_[0]), float(lr.intercept_[0]),
-                   tuple(float(m) for m in mean), tuple(float(s) for s in scale), threshold)
+        return cls(
+            tuple(float(c) for c in lr.coef_[0]),
+            float(lr.intercept_[0]),
+            tuple(float(m) for m in mean),
+            tuple(float(s) for s in scale),
+            threshold,
+        )
 
 
 def calibration(scores: np.ndarray, worked: np.ndarray, bins: int = 10) -> list[dict]:
@@ -169,9 +200,15 @@ def calibration(scores: np.ndarray, worked: np.ndarray, bins: int = 10) -> list[
     out = []
     for b in range(bins):
         sel = which == b
-        out.append({"lo": float(edges[b]), "hi": float(edges[b + 1]), "n": int(sel.sum()),
-                    "mean_score": float(s[sel].mean()) if sel.any() else None,
-                    "worked": float(y[sel].mean()) if sel.any() else None})
+        out.append(
+            {
+                "lo": float(edges[b]),
+                "hi": float(edges[b + 1]),
+                "n": int(sel.sum()),
+                "mean_score": float(s[sel].mean()) if sel.any() else None,
+                "worked": float(y[sel].mean()) if sel.any() else None,
+            }
+        )
     return out
 
 

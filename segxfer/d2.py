@@ -180,7 +180,12 @@ def sample_surface(triangles: np.ndarray, n: int, rng: np.random.Generator) -> n
 
 
 def _sample_triangles(
-    origin: np.ndarray, e1: np.ndarray, e2: np.ndarray, weight: np.ndarray, n: int, rng: np.random.Generator
+    origin: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    weight: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
 ) -> np.ndarray:
     """``n`` points uniform on triangles ``origin + u e1 + v e2``, triangles drawn by ``weight``."""
     cdf = np.cumsum(weight)
@@ -268,9 +273,7 @@ def d2_distance_matrix(
     -------
     d : (na, nb) float64
     """
-    sq = np.stack(
-        [_squared_distances(hist_a[:, i], hist_b[:, i]) for i in range(hist_a.shape[1])]
-    )
+    sq = np.stack([_squared_distances(hist_a[:, i], hist_b[:, i]) for i in range(hist_a.shape[1])])
     eig = _squared_distances(eig_a, eig_b)
     return np.sqrt(sq.min(axis=0) + lam * eig)
 

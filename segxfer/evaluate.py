@@ -645,9 +645,7 @@ def kmeans_centroid_baseline(
     return np.asarray(labels, dtype=np.int64)
 
 
-def minor_part_of_two(
-    segmentations: Sequence[np.ndarray], areas: np.ndarray
-) -> np.ndarray | None:
+def minor_part_of_two(segmentations: Sequence[np.ndarray], areas: np.ndarray) -> np.ndarray | None:
     """Faces in the smaller part of the two-part human segmentations, by majority.
 
     A ground truth for a part that two-part segmentations agree on, such as a cup's

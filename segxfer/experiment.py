@@ -157,21 +157,29 @@ class ExperimentConfig:
         for name in ("sources", "grasps", "jobs"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
-                raise ParameterError(f"ExperimentConfig.{name} must be an integer >= 1, got {value!r}")
+                raise ParameterError(
+                    f"ExperimentConfig.{name} must be an integer >= 1, got {value!r}"
+                )
         from segxfer.transfer import CONTACT_RULES
 
         if self.contacts not in CONTACT_RULES:
-            raise ParameterError(f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}")
+            raise ParameterError(
+                f"ExperimentConfig.contacts must be one of {CONTACT_RULES}, got {self.contacts!r}"
+            )
         if self.repair and self.contacts != "jaws":
             raise ParameterError("ExperimentConfig.repair needs contacts='jaws'")
         if self.closure and self.contacts != "jaws":
             raise ParameterError("ExperimentConfig.closure needs contacts='jaws'")
         if self.max_offset is not None and (self.contacts != "jaws" or not self.max_offset > 0):
-            raise ParameterError(f"ExperimentConfig.max_offset must be > 0 with contacts='jaws', got {self.max_offset!r}")
+            raise ParameterError(
+                f"ExperimentConfig.max_offset must be > 0 with contacts='jaws', got {self.max_offset!r}"
+            )
         from segxfer.transfer import FALLBACKS
 
         if self.fallback not in FALLBACKS:
-            raise ParameterError(f"ExperimentConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+            raise ParameterError(
+                f"ExperimentConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}"
+            )
         object.__setattr__(self, "seed", check_int_seed(self.seed, "ExperimentConfig.seed"))
 
     def as_dict(self) -> dict:
@@ -200,20 +208,32 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     if n < 2:
         raise ParameterError(f"category {cat.name!r} needs at least 2 meshes, has {n}")
     if config.sources > n:
-        raise ParameterError(f"category {cat.name!r} has {n} meshes, fewer than sources={config.sources}")
+        raise ParameterError(
+            f"category {cat.name!r} has {n} meshes, fewer than sources={config.sources}"
+        )
     progress(cat.name, "segment", 0, 1)
     scaled = [physical_scale(v, config.longest_extent)[0] for v in cat.vertices]
     faces = [np.asarray(f, dtype=np.int64) for f in cat.faces]
-    seg = segment_category(list(zip(scaled, faces, strict=True)), config.segmentation, seed=config.seed,
-                           n_jobs=config.jobs)
+    seg = segment_category(
+        list(zip(scaled, faces, strict=True)),
+        config.segmentation,
+        seed=config.seed,
+        n_jobs=config.jobs,
+    )
     from segxfer.clustering import cluster_segments, segment_vectors
 
     X, mesh_index, _ = segment_vectors(seg)
     clusters = np.asarray(cluster_segments(X, mesh_index=mesh_index, seed=config.seed).labels)
     labels = [np.asarray(s.labels, dtype=np.int64) for s in seg.meshes]
     meshes = {
-        cat.names[i]: TransferMesh(scaled[i], faces[i], labels[i], clusters[mesh_index == i],
-                                   descriptors=X[mesh_index == i]) for i in range(n)
+        cat.names[i]: TransferMesh(
+            scaled[i],
+            faces[i],
+            labels[i],
+            clusters[mesh_index == i],
+            descriptors=X[mesh_index == i],
+        )
+        for i in range(n)
     }
     tms = {k: trimesh.Trimesh(m.vertices, m.faces, process=False) for k, m in meshes.items()}
     progress(cat.name, "segment", 1, 1)
@@ -225,22 +245,38 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     grasps, r_source, shortfall = {}, {}, 0
     for k, name in enumerate(source_names):
         progress(cat.name, "sample", k, len(source_names))
-        res = sample_antipodal_grasps(tms[name], config.grasps, config.gripper, config.sampler,
-                                      seed=_seed(config, cat.name, name, "grasps"))
+        res = sample_antipodal_grasps(
+            tms[name],
+            config.grasps,
+            config.gripper,
+            config.sampler,
+            seed=_seed(config, cat.name, name, "grasps"),
+        )
         shortfall += res.requested - res.found
         grasps[name] = res.grasps
-        r_source[name] = grasp_robustness(tms[name], res.grasps, config.gripper, config.robustness,
-                                          seed=_seed(config, cat.name, name, "R"))
+        r_source[name] = grasp_robustness(
+            tms[name],
+            res.grasps,
+            config.gripper,
+            config.robustness,
+            seed=_seed(config, cat.name, name, "R"),
+        )
     progress(cat.name, "sample", len(source_names), len(source_names))
 
     records = []
     timing = {"segmentation": t_seg}
     for method in METHODS:
         t0 = time.perf_counter()
-        tr = GraspTransferer(meshes, gripper=config.gripper, params=config.alignment, seed=config.seed,
-                             contacts=config.contacts, repair=config.repair,
-                             closure=config.robustness.friction_mean if config.closure else None,
-                             max_offset=config.max_offset)
+        tr = GraspTransferer(
+            meshes,
+            gripper=config.gripper,
+            params=config.alignment,
+            seed=config.seed,
+            contacts=config.contacts,
+            repair=config.repair,
+            closure=config.robustness.friction_mean if config.closure else None,
+            max_offset=config.max_offset,
+        )
         if config.jobs > 1:  # the same alignments as serial calls (prefetch's contract), sooner
             tr.prefetch(_planned_pairs(tr, grasps, source_names, method), n_jobs=config.jobs)
         results = []
@@ -261,8 +297,13 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         for k, (target, idx) in enumerate(sorted(by_target.items())):
             progress(cat.name, f"robustness ({method})", k, len(by_target))
             new = [results[j][2].grasp for j in idx]
-            r_new[idx] = grasp_robustness(tms[target], new, config.gripper,
-                                          config.robustness, seed=_seed(config, cat.name, method, target, "R"))
+            r_new[idx] = grasp_robustness(
+                tms[target],
+                new,
+                config.gripper,
+                config.robustness,
+                seed=_seed(config, cat.name, method, target, "R"),
+            )
             closed[idx] = nominal_force_closure(tms[target], new, config.robustness)
         timing[f"robustness_{method}"] = time.perf_counter() - t0
         r_replan = np.full(len(results), np.nan)
@@ -274,50 +315,83 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                     progress(cat.name, f"replan ({method})", c, len(ok_idx))
                 res = results[j][2]
                 target = meshes[res.target_mesh]
-                seg_id = res.target_segment if res.target_segment is not None else int(target.labels[res.grasp.c1.face])
-                rp = replan_grasp(tms[res.target_mesh], res.grasp, config.gripper, target.segment_faces(seg_id),
-                                  config.replanning, config.robustness,
-                                  seed=_seed(config, cat.name, method, "replan", j))
+                seg_id = (
+                    res.target_segment
+                    if res.target_segment is not None
+                    else int(target.labels[res.grasp.c1.face])
+                )
+                rp = replan_grasp(
+                    tms[res.target_mesh],
+                    res.grasp,
+                    config.gripper,
+                    target.segment_faces(seg_id),
+                    config.replanning,
+                    config.robustness,
+                    seed=_seed(config, cat.name, method, "replan", j),
+                )
                 r_replan[j] = rp.robustness_after
             progress(cat.name, f"replan ({method})", len(ok_idx), len(ok_idx))
             timing[f"replan_{method}"] = time.perf_counter() - t0
         for j, (name, gi, res) in enumerate(results):
             r0 = float(r_source[name][gi])
             rec = {
-                "category": cat.name, "method": method, "source": name, "grasp": gi,
-                "target": res.target_mesh, "source_segment": res.source_segment,
-                "target_segment": res.target_segment, "ok": res.ok, "reason": res.reason,
-                "r_source": r0, "r_transfer": None, "delta_r": None,
-                "lcp": None if not np.isfinite(res.lcp) else float(res.lcp), "path": res.path,
-                "seconds": float(res.seconds), "repaired": bool(res.repaired), "fallback": res.fallback,
+                "category": cat.name,
+                "method": method,
+                "source": name,
+                "grasp": gi,
+                "target": res.target_mesh,
+                "source_segment": res.source_segment,
+                "target_segment": res.target_segment,
+                "ok": res.ok,
+                "reason": res.reason,
+                "r_source": r0,
+                "r_transfer": None,
+                "delta_r": None,
+                "lcp": None if not np.isfinite(res.lcp) else float(res.lcp),
+                "path": res.path,
+                "seconds": float(res.seconds),
+                "repaired": bool(res.repaired),
+                "fallback": res.fallback,
                 "source_faces": [int(res.source_grasp.c1.face), int(res.source_grasp.c2.face)],
             }
             if res.ok:
                 rec["target_faces"] = [int(res.grasp.c1.face), int(res.grasp.c2.face)]
                 if res.target_segment is not None:
                     lab = meshes[res.target_mesh].labels
-                    rec["both_on_segment"] = bool(lab[res.grasp.c1.face] == res.target_segment
-                                                  and lab[res.grasp.c2.face] == res.target_segment)
+                    rec["both_on_segment"] = bool(
+                        lab[res.grasp.c1.face] == res.target_segment
+                        and lab[res.grasp.c2.face] == res.target_segment
+                    )
                 rec["r_transfer"] = float(r_new[j])
                 rec["delta_r"] = float(r_new[j]) - r0
                 rec["force_closure"] = bool(closed[j])
-                rec.update(offset=float(res.offset), width_ratio=float(res.width_ratio),
-                           cone_angle=float(res.cone_angle))
+                rec.update(
+                    offset=float(res.offset),
+                    width_ratio=float(res.width_ratio),
+                    cone_angle=float(res.cone_angle),
+                )
                 if config.replan:
                     rec["r_replanned"] = float(r_replan[j])
                     rec["delta_r_replanned"] = float(r_replan[j]) - r0
             records.append(rec)
     timing["total"] = time.perf_counter() - start
     return {
-        "category": cat.name, "config": config.fingerprint(), "meshes": list(cat.names),
-        "sources": source_names, "grasps_per_source": {k: len(v) for k, v in grasps.items()},
+        "category": cat.name,
+        "config": config.fingerprint(),
+        "meshes": list(cat.names),
+        "sources": source_names,
+        "grasps_per_source": {k: len(v) for k, v in grasps.items()},
         "grasp_shortfall": shortfall,
         "segments_per_mesh": float(np.mean([len(s.segments) for s in seg.meshes])),
-        "clusters": int(clusters.max() + 1), "seconds": timing, "records": records,
+        "clusters": int(clusters.max() + 1),
+        "seconds": timing,
+        "records": records,
     }
 
 
-def _planned_pairs(tr: GraspTransferer, grasps: dict, source_names: Sequence[str], method: str) -> list[tuple]:
+def _planned_pairs(
+    tr: GraspTransferer, grasps: dict, source_names: Sequence[str], method: str
+) -> list[tuple]:
     """The (source, target) pairs the transfers of ``grasps`` will align before any fallback."""
     pairs = []
     for name in source_names:
@@ -327,11 +401,13 @@ def _planned_pairs(tr: GraspTransferer, grasps: dict, source_names: Sequence[str
     return pairs
 
 
-def _transfer_indexed(tr: GraspTransferer, grasps: Sequence, source: str, method: str,
-                      fallback: str | None = None):
+def _transfer_indexed(
+    tr: GraspTransferer, grasps: Sequence, source: str, method: str, fallback: str | None = None
+):
     """(grasp index, TransferResult) pairs for all grasps of one source mesh."""
-    results = tr.transfer(list(grasps), source, method=method,
-                          fallback=fallback if method == "segment" else None)
+    results = tr.transfer(
+        list(grasps), source, method=method, fallback=fallback if method == "segment" else None
+    )
     ids = {id(g): i for i, g in enumerate(grasps)}
     return [(ids[id(r.source_grasp)], r) for r in results]
 
@@ -442,12 +518,15 @@ def summarize(records: list[dict], replan: bool, categories: Sequence[dict] | No
             both = [r["both_on_segment"] for r in ok if r.get("both_on_segment") is not None]
             direct = [r for r in ok if not r.get("repaired")]
             row[method] = {
-                "attempts": len(m), "successes": len(ok), "success_rate": len(ok) / len(m) if m else None,
+                "attempts": len(m),
+                "successes": len(ok),
+                "success_rate": len(ok) / len(m) if m else None,
                 "successes_fallback": sum(1 for r in ok if r.get("fallback")),
                 "successes_unrepaired": len(direct),
                 "success_rate_unrepaired": len(direct) / len(m) if m else None,
                 "both_contacts_on_segment": (sum(both) / len(both)) if both else None,
-                "delta_r": _stats([r["delta_r"] for r in ok]), "failures": reasons,
+                "delta_r": _stats([r["delta_r"] for r in ok]),
+                "failures": reasons,
             }
             if replan:
                 row[method]["delta_r_replanned"] = _stats([r.get("delta_r_replanned") for r in ok])
@@ -456,8 +535,9 @@ def summarize(records: list[dict], replan: bool, categories: Sequence[dict] | No
                 row[method]["coverage"] = coverage(sel, these, method)
         row["delta_r_difference_ci95"] = _diff_ci(row["segment"]["delta_r"], row["full"]["delta_r"])
         if replan:
-            row["delta_r_replanned_difference_ci95"] = _diff_ci(row["segment"]["delta_r_replanned"],
-                                                                row["full"]["delta_r_replanned"])
+            row["delta_r_replanned_difference_ci95"] = _diff_ci(
+                row["segment"]["delta_r_replanned"], row["full"]["delta_r_replanned"]
+            )
         out[cat] = row
     return out
 
@@ -478,12 +558,18 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         "",
         "ΔR = R(transferred) − R(original) over successful transfers; CI = 95 % Welch confidence "
         "interval of mean ΔR(segment) − mean ΔR(full). Target contacts: "
-        + ("jaws closed along the mapped line on the target mesh, at least one contact on the target "
-           "segment; 'both on segment' is the share of successes with both there."
-           if config.contacts == "jaws" else "on the target segment alone (both contacts there).")
-        + (f" Repair: when the mapped line fails, the nearest of {config.repair} lines within "
-           "0.15 target-segment radii and 20° that works; 'without repair' counts the mapped lines only."
-           if config.repair else ""),
+        + (
+            "jaws closed along the mapped line on the target mesh, at least one contact on the target "
+            "segment; 'both on segment' is the share of successes with both there."
+            if config.contacts == "jaws"
+            else "on the target segment alone (both contacts there)."
+        )
+        + (
+            f" Repair: when the mapped line fails, the nearest of {config.repair} lines within "
+            "0.15 target-segment radii and 20° that works; 'without repair' counts the mapped lines only."
+            if config.repair
+            else ""
+        ),
         "",
     ]
     with_coverage = any("coverage" in row[m] for row in summary.values() for m in METHODS)
@@ -502,8 +588,11 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         lines += [
             f"Fallback ({config.fallback}): onto every mesh its cluster did not reach (no segment "
             "there, or no attempt worked) the segment method also transfers a grasp "
-            + ("first onto that mesh's segment nearest in D2 descriptor, then " if config.fallback == "nearest"
-               else "")
+            + (
+                "first onto that mesh's segment nearest in D2 descriptor, then "
+                if config.fallback == "nearest"
+                else ""
+            )
             + "by whole-mesh alignment; 'of which fallback' counts those successes. `--fallback none` "
             "is the paper's method alone.",
             "",
@@ -515,11 +604,21 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             "nearest line whose grasp is. `--no-closure` accepts any grasp the jaws close on, as the paper.",
             "",
         ]
-    head = "| category | method |" + (" coverage | in closure |" if with_coverage else "") + (
-        " attempts | successes |" + (" of which fallback |" if with_fallback else "")
-        + " success rate | without repair | both on segment | mean ΔR | sd ΔR |")
-    sep = "|---|---|" + ("---|---|" if with_coverage else "") + ("---|" if with_fallback else "") + (
-        "---|---|---|---|---|---|---|")
+    head = (
+        "| category | method |"
+        + (" coverage | in closure |" if with_coverage else "")
+        + (
+            " attempts | successes |"
+            + (" of which fallback |" if with_fallback else "")
+            + " success rate | without repair | both on segment | mean ΔR | sd ΔR |"
+        )
+    )
+    sep = (
+        "|---|---|"
+        + ("---|---|" if with_coverage else "")
+        + ("---|" if with_fallback else "")
+        + ("---|---|---|---|---|---|---|")
+    )
     if config.replan:
         head += " mean ΔR re-planned | sd |"
         sep += "---|---|"
@@ -532,31 +631,52 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
             cells = [f"**{cat}**" if cat == "all" else cat, method]
             if with_coverage:
                 cov = s.get("coverage") or {}
-                cells.append("—" if cov.get("coverage") is None else
-                             f"**{100 * cov['coverage']:.1f} %** of {cov['pairs']}")
-                cells.append("—" if cov.get("coverage_closure") is None else f"{100 * cov['coverage_closure']:.1f} %")
+                cells.append(
+                    "—"
+                    if cov.get("coverage") is None
+                    else f"**{100 * cov['coverage']:.1f} %** of {cov['pairs']}"
+                )
+                cells.append(
+                    "—"
+                    if cov.get("coverage_closure") is None
+                    else f"{100 * cov['coverage_closure']:.1f} %"
+                )
             cells += [str(s["attempts"]), str(s["successes"])]
             if with_fallback:
                 cells.append(str(s.get("successes_fallback", 0)))
             cells += [
                 "—" if s["success_rate"] is None else f"{100 * s['success_rate']:.1f} %",
-                "—" if s["success_rate_unrepaired"] is None else f"{100 * s['success_rate_unrepaired']:.1f} %",
-                "—" if s["both_contacts_on_segment"] is None else f"{100 * s['both_contacts_on_segment']:.1f} %",
-                _f(s["delta_r"]["mean"]), _f(s["delta_r"]["sd"]),
+                "—"
+                if s["success_rate_unrepaired"] is None
+                else f"{100 * s['success_rate_unrepaired']:.1f} %",
+                "—"
+                if s["both_contacts_on_segment"] is None
+                else f"{100 * s['both_contacts_on_segment']:.1f} %",
+                _f(s["delta_r"]["mean"]),
+                _f(s["delta_r"]["sd"]),
             ]
             if config.replan:
                 cells += [_f(s["delta_r_replanned"]["mean"]), _f(s["delta_r_replanned"]["sd"])]
             ci = row["delta_r_difference_ci95"]
-            cells.append(("[" + ", ".join(_f(x) for x in ci) + "]") if (ci and method == "segment") else "")
+            cells.append(
+                ("[" + ", ".join(_f(x) for x in ci) + "]") if (ci and method == "segment") else ""
+            )
             lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Failure reasons (all categories):", ""]
     for method in METHODS:
         fails = summary["all"][method]["failures"]
-        lines.append(f"- {method}: " + (", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none"))
+        lines.append(
+            f"- {method}: " + (", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "none")
+        )
     if with_coverage:
-        lines += ["", "Where coverage is lost (uncovered pairs by reason; `not_attempted`: the target "
-                  "has no segment in the source segment's cluster):", "",
-                  "| category | method | uncovered | reasons |", "|---|---|---|---|"]
+        lines += [
+            "",
+            "Where coverage is lost (uncovered pairs by reason; `not_attempted`: the target "
+            "has no segment in the source segment's cluster):",
+            "",
+            "| category | method | uncovered | reasons |",
+            "|---|---|---|---|",
+        ]
         for cat, row in summary.items():
             for method in METHODS:
                 cov = row[method].get("coverage")
@@ -582,10 +702,19 @@ def plot_figures(records: list[dict], summary: dict, out_dir: Path, replan: bool
     for c, key in enumerate(["delta_r", "delta_r_replanned"][:cols]):
         ax = axes[0, c]
         for method in METHODS:
-            v = [r[key] for r in records if r["method"] == method and r["ok"] and r.get(key) is not None]
+            v = [
+                r[key]
+                for r in records
+                if r["method"] == method and r["ok"] and r.get(key) is not None
+            ]
             if v:
-                ax.hist(v, bins=bins, alpha=0.55, density=True,
-                        label=f"{method} (n={len(v)}, mean {np.mean(v):.3f})")
+                ax.hist(
+                    v,
+                    bins=bins,
+                    alpha=0.55,
+                    density=True,
+                    label=f"{method} (n={len(v)}, mean {np.mean(v):.3f})",
+                )
         ax.set_xlabel("ΔR" + (" after re-planning" if key.endswith("replanned") else ""))
         ax.set_ylabel("density")
         ax.legend()
@@ -597,13 +726,18 @@ def plot_figures(records: list[dict], summary: dict, out_dir: Path, replan: bool
     panels = [("success_rate", "success rate of attempts (the paper's), %")]
     if any("coverage" in summary[c][m] for c in cats for m in METHODS):
         panels.insert(0, ("coverage", "coverage (pairs that got a grasp), %"))
-    fig, axes = plt.subplots(len(panels), 1, figsize=(1.6 * len(cats) + 2, 3.6 * len(panels)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(panels), 1, figsize=(1.6 * len(cats) + 2, 3.6 * len(panels)), squeeze=False
+    )
     x = np.arange(len(cats))
     for ax, (key, title) in zip(axes[:, 0], panels, strict=True):
         for k, method in enumerate(METHODS):
-            values = [summary[c][method]["coverage"]["coverage"] if key == "coverage"
-                      else summary[c][method]["success_rate"] for c in cats]
+            values = [
+                summary[c][method]["coverage"]["coverage"]
+                if key == "coverage"
+                else summary[c][method]["success_rate"]
+                for c in cats
+            ]
             ax.bar(x + (k - 0.5) * 0.4, [100 * (v or 0.0) for v in values], 0.4, label=method)
         ax.set_xticks(x, cats)
         ax.set_ylabel(title)
@@ -622,16 +756,23 @@ def _write_json(path: Path, data) -> None:
     tmp.replace(path)
 
 
-def write_report(out_dir: Path, categories: list[dict], config: ExperimentConfig, seconds: float) -> dict:
+def write_report(
+    out_dir: Path, categories: list[dict], config: ExperimentConfig, seconds: float
+) -> dict:
     """Write ``results.json``, ``report.md`` and the figures from finished categories; returns the summary."""
     records = [r for c in categories for r in c["records"]]
     summary = summarize(records, config.replan, categories)
     meta = {"date": time.strftime("%Y-%m-%d %H:%M"), "seconds": seconds}
-    _write_json(out_dir / "results.json", {
-        "config": config.as_dict(), "meta": meta, "summary": summary,
-        "categories": [{k: v for k, v in c.items() if k != "records"} for c in categories],
-        "records": records,
-    })
+    _write_json(
+        out_dir / "results.json",
+        {
+            "config": config.as_dict(),
+            "meta": meta,
+            "summary": summary,
+            "categories": [{k: v for k, v in c.items() if k != "records"} for c in categories],
+            "records": records,
+        },
+    )
     (out_dir / "report.md").write_text(report_markdown(summary, config, meta))
     plot_figures(records, summary, out_dir, config.replan)
     return summary

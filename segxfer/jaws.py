@@ -68,7 +68,9 @@ class JawContacts:
         return np.linalg.norm(self.points[:, 1] - self.points[:, 0], axis=1)
 
 
-def first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def first_hits(
+    mesh: trimesh.Trimesh, origins: np.ndarray, directions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """First surface hit of each ray (``mesh.ray``: embreex when available).
 
     Parameters
@@ -142,7 +144,9 @@ def close_jaws(
     if not (np.isfinite(centers).all() and np.isfinite(axes).all()):
         raise ParameterError("centers and axes must be finite")
     if not (0 <= min_opening < max_opening):
-        raise ParameterError(f"need 0 <= min_opening < max_opening, got {min_opening}, {max_opening}")
+        raise ParameterError(
+            f"need 0 <= min_opening < max_opening, got {min_opening}, {max_opening}"
+        )
     n = len(centers)
     norm = np.linalg.norm(axes, axis=1)
     valid = norm > 1e-12
@@ -163,7 +167,11 @@ def close_jaws(
     point[~hit] = np.nan
     normals = np.full((2 * n, 3), np.nan)
     normals[hit] = mesh.face_normals[face[hit]]
-    f2, p2, n2 = face.reshape(2, n).T, point.reshape(2, n, 3).transpose(1, 0, 2), normals.reshape(2, n, 3).transpose(1, 0, 2)
+    f2, p2, n2 = (
+        face.reshape(2, n).T,
+        point.reshape(2, n, 3).transpose(1, 0, 2),
+        normals.reshape(2, n, 3).transpose(1, 0, 2),
+    )
     hits = hit.reshape(2, n).T
     failure = np.zeros(n, dtype=np.int8)
     width = np.linalg.norm(p2[:, 1] - p2[:, 0], axis=1)
@@ -176,7 +184,12 @@ def close_jaws(
 
 
 def lines_near(
-    center: np.ndarray, axis: np.ndarray, radius: float, max_angle: float, n: int, rng: np.random.Generator
+    center: np.ndarray,
+    axis: np.ndarray,
+    radius: float,
+    max_angle: float,
+    n: int,
+    rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``n`` grasp lines near one: centers uniform in the ball of ``radius`` about
     ``center (3,)``, unit axes uniform on the spherical cap of half-angle
@@ -196,5 +209,7 @@ def lines_near(
     u = np.cross(axis, helper)
     u /= np.linalg.norm(u)
     w = np.cross(axis, u)
-    axes = cos_t[:, None] * axis + sin_t[:, None] * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w)
+    axes = cos_t[:, None] * axis + sin_t[:, None] * (
+        np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * w
+    )
     return centers, axes

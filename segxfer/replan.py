@@ -57,9 +57,13 @@ class ReplanParams:
         if not (np.isfinite(self.radius) and self.radius >= 0):
             raise ParameterError(f"ReplanParams.radius must be >= 0 metres, got {self.radius!r}")
         if not (np.isfinite(self.max_angle) and 0 <= self.max_angle <= np.pi / 2):
-            raise ParameterError(f"ReplanParams.max_angle must be in [0, pi/2] radians, got {self.max_angle!r}")
+            raise ParameterError(
+                f"ReplanParams.max_angle must be in [0, pi/2] radians, got {self.max_angle!r}"
+            )
         if not (isinstance(self.n_candidates, (int, np.integer)) and self.n_candidates >= 0):
-            raise ParameterError(f"ReplanParams.n_candidates must be an integer >= 0, got {self.n_candidates!r}")
+            raise ParameterError(
+                f"ReplanParams.n_candidates must be an integer >= 0, got {self.n_candidates!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -117,7 +121,10 @@ def replan_grasp(
     """
     params = params or ReplanParams()
     rng = check_seed(seed)
-    center, axis = np.asarray(grasp.center, dtype=np.float64), np.asarray(grasp.axis, dtype=np.float64)
+    center, axis = (
+        np.asarray(grasp.center, dtype=np.float64),
+        np.asarray(grasp.axis, dtype=np.float64),
+    )
     k = params.n_candidates
     near_c, near_a = lines_near(center, axis, params.radius, params.max_angle, k, rng)
     centers = np.vstack([center, near_c])
@@ -136,7 +143,9 @@ def replan_grasp(
     # The maximum of many noisy estimates is biased upwards: judge the winner
     # against the original on fresh samples, and keep it only if it still wins.
     pick = [0] if best == 0 else [0, int(idx[best])]
-    fresh = robustness(mesh, centers[pick], axes[pick], gripper, robustness_params, seed=recheck_seed)
+    fresh = robustness(
+        mesh, centers[pick], axes[pick], gripper, robustness_params, seed=recheck_seed
+    )
     before = float(fresh[0])
     if best == 0 or fresh[1] <= before:
         return ReplanResult(grasp, before, before, len(idx) - 1)

@@ -23,13 +23,22 @@ DEFAULT_LONGEST_EXTENT = 0.15
 def oriented_extents(vertices: np.ndarray) -> np.ndarray:
     """(3,) float64 extents of the minimum-volume oriented bounding box of ``vertices (n, 3)``, sorted descending."""
     vertices = np.asarray(vertices, dtype=np.float64)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 4 or not np.isfinite(vertices).all():
-        raise ParameterError(f"vertices must be a finite (n >= 4, 3) array, got shape {vertices.shape}")
+    if (
+        vertices.ndim != 2
+        or vertices.shape[1] != 3
+        or len(vertices) < 4
+        or not np.isfinite(vertices).all()
+    ):
+        raise ParameterError(
+            f"vertices must be a finite (n >= 4, 3) array, got shape {vertices.shape}"
+        )
     _, extents = trimesh.bounds.oriented_bounds(vertices)
     return np.sort(np.asarray(extents, dtype=np.float64))[::-1]
 
 
-def physical_scale(vertices: np.ndarray, longest: float = DEFAULT_LONGEST_EXTENT) -> tuple[np.ndarray, float]:
+def physical_scale(
+    vertices: np.ndarray, longest: float = DEFAULT_LONGEST_EXTENT
+) -> tuple[np.ndarray, float]:
     """Scale ``vertices (n, 3) float64`` about their bounding-box centre so the longest
     oriented-bounding-box extent is ``longest`` (metres).
 

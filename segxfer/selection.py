@@ -486,9 +486,10 @@ def reference_weights(
             np.concatenate(reference.eigenvalues),
             lam,
         )
-        dh = np.exp(-(dist**2) / (2.0 * reference.sigma_d**2)) * np.concatenate(
-            reference.concavity
-        )[None, :]
+        dh = (
+            np.exp(-(dist**2) / (2.0 * reference.sigma_d**2))
+            * np.concatenate(reference.concavity)[None, :]
+        )
         sizes = np.array([len(h) for h in reference.concavity])
         return local * _support_per_mesh(dh, sizes).sum(axis=1)
     best_d, best_h = closest_match_distances(candidates.d2, candidates.eigenvalues, reference, lam)

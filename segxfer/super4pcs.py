@@ -306,8 +306,10 @@ def _pick_base(
     for A, B, C, D, order in layouts:
         s, v, gap = _crossing(A, B, C, D)
         valid = (
-            (s >= _RATIO_MARGIN) & (s <= 1 - _RATIO_MARGIN)
-            & (v >= _RATIO_MARGIN) & (v <= 1 - _RATIO_MARGIN)
+            (s >= _RATIO_MARGIN)
+            & (s <= 1 - _RATIO_MARGIN)
+            & (v >= _RATIO_MARGIN)
+            & (v <= 1 - _RATIO_MARGIN)
             & (gap <= plane_tol)
         )
         if not valid.any():
@@ -377,7 +379,7 @@ class _BallGrid:
         lo = Q.min(axis=0) - radius - cell
         extent = Q.max(axis=0) + radius + cell - lo
         self.origin, self.cell = lo, cell
-        self.dims = (np.ceil(extent / cell).astype(np.int64) + 1)
+        self.dims = np.ceil(extent / cell).astype(np.int64) + 1
         # Offsets (in cells) of the ball, measured between cell centres: a point
         # marks every cell whose centre is within ``radius`` of its own cell's centre.
         reach = math.ceil(radius / cell)
@@ -409,8 +411,12 @@ class _BallGrid:
 
 
 def _congruent_sets(
-    base: _Base, Q: np.ndarray, index: _PairIndex, spacing: float,
-    base_normal_angles, max_normal_angle,
+    base: _Base,
+    Q: np.ndarray,
+    index: _PairIndex,
+    spacing: float,
+    base_normal_angles,
+    max_normal_angle,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Target 4-point sets congruent to the base.
 
@@ -524,8 +530,14 @@ def _project_rotation(R: np.ndarray) -> np.ndarray:
 
 
 def _icp(
-    R: np.ndarray, t: np.ndarray, X: np.ndarray, Q: np.ndarray, NQ: np.ndarray,
-    tree: cKDTree, tolerances: np.ndarray, converged: float = 0.0,
+    R: np.ndarray,
+    t: np.ndarray,
+    X: np.ndarray,
+    Q: np.ndarray,
+    NQ: np.ndarray,
+    tree: cKDTree,
+    tolerances: np.ndarray,
+    converged: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trimmed point-to-plane ICP of ``b`` motions at once, one tolerance per iteration.
 
@@ -695,13 +707,17 @@ def super4pcs(
     if lcp_target is not None and not (0 < lcp_target <= 1):
         raise ParameterError(f"lcp_target must be in (0, 1] or None, got {lcp_target!r}")
     if int(refine_iterations) != refine_iterations or refine_iterations < 0:
-        raise ParameterError(f"refine_iterations must be an integer >= 0, got {refine_iterations!r}")
+        raise ParameterError(
+            f"refine_iterations must be an integer >= 0, got {refine_iterations!r}"
+        )
     use_normals = max_normal_angle is not None
     if use_normals:
         if normals_source is None or normals_target is None:
             raise ParameterError("max_normal_angle needs both normals_source and normals_target")
         if not (0 <= max_normal_angle <= math.pi):
-            raise ParameterError(f"max_normal_angle must be in [0, pi] radians, got {max_normal_angle!r}")
+            raise ParameterError(
+                f"max_normal_angle must be in [0, pi] radians, got {max_normal_angle!r}"
+            )
         NP = _normals("normals_source", normals_source, len(P))
         NQ = _normals("normals_target", normals_target, len(Q))
     n_samples, max_bases, refine_iterations = int(n_samples), int(max_bases), int(refine_iterations)
@@ -738,7 +754,14 @@ def super4pcs(
     final_tols = np.concatenate([icp_tols, np.full(2 * refine_iterations, tol_end)])
     log.debug(
         "super4pcs: %d/%d points, samples %d/%d, diameter %.4g, width %.4g, eps %.4g, delta %.4g",
-        len(P), len(Q), len(Ps), len(Qs), diameter, width, eps, delta,
+        len(P),
+        len(Q),
+        len(Ps),
+        len(Qs),
+        diameter,
+        width,
+        eps,
+        delta,
     )
 
     index = _PairIndex(Qs, width + eps, NQ[iq] if use_normals else None)
@@ -812,18 +835,28 @@ def super4pcs(
     if best_score[0] < 0:
         log.warning("super4pcs: no congruent 4-point set found; returning the identity")
     elif refine_iterations:
-        R2, t2 = _icp(R[None], t[None], final, Q, NQ_est, tree_Q, final_tols,
-                      converged=1e-4 * spacing_target)
+        R2, t2 = _icp(
+            R[None], t[None], final, Q, NQ_est, tree_Q, final_tols, converged=1e-4 * spacing_target
+        )
         score2 = lcp_score(P @ R2[0].T + t2[0], tree_Q, delta)
         if score2[0] >= score[0] - _SIGNIFICANT / 2:  # keep the polish unless clearly worse
             R, t, score = R2[0], t2[0], score2
     seconds = time.perf_counter() - start
     log.debug(
         "super4pcs: %d bases, %d congruent sets, lcp %.3f, %.3f s",
-        n_bases, n_congruent, score[0], seconds,
+        n_bases,
+        n_congruent,
+        score[0],
+        seconds,
     )
     return Super4PCSResult(
-        R=np.array(R), t=np.array(t), lcp=float(score[0]), rms=float(score[1]),
-        n_bases_tried=n_bases, n_congruent=n_congruent, seconds=seconds, delta=delta,
+        R=np.array(R),
+        t=np.array(t),
+        lcp=float(score[0]),
+        rms=float(score[1]),
+        n_bases_tried=n_bases,
+        n_congruent=n_congruent,
+        seconds=seconds,
+        delta=delta,
         stopped_early=stopped_early,
     )

@@ -215,7 +215,11 @@ class TransferResult:
             "seconds": self.seconds,
             "repaired": self.repaired,
             "fallback": self.fallback,
-            "fit": {"offset": self.offset, "width_ratio": self.width_ratio, "cone_angle": self.cone_angle},
+            "fit": {
+                "offset": self.offset,
+                "width_ratio": self.width_ratio,
+                "cone_angle": self.cone_angle,
+            },
         }
 
 
@@ -287,23 +291,41 @@ class GraspTransferer:
         if not (isinstance(repair, (int, np.integer)) and repair >= 0):
             raise ParameterError(f"repair must be an integer >= 0, got {repair!r}")
         if repair and contacts != "jaws":
-            raise ParameterError("repair needs contacts='jaws' (it re-closes the jaws on nearby lines)")
+            raise ParameterError(
+                "repair needs contacts='jaws' (it re-closes the jaws on nearby lines)"
+            )
         if not (repair_radius >= 0 and 0 <= repair_angle <= np.pi / 2):
-            raise ParameterError(f"need repair_radius >= 0 and 0 <= repair_angle <= pi/2, got "
-                                 f"{repair_radius!r}, {repair_angle!r}")
+            raise ParameterError(
+                f"need repair_radius >= 0 and 0 <= repair_angle <= pi/2, got "
+                f"{repair_radius!r}, {repair_angle!r}"
+            )
         if closure is not None:
             if contacts != "jaws":
-                raise ParameterError("closure needs contacts='jaws' (it checks the closed jaws' contact normals)")
-            if isinstance(closure, bool) or not (isinstance(closure, (int, float)) and 0 <= closure < 10):
-                raise ParameterError(f"closure must be a friction coefficient in [0, 10) or None, got {closure!r}")
+                raise ParameterError(
+                    "closure needs contacts='jaws' (it checks the closed jaws' contact normals)"
+                )
+            if isinstance(closure, bool) or not (
+                isinstance(closure, (int, float)) and 0 <= closure < 10
+            ):
+                raise ParameterError(
+                    f"closure must be a friction coefficient in [0, 10) or None, got {closure!r}"
+                )
         self.closure = None if closure is None else float(closure)
         if max_offset is not None:
             if contacts != "jaws":
                 raise ParameterError("max_offset needs contacts='jaws'")
-            if isinstance(max_offset, bool) or not (isinstance(max_offset, (int, float)) and max_offset > 0):
-                raise ParameterError(f"max_offset must be a positive number or None, got {max_offset!r}")
+            if isinstance(max_offset, bool) or not (
+                isinstance(max_offset, (int, float)) and max_offset > 0
+            ):
+                raise ParameterError(
+                    f"max_offset must be a positive number or None, got {max_offset!r}"
+                )
         self.max_offset = None if max_offset is None else float(max_offset)
-        self.repair, self.repair_radius, self.repair_angle = int(repair), float(repair_radius), float(repair_angle)
+        self.repair, self.repair_radius, self.repair_angle = (
+            int(repair),
+            float(repair_radius),
+            float(repair_angle),
+        )
         self.meshes = dict(meshes)
         self.gripper = gripper or GripperSpec()
         self.params = params or AlignmentParams()
@@ -321,13 +343,17 @@ class GraspTransferer:
         if key not in self._clouds:
             m = self.meshes[mesh]
             rng = np.random.default_rng(_stable_seed(self.seed, "cloud", mesh, segment))
-            self._clouds[key] = segment_cloud(m.vertices, m.faces, m.segment_faces(segment), rng, self.n_points)
+            self._clouds[key] = segment_cloud(
+                m.vertices, m.faces, m.segment_faces(segment), rng, self.n_points
+            )
         return self._clouds[key]
 
     def _triangles(self, mesh: Hashable, segment: int | None) -> np.ndarray:
         """(f, 3, 3) float64 triangles of a segment (all faces for None)."""
         m = self.meshes[mesh]
-        return np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces)[m.segment_faces(segment)]]
+        return np.asarray(m.vertices, dtype=np.float64)[
+            np.asarray(m.faces)[m.segment_faces(segment)]
+        ]
 
     def _target(self, mesh: Hashable, segment: int | None) -> _Target:
         key = (mesh, segment)
@@ -345,7 +371,9 @@ class GraspTransferer:
         pair = (source, target)
         if pair not in self._alignments:
             rng = np.random.default_rng(_stable_seed(self.seed, "align", pair))
-            self._alignments[pair] = align_clouds(self.cloud(*source), self.cloud(*target), self.params, rng)
+            self._alignments[pair] = align_clouds(
+                self.cloud(*source), self.cloud(*target), self.params, rng
+            )
         return self._alignments[pair]
 
     def set_alignment(self, source: tuple, target: tuple, alignment: Alignment) -> None:
@@ -433,7 +461,9 @@ class GraspTransferer:
             return [(k, None) for k in self.meshes if k != mesh]
         src = self.meshes[mesh]
         if src.clusters is None:
-            raise ParameterError(f"mesh {mesh!r} has no segment clusters (needed for method='segment')")
+            raise ParameterError(
+                f"mesh {mesh!r} has no segment clusters (needed for method='segment')"
+            )
         cluster = src.clusters[segment]
         out = []
         for key, m in self.meshes.items():
@@ -512,9 +542,17 @@ class GraspTransferer:
         per_grasp: dict[int, list[TransferResult]] = {i: [r] for i, r in early.items()}
         target_list = None if targets is None else list(targets)
         for seg, idx in groups.items():
-            tlist = target_list if target_list is not None else self.targets_for(source_mesh, seg, method)
+            tlist = (
+                target_list
+                if target_list is not None
+                else self.targets_for(source_mesh, seg, method)
+            )
             for tgt in tlist:
-                for i, res in zip(idx, self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, tgt, method), strict=True):
+                for i, res in zip(
+                    idx,
+                    self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, tgt, method),
+                    strict=True,
+                ):
                     per_grasp.setdefault(i, []).append(res)
         if fallback is not None and method == "segment" and target_list is None:
             if fallback == "nearest":
@@ -522,8 +560,13 @@ class GraspTransferer:
             self._fall_back_to_full(grasps, source_mesh, per_grasp)
         return [r for i in range(len(grasps)) for r in per_grasp.get(i, [])]
 
-    def _unserved(self, n: int, source_mesh: Hashable, per_grasp: dict[int, list[TransferResult]],
-                  by_segment: bool = False) -> dict:
+    def _unserved(
+        self,
+        n: int,
+        source_mesh: Hashable,
+        per_grasp: dict[int, list[TransferResult]],
+        by_segment: bool = False,
+    ) -> dict:
         """``{mesh: [grasp index, ...]}``: the other meshes each grasp has no working
         transfer on (with ``by_segment``, only grasps that have a source segment)."""
         needs: dict[Hashable, list[int]] = {}
@@ -537,14 +580,17 @@ class GraspTransferer:
                     needs.setdefault(key, []).append(i)
         return needs
 
-    def nearest_segment(self, mesh: Hashable, segment: int, target_mesh: Hashable,
-                        exclude: Iterable[int] = ()) -> int | None:
+    def nearest_segment(
+        self, mesh: Hashable, segment: int, target_mesh: Hashable, exclude: Iterable[int] = ()
+    ) -> int | None:
         """The segment of ``target_mesh`` nearest segment ``segment`` of ``mesh`` in D2
         descriptor (Euclidean), leaving out ``exclude``; None without descriptors."""
         src, tgt = self.meshes[mesh], self.meshes[target_mesh]
         if src.descriptors is None or tgt.descriptors is None or tgt.labels is None:
             return None
-        d = np.linalg.norm(np.asarray(tgt.descriptors) - np.asarray(src.descriptors)[segment], axis=1)
+        d = np.linalg.norm(
+            np.asarray(tgt.descriptors) - np.asarray(src.descriptors)[segment], axis=1
+        )
         d[[s for s in exclude if 0 <= s < len(d)]] = np.inf
         d[~np.isin(np.arange(len(d)), tgt.labels)] = np.inf  # no faces: no segment
         best = int(np.argmin(d))
@@ -563,7 +609,11 @@ class GraspTransferer:
         nearest: dict[tuple, int | None] = {}
         for key, idx in needs.items():
             for i in idx:
-                seg = self.segment_of(source_mesh, grasps[i]) if source_segment is None else source_segment
+                seg = (
+                    self.segment_of(source_mesh, grasps[i])
+                    if source_segment is None
+                    else source_segment
+                )
                 if (seg, key) not in nearest:
                     nearest[(seg, key)] = self.nearest_segment(source_mesh, seg, key)
                 near = nearest[(seg, key)]
@@ -573,20 +623,29 @@ class GraspTransferer:
                 if near is not None and near not in tried:
                     jobs.setdefault((seg, key, near), []).append(i)
         for (seg, key, near), idx in jobs.items():
-            results = self._transfer_pair([grasps[i] for i in idx], source_mesh, seg, (key, near), "segment")
+            results = self._transfer_pair(
+                [grasps[i] for i in idx], source_mesh, seg, (key, near), "segment"
+            )
             for i, res in zip(idx, results, strict=True):
                 per_grasp.setdefault(i, []).append(replace(res, fallback="nearest"))
 
     def _fall_back_to_full(
-        self, grasps: Sequence[Grasp], source_mesh: Hashable, per_grasp: dict[int, list[TransferResult]]
+        self,
+        grasps: Sequence[Grasp],
+        source_mesh: Hashable,
+        per_grasp: dict[int, list[TransferResult]],
     ) -> None:
         """Whole-mesh transfers of every grasp onto each other mesh it did not reach."""
         for key, idx in self._unserved(len(grasps), source_mesh, per_grasp).items():
-            results = self._transfer_pair([grasps[i] for i in idx], source_mesh, None, (key, None), "full")
+            results = self._transfer_pair(
+                [grasps[i] for i in idx], source_mesh, None, (key, None), "full"
+            )
             for i, res in zip(idx, results, strict=True):
                 per_grasp.setdefault(i, []).append(replace(res, fallback="full"))
 
-    def _failure(self, g, reason, method, source_mesh, source_segment, target, alignment, seconds=0.0):
+    def _failure(
+        self, g, reason, method, source_mesh, source_segment, target, alignment, seconds=0.0
+    ):
         return TransferResult(
             source_grasp=g,
             grasp=None,
@@ -604,7 +663,12 @@ class GraspTransferer:
         )
 
     def _transfer_pair(
-        self, grasps: list[Grasp], source_mesh: Hashable, source_segment: int | None, target: tuple, method: str
+        self,
+        grasps: list[Grasp],
+        source_mesh: Hashable,
+        source_segment: int | None,
+        target: tuple,
+        method: str,
     ) -> list[TransferResult]:
         start = time.perf_counter()
         alignment = self.alignment((source_mesh, source_segment), target)
@@ -612,14 +676,22 @@ class GraspTransferer:
         n = len(grasps)
         if not alignment.ok:
             secs = (time.perf_counter() - start) / n
-            return [self._failure(g, "no_alignment", method, source_mesh, source_segment, target, alignment, secs)
-                    for g in grasps]
+            return [
+                self._failure(
+                    g, "no_alignment", method, source_mesh, source_segment, target, alignment, secs
+                )
+                for g in grasps
+            ]
         faces = np.array([[g.c1.face, g.c2.face] for g in grasps], dtype=np.int64)
         bary = np.array([[g.c1.barycentric, g.c2.barycentric] for g in grasps], dtype=np.float64)
-        points = contacts_from_barycentric(src.vertices, src.faces, faces.ravel(), bary.reshape(-1, 3))
+        points = contacts_from_barycentric(
+            src.vertices, src.faces, faces.ravel(), bary.reshape(-1, 3)
+        )
         mapped = alignment.map_points(points).reshape(n, 2, 3)
         if self.contacts == "jaws":
-            widths = np.linalg.norm(points.reshape(n, 2, 3)[:, 1] - points.reshape(n, 2, 3)[:, 0], axis=1)
+            widths = np.linalg.norm(
+                points.reshape(n, 2, 3)[:, 1] - points.reshape(n, 2, 3)[:, 0], axis=1
+            )
             picks = self._jaw_contacts(mapped, target, widths)
         else:
             picks = self._segment_contacts(mapped, target)
@@ -646,7 +718,11 @@ class GraspTransferer:
                     except GraspError:
                         reason = "too_narrow"
             if new is None:
-                out.append(self._failure(g, reason, method, source_mesh, source_segment, target, alignment, secs))
+                out.append(
+                    self._failure(
+                        g, reason, method, source_mesh, source_segment, target, alignment, secs
+                    )
+                )
                 continue
             out.append(
                 TransferResult(
@@ -674,7 +750,9 @@ class GraspTransferer:
         if mesh not in self._whole:
             m = self.meshes[mesh]
             self._whole[mesh] = (
-                m.surface if m.surface is not None else trimesh.Trimesh(m.vertices, m.faces, process=False)
+                m.surface
+                if m.surface is not None
+                else trimesh.Trimesh(m.vertices, m.faces, process=False)
             )
         return self._whole[mesh]
 
@@ -683,7 +761,9 @@ class GraspTransferer:
         tgt = self._target(*target)
         tmesh = self.meshes[target[0]]
         out = []
-        for k, (s, pts, tris, entering) in enumerate(_line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])):
+        for k, (s, pts, tris, entering) in enumerate(
+            _line_crossings(tgt.surface, mapped[:, 0], mapped[:, 1])
+        ):
             pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
             if pick is None:
                 out.append(("no_intersection", None, False))
@@ -696,7 +776,9 @@ class GraspTransferer:
             out.append((None, ((glob[0], q[0]), (glob[1], q[1])), False))
         return out
 
-    def _jaw_contacts(self, mapped: np.ndarray, target: tuple, widths: np.ndarray | None = None) -> list[tuple]:
+    def _jaw_contacts(
+        self, mapped: np.ndarray, target: tuple, widths: np.ndarray | None = None
+    ) -> list[tuple]:
         """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``);
         ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``)."""
         mesh_key, segment = target
@@ -706,7 +788,9 @@ class GraspTransferer:
         # (the entering and leaving crossings of the whole mesh, as for "segment"),
         # falling back to the mapped midpoint when it crosses none.
         centers = mapped.mean(axis=1)
-        for k, (s, pts, tris, entering) in enumerate(_line_crossings(whole, mapped[:, 0], mapped[:, 1])):
+        for k, (s, pts, tris, entering) in enumerate(
+            _line_crossings(whole, mapped[:, 0], mapped[:, 1])
+        ):
             pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
             if pick is not None:
                 centers[k] = 0.5 * (pick[0][0] + pick[1][0])
@@ -722,7 +806,15 @@ class GraspTransferer:
             code = JAW_FAILURES[int(jaws.failure[k])]
             f = jaws.faces[k]
             if code != "ok":
-                out.append(({"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(code, code), None, False))
+                out.append(
+                    (
+                        {"miss": "no_intersection", "one_jaw_misses": "no_intersection"}.get(
+                            code, code
+                        ),
+                        None,
+                        False,
+                    )
+                )
             elif on is not None and not on[f].any():
                 out.append(("missed_segment", None, False))
             elif not closed[k]:
@@ -746,7 +838,9 @@ class GraspTransferer:
             fc[ok] = force_closure(jaws.points[ok], jaws.normals[ok], self.closure)
         return fc
 
-    def _near_mapped(self, points: np.ndarray, mapped: np.ndarray, widths: np.ndarray | None) -> np.ndarray:
+    def _near_mapped(
+        self, points: np.ndarray, mapped: np.ndarray, widths: np.ndarray | None
+    ) -> np.ndarray:
         """(n,) bool: contacts ``points (n, 2, 3)`` within ``max_offset`` source widths of
         ``mapped (n, 2, 3)`` (all True without ``max_offset`` or ``widths``)."""
         if self.max_offset is None or widths is None:
@@ -758,7 +852,9 @@ class GraspTransferer:
     def _repair(self, out, failed, whole, centers, d, on, target, mapped, widths=None) -> None:
         """Replace failed entries of ``out`` by the nearest working line, when one is found."""
         m = self.repair
-        rng = np.random.default_rng(_stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes()))
+        rng = np.random.default_rng(
+            _stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes())
+        )
         radius = self.repair_radius * self.cloud(*target).size
         unit = d[failed] / np.maximum(np.linalg.norm(d[failed], axis=1, keepdims=True), 1e-300)
         cand_c, cand_a, cost = [], [], []
@@ -770,10 +866,18 @@ class GraspTransferer:
             shift = np.linalg.norm(c - centers[k], axis=1) / max(radius, 1e-300)
             angle = np.arccos(np.clip(a @ unit[i], -1.0, 1.0)) / max(self.repair_angle, 1e-300)
             cost.append(shift + angle)
-        jaws = close_jaws(whole, np.concatenate(cand_c), np.concatenate(cand_a), self.gripper.max_opening,
-                          self.gripper.min_opening)
-        near = self._near_mapped(jaws.points, np.repeat(mapped[failed], m, axis=0),
-                                 None if widths is None else np.repeat(np.asarray(widths)[failed], m))
+        jaws = close_jaws(
+            whole,
+            np.concatenate(cand_c),
+            np.concatenate(cand_a),
+            self.gripper.max_opening,
+            self.gripper.min_opening,
+        )
+        near = self._near_mapped(
+            jaws.points,
+            np.repeat(mapped[failed], m, axis=0),
+            None if widths is None else np.repeat(np.asarray(widths)[failed], m),
+        )
         good = (jaws.ok & self._in_closure(jaws) & near).reshape(len(failed), m)
         faces = jaws.faces.reshape(len(failed), m, 2)
         points = jaws.points.reshape(len(failed), m, 2, 3)
@@ -804,7 +908,11 @@ def _fit(source: np.ndarray, mapped: np.ndarray, grasp: Grasp, normals: np.ndarr
     # Inward normals should point along +axis at c1 and -axis at c2.
     cos = np.array([-normals[grasp.c1.face] @ axis, normals[grasp.c2.face] @ axis])
     cone = float(np.arccos(np.clip(cos.min(), -1.0, 1.0)))
-    return {"offset": offset, "width_ratio": float(np.linalg.norm(q[1] - q[0])) / width, "cone_angle": cone}
+    return {
+        "offset": offset,
+        "width_ratio": float(np.linalg.norm(q[1] - q[0])) / width,
+        "cone_angle": cone,
+    }
 
 
 def _align_segments(
@@ -857,7 +965,10 @@ def _line_crossings(mesh: trimesh.Trimesh, a: np.ndarray, b: np.ndarray):
     ray_idx = np.asarray(ray_idx, dtype=np.int64)
     tri_idx = np.asarray(tri_idx, dtype=np.int64)
     normals = mesh.face_normals[tri_idx] if len(tri_idx) else np.zeros((0, 3))
-    s_all = np.einsum("ij,ij->i", locs - a[ray_idx], direction[ray_idx]) / np.where(good, length, 1.0)[ray_idx]
+    s_all = (
+        np.einsum("ij,ij->i", locs - a[ray_idx], direction[ray_idx])
+        / np.where(good, length, 1.0)[ray_idx]
+    )
     entering_all = np.einsum("ij,ij->i", normals, direction[ray_idx]) < 0
     out = []
     order = np.lexsort((s_all, ray_idx))

@@ -71,7 +71,6 @@ __all__ = ["add_mesh"]
 log = logging.getLogger(__name__)
 
 
-
 def add_mesh(
     ctx: JobContext,
     payload: AddMesh,
@@ -238,5 +237,3 @@ def _merge(parts: list[dict[str, Any]]) -> dict[str, Any]:
                 out[key] = out.get(key, 0) + value
     out["failed_by_reason"] = dict(sorted(failed.items()))
     return out
-
-

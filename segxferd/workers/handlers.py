@@ -39,9 +39,7 @@ from segxferd.workers.segment import segment_category
 __all__ = ["JOBS", "JobFunction", "make_handlers"]
 
 #: A job's function: ``(ctx, payload, factory, settings) -> result dict``.
-JobFunction = Callable[
-    [JobContext, Any, sessionmaker[Session], Settings | None], Mapping[str, Any]
-]
+JobFunction = Callable[[JobContext, Any, sessionmaker[Session], Settings | None], Mapping[str, Any]]
 
 #: The function of each job kind.
 JOBS: dict[JobKind, JobFunction] = {

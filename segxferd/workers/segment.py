@@ -92,8 +92,6 @@ def _mark_failed(factory: sessionmaker[Session], category_id: int, error: str) -
             category.error = error
 
 
-
-
 def _segment_category(
     ctx: JobContext,
     factory: sessionmaker[Session],

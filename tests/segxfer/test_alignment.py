@@ -109,7 +109,9 @@ def test_dissimilar_shapes_score_lower_than_a_copy(handle):
     rng = np.random.default_rng(3)
     box = trimesh.creation.box((1.0, 0.4, 0.2))
     same = align_clouds(segment_cloud(v, f, faces, rng), segment_cloud(v, f, faces, rng))
-    other = align_clouds(segment_cloud(v, f, faces, rng), segment_cloud(box.vertices, box.faces, None, rng))
+    other = align_clouds(
+        segment_cloud(v, f, faces, rng), segment_cloud(box.vertices, box.faces, None, rng)
+    )
     assert other.lcp < same.lcp
 
 
@@ -150,7 +152,9 @@ def test_start_rotations_are_distinct_proper_rotations():
     assert len(both) == 84 - 12  # octahedral + icosahedral groups share 12 rotations
     for rots in (one, both):
         np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-9)
-        np.testing.assert_allclose(rots @ rots.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rots.shape), atol=1e-9)
+        np.testing.assert_allclose(
+            rots @ rots.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rots.shape), atol=1e-9
+        )
         assert len(np.unique(np.round(rots.reshape(len(rots), 9), 6), axis=0)) == len(rots)
     # The turns about axis 0 keep axis 0 fixed or reverse it.
     np.testing.assert_allclose(np.abs(one[:, 0, 0]), 1.0, atol=1e-9)
@@ -195,8 +199,10 @@ def test_thin_segment_recovered_in_its_own_coordinates():
     plate.vertices[:, 2] += 0.5 * x**2 + 0.2 * x**3  # bend it asymmetrically
     moved, _, _ = _moved(plate.vertices, 9)
     rng = np.random.default_rng(9)
-    a = align_clouds(segment_cloud(plate.vertices, plate.faces, None, rng),
-                     segment_cloud(moved, plate.faces, None, rng))
+    a = align_clouds(
+        segment_cloud(plate.vertices, plate.faces, None, rng),
+        segment_cloud(moved, plate.faces, None, rng),
+    )
     size = np.linalg.norm(np.ptp(plate.vertices, axis=0))
     err = np.linalg.norm(a.map_points(plate.vertices) - moved, axis=1).max()
     assert a.ok and err < 0.01 * size
@@ -209,8 +215,13 @@ def test_alignment_matrix_is_map_points_and_rejects_bad_params(handle):
     pts = v[:7]
     np.testing.assert_allclose(a.map_points(pts), pts @ a.matrix[:3, :3].T + a.matrix[:3, 3])
     assert a.path in PATHS and not a.super4pcs_ran and 0 <= a.cost <= 1
-    for bad in ({"icp_type": "NDT"}, {"frame_preference": -0.1}, {"sweep_degrees": 0},
-                {"frame_path": False, "super4pcs": False}, {"icp_points": 0}):
+    for bad in (
+        {"icp_type": "NDT"},
+        {"frame_preference": -0.1},
+        {"sweep_degrees": 0},
+        {"frame_path": False, "super4pcs": False},
+        {"icp_points": 0},
+    ):
         with pytest.raises(ParameterError, match=next(iter(bad))):
             AlignmentParams(**bad)
 
@@ -219,8 +230,12 @@ def test_paper_variant_runs_super4pcs_on_every_pair(handle):
     v, f, faces = handle
     moved, _, _ = _moved(v, 3)
     rng = np.random.default_rng(3)
-    a = align_clouds(segment_cloud(v, f, faces, rng), segment_cloud(moved, f, faces, rng),
-                     AlignmentParams.paper(), rng)
+    a = align_clouds(
+        segment_cloud(v, f, faces, rng),
+        segment_cloud(moved, f, faces, rng),
+        AlignmentParams.paper(),
+        rng,
+    )
     assert a.super4pcs_ran and a.path in ("super4pcs", "none")
     params = AlignmentParams.paper(s4pcs_samples=50)
     assert params.s4pcs_samples == 50 and not params.frame_path and params.always_super4pcs
@@ -289,7 +304,9 @@ def test_rigid_part_is_the_nearest_rigid_motion_and_keeps_the_centroid(handle):
     rigid = rigid_part(src, affine)
     np.testing.assert_allclose(rigid[:3, :3], rot, atol=1e-12)
     c = src.whitening.centroid
-    np.testing.assert_allclose(rigid[:3, :3] @ c + rigid[:3, 3], affine[:3, :3] @ c + affine[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(
+        rigid[:3, :3] @ c + rigid[:3, 3], affine[:3, :3] @ c + affine[:3, 3], atol=1e-12
+    )
     np.testing.assert_array_equal(rigid[3], (0, 0, 0, 1))
 
 
@@ -297,8 +314,10 @@ def test_the_rigid_alternative_and_the_polish_make_a_rough_copy_more_accurate(we
     # Without them the stretch of the two whitenings stays in the map.
     v, f = wedge
     errors = {}
-    for name, params in (("old", AlignmentParams()),
-                         ("new", AlignmentParams(rigid_alternative=True, polish_points=1000))):
+    for name, params in (
+        ("old", AlignmentParams()),
+        ("new", AlignmentParams(rigid_alternative=True, polish_points=1000)),
+    ):
         worst = []
         for seed in range(4):
             rough, rot, shift, size = _rough_copy(v, f, seed)
@@ -328,7 +347,12 @@ def test_polish_map_converges_from_a_few_degrees_off(handle):
 def test_paper_variant_keeps_the_old_refinement_off():
     p = AlignmentParams.paper()
     assert not p.refine and not p.rigid_alternative and p.polish_points == 0
-    for bad in ({"polish_points": -1}, {"polish_top": 0}, {"rigid_preference": -1.0}, {"rigid_max_stretch": -1.0},
-                {"icp_rotation_epsilon": 0.0}):
+    for bad in (
+        {"polish_points": -1},
+        {"polish_top": 0},
+        {"rigid_preference": -1.0},
+        {"rigid_max_stretch": -1.0},
+        {"icp_rotation_epsilon": 0.0},
+    ):
         with pytest.raises(ParameterError, match=next(iter(bad))):
             AlignmentParams(**bad)

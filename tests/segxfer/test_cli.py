@@ -52,7 +52,8 @@ def test_segment_options_reach_the_parameters(mug_files, tmp_path):
     _, paths = mug_files
     out = tmp_path / "out"
     result = runner.invoke(
-        app, ["segment", *map(str, paths), "--out", str(out), "--k", "6", "--beta", "0.4", "--paper"]
+        app,
+        ["segment", *map(str, paths), "--out", str(out), "--k", "6", "--beta", "0.4", "--paper"],
     )
     assert result.exit_code == 0, result.output
     params = json.loads((out / "summary.json").read_text())["params"]
@@ -65,7 +66,9 @@ def test_bad_file_is_reported_and_the_others_still_processed(mug_files, tmp_path
     bad.write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")  # one triangle: too few faces
     missing = tmp_path / "missing.obj"
     out = tmp_path / "out"
-    result = runner.invoke(app, ["segment", str(paths[0]), str(bad), str(missing), "--out", str(out)])
+    result = runner.invoke(
+        app, ["segment", str(paths[0]), str(bad), str(missing), "--out", str(out)]
+    )
     assert result.exit_code == 1
     assert "broken.off" in result.output and "missing.obj" in result.output
     assert (out / f"{paths[0].stem}.seg").exists()
@@ -144,6 +147,10 @@ def test_transfer_moves_handle_grasps_onto_the_other_handles(mug_files, tmp_path
     assert on_handle >= 2
 
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"grasps": [{"mesh": "nope", "center": [0, 0, 0], "axis": [1, 0, 0]}]}))
-    result = runner.invoke(app, ["transfer", str(segs), str(bad), "--out", str(tmp_path / "x.json")])
+    bad.write_text(
+        json.dumps({"grasps": [{"mesh": "nope", "center": [0, 0, 0], "axis": [1, 0, 0]}]})
+    )
+    result = runner.invoke(
+        app, ["transfer", str(segs), str(bad), "--out", str(tmp_path / "x.json")]
+    )
     assert result.exit_code == 1 and "nope" in result.output

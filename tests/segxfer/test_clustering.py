@@ -41,8 +41,14 @@ def mugs():
     meshes = make_category("mug", 8, seed=3)
     seg = segment_category(meshes, seed=3)
     X, mesh_index, segment_index = segment_vectors(seg)
-    return {"meshes": meshes, "seg": seg, "X": X, "mesh_index": mesh_index,
-            "segment_index": segment_index, "types": part_types(meshes, seg)}
+    return {
+        "meshes": meshes,
+        "seg": seg,
+        "X": X,
+        "mesh_index": mesh_index,
+        "segment_index": segment_index,
+        "types": part_types(meshes, seg),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -113,10 +119,20 @@ def test_handles_with_handles_bodies_with_bodies(mugs, mug_clusters):
 
 
 @pytest.mark.parametrize("covariance_type", COVARIANCE_TYPES)
-@pytest.mark.parametrize(("transform", "n_components"), [("none", None), ("sqrt", 3), ("standardize", 3)])
+@pytest.mark.parametrize(
+    ("transform", "n_components"), [("none", None), ("sqrt", 3), ("standardize", 3)]
+)
 def test_every_model_separates_mugs(mugs, covariance_type, transform, n_components):
-    c = cluster_segments(mugs["X"], 2, transform=transform, n_components=n_components,
-                         covariance_type=covariance_type, reg_covar=1e-2, n_init=1, seed=0)
+    c = cluster_segments(
+        mugs["X"],
+        2,
+        transform=transform,
+        n_components=n_components,
+        covariance_type=covariance_type,
+        reg_covar=1e-2,
+        n_init=1,
+        seed=0,
+    )
     assert adjusted_rand_score(mugs["types"], c.labels) >= 0.9
 
 
@@ -185,8 +201,15 @@ def test_numpy_densities_match_sklearn(covariance_type, n_components):
     from sklearn.mixture import GaussianMixture
 
     X, _ = blobs(d=8)
-    c = cluster_segments(X, 3, transform="sqrt", n_components=n_components,
-                         covariance_type=covariance_type, reg_covar=1e-3, seed=2)
+    c = cluster_segments(
+        X,
+        3,
+        transform="sqrt",
+        n_components=n_components,
+        covariance_type=covariance_type,
+        reg_covar=1e-3,
+        seed=2,
+    )
     Z = c.project(X)
     gm = GaussianMixture(3, covariance_type=covariance_type)
     gm.weights_, gm.means_ = c.weights, c.means
@@ -226,10 +249,20 @@ def test_predict_new_mug_segmented_with_the_category(mugs, mug_clusters):
 
 
 @pytest.mark.parametrize("covariance_type", COVARIANCE_TYPES)
-@pytest.mark.parametrize(("transform", "n_components"), [("none", None), ("sqrt-standardize", 2), ("sqrt", 3)])
+@pytest.mark.parametrize(
+    ("transform", "n_components"), [("none", None), ("sqrt-standardize", 2), ("sqrt", 3)]
+)
 def test_arrays_round_trip(mugs, new_mug, covariance_type, transform, n_components):
-    c = cluster_segments(mugs["X"], 2, transform=transform, n_components=n_components,
-                         covariance_type=covariance_type, reg_covar=1e-2, n_init=1, seed=0)
+    c = cluster_segments(
+        mugs["X"],
+        2,
+        transform=transform,
+        n_components=n_components,
+        covariance_type=covariance_type,
+        reg_covar=1e-2,
+        n_init=1,
+        seed=0,
+    )
     arrays = c.to_arrays()
     assert all(isinstance(v, np.ndarray) for v in arrays.values())
     buf = io.BytesIO()
@@ -242,7 +275,11 @@ def test_arrays_round_trip(mugs, new_mug, covariance_type, transform, n_componen
         np.testing.assert_array_equal(back.predict(X), c.predict(X))
         np.testing.assert_array_equal(back.predict_proba(X), c.predict_proba(X))
     np.testing.assert_array_equal(back.labels, c.labels)
-    assert (back.n_clusters, back.covariance_type, back.transform) == (2, covariance_type, transform)
+    assert (back.n_clusters, back.covariance_type, back.transform) == (
+        2,
+        covariance_type,
+        transform,
+    )
     assert back.cluster_sizes.tolist() == c.cluster_sizes.tolist()
 
 
@@ -265,8 +302,14 @@ def test_from_arrays_rejects_bad_input(mug_clusters):
 
 @pytest.mark.parametrize(
     "X",
-    [np.zeros(10), np.zeros((0, 4)), np.zeros((3, 0)), np.zeros((2, 3, 4)),
-     np.array([[0.1, np.nan], [0.2, 0.3]]), np.array([["a", "b"]])],
+    [
+        np.zeros(10),
+        np.zeros((0, 4)),
+        np.zeros((3, 0)),
+        np.zeros((2, 3, 4)),
+        np.array([[0.1, np.nan], [0.2, 0.3]]),
+        np.array([["a", "b"]]),
+    ],
 )
 def test_bad_X_raises(X):
     with pytest.raises(ParameterError, match="X"):
@@ -293,11 +336,19 @@ def test_missing_g_and_bad_mesh_index_raise():
 
 @pytest.mark.parametrize(
     ("kwargs", "name"),
-    [({"covariance_type": "banana"}, "covariance_type"), ({"transform": "log"}, "transform"),
-     ({"reg_covar": -1.0}, "reg_covar"), ({"reg_covar": np.inf}, "reg_covar"),
-     ({"n_components": 0}, "n_components"), ({"n_components": 2.0}, "n_components"),
-     ({"n_init": 0}, "n_init"), ({"max_iter": 0}, "max_iter"), ({"tol": -1.0}, "tol"),
-     ({"seed": -1}, "seed"), ({"seed": 1.5}, "seed")],
+    [
+        ({"covariance_type": "banana"}, "covariance_type"),
+        ({"transform": "log"}, "transform"),
+        ({"reg_covar": -1.0}, "reg_covar"),
+        ({"reg_covar": np.inf}, "reg_covar"),
+        ({"n_components": 0}, "n_components"),
+        ({"n_components": 2.0}, "n_components"),
+        ({"n_init": 0}, "n_init"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"tol": -1.0}, "tol"),
+        ({"seed": -1}, "seed"),
+        ({"seed": 1.5}, "seed"),
+    ],
 )
 def test_bad_parameters_raise(kwargs, name):
     X, _ = blobs()

@@ -17,8 +17,14 @@ from segxfer.errors import ParameterError
 
 
 def _features(n, rng):
-    return feature_matrix(rng.uniform(0.3, 1.0, n), rng.uniform(0, 2, n), rng.uniform(0.5, 2, n),
-                          rng.uniform(0, 1.2, n), rng.random(n) < 0.2, rng.random(n) < 0.3)
+    return feature_matrix(
+        rng.uniform(0.3, 1.0, n),
+        rng.uniform(0, 2, n),
+        rng.uniform(0.5, 2, n),
+        rng.uniform(0, 1.2, n),
+        rng.random(n) < 0.2,
+        rng.random(n) < 0.3,
+    )
 
 
 def test_feature_matrix_columns_and_checks():
@@ -46,7 +52,9 @@ def test_fit_learns_which_way_a_feature_points_and_scores_are_calibrated():
     y = rng.random(len(p)) < p
     model = ConfidenceModel.fit(x, y)
     assert model.coef[FEATURES.index("cone_angle")] < -1.0
-    assert max(abs(model.coef[i]) for i in range(len(FEATURES)) if FEATURES[i] != "cone_angle") < 0.3
+    assert (
+        max(abs(model.coef[i]) for i in range(len(FEATURES)) if FEATURES[i] != "cone_angle") < 0.3
+    )
     test = _features(4000, np.random.default_rng(1))
     s = model.score(test)
     assert ((s > 0) & (s < 1)).all()

@@ -13,8 +13,20 @@ from segxfer.errors import ParameterError
 from segxfer.experiment import NOT_ATTEMPTED, ExperimentConfig, _diff_ci, coverage, summarize
 
 runner = CliRunner()
-ARGS = ["experiment", "--synthetic", "mug,table", "--meshes", "3", "--sources", "2", "--grasps", "3",
-        "--seed", "1", "--replan"]
+ARGS = [
+    "experiment",
+    "--synthetic",
+    "mug,table",
+    "--meshes",
+    "3",
+    "--sources",
+    "2",
+    "--grasps",
+    "3",
+    "--seed",
+    "1",
+    "--replan",
+]
 
 
 @pytest.fixture(scope="module")
@@ -27,12 +39,26 @@ def run(tmp_path_factory):
 
 def test_outputs_and_the_papers_columns(run):
     out, res = run
-    for name in ("results.json", "report.md", "delta_r.png", "success.png", "categories/mug.json",
-                 "categories/table.json"):
+    for name in (
+        "results.json",
+        "report.md",
+        "delta_r.png",
+        "success.png",
+        "categories/mug.json",
+        "categories/table.json",
+    ):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
-    for col in ("attempts", "successes", "success rate", "without repair", "mean ΔR", "sd ΔR",
-                "CI of difference", "mean ΔR re-planned"):
+    for col in (
+        "attempts",
+        "successes",
+        "success rate",
+        "without repair",
+        "mean ΔR",
+        "sd ΔR",
+        "CI of difference",
+        "mean ΔR re-planned",
+    ):
         assert col in report
     data = json.loads((out / "results.json").read_text())
     recs = data["records"]
@@ -52,16 +78,20 @@ def test_outputs_and_the_papers_columns(run):
     s = data["summary"]["all"]["segment"]
     assert s["attempts"] == sum(r["method"] == "segment" for r in recs)
     assert s["successes"] == sum(r["method"] == "segment" and r["ok"] for r in recs)
-    assert s["successes_unrepaired"] == sum(r["method"] == "segment" and r["ok"] and not r["repaired"]
-                                            for r in recs)
+    assert s["successes_unrepaired"] == sum(
+        r["method"] == "segment" and r["ok"] and not r["repaired"] for r in recs
+    )
     assert "segment" in res.output and "full" in res.output
     # coverage: the headline column, and per category where it was lost
     assert "coverage" in report and "Where coverage is lost" in report
     for cat in ("mug", "table", "all"):
         for method in ("segment", "full"):
             cov = data["summary"][cat][method]["coverage"]
-            n = sum(sum(c["grasps_per_source"].values()) * (len(c["meshes"]) - 1)
-                    for c in data["categories"] if cat in ("all", c["category"]))
+            n = sum(
+                sum(c["grasps_per_source"].values()) * (len(c["meshes"]) - 1)
+                for c in data["categories"]
+                if cat in ("all", c["category"])
+            )
             assert cov["pairs"] == n
             assert cov["covered"] + sum(cov["lost"].values()) == n
     # the baseline attempts every pair once: its coverage is its success rate
@@ -72,7 +102,8 @@ def test_outputs_and_the_papers_columns(run):
     seg_all = data["summary"]["all"]["segment"]
     assert "not_attempted" not in seg_all["coverage"]["lost"]
     assert seg_all["successes_fallback"] == sum(
-        1 for r in recs if r["method"] == "segment" and r["ok"] and r["fallback"] == "full")
+        1 for r in recs if r["method"] == "segment" and r["ok"] and r["fallback"] == "full"
+    )
     assert "of which fallback" in report
 
 
@@ -88,9 +119,16 @@ def test_resume_reuses_finished_categories_and_refuses_another_config(run):
 
 
 def test_summary_statistics_and_ci():
-    recs = [{"category": "c", "method": m, "ok": ok, "reason": None if ok else "too_wide", "delta_r": d}
-            for m, ok, d in (("segment", True, -0.1), ("segment", True, 0.1), ("segment", False, None),
-                             ("full", True, -0.3), ("full", True, -0.1))]
+    recs = [
+        {"category": "c", "method": m, "ok": ok, "reason": None if ok else "too_wide", "delta_r": d}
+        for m, ok, d in (
+            ("segment", True, -0.1),
+            ("segment", True, 0.1),
+            ("segment", False, None),
+            ("full", True, -0.3),
+            ("full", True, -0.1),
+        )
+    ]
     s = summarize(recs, replan=False)
     assert s["c"]["segment"]["attempts"] == 3 and s["c"]["segment"]["successes"] == 2
     assert s["c"]["segment"]["delta_r"]["mean"] == pytest.approx(0.0)
@@ -106,13 +144,23 @@ def test_summary_statistics_and_ci():
 
 def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
     def rec(grasp, target, ok, reason=None, method="segment", closure=True):
-        return {"category": "c", "method": method, "source": "a", "grasp": grasp, "target": target,
-                "ok": ok, "reason": None if ok else reason, "delta_r": 0.0 if ok else None,
-                "force_closure": closure if ok else None}
+        return {
+            "category": "c",
+            "method": method,
+            "source": "a",
+            "grasp": grasp,
+            "target": target,
+            "ok": ok,
+            "reason": None if ok else reason,
+            "delta_r": 0.0 if ok else None,
+            "force_closure": closure if ok else None,
+        }
 
     records = [
-        rec(0, "b", False, "too_wide"), rec(0, "b", True, closure=False),  # a second segment worked
-        rec(0, "c", False, "too_wide"), rec(0, "c", False, "too_wide"),
+        rec(0, "b", False, "too_wide"),
+        rec(0, "b", True, closure=False),  # a second segment worked
+        rec(0, "c", False, "too_wide"),
+        rec(0, "c", False, "too_wide"),
         rec(0, "c", False, "no_intersection"),
         rec(1, "b", False, "no_alignment"),  # nothing tried on c for grasp 1
         rec(1, "a", True),  # onto another segment of the source itself: not coverage
@@ -120,16 +168,26 @@ def test_coverage_counts_pairs_that_got_a_grasp_and_why_the_others_did_not():
     ]
     cats = [{"category": "c", "meshes": ["a", "b", "c"], "grasps_per_source": {"a": 2}}]
     seg = coverage(records, cats, "segment")
-    assert seg == {"pairs": 4, "covered": 1, "coverage": 0.25, "covered_closure": 0, "coverage_closure": 0.0,
-                   "lost": {"too_wide": 1, "no_alignment": 1, NOT_ATTEMPTED: 1}}
+    assert seg == {
+        "pairs": 4,
+        "covered": 1,
+        "coverage": 0.25,
+        "covered_closure": 0,
+        "coverage_closure": 0.0,
+        "lost": {"too_wide": 1, "no_alignment": 1, NOT_ATTEMPTED: 1},
+    }
     full = coverage(records, cats, "full")
     assert (full["covered"], full["covered_closure"], full["lost"]) == (1, 1, {NOT_ATTEMPTED: 3})
     summary = summarize(records, replan=False, categories=cats)
     assert summary["c"]["segment"]["coverage"] == seg == summary["all"]["segment"]["coverage"]
     assert summary["c"]["segment"]["success_rate"] == pytest.approx(2 / 7)
     assert "coverage" not in summarize(records, replan=False)["c"]["segment"]
-    assert coverage([], [{"category": "x", "meshes": ["a"], "grasps_per_source": {"a": 3}}],
-                    "segment")["coverage"] is None
+    assert (
+        coverage(
+            [], [{"category": "x", "meshes": ["a"], "grasps_per_source": {"a": 3}}], "segment"
+        )["coverage"]
+        is None
+    )
 
 
 def test_config_is_validated():
@@ -144,5 +202,17 @@ def test_parallel_alignments_give_the_serial_records(run, tmp_path):
     assert res.exit_code == 0, res.output
     serial = json.loads((out / "categories" / "mug.json").read_text())["records"]
     parallel = json.loads((tmp_path / "categories" / "mug.json").read_text())["records"]
-    keys = ("method", "source", "grasp", "target", "target_segment", "ok", "reason", "lcp", "r_transfer")
-    assert [tuple(r[k] for k in keys) for r in parallel] == [tuple(r[k] for k in keys) for r in serial]
+    keys = (
+        "method",
+        "source",
+        "grasp",
+        "target",
+        "target_segment",
+        "ok",
+        "reason",
+        "lcp",
+        "r_transfer",
+    )
+    assert [tuple(r[k] for k in keys) for r in parallel] == [
+        tuple(r[k] for k in keys) for r in serial
+    ]

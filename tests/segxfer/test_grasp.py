@@ -352,7 +352,9 @@ def test_from_center_axis_on_moved_box(seed, axis_index, sign, offset):
     grasp = Grasp.from_center_axis(mesh, R @ local_center + t, axis, GRIPPER)
 
     assert grasp.width == pytest.approx(extents[axis_index], abs=1e-9)
-    np.testing.assert_allclose(grasp.axis, axis, atol=1e-6)  # float32 ray hits near an edge are snapped onto their triangle
+    np.testing.assert_allclose(
+        grasp.axis, axis, atol=1e-6
+    )  # float32 ray hits near an edge are snapped onto their triangle
     grasp.validate(mesh.vertices, mesh.faces, GRIPPER)
     for c, side in ((grasp.c1, -sign), (grasp.c2, sign)):
         local = R.T @ (c.point - t)

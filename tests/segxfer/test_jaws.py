@@ -17,7 +17,9 @@ def box():
 
 
 def test_squeezing_a_box_across_its_faces(box):
-    res = close_jaws(box, [[0.0, 0.0, 0.0], [0.0, 0.01, 0.05]], [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], 0.085)
+    res = close_jaws(
+        box, [[0.0, 0.0, 0.0], [0.0, 0.01, 0.05]], [[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]], 0.085
+    )
     assert res.ok.all()
     np.testing.assert_allclose(res.width, [0.04, 0.06], atol=1e-9)
     np.testing.assert_allclose(res.points[0], [[-0.02, 0, 0], [0.02, 0, 0]], atol=1e-9)
@@ -36,8 +38,11 @@ def test_failures_are_coded(box):
     narrow = close_jaws(box, centers[4:], axes[4:], 0.085, min_opening=0.05)
     assert JAW_FAILURES[int(narrow.failure[0])] == "too_narrow"
     # An open plate off-centre: only jaw 1 meets it within max_opening / 2.
-    plate = trimesh.Trimesh([[-0.01, -1, -1], [-0.01, 1, -1], [-0.01, 1, 1], [-0.01, -1, 1]],
-                            [[0, 2, 1], [0, 3, 2]], process=False)
+    plate = trimesh.Trimesh(
+        [[-0.01, -1, -1], [-0.01, 1, -1], [-0.01, 1, 1], [-0.01, -1, 1]],
+        [[0, 2, 1], [0, 3, 2]],
+        process=False,
+    )
     one = close_jaws(plate, [[0.0, 0.0, 0.0]], [[1.0, 0.0, 0.0]], 0.085)
     assert JAW_FAILURES[int(one.failure[0])] == "one_jaw_misses"
 

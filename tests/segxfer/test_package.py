@@ -87,6 +87,7 @@ def test_the_library_never_imports_the_service():
                 names = [node.module or ""]
             else:
                 continue
-            offenders += [f"{path.relative_to(root)}: {n}" for n in names
-                          if n.split(".")[0] in forbidden]
+            offenders += [
+                f"{path.relative_to(root)}: {n}" for n in names if n.split(".")[0] in forbidden
+            ]
     assert len(files) > 40 and offenders == []

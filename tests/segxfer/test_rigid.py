@@ -34,7 +34,9 @@ def axis_angle(axis, angle: float) -> np.ndarray:
 
 def assert_rotation(R: np.ndarray) -> None:
     assert R.shape[-2:] == (3, 3)
-    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
 
 

@@ -35,20 +35,24 @@ def _box(extents, corner) -> trimesh.Trimesh:
 
 def tripod() -> trimesh.Trimesh:
     """Three boxes of different sizes from one corner along x, y and z: chiral, no symmetry."""
-    return trimesh.util.concatenate([
-        _box((3.0, 0.6, 0.5), (0, 0, 0)),
-        _box((0.5, 2.0, 0.7), (0, 0, 0)),
-        _box((0.8, 0.4, 1.4), (0, 0, 0)),
-    ])
+    return trimesh.util.concatenate(
+        [
+            _box((3.0, 0.6, 0.5), (0, 0, 0)),
+            _box((0.5, 2.0, 0.7), (0, 0, 0)),
+            _box((0.8, 0.4, 1.4), (0, 0, 0)),
+        ]
+    )
 
 
 def l_with_bump() -> trimesh.Trimesh:
     """An L of unequal arms with a bump on one arm (no rotational symmetry)."""
-    return trimesh.util.concatenate([
-        _box((3.0, 0.8, 0.6), (0, 0, 0)),
-        _box((0.8, 2.0, 0.6), (0, 0, 0)),
-        _box((0.5, 0.5, 0.5), (2.3, 0.15, 0.6)),
-    ])
+    return trimesh.util.concatenate(
+        [
+            _box((3.0, 0.8, 0.6), (0, 0, 0)),
+            _box((0.8, 2.0, 0.6), (0, 0, 0)),
+            _box((0.5, 0.5, 0.5), (2.3, 0.15, 0.6)),
+        ]
+    )
 
 
 class WhitenedSampler:
@@ -167,8 +171,12 @@ def test_normal_filter(samplers):
     diameter = float(np.linalg.norm(source.max(axis=0) - source.min(axis=0)))
     plain = super4pcs(source, target, rng=np.random.default_rng(43), lcp_target=1.0, max_bases=2)
     filtered = super4pcs(
-        source, target, normals_source=normals_s, normals_target=normals_t,
-        max_normal_angle=np.radians(20), rng=np.random.default_rng(43),
+        source,
+        target,
+        normals_source=normals_s,
+        normals_target=normals_t,
+        max_normal_angle=np.radians(20),
+        rng=np.random.default_rng(43),
     )
     assert_recovered(filtered, R_true, t_true, diameter)
     # Boxes have three normal directions only: the filter removes most pairs.
@@ -184,7 +192,12 @@ def test_deterministic_for_a_seed(samplers):
     b = super4pcs(source, target, rng=7, max_bases=4)
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.t, b.t)
-    assert (a.lcp, a.rms, a.n_bases_tried, a.n_congruent) == (b.lcp, b.rms, b.n_bases_tried, b.n_congruent)
+    assert (a.lcp, a.rms, a.n_bases_tried, a.n_congruent) == (
+        b.lcp,
+        b.rms,
+        b.n_bases_tried,
+        b.n_congruent,
+    )
 
 
 def test_search_limits(samplers):
@@ -260,11 +273,21 @@ def test_rejects_bad_clouds(source, target):
 def test_rejects_bad_normals():
     cloud = np.random.default_rng(0).normal(size=(50, 3))
     with pytest.raises(ParameterError):
-        super4pcs(cloud, cloud, normals_source=np.ones((49, 3)), normals_target=np.ones((50, 3)),
-                  max_normal_angle=0.3)
+        super4pcs(
+            cloud,
+            cloud,
+            normals_source=np.ones((49, 3)),
+            normals_target=np.ones((50, 3)),
+            max_normal_angle=0.3,
+        )
     with pytest.raises(ParameterError):
-        super4pcs(cloud, cloud, normals_source=np.zeros((50, 3)), normals_target=np.ones((50, 3)),
-                  max_normal_angle=0.3)
+        super4pcs(
+            cloud,
+            cloud,
+            normals_source=np.zeros((50, 3)),
+            normals_target=np.ones((50, 3)),
+            max_normal_angle=0.3,
+        )
 
 
 def test_sets_without_a_frame_are_dropped_quietly(monkeypatch):

@@ -81,7 +81,9 @@ def test_transfer_onto_a_moved_copy_lands_on_the_moved_contacts(mugs):
     normals = shape.to_trimesh().face_normals
     same_faces = 0
     for method in ("segment", "full"):
-        results = t.transfer(grasps, "a", method=method, targets=[("b", 1 if method == "segment" else None)])
+        results = t.transfer(
+            grasps, "a", method=method, targets=[("b", 1 if method == "segment" else None)]
+        )
         for g, r in zip(grasps, results, strict=True):
             assert r.ok, r.reason
             want1 = g.c1.point @ rot.T + shift
@@ -131,7 +133,9 @@ def test_full_method_targets_every_other_mesh(mugs, transferer):
 
 def test_too_wide_is_reported(mugs):
     shape = mugs[0]
-    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs[:2]}
+    meshes = {
+        m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs[:2]
+    }
     # A body grasp across the mug's diameter is wider than a small gripper opens.
     tm = shape.to_trimesh()
     centre = tm.bounds.mean(axis=0)
@@ -146,9 +150,13 @@ def test_no_alignment_is_reported_with_its_score(mugs):
     box = trimesh.creation.box((0.05, 0.05, 0.05))
     meshes = {
         "mug": TransferMesh(shape.vertices, shape.faces, shape.labels, np.array([0, 1])),
-        "box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64), np.array([1])),
+        "box": TransferMesh(
+            box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64), np.array([1])
+        ),
     }
-    t = GraspTransferer(meshes, params=AlignmentParams(super4pcs=False, min_lcp=0.99, accept_lcp=0.99))
+    t = GraspTransferer(
+        meshes, params=AlignmentParams(super4pcs=False, min_lcp=0.99, accept_lcp=0.99)
+    )
     (res,) = t.transfer(_handle_grasps(shape, 1), "mug", method="segment", targets=[("box", 0)])
     assert res.reason == "no_alignment" and res.path == "none"
     assert 0.0 <= res.lcp < 0.99
@@ -210,28 +218,35 @@ def test_jaws_rule_closes_on_the_whole_target_and_needs_the_segment(mugs):
     # aimed at the body segment it touches no body face.
     own = _handle_grasps(mugs[1], 1)[0]
     line = np.array([[own.c1.point, own.c2.point]])
-    (reason, pick, repaired), = jaws._jaw_contacts(line, (mugs[1].name, 1))
-    assert reason is None and not repaired and {pick[0][0], pick[1][0]} == {own.c1.face, own.c2.face}
-    (reason, pick, _), = jaws._jaw_contacts(line, (mugs[1].name, 0))
+    ((reason, pick, repaired),) = jaws._jaw_contacts(line, (mugs[1].name, 1))
+    assert (
+        reason is None and not repaired and {pick[0][0], pick[1][0]} == {own.c1.face, own.c2.face}
+    )
+    ((reason, pick, _),) = jaws._jaw_contacts(line, (mugs[1].name, 0))
     assert reason == "missed_segment" and pick is None
 
 
 def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
     box = trimesh.creation.box((0.04, 0.06, 0.2))
-    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
-                                  np.array([0]))}
+    meshes = {
+        "box": TransferMesh(
+            box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64), np.array([0])
+        )
+    }
     # A line across x passing 2 mm beside the box (|y| = 0.032 > 0.03): the jaws meet nothing.
     line = np.array([[[-0.02, 0.032, 0.0], [0.02, 0.032, 0.0]]])
     plain = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
-    (reason, _, _), = plain._jaw_contacts(line, ("box", 0))
+    ((reason, _, _),) = plain._jaw_contacts(line, ("box", 0))
     assert reason == "no_intersection"
     tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", repair=32)
-    (fixed, pick, repaired), = tr._jaw_contacts(line, ("box", 0))
+    ((fixed, pick, repaired),) = tr._jaw_contacts(line, ("box", 0))
     assert fixed is None and repaired
     p1, p2 = pick[0][1], pick[1][1]
     assert abs(p1[1]) <= 0.03 + 1e-9 and np.linalg.norm(p2 - p1) <= GripperSpec().max_opening
     # Nearest working line: its centre within the repair radius of the mapped one.
-    assert np.linalg.norm(0.5 * (p1 + p2) - [0.0, 0.032, 0.0]) < 0.15 * tr.cloud("box", 0).size + 0.03
+    assert (
+        np.linalg.norm(0.5 * (p1 + p2) - [0.0, 0.032, 0.0]) < 0.15 * tr.cloud("box", 0).size + 0.03
+    )
     with pytest.raises(ParameterError, match="repair"):
         GraspTransferer(meshes, contacts="segment", repair=4)
     with pytest.raises(ParameterError, match="contacts"):
@@ -242,24 +257,27 @@ def test_closure_refuses_a_grasp_outside_the_friction_cones_and_repair_finds_one
     from segxfer.robustness import force_closure
 
     box = trimesh.creation.box((0.04, 0.06, 0.2))
-    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
-                                  np.array([0]))}
+    meshes = {
+        "box": TransferMesh(
+            box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64), np.array([0])
+        )
+    }
     # A line through the box 40 degrees off the x faces' normal: the jaws close on the
     # x faces, outside friction cones of mu = 0.5 (26.6 degrees).
     t = np.radians(40.0)
     d = 0.02 * np.array([np.cos(t), np.sin(t), 0.0])
     line = np.array([[-d, d]])
     plain = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
-    (reason, pick, _), = plain._jaw_contacts(line, ("box", 0))
+    ((reason, pick, _),) = plain._jaw_contacts(line, ("box", 0))
     assert reason is None
     points = np.array([[pick[0][1], pick[1][1]]])
     normals = np.asarray(box.face_normals)[[[pick[0][0], pick[1][0]]]]
     assert not force_closure(points, normals, 0.5)[0]
     strict = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", closure=0.5)
-    (reason, _, _), = strict._jaw_contacts(line, ("box", 0))
+    ((reason, _, _),) = strict._jaw_contacts(line, ("box", 0))
     assert reason == "no_force_closure"
     fixed = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", closure=0.5, repair=64)
-    (reason, pick, repaired), = fixed._jaw_contacts(line, ("box", 0))
+    ((reason, pick, repaired),) = fixed._jaw_contacts(line, ("box", 0))
     assert reason is None and repaired
     points = np.array([[pick[0][1], pick[1][1]]])
     normals = np.asarray(box.face_normals)[[[pick[0][0], pick[1][0]]]]
@@ -272,15 +290,18 @@ def test_closure_refuses_a_grasp_outside_the_friction_cones_and_repair_finds_one
 
 def test_max_offset_refuses_jaws_that_close_far_from_the_mapped_contacts():
     box = trimesh.creation.box((0.04, 0.06, 0.2))
-    meshes = {"box": TransferMesh(box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64),
-                                  np.array([0]))}
+    meshes = {
+        "box": TransferMesh(
+            box.vertices, box.faces, np.zeros(len(box.faces), dtype=np.int64), np.array([0])
+        )
+    }
     # Mapped contacts 1 cm apart inside the box: the jaws close on its faces at x = +-0.02,
     # 1.5 source widths from them.
     line = np.array([[[-0.005, 0.0, 0.0], [0.005, 0.0, 0.0]]])
     widths = np.array([0.01])
     for limit, want in ((None, None), (2.0, None), (1.0, "off_target")):
         tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", max_offset=limit)
-        (reason, pick, _), = tr._jaw_contacts(line, ("box", 0), widths)
+        ((reason, pick, _),) = tr._jaw_contacts(line, ("box", 0), widths)
         assert reason == want
         if want is None:
             assert abs(abs(pick[0][1][0]) - 0.02) < 1e-9
@@ -311,11 +332,15 @@ def test_fallback_reaches_a_mesh_the_cluster_does_not(mugs):
         assert r.target_mesh not in reached
     # the segment transfers themselves are unchanged
     assert [(r.target_mesh, r.reason) for r in served if r.fallback is None] == [
-        (r.target_mesh, r.reason) for r in paper]
+        (r.target_mesh, r.reason) for r in paper
+    ]
     ok = [r for r in extra if r.target_mesh == odd.name and r.ok]
     assert ok, "the whole-mesh alignment of two mugs reaches the handle"
     for r in ok:
-        assert meshes[odd.name].labels[r.grasp.c1.face] == 1 or meshes[odd.name].labels[r.grasp.c2.face] == 1
+        assert (
+            meshes[odd.name].labels[r.grasp.c1.face] == 1
+            or meshes[odd.name].labels[r.grasp.c2.face] == 1
+        )
     assert extra[0].to_dict()["fallback"] == "full"
     with pytest.raises(ParameterError, match="fallback"):
         tr.transfer(grasps, mugs[0].name, fallback="closest")
@@ -325,11 +350,20 @@ def test_nearest_fallback_tries_the_nearest_segment_in_d2_before_the_whole_mesh(
     # As above, mug 3's handle in a cluster of its own; descriptors (s, 2) put each
     # mesh's handle near the others' handles.
     descriptors = np.array([[1.0, 0.0], [0.0, 1.0]])
-    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1]), descriptors=descriptors)
-              for m in mugs}
+    meshes = {
+        m.name: TransferMesh(
+            m.vertices, m.faces, m.labels, np.array([0, 1]), descriptors=descriptors
+        )
+        for m in mugs
+    }
     odd = mugs[3]
-    meshes[odd.name] = TransferMesh(odd.vertices, odd.faces, odd.labels, np.array([0, 2]),
-                                    descriptors=np.array([[0.9, 0.1], [0.2, 0.8]]))
+    meshes[odd.name] = TransferMesh(
+        odd.vertices,
+        odd.faces,
+        odd.labels,
+        np.array([0, 2]),
+        descriptors=np.array([[0.9, 0.1], [0.2, 0.8]]),
+    )
     grasps = [g for g in _handle_grasps(mugs[0], 16) if abs(g.axis[1]) > 0.9][:3]
     tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws")
     assert tr.nearest_segment(mugs[0].name, 1, odd.name) == 1
@@ -338,12 +372,15 @@ def test_nearest_fallback_tries_the_nearest_segment_in_d2_before_the_whole_mesh(
     on_odd = [r for r in results if r.target_mesh == odd.name]
     near = [r for r in on_odd if r.fallback == "nearest"]
     assert [r.source_grasp for r in near] == grasps
-    assert all(r.method == "segment" and r.source_segment == 1 and r.target_segment == 1 for r in near)
+    assert all(
+        r.method == "segment" and r.source_segment == 1 and r.target_segment == 1 for r in near
+    )
     assert all(r.ok for r in near), [r.reason for r in near]
     # Served by the nearest segment: no whole-mesh attempt on mug 3.
     assert not [r for r in on_odd if r.fallback == "full"]
     # Without descriptors "nearest" has nothing to go on: straight to the whole mesh.
     bare = {k: replace(m, descriptors=None) for k, m in meshes.items()}
     plain = GraspTransferer(bare, params=FAST, seed=0, contacts="jaws").transfer(
-        grasps, mugs[0].name, fallback="nearest")
+        grasps, mugs[0].name, fallback="nearest"
+    )
     assert {r.fallback for r in plain if r.target_mesh == odd.name} == {"full"}

@@ -241,8 +241,10 @@ def test_cli_upload_jobs_and_queries(cli_service, settings, mugs, tmp_path):
     assert listed.exit_code == 0, listed.output
     rows = {r["id"]: r for r in json.loads(listed.stdout)}
     segments = {s.id: s for m in api.meshes(category_id) for s in api.segments(m.id)}
-    area = {m: sum(s.area for s in segments.values() if s.mesh_id == m) for m in
-            {s.mesh_id for s in segments.values()}}
+    area = {
+        m: sum(s.area for s in segments.values() if s.mesh_id == m)
+        for m in {s.mesh_id for s in segments.values()}
+    }
     for c in api.clusters(category_id):
         members = [segments[i] for i in c.segment_ids]
         shares = sorted(s.area / area[s.mesh_id] for s in members)
@@ -294,8 +296,10 @@ def test_cli_worker_and_db_upgrade(settings, mugs, monkeypatch, tmp_path):
 def test_serve_and_worker_log_the_service_messages_to_stderr():
     import logging
 
-    saved = {n: (logging.getLogger(n).level, list(logging.getLogger(n).handlers))
-             for n in ("segxfer", "segxferd")}
+    saved = {
+        n: (logging.getLogger(n).level, list(logging.getLogger(n).handlers))
+        for n in ("segxfer", "segxferd")
+    }
     try:
         cli._log_to_stderr("warning")
         cli._log_to_stderr("warning")  # twice: still one handler

@@ -41,10 +41,14 @@ def test_category_params_defaults_and_overrides() -> None:
     assert tr.contacts == "segment" and tr.seed == 4 and tr.gripper.max_opening == 0.1
     assert tr.closure is None and p.fallback == "nearest"
     # closure: the robustness model's mean friction; fallbacks by name, null = none.
-    p = category_params({"robustness": {"friction_mean": 0.4},
-                      "transfer": {"closure": True, "fallback": "nearest"}})
+    p = category_params(
+        {"robustness": {"friction_mean": 0.4}, "transfer": {"closure": True, "fallback": "nearest"}}
+    )
     assert p.transferer({}).closure == 0.4 and p.fallback == "nearest"
-    assert category_params({"transfer": {"closure": False, "fallback": None}}).transferer({}).closure is None
+    assert (
+        category_params({"transfer": {"closure": False, "fallback": None}}).transferer({}).closure
+        is None
+    )
     assert category_params({"transfer": {"fallback": None}}).fallback is None
     assert category_params({"transfer": {"max_offset": 1.5}}).transferer({}).max_offset == 1.5
 
@@ -74,8 +78,6 @@ def test_bad_params_name_the_field(params, field) -> None:
     with pytest.raises(CategoryParamsError) as info:
         category_params(params)
     assert info.value.field == field and str(info.value).startswith(f"params.{field}: ")
-
-
 
 
 def test_defaults_are_the_dataclass_defaults() -> None:

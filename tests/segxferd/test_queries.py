@@ -179,8 +179,9 @@ def test_min_confidence_keeps_originals_and_confident_transfers(factory, store) 
         mesh = s.get(Mesh, store["mesh"])
         root = store["rows"][0][0]
         made = {
-            c: _grasp(s, mesh, 0.3, kind=GraspKind.TRANSFERRED, parent_id=root, root_id=root,
-                      confidence=c).id
+            c: _grasp(
+                s, mesh, 0.3, kind=GraspKind.TRANSFERRED, parent_id=root, root_id=root, confidence=c
+            ).id
             for c in (0.2, 0.6, 0.95, None)
         }
     rows = [*store["rows"], *((gid, 0.3, None, GraspKind.TRANSFERRED) for gid in made.values())]

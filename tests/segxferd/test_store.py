@@ -76,13 +76,17 @@ def test_0002_adds_the_input_faces_and_keeps_older_rows(engine: Engine) -> None:
     upgrade(engine, "0001")
     assert "input_face_index" not in {c["name"] for c in inspect(engine).get_columns("meshes")}
     with engine.begin() as conn:
-        conn.execute(text("INSERT INTO categories (name, params, status) VALUES ('c', '{}', 'pending')"))
+        conn.execute(
+            text("INSERT INTO categories (name, params, status) VALUES ('c', '{}', 'pending')")
+        )
         cat = conn.execute(text("SELECT id FROM categories")).scalar()
         blob = _npy(np.zeros(3))
         conn.execute(
-            text("INSERT INTO meshes (category_id, name, sha256, format, n_vertices, n_faces, "
-                 "bbox_min, bbox_max, scale, units, data, vertices, faces) VALUES "
-                 "(:c, 'm', 'x', 'off', 0, 0, :b, :b, 1.0, 'm', :d, :b, :b)"),
+            text(
+                "INSERT INTO meshes (category_id, name, sha256, format, n_vertices, n_faces, "
+                "bbox_min, bbox_max, scale, units, data, vertices, faces) VALUES "
+                "(:c, 'm', 'x', 'off', 0, 0, :b, :b, 1.0, 'm', :d, :b, :b)"
+            ),
             {"c": cat, "b": blob, "d": b"OFF"},
         )
     upgrade(engine)
