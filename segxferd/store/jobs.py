@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import update
 from sqlalchemy.orm import Session
 
-from segxferd.store.models import Job, JobStatus, utcnow
+from segxferd.store.models import Job, JobStatus, aware_or_now, utcnow
 
 __all__ = [
     "MAX_GRASP_IDS",
@@ -165,14 +165,6 @@ def parse_payload(kind: str, data: Mapping[str, Any]) -> JobPayload:
         ) from None
 
 
-def _now(now: datetime | None) -> datetime:
-    if now is None:
-        return utcnow()
-    if now.tzinfo is None:
-        raise ValueError(f"expected a timezone-aware datetime, got {now!r}")
-    return now
-
-
 def enqueue(
     session: Session,
     payload: JobPayload,
@@ -224,7 +216,7 @@ def insert_job(
         status=JobStatus.QUEUED,
         attempts=0,
         max_attempts=max_attempts,
-        run_after=_now(run_after) if run_after is not None else now,
+        run_after=aware_or_now(run_after) if run_after is not None else now,
         progress=0.0,
         created_at=now,
         updated_at=now,

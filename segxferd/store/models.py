@@ -89,6 +89,16 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+def aware_or_now(now: datetime | None) -> datetime:
+    """``now`` if it is timezone-aware, :func:`utcnow` for None; a naive datetime is refused
+    (``ValueError``): the queue compares times across machines."""
+    if now is None:
+        return utcnow()
+    if now.tzinfo is None:
+        raise ValueError(f"expected a timezone-aware datetime, got {now!r}")
+    return now
+
+
 class UTCDateTime(TypeDecorator[datetime]):
     """A timezone-aware UTC datetime on every backend.
 

@@ -39,7 +39,7 @@ from sqlalchemy import String, and_, cast, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from segxferd.store.jobs import cancel, enqueue, insert_job
-from segxferd.store.models import Job, JobStatus, utcnow
+from segxferd.store.models import Job, JobStatus, aware_or_now, utcnow
 
 __all__ = [
     "BACKOFF_BASE_SECONDS",
@@ -72,14 +72,6 @@ _OWNER_MAX = 128  # jobs.lease_owner is VARCHAR(128)
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _now(now: datetime | None) -> datetime:
-    if now is None:
-        return utcnow()
-    if now.tzinfo is None:
-        raise ValueError(f"expected a timezone-aware datetime, got {now!r}")
-    return now
 
 
 def _check_worker_id(worker_id: str) -> None:
@@ -151,7 +143,7 @@ def claim(
     kinds = list(kinds) if kinds is not None else None
     if kinds is not None and not kinds:
         return None
-    now = _now(now)
+    now = aware_or_now(now)
     with factory() as session, session.begin():
         _expire_exhausted(session, now)
         cand = aliased(Job, name="candidate")
@@ -265,7 +257,7 @@ def heartbeat(
         raise ValueError(f"progress must be in [0, 1], got {progress}")
     if lease_seconds <= 0:
         raise ValueError(f"lease_seconds must be > 0, got {lease_seconds}")
-    now = _now(now)
+    now = aware_or_now(now)
     values: dict[str, Any] = {
         "lease_expires_at": now + timedelta(seconds=lease_seconds),
         "updated_at": now,
@@ -334,7 +326,7 @@ def fail(
     on it as well as on the lease (on SQLite a read followed by a write in one deferred
     transaction could fail with ``SQLITE_BUSY`` rather than wait).
     """
-    now = _now(now)
+    now = aware_or_now(now)
     with factory() as session:
         with session.begin():
             row = session.execute(
