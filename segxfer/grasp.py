@@ -83,7 +83,9 @@ __all__ = [
     "GraspError",
     "GripperSpec",
     "barycentric_of",
+    "contact_points",
     "contacts_from_barycentric",
+    "grasp_poses",
 ]
 
 #: Default distance tolerance, as a fraction of the mesh's bounding-box diagonal.
@@ -823,14 +825,11 @@ class Grasp:
         """
         x = self.axis
         if approach is None:
-            z = _orthogonal_part(np.array([0.0, 0.0, -1.0]), x)
-            if np.linalg.norm(z) < _FALLBACK_NORM:
-                z = _orthogonal_part(np.array([0.0, 1.0, 0.0]), x)
-        else:
-            a = vector3(approach, "approach")
-            z = _orthogonal_part(a, x)
-            if not np.linalg.norm(z) > 1e-6 * np.linalg.norm(a):
-                raise GraspError("approach", "is zero or parallel to the grasp axis")
+            return grasp_poses(self.center[None], x[None])[0]
+        a = vector3(approach, "approach")
+        z = _orthogonal_part(a, x)
+        if not np.linalg.norm(z) > 1e-6 * np.linalg.norm(a):
+            raise GraspError("approach", "is zero or parallel to the grasp axis")
         z = z / np.linalg.norm(z)
         y = np.cross(z, x)
         T = np.eye(4)
@@ -1001,6 +1000,57 @@ class Grasp:
 def _check_gripper(gripper: Any) -> None:
     if not isinstance(gripper, GripperSpec):
         raise ParameterError(f"gripper must be a GripperSpec, got {type(gripper).__name__}")
+
+
+def grasp_poses(centers: Any, axes: Any) -> np.ndarray:
+    """4x4 gripper poses of many grasps with the default approach of
+    :data:`POSE_CONVENTION` (what :meth:`Grasp.pose` gives without ``approach``).
+
+    Parameters
+    ----------
+    centers : (n, 3) float64
+        Grasp centers, metres, mesh frame.
+    axes : (n, 3) float64
+        Unit grasp axes (c1 -> c2).
+
+    Returns
+    -------
+    poses : (n, 4, 4) float64
+        Columns ``x, y, z`` of each rotation and the translation ``center``.
+    """
+    c = as_points(centers, "centers")
+    x = as_points(axes, "axes", n=len(c))
+    down = np.array([0.0, 0.0, -1.0])
+    z = down - (x @ down)[:, None] * x
+    vertical = np.linalg.norm(z, axis=1) < _FALLBACK_NORM
+    if vertical.any():  # the axis is vertical: approach along the orthogonal part of +y
+        up = np.array([0.0, 1.0, 0.0])
+        xv = x[vertical]
+        z[vertical] = up - (xv @ up)[:, None] * xv
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    T = np.zeros((len(c), 4, 4))
+    T[:, :3, 0] = x
+    T[:, :3, 1] = np.cross(z, x)
+    T[:, :3, 2] = z
+    T[:, :3, 3] = c
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def contact_points(centers: Any, axes: Any, widths: Any) -> np.ndarray:
+    """Both contact points of many grasps from their center, unit axis and width:
+    ``c1 = center - width/2 * axis``, ``c2 = center + width/2 * axis``.
+
+    ``centers``, ``axes`` ``(n, 3) float64``, ``widths`` ``(n,) float64`` (metres);
+    returns ``(n, 2, 3) float64``.
+    """
+    c = as_points(centers, "centers")
+    x = as_points(axes, "axes", n=len(c))
+    w = np.asarray(widths, dtype=np.float64).reshape(-1)
+    if w.shape != (len(c),):
+        raise ParameterError(f"widths must have shape ({len(c)},), got {w.shape}")
+    half = (w / 2.0)[:, None] * x
+    return np.stack([c - half, c + half], axis=1)
 
 
 def _orthogonal_part(a: np.ndarray, unit: np.ndarray) -> np.ndarray:

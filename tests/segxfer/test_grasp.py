@@ -480,3 +480,27 @@ def test_from_dict_names_the_bad_field():
     with pytest.raises(GraspError) as info:
         Grasp.from_dict({"c1": [1, 2], "c2": data["c2"]})
     assert info.value.field == "c1"
+
+
+def test_grasp_poses_and_contact_points_match_one_grasp_at_a_time() -> None:
+    from segxfer.grasp import contact_points, grasp_poses
+
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(40, 3))
+    axes[0] = [0.0, 0.0, 1.0]  # vertical: the +y fallback of the convention
+    axes[1] = [0.0, 0.0, -1.0]
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    centers = rng.normal(size=(40, 3))
+    widths = rng.uniform(0.01, 0.08, size=40)
+    poses = grasp_poses(centers, axes)
+    points = contact_points(centers, axes, widths)
+    for i in range(40):
+        half = widths[i] / 2 * axes[i]
+        bary = np.array([1.0, 0.0, 0.0])
+        g = Grasp(Contact(centers[i] - half, 0, bary), Contact(centers[i] + half, 0, bary))
+        np.testing.assert_allclose(poses[i], g.pose(), atol=1e-12)
+        np.testing.assert_allclose(points[i], [g.c1.point, g.c2.point], atol=1e-12)
+        R = poses[i][:3, :3]
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+    assert grasp_poses(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0, 4, 4)
