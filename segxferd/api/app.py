@@ -17,11 +17,13 @@ from typing import Any
 
 import anyio.to_thread
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer import __version__
 from segxferd.api.limits import BodyLimitMiddleware
+from segxferd.api.openapi import install_openapi
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
 from segxferd.api.routes import categories, grasps, health, jobs, labels, meshes
@@ -102,7 +104,9 @@ def create_app(
             if owned_engine:
                 engine.dispose()
 
-    app = FastAPI(
+    # fastapi-offline: the same FastAPI app, with /docs and /redoc served from assets
+    # shipped in the package (no CDN), so the docs work on a machine without network.
+    app = FastAPIOffline(
         title="segxfer",
         version=__version__,
         summary="A grasp database with part-based grasp transfer",
@@ -126,4 +130,5 @@ def create_app(
     install_problem_handlers(app)
     for module in (health, categories, meshes, grasps, labels, jobs):
         app.include_router(module.router)
+    install_openapi(app)
     return app

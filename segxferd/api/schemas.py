@@ -317,3 +317,16 @@ class LabelCreate(BaseModel):
 
 class LabelCreated(LabelOut):
     propagated: int = Field(description="grasps that now carry it through propagation")
+
+
+# --------------------------------------------------------------------------- health
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"]
+
+
+class ReadyOut(BaseModel):
+    status: Literal["ready"]
+    database: str = Field(description="the database backend, e.g. sqlite or postgresql")
+    schema_revision: str = Field(alias="schema", description="the Alembic revision at head")

@@ -18,6 +18,7 @@ from segxferd.api.schemas import (
     GraspOut,
     GraspsCreate,
     GraspsCreated,
+    JobOut,
     Page,
     SampleRequest,
     TransferOut,
@@ -53,7 +54,7 @@ def _job_response(body: Any) -> JSONResponse:
     status_code=status.HTTP_202_ACCEPTED,
     summary="Add grasps (contacts or center+axis); propagate them with a job",
     responses={
-        201: {"description": "stored, no propagation requested"},
+        201: {"description": "stored, no propagation requested", "model": GraspsCreated},
         404: {"description": "no such mesh"},
         409: {"description": "propagation asked for before the category is processed"},
         422: {"description": "an invalid grasp (the index, field and reason named)"},
@@ -84,6 +85,7 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
 
 @router.post(
     "/v1/meshes/{mesh_id}/grasps/sample",
+    response_model=JobOut,
     status_code=status.HTTP_202_ACCEPTED,
     summary="Sample antipodal grasps on a mesh (a job), then propagate them",
     responses={404: {"description": "no such mesh"}, 409: {"description": "not processed"}},
@@ -100,6 +102,7 @@ def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResp
 
 @router.post(
     "/v1/grasps/{grasp_id}/transfer",
+    response_model=JobOut,
     status_code=status.HTTP_202_ACCEPTED,
     summary="(Re-)transfer an original grasp to every matching segment (a job)",
     responses={404: {"description": "no such grasp"}, 422: {"description": "a transferred grasp"}},

@@ -10,19 +10,21 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy import text
 
+from segxferd.api.schemas import HealthOut, ReadyOut
 from segxferd.errors import DatabaseNotReadyError
 from segxferd.store.db import alembic_config
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", summary="Liveness: the process answers")
+@router.get("/healthz", response_model=HealthOut, summary="Liveness: the process answers")
 def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
 @router.get(
     "/readyz",
+    response_model=ReadyOut,
     summary="Readiness: the database is reachable and migrated",
     responses={503: {"description": "database unreachable or not migrated"}},
 )

@@ -55,7 +55,10 @@ _MEDIA_TYPES = {
     status_code=status.HTTP_202_ACCEPTED,
     summary="Upload meshes (OFF, OBJ, STL, PLY, GLB, or a zip of them)",
     responses={
-        200: {"description": "every file was already in the category: nothing to do"},
+        200: {
+            "description": "every file was already in the category: nothing to do",
+            "model": UploadOut,
+        },
         400: {"description": "an unsafe path in a zip"},
         404: {"description": "no such category"},
         413: {"description": "a file, the body or the face count over its limit"},
