@@ -70,6 +70,7 @@ import numpy as np
 import trimesh
 
 from segxfer._validation import as_points, frozen, vector3
+from segxfer.conventions import POSE_CONVENTION
 from segxfer.errors import ParameterError, SegxferError
 from segxfer.jaws import first_hits
 
@@ -97,21 +98,6 @@ AXIS_ATOL = 1e-6
 # Below this norm the default approach direction falls back to world y.
 _FALLBACK_NORM = 1e-6
 
-#: Frame convention of :meth:`Grasp.pose` and :meth:`Grasp.from_pose`. Exports that
-#: write a pose should write this string with it.
-POSE_CONVENTION = (
-    "segxfer grasp pose v1: 4x4 homogeneous transform from the gripper frame to the "
-    "mesh frame, metres, acting on column vectors (p_mesh = T @ [p_grip, 1]). "
-    "Origin at the grasp center (c1 + c2) / 2. x axis = grasp axis, the unit vector "
-    "from contact c1 to contact c2; the jaws close along +-x. z axis = approach "
-    "direction, the direction in which the gripper moves towards the object, "
-    "orthogonal to x; default: the component of world -z orthogonal to x, or of "
-    "world +y when x is vertical (orthogonal component of -z shorter than 1e-6). "
-    "y axis = z cross x (right-handed, det +1). The finger pads, of length "
-    "GripperSpec.finger_depth along z, are centred on the grasp center: they span "
-    "z in [-finger_depth/2, +finger_depth/2], fingertips at +finger_depth/2."
-)
-
 
 class GraspError(SegxferError, ValueError):
     """A grasp is invalid or could not be formed; the message names the field.
@@ -122,11 +108,16 @@ class GraspError(SegxferError, ValueError):
         The offending field, e.g. ``"c1.point"``, ``"width"``, ``"axis"``.
     reason : str
         What is wrong, in words a user can act on.
+    code : str, optional
+        A machine-readable kind where one is known: ``"too_wide"`` when the object is
+        wider than the gripper's ``max_opening`` (a jaw starts inside it, or the width
+        exceeds it) — the error a mesh in the wrong units gives.
     """
 
-    def __init__(self, field: str, reason: str):
+    def __init__(self, field: str, reason: str, code: str | None = None):
         self.field = str(field)
         self.reason = reason
+        self.code = code
         super().__init__(f"{self.field}: {reason}")
 
 
@@ -729,6 +720,7 @@ class Grasp:
                     f"jaw {k + 1} starts inside the object at {starts[k].tolist()}: the "
                     f"object is wider than max_opening={gripper.max_opening!r} along the "
                     "axis there",
+                    code="too_wide",
                 )
 
         tri, location = _first_hits(mesh, starts, directions, half + tol)
@@ -917,6 +909,7 @@ class Grasp:
                 "width",
                 f"{width:.6g} m exceeds the max_opening {gripper.max_opening:.6g} m of "
                 f"gripper {gripper.name!r}",
+                code="too_wide",
             )
         if width < gripper.min_opening - tol:
             raise GraspError(

@@ -26,3 +26,49 @@ def test_bad_input():
         physical_scale(np.eye(4, 3), 0.0)
     with pytest.raises(ParameterError, match="finite"):
         oriented_extents(np.full((5, 3), np.nan))
+
+
+def test_mesh_size_gives_metres_per_file_unit():
+    from segxfer.scale import UNITS, MeshSize
+
+    box = trimesh.creation.box((200.0, 50.0, 10.0)).vertices  # a 20 cm box in millimetres
+    assert MeshSize().factor(box) == 1.0 and MeshSize().label == "m"
+    assert MeshSize().source is None
+    mm = MeshSize(units="mm")
+    assert (mm.factor(box), mm.label, mm.source) == (0.001, "mm", "units")
+    assert UNITS["in"] == 0.0254 and MeshSize(units="in").factor(box) == 0.0254
+    assert MeshSize(scale=0.01).factor(box) == 0.01 and MeshSize(scale=0.01).label == "scale"
+    fitted = MeshSize(physical_size=0.15)
+    assert fitted.factor(box) == pytest.approx(0.15 / 200.0)
+    assert fitted.label == "physical_size"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"units": "ft"}, "units must be one of mm, cm, m, in"),
+        ({"scale": 0.0}, "scale must be a positive"),
+        ({"physical_size": float("inf")}, "physical_size must be a positive"),
+        ({"scale": True}, "scale must be a positive"),
+        ({"scale": 1.0, "units": "mm"}, "^units: give one of physical_size, scale and units"),
+    ],
+)
+def test_mesh_size_refuses_bad_settings(kwargs, match):
+    from segxfer.scale import MeshSize
+
+    with pytest.raises(ParameterError, match=match):
+        MeshSize(**kwargs)
+
+
+def test_size_warning_flags_implausible_objects():
+    from segxfer.scale import MeshSize, size_warning
+
+    assert size_warning(0.12, "scale 1") is None
+    assert size_warning(1.0, "scale 1") is None and size_warning(0.01, "scale 1") is None
+    big = size_warning(1.66, MeshSize().describe(1.0))
+    assert big == (
+        "longest extent 1.66 m (scale 1: the file taken as metres), over 1 m: "
+        "if the file is not in metres, set physical_size, scale or units"
+    )
+    small = size_warning(0.004, MeshSize(units="mm").describe(0.001))
+    assert "0.004 m (scale 0.001: units 'mm'), under 1 cm" in small
