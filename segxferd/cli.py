@@ -417,7 +417,15 @@ def _expand(paths: Sequence[Path]) -> list[Path]:
     return files
 
 
-def _resolve_category(client: Client, ref: str, create: bool, params: dict[str, Any] | None) -> Any:
+def _resolve_category(
+    client: Client,
+    ref: str,
+    create: bool,
+    params: dict[str, Any] | None,
+    size: dict[str, Any] | None = None,
+) -> Any:
+    """The category named or numbered ``ref``; created (with ``params`` and the upload's
+    ``size``: physical_size, scale or units) when missing and ``create``."""
     if ref.isdigit():
         try:
             return client.category(int(ref))
@@ -432,7 +440,7 @@ def _resolve_category(client: Client, ref: str, create: bool, params: dict[str, 
             return c
     if not create:
         raise _fail(f"no category {ref!r} (pass --create to create it)")
-    category = client.create_category(ref, params)
+    category = client.create_category(ref, {**(params or {}), **(size or {})})
     _note(f"created category {category.name!r} (id {category.id})")
     return category
 
@@ -446,7 +454,19 @@ def upload(
     ] = True,
     params: Annotated[
         str | None,
-        typer.Option(help="Parameters of a new category, JSON (e.g. '{\"physical_size\": 0.12}')."),
+        typer.Option(help="Parameters of a new category, JSON (e.g. '{\"seed\": 1}')."),
+    ] = None,
+    units: Annotated[
+        str | None,
+        typer.Option(
+            help="The files' unit: mm, cm, m or in (the category's, when it is created "
+            "now; else these files', where the category declares no size)."
+        ),
+    ] = None,
+    scale: Annotated[float | None, typer.Option(help="Metres per file unit (as --units).")] = None,
+    physical_size: Annotated[
+        float | None,
+        typer.Option(help="Metres of each mesh's longest oriented extent (as --units)."),
     ] = None,
     wait: Annotated[
         bool, typer.Option("--wait", help="Follow the jobs until they finish.")
@@ -464,9 +484,11 @@ def upload(
         if not isinstance(parsed, dict):
             raise _fail("--params must be a JSON object")
     paths = _expand(files)
+    size = {"units": units, "scale": scale, "physical_size": physical_size}
+    size = {k: v for k, v in size.items() if v is not None}
     with _client(url) as client:
-        cat = _resolve_category(client, category, create, parsed)
-        result = client.upload(cat.id, paths)
+        cat = _resolve_category(client, category, create, parsed, size)
+        result = client.upload(cat.id, paths, **size)
         finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
     if as_json:
         body = result.model_dump(mode="json")
@@ -477,13 +499,24 @@ def upload(
         out.print(
             _table(
                 f"category {cat.name} (id {cat.id})",
-                ("mesh", "name", "faces", "vertices", "new"),
+                ("mesh", "name", "faces", "vertices", "scale", "units", "new"),
                 [
-                    [m.id, m.name, m.n_faces, m.n_vertices, "yes" if m.created else "no"]
+                    [
+                        m.id,
+                        m.name,
+                        m.n_faces,
+                        m.n_vertices,
+                        f"{m.scale:g}",
+                        m.units,
+                        "yes" if m.created else "no",
+                    ]
                     for m in result.meshes
                 ],
             )
         )
+        for m in result.meshes:
+            for warning in m.warnings:
+                err.print("[yellow]warning:[/] " + escape(warning), highlight=False)
         if result.jobs and not wait:
             typer.echo(
                 "queued: "

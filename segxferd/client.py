@@ -257,7 +257,9 @@ class Client:
 
     def create_category(self, name: str, params: Mapping[str, Any] | None = None) -> CategoryOut:
         """Create a category (:class:`Conflict` when the name is taken). ``params``
-        override the library defaults (``seed``, ``physical_size``, ``segmentation``, ...)."""
+        override the library defaults (``seed``, ``segmentation``, ...); at most one of
+        ``physical_size``, ``scale`` or ``units`` (``"mm"``, ``"cm"``, ``"m"``, ``"in"``)
+        says how the files' coordinates become metres (none: they are metres)."""
         body = {"name": name, "params": dict(params or {})}
         return CategoryOut.model_validate(self._post("/v1/categories", body))
 
@@ -280,13 +282,24 @@ class Client:
 
     # ------------------------------------------------------------------ meshes
 
-    def upload(self, category_id: int, files: FileSpec | Iterable[FileSpec]) -> UploadOut:
+    def upload(
+        self,
+        category_id: int,
+        files: FileSpec | Iterable[FileSpec],
+        *,
+        units: str | None = None,
+        scale: float | None = None,
+        physical_size: float | None = None,
+    ) -> UploadOut:
         """Upload mesh files (OFF, OBJ, STL, PLY, GLB) or zips of them into a category.
 
         ``files`` are paths or ``(file name, bytes)`` pairs (the name's suffix gives
         the format). All or nothing: one invalid file rejects the whole upload
-        (:class:`ApiError` 422 naming it). Returns the stored meshes (``created``
-        false for a file already there) and the jobs that process them.
+        (:class:`ApiError` 422 naming it). ``units``, ``scale`` or ``physical_size``
+        (at most one) size these files when the category declares no size (or the
+        same one; a different one is a 422). Returns the stored meshes (``created``
+        false for a file already there, ``warnings`` e.g. a scaled size over 1 m) and
+        the jobs that process them.
         """
         if isinstance(files, (str, os.PathLike)) or (
             isinstance(files, tuple) and len(files) == 2 and isinstance(files[1], bytes)
@@ -302,7 +315,11 @@ class Client:
             parts.append(("files", (name, data, "application/octet-stream")))
         if not parts:
             raise ValueError("upload: no files given")
-        data = self._request("POST", f"/v1/categories/{int(category_id)}/meshes", files=parts)
+        size = {"units": units, "scale": scale, "physical_size": physical_size}
+        form = {k: str(v) for k, v in size.items() if v is not None}
+        data = self._request(
+            "POST", f"/v1/categories/{int(category_id)}/meshes", files=parts, data=form or None
+        )
         return UploadOut.model_validate(data.json())
 
     def iter_meshes(self, category_id: int, page_size: int = 100) -> Iterator[MeshOut]:

@@ -53,6 +53,7 @@ __all__ = [
     "Unavailable",
     "UnsafeArchiveError",
     "UnsupportedFileTypeError",
+    "UploadSizeError",
 ]
 
 
@@ -286,6 +287,19 @@ class InvalidMeshError(Invalid, slug="invalid-mesh"):
 
 class InvalidArchiveError(Invalid, slug="invalid-archive"):
     """A zip that cannot be read or unpacked."""
+
+
+class UploadSizeError(Invalid, slug="invalid-upload-size"):
+    """An upload's ``physical_size``, ``scale`` or ``units`` form field is invalid or
+    conflicts with the category's; ``field`` names the form field.
+
+    The body's ``field`` member is that name (``"units"``).
+    """
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field = field
+        self.reason = reason
+        super().__init__(f"{field}: {reason}", field=field)
 
 
 class EmptyUploadError(Invalid, slug="empty-upload"):

@@ -42,8 +42,9 @@ class CategoryCreate(BaseModel):
     params: dict[str, Any] = Field(
         default_factory=dict,
         description=(
-            "Optional: seed, physical_size (m, longest extent every mesh is scaled to) or "
-            "scale (m per file unit), segmentation, clustering, gripper, robustness, "
+            "Optional: seed; at most one of physical_size (m, longest extent every mesh is "
+            "scaled to), scale (m per file unit) or units ('mm', 'cm', 'm', 'in'; none: "
+            "files are taken as metres); segmentation, clustering, gripper, robustness, "
             "transfer, replan, sampler."
         ),
     )
@@ -92,14 +93,26 @@ class MeshOut(BaseModel):
     n_input_faces: int | None = None
     bbox_min: Vec3
     bbox_max: Vec3
-    scale: float = Field(description="metres per file unit")
-    units: str
+    scale: float = Field(
+        description="metres per file unit: every grasp, pose and width of the API is on "
+        "the file's coordinates times this"
+    )
+    units: str = Field(
+        description="where the scale came from: the files' declared unit (mm, cm, m, in; "
+        "the category's or the upload's units), 'scale' or 'physical_size' (those "
+        "parameters), or 'm' when nothing was declared (the file taken as metres)"
+    )
     segmented: bool
     created_at: datetime
 
 
 class UploadedMesh(MeshOut):
     created: bool = Field(description="false when the same file was already in the category")
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="e.g. the mesh's scaled longest extent is over 1 m or under 1 cm "
+        "(a file in other units than declared: set physical_size, scale or units)",
+    )
 
 
 class JobOut(BaseModel):

@@ -39,6 +39,7 @@ from sqlalchemy.orm import Session
 
 from segxfer.grasp import AXIS_ATOL, Contact, GraspError, GripperSpec
 from segxfer.grasp import Grasp as LibraryGrasp
+from segxfer.scale import UNITS, oriented_extents
 from segxferd.errors import GraspInputError
 from segxferd.store.models import Grasp, GraspKind, Mesh, Segment, Segmentation, Transfer
 from segxferd.store.params import category_params
@@ -83,13 +84,35 @@ def surface_tolerance(vertices: np.ndarray) -> float:
 
 
 class _Surface:
-    """A mesh's arrays plus the lazily built trimesh the spec checks need."""
+    """A mesh's arrays plus the lazily built trimesh the spec checks need, and the
+    mesh's ``scale`` and ``units`` (:class:`~segxferd.store.models.Mesh`) for the
+    message of a grasp too wide for the gripper."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(
+        self, vertices: np.ndarray, faces: np.ndarray, scale: float = 1.0, units: str = "m"
+    ):
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
         self.tolerance = surface_tolerance(self.vertices)
+        self.scale = float(scale)
+        self.units = units
         self._mesh: trimesh.Trimesh | None = None
+
+    def size_note(self) -> str:
+        """The mesh's scaled size and where its scale came from, for a too-wide grasp:
+        the 422 a file in the wrong units gives should say so."""
+        longest = float(oriented_extents(self.vertices)[0])
+        if self.units == "m" and self.scale == 1.0:
+            source = ": the file taken as metres; set the category's physical_size or units"
+        elif self.units in UNITS:
+            source = f": units {self.units!r}"
+        elif self.units == "scale":
+            source = ": the category's scale; or set its physical_size or units"
+        elif self.units == "physical_size":
+            source = ": physical_size"
+        else:
+            source = ""
+        return f"the mesh is {longest:.3g} m long (scale {self.scale:g}{source})"
 
     @property
     def mesh(self) -> trimesh.Trimesh:
@@ -159,6 +182,13 @@ def _contact(name: str, spec: Any, surface: _Surface) -> Contact:
         raise GraspInputError(f"{name}.{exc.field}", exc.reason) from None
 
 
+def _reason(exc: GraspError, surface: _Surface) -> str:
+    """The library's reason, with the mesh's scaled size when the object was too wide."""
+    if exc.code == "too_wide":
+        return f"{exc.reason}; {surface.size_note()}"
+    return exc.reason
+
+
 def _contacts_field(field_name: str) -> str:
     """A library field (``c1.point``) in spec terms (``contacts[0].point``)."""
     head, _, rest = field_name.partition(".")
@@ -187,7 +217,7 @@ def _from_spec(spec: Any, surface: _Surface, gripper: GripperSpec) -> LibraryGra
             grasp = LibraryGrasp(c1, c2)
             grasp.validate(surface.vertices, surface.faces, gripper)
         except GraspError as exc:
-            raise GraspInputError(_contacts_field(exc.field), exc.reason) from None
+            raise GraspInputError(_contacts_field(exc.field), _reason(exc, surface)) from None
         return grasp
     if keys >= {"center", "axis"}:
         unknown = sorted(keys - {"center", "axis"})
@@ -202,7 +232,7 @@ def _from_spec(spec: Any, surface: _Surface, gripper: GripperSpec) -> LibraryGra
             grasp = LibraryGrasp.from_center_axis(surface.mesh, center, axis, gripper)
             grasp.validate(surface.vertices, surface.faces, gripper)
         except GraspError as exc:
-            raise GraspInputError(exc.field, exc.reason) from None
+            raise GraspInputError(exc.field, _reason(exc, surface)) from None
         return grasp
     missing = "axis" if "center" in keys else "center" if "axis" in keys else None
     if missing is not None:
@@ -213,7 +243,12 @@ def _from_spec(spec: Any, surface: _Surface, gripper: GripperSpec) -> LibraryGra
 
 
 def grasp_from_spec(
-    spec: Mapping[str, Any], vertices: np.ndarray, faces: np.ndarray, gripper: GripperSpec
+    spec: Mapping[str, Any],
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    gripper: GripperSpec,
+    scale: float = 1.0,
+    units: str = "m",
 ) -> LibraryGrasp:
     """The :class:`segxfer.grasp.Grasp` a spec describes on a mesh (see the module notes).
 
@@ -226,6 +261,9 @@ def grasp_from_spec(
     faces : (m, 3) int64
     gripper : GripperSpec
         Closes center/axis grasps; every grasp's width must fit its opening range.
+    scale, units : float, str
+        The mesh's ``scale`` and ``units``: a grasp too wide for the gripper is refused
+        naming the mesh's scaled longest extent and where its scale came from.
 
     Returns
     -------
@@ -238,10 +276,11 @@ def grasp_from_spec(
         With ``index`` None and ``field`` naming the offending field: malformed
         values, a face out of range, barycentrics not summing to 1, a point more than
         :func:`surface_tolerance` off the surface, an axis that is not unit (within
-        1e-6), jaws that close on nothing (``center``, ``c1``, ``c2``) or a width
-        outside the gripper's range (``width``, naming the max).
+        1e-6), jaws that close on nothing (``center``, ``c1``, ``c2``), a jaw that
+        starts inside the object or a width outside the gripper's range (``c1``,
+        ``c2``, ``width``, naming the max and, when too wide, the mesh's size).
     """
-    return _from_spec(spec, _Surface(vertices, faces), gripper)
+    return _from_spec(spec, _Surface(vertices, faces, scale, units), gripper)
 
 
 # --------------------------------------------------------------------------- rows
@@ -373,7 +412,7 @@ def add_grasps(
     if gripper is None:
         gripper = category_params(mesh.category.params).gripper
     vertices, faces = mesh_geometry(mesh)
-    surface = _Surface(vertices, faces)
+    surface = _Surface(vertices, faces, mesh.scale, mesh.units)
     grasps = []
     for i, spec in enumerate(specs):
         try:

@@ -4,7 +4,8 @@
 every job on the category::
 
     {"seed": 0,                    # every random step derives its seed from it
-     "physical_size": 0.12,        # or "scale": metres per file unit (not both)
+     "physical_size": 0.12,        # or "scale": metres per file unit, or "units":
+                                   #   "mm", "cm", "m", "in" (at most one of the three)
      "segmentation": {...},        # SegmentationParams
      "clustering": {...},          # cluster_segments keywords
      "gripper": {...},             # GripperSpec
@@ -44,6 +45,7 @@ from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams
 from segxfer.robustness import RobustnessParams
 from segxfer.sampling import SamplerParams
+from segxfer.scale import UNITS, MeshSize
 from segxfer.segmentation import SegmentationParams
 from segxfer.transfer import FALLBACKS, GraspTransferer
 from segxferd.errors import CategoryParamsError
@@ -70,6 +72,7 @@ KNOWN_PARAMS = (
     "seed",
     "physical_size",
     "scale",
+    "units",
     "segmentation",
     "clustering",
     "gripper",
@@ -152,9 +155,10 @@ class CategoryParams:
     seed : int
         ``params["seed"]`` (default 0): every random step of the jobs derives its seed
         from it and from row ids (:func:`seeded`), so a re-run gives the same values.
-    physical_size, scale : float or None
-        Metres of every mesh's longest oriented extent, or metres per file unit
-        (:func:`segxferd.store.repo.mesh_scale`); both None: the files are in metres.
+    physical_size, scale, units : float, float, str or None
+        Metres of every mesh's longest oriented extent, metres per file unit, or the
+        files' unit (``"mm"``, ``"cm"``, ``"m"``, ``"in"``); at most one is set
+        (:func:`segxferd.store.repo.mesh_scale`); all None: the files are in metres.
     segmentation : SegmentationParams
         ``params["segmentation"]``.
     clustering : Mapping
@@ -187,6 +191,7 @@ class CategoryParams:
     seed: int = 0
     physical_size: float | None = None
     scale: float | None = None
+    units: str | None = None
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     clustering: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     gripper: GripperSpec = field(default_factory=GripperSpec)
@@ -268,23 +273,37 @@ def _integer(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
-def size_params(params: Mapping[str, Any] | None) -> tuple[float | None, float | None]:
-    """``(physical_size, scale)`` of a category's parameters, checked (None: not set);
-    what storing a mesh needs, without the rest."""
+def size_params(params: Mapping[str, Any] | None) -> MeshSize:
+    """The :class:`~segxfer.scale.MeshSize` of a category's (or an upload's)
+    ``physical_size``, ``scale`` and ``units``, checked: at most one of them, sizes
+    positive, finite and within :data:`BOUNDS`, ``units`` one of ``mm``, ``cm``, ``m``,
+    ``in``; :class:`CategoryParamsError` naming the field otherwise. What storing a mesh
+    needs, without the rest."""
     params = dict(params or {})
-    if "physical_size" in params and "scale" in params:
-        raise CategoryParamsError("scale", "give physical_size or scale, not both")
-    out: list[float | None] = []
+    given = [n for n in ("physical_size", "scale", "units") if params.get(n) is not None]
+    if len(given) > 1:
+        raise CategoryParamsError(
+            given[1], f"give one of physical_size, scale and units, not {' and '.join(given)}"
+        )
     for name in ("physical_size", "scale"):
         value = params.get(name)
         if value is None:
-            out.append(None)
             continue
         if isinstance(value, bool) or not isinstance(value, Real) or not value > 0:
             raise CategoryParamsError(name, f"must be a positive number of metres, got {value!r}")
         _check_numbers("", {name: value})
-        out.append(float(value))
-    return out[0], out[1]
+    units = params.get("units")
+    if units is not None and (not isinstance(units, str) or units not in UNITS):
+        raise CategoryParamsError("units", f"must be one of {', '.join(UNITS)}, got {units!r}")
+    return MeshSize(
+        physical_size=_float_or_none(params.get("physical_size")),
+        scale=_float_or_none(params.get("scale")),
+        units=units,
+    )
+
+
+def _float_or_none(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def _transfer(
@@ -351,7 +370,7 @@ def category_params(params: Mapping[str, Any] | None) -> CategoryParams:
     except ParameterError as exc:
         raise CategoryParamsError("seed", str(exc)) from None
     _check_numbers("", {"seed": seed})
-    physical_size, scale = size_params(params)
+    size = size_params(params)
     segmentation = _dataclass_params(
         "segmentation", SegmentationParams, _section(params, "segmentation")
     )
@@ -368,8 +387,9 @@ def category_params(params: Mapping[str, Any] | None) -> CategoryParams:
     transfer, fallback = _transfer(_section(params, "transfer"), gripper, robustness, seed)
     return CategoryParams(
         seed=seed,
-        physical_size=physical_size,
-        scale=scale,
+        physical_size=size.physical_size,
+        scale=size.scale,
+        units=size.units,
         segmentation=segmentation,
         clustering=MappingProxyType(clustering),
         gripper=gripper,

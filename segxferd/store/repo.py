@@ -8,7 +8,8 @@ atomically. No FastAPI, no worker imports.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+import logging
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -16,15 +17,18 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, undefer
 
+from segxfer.errors import ParameterError
 from segxfer.io import load_mesh
-from segxfer.scale import oriented_extents
+from segxfer.scale import MeshSize, oriented_extents, size_warning
 from segxfer.selection import CategoryReference
 from segxferd.errors import (
     CategoryNotFoundError,
+    CategoryParamsError,
     GraspNotFoundError,
     MeshNotFoundError,
     ReferenceMismatchError,
     ReferenceNotFoundError,
+    UploadSizeError,
 )
 from segxferd.store.models import Category, Grasp, Mesh, Segmentation
 from segxferd.store.params import size_params
@@ -42,22 +46,103 @@ __all__ = [
     "load_category_reference",
     "mesh_geometry",
     "mesh_scale",
+    "mesh_size_warning",
+    "mesh_size_warnings",
+    "scaled_longest_extent",
+    "upload_size",
 ]
 
+log = logging.getLogger(__name__)
 
-def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any] | None) -> float:
-    """Metres per file unit of a mesh of a category with ``params``.
 
-    ``params["physical_size"]`` (metres): scale every mesh so the longest extent of its
-    oriented bounding box is that long (the paper's experiment uses 0.15 m); else
-    ``params["scale"]`` (metres per unit, default 1: the files are in metres); both
-    checked by :func:`segxferd.store.params.size_params`.
-    ``vertices`` ``(n, 3) float64`` in file units.
+def mesh_scale(vertices: np.ndarray, params: Mapping[str, Any] | MeshSize | None) -> float:
+    """Metres per file unit of a mesh of a category with ``params`` (or a
+    :class:`~segxfer.scale.MeshSize` already parsed).
+
+    ``physical_size`` (metres): scale every mesh so the longest extent of its oriented
+    bounding box is that long (the paper's experiment uses 0.15 m); else ``scale``
+    (metres per unit), else ``units`` (``"mm"`` → 0.001, ``"cm"``, ``"m"``, ``"in"`` →
+    0.0254); none: the files are in metres (1). Checked by
+    :func:`segxferd.store.params.size_params`. ``vertices`` ``(n, 3) float64`` in file
+    units.
     """
-    physical_size, scale = size_params(params)
-    if physical_size is not None:
-        return physical_size / float(oriented_extents(vertices)[0])
-    return 1.0 if scale is None else scale
+    size = params if isinstance(params, MeshSize) else size_params(params)
+    try:
+        return size.factor(vertices)
+    except ParameterError as exc:  # a mesh of no extent under physical_size
+        raise UploadSizeError("physical_size", str(exc)) from None
+
+
+def upload_size(category: Category, fields: Mapping[str, Any] | None) -> MeshSize:
+    """The size rule for the meshes of one upload: the category's, or the upload's own
+    ``physical_size``, ``scale`` or ``units`` (form fields, at most one).
+
+    The upload's is taken only where it does not conflict: when the category declares
+    none of the three (each mesh then records its own ``scale`` and ``units``), or
+    declares the same setting. A different setting raises :class:`UploadSizeError`
+    naming the field and the category's setting; an invalid value raises it too.
+    """
+    ours = size_params(category.params)
+    try:
+        given = size_params(fields)
+    except CategoryParamsError as exc:
+        raise UploadSizeError(exc.field, exc.reason) from None
+    if given.source is None or given == ours:
+        return ours
+    if ours.source is None:
+        return given
+    raise UploadSizeError(
+        given.source,
+        f"{getattr(given, given.source)!r} conflicts with category {category.id}'s "
+        f"{ours.source} {getattr(ours, ours.source)!r}; leave it out, or upload to a "
+        "category without a size",
+    )
+
+
+def scaled_longest_extent(vertices: np.ndarray, scale: float) -> float:
+    """Metres of the longest oriented-bounding-box extent of ``vertices (n, 3)
+    float64`` (file units) at ``scale`` metres per unit."""
+    return float(oriented_extents(np.asarray(vertices, dtype=np.float64))[0]) * float(scale)
+
+
+def mesh_size_warning(mesh: Mesh, size: MeshSize | None = None) -> str | None:
+    """The warning of :func:`segxfer.scale.size_warning` for a stored mesh (its scaled
+    longest extent over 1 m or under 1 cm), naming the mesh; None when plausible.
+
+    ``size``: the rule it was stored with, to say where the scale came from (default:
+    read from ``mesh.units``). Reads ``mesh.vertices``.
+    """
+    if size is None:
+        size = _size_of_units(mesh.units, mesh.scale)
+    if size.physical_size is not None:
+        longest = size.physical_size
+    else:
+        longest = scaled_longest_extent(mesh.vertices, mesh.scale)
+    warning = size_warning(longest, size.describe(float(mesh.scale)))
+    return None if warning is None else f"mesh {mesh.id} ({mesh.name}): {warning}"
+
+
+def mesh_size_warnings(meshes: Sequence[Mesh]) -> list[str]:
+    """The :func:`mesh_size_warning` of each of ``meshes`` that has one, each logged
+    (what the ``segment_category`` and ``add_mesh`` jobs put in their result)."""
+    out = []
+    for mesh in meshes:
+        warning = mesh_size_warning(mesh)
+        if warning is not None:
+            log.warning("%s", warning)
+            out.append(warning)
+    return out
+
+
+def _size_of_units(units: str, scale: float) -> MeshSize:
+    """The size rule a stored mesh's ``units`` records (``mesh.units``)."""
+    if units in ("mm", "cm", "in"):
+        return MeshSize(units=units)
+    if units == "scale":
+        return MeshSize(scale=float(scale))
+    if units == "physical_size":
+        return MeshSize(scale=float(scale))  # the size itself is not stored: say the scale
+    return MeshSize() if float(scale) == 1.0 else MeshSize(scale=float(scale))
 
 
 def mesh_geometry(mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -136,7 +221,14 @@ def _find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:
     ).one_or_none()
 
 
-def add_mesh(session: Session, category: Category, name: str, data: bytes, file_type: str) -> Mesh:
+def add_mesh(
+    session: Session,
+    category: Category,
+    name: str,
+    data: bytes,
+    file_type: str,
+    size: MeshSize | None = None,
+) -> Mesh:
     """Validate a mesh file and store it in ``category``; idempotent per content.
 
     The bytes are parsed and validated with :func:`segxfer.io.load_mesh` first; a
@@ -149,8 +241,14 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
     float64`` (duplicates merged) and ``faces`` ``(m, 3) int64`` (degenerate
     triangles dropped, polygons fanned) that segmentation labels refer to; counts and
     bounding box of the cleaned vertices (file units). ``scale`` (metres per file
-    unit) from the category's parameters, see :func:`mesh_scale`; ``units`` ``"m"``.
+    unit) from ``size`` (default: the category's parameters; see :func:`upload_size`
+    and :func:`mesh_scale`); ``units`` what the rule declared
+    (:attr:`segxfer.scale.MeshSize.label`: ``"mm"``, ``"cm"``, ``"m"``, ``"in"``,
+    ``"scale"`` or ``"physical_size"``; ``"m"`` when nothing is declared). A file
+    already in the category keeps the scale it was stored with.
     """
+    if size is None:
+        size = size_params(category.params)
     data = bytes(data)
     mesh = load_mesh(data, file_type=file_type, name=name)  # MeshError: nothing stored
     sha256 = hashlib.sha256(data).hexdigest()
@@ -168,8 +266,8 @@ def add_mesh(session: Session, category: Category, name: str, data: bytes, file_
         n_faces=len(faces),
         bbox_min=vertices.min(axis=0),
         bbox_max=vertices.max(axis=0),
-        scale=mesh_scale(vertices, category.params),
-        units="m",
+        scale=mesh_scale(vertices, size),
+        units=size.label,
         data=data,
         vertices=vertices,
         faces=faces,

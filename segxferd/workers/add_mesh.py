@@ -60,6 +60,7 @@ from segxferd.store.params import params_of, segmentation_used
 from segxferd.store.repo import (
     get_mesh,
     load_category_reference,
+    mesh_size_warnings,
 )
 from segxferd.store.segmentations import write_mesh_segmentation
 from segxferd.store.workflows import ensure_ready
@@ -104,6 +105,7 @@ def add_mesh(
                 f"category {category.id}"
             )
         ensure_ready(category, f"adding mesh {mesh_id}")
+        warnings = mesh_size_warnings([mesh])
         category_id = category.id
         existing = session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id))
         if existing is None:
@@ -220,6 +222,7 @@ def add_mesh(
         "segments": len(segs),
         "clusters": [cluster_index.get(c, -1) if c is not None else -1 for _, c in segs],
         "propagation": propagation,
+        "warnings": warnings,
     }
     log.info("add_mesh %d: %s", mesh_id, result)
     return result

@@ -22,7 +22,7 @@ from segxferd.store.db import session_scope
 from segxferd.store.jobs import AlignCategory, SegmentCategory, enqueue
 from segxferd.store.models import Category, CategoryStatus
 from segxferd.store.params import category_params
-from segxferd.store.repo import get_category, load_category_meshes
+from segxferd.store.repo import get_category, load_category_meshes, mesh_size_warnings
 from segxferd.store.segmentations import (
     delete_transferred_grasps,
     replace_category_results,
@@ -108,11 +108,12 @@ def _segment_category(
         arrays = [(m.vertices, m.faces) for m in rows]
         if not arrays:
             raise PermanentJobError(f"category {category_id} has no meshes to segment")
+        warnings = mesh_size_warnings(rows)
         if category.status == CategoryStatus.READY and not force:
             stored = stored_counts(session, category_id, mesh_ids)
             if stored is not None:
                 log.info("category %d already segmented; nothing to do", category_id)
-                return {**stored, "unchanged": True}
+                return {**stored, "warnings": warnings, "unchanged": True}
         category.status = CategoryStatus.PROCESSING
         category.error = None
 
@@ -148,6 +149,11 @@ def _segment_category(
         )
         # Register the same-cluster segment pairs ahead of the first grasp.
         enqueue(session, AlignCategory(category_id=category_id))
-    result = {"meshes": n, "segments": len(X), "clusters": clusters.n_clusters}
+    result = {
+        "meshes": n,
+        "segments": len(X),
+        "clusters": clusters.n_clusters,
+        "warnings": warnings,
+    }
     log.info("category %d segmented: %s", category_id, result)
     return result

@@ -134,7 +134,7 @@ def test_segment_category_job(factory: SM, mug_files) -> None:
     cat_id = _upload(factory, mug_files)
     job = _run_job(factory, {"category_id": cat_id})
     assert job.status == JobStatus.SUCCEEDED, job.error
-    assert job.result == {"meshes": 3, "segments": 6, "clusters": 2}
+    assert job.result == {"meshes": 3, "segments": 6, "clusters": 2, "warnings": []}
     assert job.progress == 1.0
 
     with factory() as s:

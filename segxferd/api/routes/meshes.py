@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, File, Query, Response, UploadFile, status
+from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
 from segxfer.errors import MeshError
+from segxfer.scale import MeshSize
 from segxferd.api.convert import job_out, mesh_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.schemas import (
@@ -29,6 +30,8 @@ from segxferd.store.repo import (
     get_category,
     get_mesh,
     get_mesh_file,
+    mesh_size_warning,
+    upload_size,
 )
 from segxferd.store.segmentations import (
     get_segmentation,
@@ -63,7 +66,10 @@ _MEDIA_TYPES = {
         404: {"description": "no such category"},
         413: {"description": "a file, the body or the face count over its limit"},
         415: {"description": "not a mesh file"},
-        422: {"description": "a file that is not a valid mesh (the file and reason named)"},
+        422: {
+            "description": "a file that is not a valid mesh (the file and reason named), or "
+            "a physical_size, scale or units that is invalid or conflicts with the category's"
+        },
     },
 )
 def upload(
@@ -71,18 +77,32 @@ def upload(
     db: SessionFactoryDep,
     settings: SettingsDep,
     files: Annotated[list[UploadFile], File(description="mesh files or zips")],
+    units: Annotated[
+        str | None,
+        Form(
+            description="the files' unit: mm, cm, m or in (at most one of units, scale and "
+            "physical_size; only where the category declares none, or the same)"
+        ),
+    ] = None,
+    scale: Annotated[float | None, Form(description="metres per file unit")] = None,
+    physical_size: Annotated[
+        float | None,
+        Form(description="metres of each mesh's longest oriented-bounding-box extent"),
+    ] = None,
 ) -> JSONResponse:
     with db() as session:
         mesh_files = collect_mesh_files(files, settings)
         uploaded: list[UploadedMesh] = []
+        asked = {"units": units, "scale": scale, "physical_size": physical_size}
         with session.begin():  # all or nothing: any bad file rolls every row back
             category = get_category(session, category_id)
+            size = upload_size(category, asked)
             known = category_mesh_ids(session, category_id)
             new: list[Mesh] = []
             rows: list[Mesh] = []
             for f in mesh_files:
                 try:
-                    row = add_mesh(session, category, f.name, f.data, f.file_type)
+                    row = add_mesh(session, category, f.name, f.data, f.file_type, size)
                 except MeshError as exc:  # the client's file, named: the library says why
                     raise InvalidMeshError(f"{f.name}: {exc}", file=f.name) from exc
                 if row.n_faces > settings.max_faces:
@@ -101,10 +121,30 @@ def upload(
             for row in rows:
                 created = row.id in new_ids and row.id not in seen
                 seen.add(row.id)
-                uploaded.append(mesh_out(row, row.id in segmented, UploadedMesh, created=created))
+                warnings = _warnings(row, size if created else None, asked, created)
+                uploaded.append(
+                    mesh_out(
+                        row, row.id in segmented, UploadedMesh, created=created, warnings=warnings
+                    )
+                )
             out = UploadOut(meshes=uploaded, jobs=[job_out(j) for j in jobs])
         code = status.HTTP_202_ACCEPTED if out.jobs else status.HTTP_200_OK
         return JSONResponse(out.model_dump(mode="json"), status_code=code)
+
+
+def _warnings(row: Mesh, size: MeshSize | None, asked: dict[str, Any], created: bool) -> list[str]:
+    """An uploaded mesh's warnings: its scaled size implausible (over 1 m, under 1 cm),
+    or a size asked for that an already stored copy of the file does not have."""
+    out = []
+    warning = mesh_size_warning(row, size)
+    if warning is not None:
+        out.append(warning)
+    if not created and any(v is not None for v in asked.values()):
+        out.append(
+            f"mesh {row.id} ({row.name}): already in the category with scale {row.scale:g} "
+            f"(units {row.units!r}); this upload's size was not applied"
+        )
+    return out
 
 
 @router.get(
