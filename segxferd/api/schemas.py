@@ -1,8 +1,11 @@
 """Pydantic v2 request and response bodies of API v1 (they make the OpenAPI document).
 
-Conventions: lengths in metres; arrays as JSON lists; times ISO 8601 UTC; a grasp's
-contacts are ``(face, barycentric)`` on the mesh's stored (cleaned) triangles; lists
-are paged with an opaque ``next_cursor`` (``null`` on the last page).
+Conventions: lengths in metres, on the mesh's coordinates times its ``scale``; arrays
+as JSON lists; times ISO 8601 UTC; a grasp's contacts are ``(face, barycentric)`` on
+the mesh's stored (cleaned) triangles, with their ``point`` in metres, and its 4x4
+``pose`` follows :data:`segxfer.grasp.POSE_CONVENTION` (stated once, on
+``GraspOut.pose``); lists are paged with an opaque ``next_cursor`` (``null`` on the
+last page).
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from segxfer.conventions import POSE_CONVENTION
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 T = TypeVar("T")
@@ -250,8 +255,24 @@ class TransferRequest(BaseModel):
 
 
 class ContactOut(BaseModel):
-    face: int
-    barycentric: Vec3
+    face: int = Field(description="index of the stored (cleaned) triangle the contact is on")
+    barycentric: Vec3 = Field(description="barycentric coordinates on that triangle")
+    point: Vec3 = Field(
+        description="the contact point: metres, mesh frame, the mesh's scale applied "
+        "(what the barycentric coordinates give on the scaled triangle)"
+    )
+
+
+#: The robustness an API grasp carries, in words (the README's "Robustness" has more).
+ROBUSTNESS_DESCRIPTION = (
+    "Estimated probability that the grasp holds (force closure) under the uncertainty "
+    "model of the category's robustness parameters: object and gripper pose perturbed "
+    "(default sigma 5 mm per axis and 0.1 rad per rotation-vector component, each), "
+    "friction 0.5 +- 0.1, the jaws closed again in every sample. The share of n_samples "
+    "(default 50) Monte Carlo samples in force closure, so its standard error is "
+    "sqrt(R (1 - R) / n_samples), at most 0.071 with 50. Null until the propagation job "
+    "has evaluated it."
+)
 
 
 class GraspOut(BaseModel):
@@ -262,11 +283,14 @@ class GraspOut(BaseModel):
     kind: Literal["human", "sampled", "imported", "transferred"]
     parent_id: int | None
     root_id: int | None
-    contacts: list[ContactOut]
-    center: Vec3
-    axis: Vec3
-    width: float
-    robustness: float | None
+    contacts: list[ContactOut] = Field(description="c1 and c2; the jaws close from c1 to c2")
+    center: Vec3 = Field(description="midpoint of the contacts, metres, mesh frame")
+    axis: Vec3 = Field(description="unit closing direction, from c1 to c2")
+    width: float = Field(description="jaw width at the contacts, |c2 - c1|, metres")
+    pose: list[Annotated[list[float], Field(min_length=4, max_length=4)]] = Field(
+        min_length=4, max_length=4, description="4x4 gripper pose. " + POSE_CONVENTION
+    )
+    robustness: float | None = Field(description=ROBUSTNESS_DESCRIPTION)
     confidence: float | None = Field(
         default=None,
         description="transferred grasps: predicted probability that the transfer works "

@@ -39,6 +39,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Session
 
+from segxfer.grasp import contact_points, grasp_poses
 from segxferd.errors import CursorError
 from segxferd.store.arrays import load_stacked
 from segxferd.store.models import (
@@ -166,12 +167,23 @@ def _sort_key() -> Any:
 
 
 def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
-    """Rows of :data:`_GRASP_COLUMNS` as JSON-ready dicts (arrays as nested lists)."""
+    """Rows of :data:`_GRASP_COLUMNS` as JSON-ready dicts (arrays as nested lists).
+
+    Robot-ready: each contact carries its ``point`` (metres, mesh frame, the mesh's
+    scale applied: ``center -+ width / 2 * axis``, :func:`segxfer.grasp.contact_points`)
+    besides its face and barycentric coordinates, and each grasp its 4x4 gripper
+    ``pose`` (:func:`segxfer.grasp.grasp_poses`, :data:`segxfer.grasp.POSE_CONVENTION`),
+    both computed for the whole page at once.
+    """
     if not rows:
         return []
     bary = load_stacked([r.barycentrics for r in rows], (2, 3)).tolist()
-    center = load_stacked([r.center for r in rows], (3,)).tolist()
-    axis = load_stacked([r.axis for r in rows], (3,)).tolist()
+    centers = load_stacked([r.center for r in rows], (3,))
+    axes = load_stacked([r.axis for r in rows], (3,))
+    widths = np.fromiter((r.width for r in rows), dtype=np.float64, count=len(rows))
+    points = contact_points(centers, axes, widths).tolist()
+    poses = grasp_poses(centers, axes).tolist()
+    center, axis = centers.tolist(), axes.tolist()
     return [
         {
             "id": r.id,
@@ -182,12 +194,13 @@ def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
             "parent_id": r.parent_id,
             "root_id": r.root_id,
             "contacts": [
-                {"face": r.c1_face, "barycentric": bary[i][0]},
-                {"face": r.c2_face, "barycentric": bary[i][1]},
+                {"face": r.c1_face, "barycentric": bary[i][0], "point": points[i][0]},
+                {"face": r.c2_face, "barycentric": bary[i][1], "point": points[i][1]},
             ],
             "center": center[i],
             "axis": axis[i],
             "width": r.width,
+            "pose": poses[i],
             "robustness": r.robustness,
             "confidence": r.confidence,
             "created_at": r.created_at,
