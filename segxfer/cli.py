@@ -14,6 +14,7 @@ Offline verbs that need no server:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import sys
@@ -44,6 +45,43 @@ err = Console(stderr=True)
 out = Console()
 
 _PAPER = SegmentationParams.paper()
+
+# The size options of `transfer` and `experiment`: the service's physical_size, scale
+# and units (segxfer.scale.MeshSize), at most one.
+PhysicalSizeOpt = Annotated[
+    float | None,
+    typer.Option(
+        "--physical-size",
+        help="Scale every mesh so its longest oriented-bounding-box extent is this many metres.",
+    ),
+]
+ScaleOpt = Annotated[float | None, typer.Option(help="Metres per file unit, for every mesh.")]
+UnitsOpt = Annotated[
+    str | None, typer.Option(help="The files' unit: mm, cm, m or in (same as --scale).")
+]
+
+
+def _mesh_size(physical_size: float | None, scale: float | None, units: str | None):
+    """The :class:`~segxfer.scale.MeshSize` of the size options (a ParameterError names
+    the option)."""
+    from segxfer.errors import ParameterError
+    from segxfer.scale import MeshSize
+
+    try:
+        return MeshSize(physical_size=physical_size, scale=scale, units=units)
+    except ParameterError as exc:
+        raise ParameterError(f"--{str(exc).replace('_', '-')}") from None
+
+
+def _size_warnings(meshes: dict[str, Mesh], factors: dict[str, float], size) -> None:
+    """Print, for each mesh, the warning of :func:`segxfer.scale.size_warning`."""
+    from segxfer.scale import oriented_extents, size_warning
+
+    for name, mesh in meshes.items():
+        longest = float(oriented_extents(mesh.vertices)[0])
+        warning = size_warning(longest, size.describe(factors[name]))
+        if warning is not None:
+            err.print(f"[yellow]warning:[/] {name}: {warning}", highlight=False, soft_wrap=True)
 
 
 def _version(value: bool) -> None:
@@ -396,8 +434,14 @@ def transfer(
         int, typer.Option(help="Segment clusters (0 = mean segments per mesh).")
     ] = 0,
     seed: Annotated[int, typer.Option(help="Seed of sampling, clustering and registration.")] = 0,
+    physical_size: PhysicalSizeOpt = None,
+    scale: ScaleOpt = None,
+    units: UnitsOpt = None,
 ) -> None:
-    """Transfer grasps from their meshes onto the matching segments of every other mesh."""
+    """Transfer grasps from their meshes onto the matching segments of every other mesh.
+
+    Grasps in and out are in metres on the scaled meshes (file units times the scale
+    of --physical-size, --scale or --units; none: the files are taken as metres)."""
     from segxfer.candidates import describe_segments
     from segxfer.clustering import cluster_segments
     from segxfer.dual_graph import build_dual_graph
@@ -408,7 +452,16 @@ def transfer(
         if method not in METHODS:
             raise SegxferError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
         gripper = GripperSpec(max_opening=max_opening)
+        size = _mesh_size(physical_size, scale, units)
         loaded, summary = _load_segmented(seg_dir)
+        factors = {name: size.factor(mesh.vertices) for name, (mesh, _) in loaded.items()}
+        # Descriptors and clusters on the files' coordinates (as `segxfer segment` and
+        # the service); grasps, alignments and transfers in metres.
+        metric = {
+            name: dataclasses.replace(mesh, vertices=mesh.vertices * factors[name])
+            for name, (mesh, _) in loaded.items()
+        }
+        _size_warnings(metric, factors, size)
         spec = json.loads(grasps_file.read_text())
         items = spec["grasps"] if isinstance(spec, dict) else spec
         params = SegmentationParams(**summary.get("params", {}))
@@ -427,7 +480,7 @@ def transfer(
         splits = np.cumsum([len(v) for v in vectors])[:-1]
         cluster_of = dict(zip(loaded, np.split(fitted.labels, splits), strict=True))
         meshes = {
-            name: TransferMesh(mesh.vertices, mesh.faces, labels, cluster_of[name])
+            name: TransferMesh(metric[name].vertices, mesh.faces, labels, cluster_of[name])
             for name, (mesh, labels) in loaded.items()
         }
         transferer = GraspTransferer(meshes, gripper=gripper, seed=seed)
@@ -437,9 +490,9 @@ def transfer(
             name = item.get("mesh")
             if name not in loaded:
                 raise SegxferError(f"{where}: unknown mesh {name!r}; known: {', '.join(loaded)}")
-            grasp = _parse_grasp(item, loaded[name][0], gripper, where)
+            grasp = _parse_grasp(item, metric[name], gripper, where)
             for r in transferer.transfer(grasp, name, method=method):
-                target = loaded[r.target_mesh][0]
+                target = metric[r.target_mesh]
                 records.append(
                     {
                         "grasp_id": item.get("id", k),
@@ -450,7 +503,7 @@ def transfer(
                         "reason": r.reason,
                         "source_segment": r.source_segment,
                         "target_segment": r.target_segment,
-                        "source_grasp": _grasp_json(grasp, loaded[name][0]),
+                        "source_grasp": _grasp_json(grasp, metric[name]),
                         "grasp": _grasp_json(r.grasp, target) if r.grasp is not None else None,
                         "alignment": {
                             "lcp": r.lcp,
@@ -466,7 +519,16 @@ def transfer(
     out_file.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_file.with_suffix(out_file.suffix + ".tmp")
     tmp.write_text(
-        json.dumps({"method": method, "gripper": gripper.to_dict(), "transfers": records}, indent=1)
+        json.dumps(
+            {
+                "method": method,
+                "gripper": gripper.to_dict(),
+                "units": "m",
+                "scale": factors,
+                "transfers": records,
+            },
+            indent=1,
+        )
         + "\n"
     )
     tmp.replace(out_file)
@@ -502,8 +564,16 @@ def experiment(
         bool, typer.Option("--replan", help="Also re-plan every transferred grasp locally.")
     ] = False,
     longest: Annotated[
-        float, typer.Option(help="Longest oriented-bounding-box extent, metres.")
-    ] = 0.15,
+        float | None,
+        typer.Option(
+            "--physical-size",
+            "--longest",
+            help="Longest oriented-bounding-box extent every mesh is scaled to, metres "
+            "(the paper's protocol; 0.15 unless --scale or --units).",
+        ),
+    ] = None,
+    scale: ScaleOpt = None,
+    units: UnitsOpt = None,
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
     jobs: Annotated[
         int, typer.Option("--jobs", "-j", help="Processes for the segmentation and the alignments.")
@@ -547,14 +617,18 @@ def experiment(
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
     from segxfer.grasp import GripperSpec
+    from segxfer.scale import DEFAULT_LONGEST_EXTENT
 
     try:
+        size = _mesh_size(longest, scale, units)
+        fixed = None if size.source in (None, "physical_size") else size.fixed_factor
         config = ExperimentConfig(
             sources=sources,
             grasps=grasps,
             seed=seed,
             replan=replan,
-            longest_extent=longest,
+            longest_extent=None if fixed is not None else (longest or DEFAULT_LONGEST_EXTENT),
+            scale=fixed,
             jobs=jobs,
             contacts=contacts,
             repair=repair if contacts == "jaws" else 0,

@@ -55,7 +55,13 @@ from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams, replan_grasp
 from segxfer.robustness import RobustnessParams, grasp_robustness, nominal_force_closure
 from segxfer.sampling import SamplerParams, sample_antipodal_grasps
-from segxfer.scale import DEFAULT_LONGEST_EXTENT, physical_scale
+from segxfer.scale import (
+    DEFAULT_LONGEST_EXTENT,
+    MeshSize,
+    oriented_extents,
+    physical_scale,
+    size_warning,
+)
 from segxfer.segmentation import SegmentationParams, segment_category
 from segxfer.transfer import GraspTransferer, TransferMesh
 
@@ -106,8 +112,14 @@ class ExperimentConfig:
     seed : int
     replan : bool
         Also re-plan every successful transfer.
-    longest_extent : float
-        Metres; every mesh is scaled so its oriented bounding box's longest side is this.
+    longest_extent : float or None
+        Metres; every mesh is scaled so its oriented bounding box's longest side is this
+        (the paper's protocol; 0.15 m by default). None with ``scale``.
+    scale : float or None
+        Not the paper's protocol: metres per file unit, the same for every mesh
+        (``--units``/``--scale``), instead of ``longest_extent``; a mesh whose scaled
+        longest extent is over 1 m or under 1 cm is logged as a warning
+        (:func:`segxfer.scale.size_warning`).
     jobs : int
         Processes for the segmentation and for the alignments the transfers
         need before any fallback (the results do not depend on it).
@@ -139,7 +151,8 @@ class ExperimentConfig:
     grasps: int = 50
     seed: int = 0
     replan: bool = False
-    longest_extent: float = DEFAULT_LONGEST_EXTENT
+    longest_extent: float | None = DEFAULT_LONGEST_EXTENT
+    scale: float | None = None
     jobs: int = 1
     contacts: str = "jaws"
     repair: int = 64
@@ -181,15 +194,38 @@ class ExperimentConfig:
                 f"ExperimentConfig.fallback must be one of {FALLBACKS}, got {self.fallback!r}"
             )
         object.__setattr__(self, "seed", check_int_seed(self.seed, "ExperimentConfig.seed"))
+        if (self.longest_extent is None) == (self.scale is None):
+            raise ParameterError(
+                "ExperimentConfig: give one of longest_extent and scale, got "
+                f"longest_extent={self.longest_extent!r}, scale={self.scale!r}"
+            )
+        MeshSize(physical_size=self.longest_extent, scale=self.scale)  # positive, finite
 
     def as_dict(self) -> dict:
-        """JSON-friendly; ``jobs`` omitted (results do not depend on it)."""
+        """JSON-friendly; ``jobs`` omitted (results do not depend on it), ``scale`` too
+        when unset (so runs from before it keep their fingerprint)."""
         d = asdict(self)
         d.pop("jobs")
+        if d["scale"] is None:
+            d.pop("scale")
         return json.loads(json.dumps(d, default=float))
 
     def fingerprint(self) -> str:
         return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _scaled(vertices: np.ndarray, config: ExperimentConfig, name: str) -> np.ndarray:
+    """``(n, 3) float64`` vertices of one mesh in metres, centred on their bounding
+    box: scaled to ``config.longest_extent``, or by ``config.scale`` (a size over 1 m
+    or under 1 cm logged as a warning)."""
+    if config.scale is None:
+        return physical_scale(vertices, config.longest_extent)[0]
+    v = np.asarray(vertices, dtype=np.float64)
+    scaled = (v - 0.5 * (v.min(axis=0) + v.max(axis=0))) * config.scale
+    warning = size_warning(float(oriented_extents(scaled)[0]), f"scale {config.scale:g}")
+    if warning is not None:
+        log.warning("%s: %s", name, warning)
+    return scaled
 
 
 def _noop(category: str, stage: str, done: int, total: int) -> None:
@@ -212,7 +248,10 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
             f"category {cat.name!r} has {n} meshes, fewer than sources={config.sources}"
         )
     progress(cat.name, "segment", 0, 1)
-    scaled = [physical_scale(v, config.longest_extent)[0] for v in cat.vertices]
+    scaled = [
+        _scaled(v, config, f"{cat.name}/{name}")
+        for v, name in zip(cat.vertices, cat.names, strict=True)
+    ]
     faces = [np.asarray(f, dtype=np.int64) for f in cat.faces]
     seg = segment_category(
         list(zip(scaled, faces, strict=True)),
@@ -551,8 +590,13 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         "# segxfer experiment (CASE 2017, Section VII protocol)",
         "",
         f"{meta.get('date', '')} · seed {config.seed} · {config.sources} source meshes per category, "
-        f"{config.grasps} grasps each · meshes scaled to a {config.longest_extent} m longest extent · "
-        f"gripper max opening {config.gripper.max_opening} m · R: {config.robustness.n_samples} samples, "
+        f"{config.grasps} grasps each · "
+        + (
+            f"meshes scaled to a {config.longest_extent} m longest extent · "
+            if config.scale is None
+            else f"meshes at {config.scale:g} m per file unit · "
+        )
+        + f"gripper max opening {config.gripper.max_opening} m · R: {config.robustness.n_samples} samples, "
         f"friction mean {config.robustness.friction_mean} (sd {config.robustness.friction_sigma}) · "
         f"{meta.get('seconds', 0):.0f} s",
         "",

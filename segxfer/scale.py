@@ -154,17 +154,26 @@ class MeshSize:
             return self.units
         return self.source or "m"
 
-    def factor(self, vertices: np.ndarray) -> float:
-        """Metres per file unit for a mesh with ``vertices (n, 3) float64`` (file units;
-        read only with ``physical_size``)."""
+    @property
+    def fixed_factor(self) -> float | None:
+        """Metres per file unit when it does not depend on the mesh (``scale``, ``units``
+        or nothing set); None with ``physical_size``."""
         if self.physical_size is not None:
-            extent = float(oriented_extents(vertices)[0])
-            if extent <= 0:
-                raise ParameterError("vertices span no length: cannot be scaled")
-            return self.physical_size / extent
+            return None
         if self.units is not None:
             return UNITS[self.units]
         return 1.0 if self.scale is None else self.scale
+
+    def factor(self, vertices: np.ndarray) -> float:
+        """Metres per file unit for a mesh with ``vertices (n, 3) float64`` (file units;
+        read only with ``physical_size``)."""
+        fixed = self.fixed_factor
+        if fixed is not None:
+            return fixed
+        extent = float(oriented_extents(vertices)[0])
+        if extent <= 0:
+            raise ParameterError("vertices span no length: cannot be scaled")
+        return self.physical_size / extent
 
     def describe(self, factor: float) -> str:
         """``factor`` (metres per file unit) and where it came from, for messages."""

@@ -154,3 +154,57 @@ def test_transfer_moves_handle_grasps_onto_the_other_handles(mug_files, tmp_path
         app, ["transfer", str(segs), str(bad), "--out", str(tmp_path / "x.json")]
     )
     assert result.exit_code == 1 and "nope" in result.output
+
+
+def test_transfer_takes_the_services_size_options(tmp_path):
+    """Mugs in millimetres: --units mm puts them (and the grasps, in metres) at their
+    size; taken as metres they are over 1 m and the command says so; two size options
+    at once are refused naming them."""
+    folder = tmp_path / "mm"
+    folder.mkdir()
+    shapes = make_category("mug", 2, seed=3, target_faces=1500)
+    for shape in shapes:
+        tm = shape.to_trimesh()
+        tm.vertices = tm.vertices * 1000.0
+        tm.export(folder / f"{shape.name}.off")
+    segs = tmp_path / "segs"
+    assert runner.invoke(app, ["segment", str(folder), "--out", str(segs)]).exit_code == 0
+    tm = shapes[0].to_trimesh()  # metres
+    faces = np.nonzero(shapes[0].labels == 1)[0][::25][:3]
+    grasps = [
+        {
+            "mesh": shapes[0].name,
+            "center": (tm.triangles_center[f] - 0.003 * tm.face_normals[f]).tolist(),
+            "axis": (-tm.face_normals[f]).tolist(),
+        }
+        for f in faces
+    ]
+    grasps_file = tmp_path / "grasps.json"
+    grasps_file.write_text(json.dumps({"grasps": grasps}))
+    out = tmp_path / "xfer.json"
+    args = ["transfer", str(segs), str(grasps_file), "--out", str(out)]
+    result = runner.invoke(app, [*args, "--units", "mm"])
+    assert result.exit_code == 0, result.output
+    assert "warning" not in result.output
+    body = json.loads(out.read_text())
+    assert body["units"] == "m" and set(body["scale"].values()) == {0.001}
+    ok = [r for r in body["transfers"] if r["ok"]]
+    assert ok and all(0 < r["grasp"]["width"] <= 0.085 for r in ok)
+    assert all(np.abs(r["grasp"]["center"]).max() < 0.2 for r in ok)  # metres
+
+    as_metres = runner.invoke(app, args)  # the mm file taken as metres: a 120 m mug
+    assert "warning" in as_metres.output and "over 1 m" in as_metres.output
+    both = runner.invoke(app, [*args, "--units", "mm", "--scale", "0.001"])
+    assert both.exit_code == 1 and "--units: give one of physical-size, scale and units" in (
+        both.output
+    )
+    bad = runner.invoke(app, [*args, "--units", "ft"])
+    assert bad.exit_code == 1 and "--units must be one of mm, cm, m, in" in bad.output
+
+
+def test_experiment_size_options_are_exclusive(tmp_path):
+    args = ["experiment", "--synthetic", "mug", "--out", str(tmp_path / "e")]
+    result = runner.invoke(app, [*args, "--physical-size", "0.1", "--units", "mm"])
+    assert result.exit_code == 1 and "give one of physical-size, scale and units" in result.output
+    result = runner.invoke(app, [*args, "--units", "yd"])
+    assert result.exit_code == 1 and "--units must be one of" in result.output

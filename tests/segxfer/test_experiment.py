@@ -216,3 +216,21 @@ def test_parallel_alignments_give_the_serial_records(run, tmp_path):
     assert [tuple(r[k] for k in keys) for r in parallel] == [
         tuple(r[k] for k in keys) for r in serial
     ]
+
+
+def test_a_fixed_scale_replaces_the_longest_extent(caplog):
+    from segxfer.experiment import _scaled
+
+    with pytest.raises(ParameterError, match="one of longest_extent and scale"):
+        ExperimentConfig(scale=0.001)  # longest_extent is 0.15 by default
+    with pytest.raises(ParameterError, match="scale must be a positive"):
+        ExperimentConfig(longest_extent=None, scale=-1.0)
+    config = ExperimentConfig(longest_extent=None, scale=0.001)
+    assert config.as_dict()["scale"] == 0.001
+    assert "scale" not in ExperimentConfig().as_dict()  # old runs keep their fingerprint
+    box = np.array([[0, 0, 0], [120, 0, 0], [0, 80, 0], [0, 0, 90]], dtype=np.float64)
+    scaled = _scaled(box, config, "mugs/a")
+    np.testing.assert_allclose(np.ptp(scaled, axis=0), [0.12, 0.08, 0.09])
+    assert not caplog.records
+    _scaled(box * 100, config, "mugs/b")  # 12 m
+    assert "mugs/b" in caplog.text and "over 1 m" in caplog.text
