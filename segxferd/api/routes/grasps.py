@@ -169,7 +169,18 @@ def _page(session: Session, with_labels: bool, **kwargs: Any) -> tuple[Response,
 LabelQ = Annotated[
     str | None, Query(description="only grasps carrying this label", examples=["pour"])
 ]
-MinRQ = Annotated[float | None, Query(ge=0.0, le=1.0, description="robustness at least this")]
+MinRQ = Annotated[
+    float | None,
+    Query(
+        ge=0.0,
+        le=1.0,
+        description="robustness at least this (excludes grasps not evaluated yet). R is the "
+        "estimated probability of force closure under pose and friction noise, from "
+        "n_samples (default 50) samples, standard error sqrt(R (1 - R) / n_samples). Under "
+        "the default model 0.3 keeps the best 38 % of sampled grasps on PSB cups and 0.5 "
+        "only 6.8 % (BENCHMARKS.md): rank by R, filter at about 0.3",
+    ),
+]
 MinCQ = Annotated[
     float | None,
     Query(
