@@ -92,9 +92,8 @@ def physical_scale(
 
 
 def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
-        raise ParameterError(f"{name} must be a positive number of metres, got {value!r}")
-    if not value > 0:
+    real = not isinstance(value, bool) and isinstance(value, Real)
+    if not (real and math.isfinite(value) and value > 0):
         raise ParameterError(f"{name} must be a positive number of metres, got {value!r}")
     return float(value)
 
