@@ -75,11 +75,10 @@ def _mesh_size(physical_size: float | None, scale: float | None, units: str | No
 
 def _size_warnings(meshes: dict[str, Mesh], factors: dict[str, float], size) -> None:
     """Print, for each mesh, the warning of :func:`segxfer.scale.size_warning`."""
-    from segxfer.scale import oriented_extents, size_warning
+    from segxfer.scale import longest_side, size_warning
 
     for name, mesh in meshes.items():
-        longest = float(oriented_extents(mesh.vertices)[0])
-        warning = size_warning(longest, size.describe(factors[name]))
+        warning = size_warning(longest_side(mesh.vertices), size.describe(factors[name]))
         if warning is not None:
             err.print(f"[yellow]warning:[/] {name}: {warning}", highlight=False, soft_wrap=True)
 

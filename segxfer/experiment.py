@@ -58,7 +58,7 @@ from segxfer.sampling import SamplerParams, sample_antipodal_grasps
 from segxfer.scale import (
     DEFAULT_LONGEST_EXTENT,
     MeshSize,
-    oriented_extents,
+    longest_side,
     physical_scale,
     size_warning,
 )
@@ -118,7 +118,7 @@ class ExperimentConfig:
     scale : float or None
         Not the paper's protocol: metres per file unit, the same for every mesh
         (``--units``/``--scale``), instead of ``longest_extent``; a mesh whose scaled
-        longest extent is over 1 m or under 1 cm is logged as a warning
+        longest bounding-box side is over 1 m or under 1 cm is logged as a warning
         (:func:`segxfer.scale.size_warning`).
     jobs : int
         Processes for the segmentation and for the alignments the transfers
@@ -222,7 +222,7 @@ def _scaled(vertices: np.ndarray, config: ExperimentConfig, name: str) -> np.nda
         return physical_scale(vertices, config.longest_extent)[0]
     v = np.asarray(vertices, dtype=np.float64)
     scaled = (v - 0.5 * (v.min(axis=0) + v.max(axis=0))) * config.scale
-    warning = size_warning(float(oriented_extents(scaled)[0]), f"scale {config.scale:g}")
+    warning = size_warning(longest_side(scaled), f"scale {config.scale:g}")
     if warning is not None:
         log.warning("%s: %s", name, warning)
     return scaled

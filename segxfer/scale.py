@@ -10,9 +10,9 @@ A mesh file's coordinates have no unit. :class:`MeshSize` is how they become met
 the one rule of the library's command line and of the service: at most one of
 ``physical_size`` (the longest oriented extent becomes that many metres), ``scale``
 (metres per file unit) or ``units`` (``"mm"``, ``"cm"``, ``"m"``, ``"in"``); none
-takes the file as metres. :func:`size_warning` flags a scaled object longer than
-:data:`MAX_PLAUSIBLE_EXTENT` or shorter than :data:`MIN_PLAUSIBLE_EXTENT`, the sign of
-a file in other units than declared.
+takes the file as metres. :func:`size_warning` flags a scaled object whose longest
+bounding-box side (:func:`longest_side`) is over :data:`MAX_PLAUSIBLE_EXTENT` or under
+:data:`MIN_PLAUSIBLE_EXTENT`, the sign of a file in other units than declared.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ __all__ = [
     "MIN_PLAUSIBLE_EXTENT",
     "UNITS",
     "MeshSize",
+    "longest_side",
     "oriented_extents",
     "physical_scale",
     "size_warning",
@@ -185,9 +186,18 @@ class MeshSize:
         return f"scale {factor:g}: the file taken as metres"
 
 
+def longest_side(vertices: np.ndarray) -> float:
+    """The longest side of the axis-aligned bounding box of ``vertices (n, 3) float64``:
+    what :func:`size_warning` judges (cheap enough for a request, unlike the oriented
+    box; within a factor sqrt(3) of the oriented box's longest extent)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    return float(np.ptp(v, axis=0).max()) if len(v) else 0.0
+
+
 def size_warning(longest: float, describe: str) -> str | None:
-    """A warning when a mesh's scaled longest extent ``longest`` (metres) is above
-    :data:`MAX_PLAUSIBLE_EXTENT` or below :data:`MIN_PLAUSIBLE_EXTENT`, else None.
+    """A warning when a mesh's scaled longest bounding-box side ``longest`` (metres,
+    :func:`longest_side`) is above :data:`MAX_PLAUSIBLE_EXTENT` or below
+    :data:`MIN_PLAUSIBLE_EXTENT`, else None.
 
     ``describe`` says where the scale came from (:meth:`MeshSize.describe`).
     """
@@ -199,6 +209,6 @@ def size_warning(longest: float, describe: str) -> str | None:
         else f"under {MIN_PLAUSIBLE_EXTENT * 100:g} cm"
     )
     return (
-        f"longest extent {longest:.3g} m ({describe}), {side}: "
+        f"longest side {longest:.3g} m ({describe}), {side}: "
         "if the file is not in metres, set physical_size, scale or units"
     )

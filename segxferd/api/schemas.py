@@ -115,7 +115,7 @@ class UploadedMesh(MeshOut):
     created: bool = Field(description="false when the same file was already in the category")
     warnings: list[str] = Field(
         default_factory=list,
-        description="e.g. the mesh's scaled longest extent is over 1 m or under 1 cm "
+        description="e.g. the longest side of the mesh's scaled bounding box is over 1 m or under 1 cm "
         "(a file in other units than declared: set physical_size, scale or units)",
     )
 

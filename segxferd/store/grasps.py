@@ -39,7 +39,7 @@ from sqlalchemy.orm import Session
 
 from segxfer.grasp import AXIS_ATOL, Contact, GraspError, GripperSpec
 from segxfer.grasp import Grasp as LibraryGrasp
-from segxfer.scale import UNITS, oriented_extents
+from segxfer.scale import UNITS, longest_side
 from segxferd.errors import GraspInputError
 from segxferd.store.models import Grasp, GraspKind, Mesh, Segment, Segmentation, Transfer
 from segxferd.store.params import category_params
@@ -101,7 +101,7 @@ class _Surface:
     def size_note(self) -> str:
         """The mesh's scaled size and where its scale came from, for a too-wide grasp:
         the 422 a file in the wrong units gives should say so."""
-        longest = float(oriented_extents(self.vertices)[0])
+        longest = longest_side(self.vertices)
         if self.units == "m" and self.scale == 1.0:
             source = ": the file taken as metres; set the category's physical_size or units"
         elif self.units in UNITS:
@@ -263,7 +263,7 @@ def grasp_from_spec(
         Closes center/axis grasps; every grasp's width must fit its opening range.
     scale, units : float, str
         The mesh's ``scale`` and ``units``: a grasp too wide for the gripper is refused
-        naming the mesh's scaled longest extent and where its scale came from.
+        naming the longest side of the mesh's scaled bounding box and where its scale came from.
 
     Returns
     -------

@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session, undefer
 
 from segxfer.errors import ParameterError
 from segxfer.io import load_mesh
-from segxfer.scale import MeshSize, oriented_extents, size_warning
+from segxfer.scale import MeshSize, longest_side, size_warning
 from segxfer.selection import CategoryReference
 from segxferd.errors import (
     CategoryNotFoundError,
@@ -48,7 +48,6 @@ __all__ = [
     "mesh_scale",
     "mesh_size_warning",
     "mesh_size_warnings",
-    "scaled_longest_extent",
     "upload_size",
 ]
 
@@ -99,25 +98,18 @@ def upload_size(category: Category, fields: Mapping[str, Any] | None) -> MeshSiz
     )
 
 
-def scaled_longest_extent(vertices: np.ndarray, scale: float) -> float:
-    """Metres of the longest oriented-bounding-box extent of ``vertices (n, 3)
-    float64`` (file units) at ``scale`` metres per unit."""
-    return float(oriented_extents(np.asarray(vertices, dtype=np.float64))[0]) * float(scale)
-
-
 def mesh_size_warning(mesh: Mesh, size: MeshSize | None = None) -> str | None:
-    """The warning of :func:`segxfer.scale.size_warning` for a stored mesh (its scaled
-    longest extent over 1 m or under 1 cm), naming the mesh; None when plausible.
+    """The warning of :func:`segxfer.scale.size_warning` for a stored mesh (the longest
+    side of its bounding box, times its scale, over 1 m or under 1 cm), naming the
+    mesh; None when plausible. Reads only the stored ``bbox_min``/``bbox_max``.
 
     ``size``: the rule it was stored with, to say where the scale came from (default:
-    read from ``mesh.units``). Reads ``mesh.vertices``.
+    read from ``mesh.units``).
     """
     if size is None:
         size = _size_of_units(mesh.units, mesh.scale)
-    if size.physical_size is not None:
-        longest = size.physical_size
-    else:
-        longest = scaled_longest_extent(mesh.vertices, mesh.scale)
+    box = np.stack([np.asarray(mesh.bbox_min, float), np.asarray(mesh.bbox_max, float)])
+    longest = longest_side(box) * float(mesh.scale)
     warning = size_warning(longest, size.describe(float(mesh.scale)))
     return None if warning is None else f"mesh {mesh.id} ({mesh.name}): {warning}"
 
@@ -138,10 +130,8 @@ def _size_of_units(units: str, scale: float) -> MeshSize:
     """The size rule a stored mesh's ``units`` records (``mesh.units``)."""
     if units in ("mm", "cm", "in"):
         return MeshSize(units=units)
-    if units == "scale":
+    if units in ("scale", "physical_size"):  # a physical_size is not stored: say the scale
         return MeshSize(scale=float(scale))
-    if units == "physical_size":
-        return MeshSize(scale=float(scale))  # the size itself is not stored: say the scale
     return MeshSize() if float(scale) == 1.0 else MeshSize(scale=float(scale))
 
 

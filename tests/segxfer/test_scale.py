@@ -61,13 +61,15 @@ def test_mesh_size_refuses_bad_settings(kwargs, match):
 
 
 def test_size_warning_flags_implausible_objects():
-    from segxfer.scale import MeshSize, size_warning
+    from segxfer.scale import MeshSize, longest_side, size_warning
 
+    box = trimesh.creation.box((1.66, 0.5, 0.3)).vertices + 7.0
+    assert longest_side(box) == pytest.approx(1.66)
     assert size_warning(0.12, "scale 1") is None
     assert size_warning(1.0, "scale 1") is None and size_warning(0.01, "scale 1") is None
     big = size_warning(1.66, MeshSize().describe(1.0))
     assert big == (
-        "longest extent 1.66 m (scale 1: the file taken as metres), over 1 m: "
+        "longest side 1.66 m (scale 1: the file taken as metres), over 1 m: "
         "if the file is not in metres, set physical_size, scale or units"
     )
     small = size_warning(0.004, MeshSize(units="mm").describe(0.001))

@@ -35,6 +35,7 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.CursorError("cursor 'x' is not a cursor of this list"), 400, "invalid-cursor"),
     (errors.CategoryParamsError("seed", "must be >= 0"), 422, "invalid-params"),
     (errors.GraspInputError("axis", "not a unit vector", 2), 422, "invalid-grasp"),
+    (errors.UploadSizeError("units", "must be one of mm, cm, m, in"), 422, "invalid-upload-size"),
     (errors.LabelError("label name must not be empty"), 422, "invalid-label"),
     (errors.CategoryExistsError("mugs"), 409, "conflict"),
     (errors.NotSegmentedError(7), 409, "not-segmented"),

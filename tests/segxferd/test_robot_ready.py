@@ -209,7 +209,7 @@ def test_an_implausible_size_is_warned_in_the_upload_and_the_job(api: TestClient
     assert up.status_code == 202, up.text
     big, tiny, fine = up.json()["meshes"]
     assert len(big["warnings"]) == 1, big
-    assert "longest extent 1.66 m" in big["warnings"][0] and "over 1 m" in big["warnings"][0]
+    assert "longest side 1.66 m" in big["warnings"][0] and "over 1 m" in big["warnings"][0]
     assert "the file taken as metres" in big["warnings"][0]
     assert "physical_size, scale or units" in big["warnings"][0]
     assert "under 1 cm" in tiny["warnings"][0]
