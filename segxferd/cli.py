@@ -671,7 +671,12 @@ def grasps(
     mesh: Annotated[int, typer.Argument(help="Mesh id.")],
     label: Annotated[str | None, typer.Option(help="Only grasps carrying this label.")] = None,
     min_robustness: Annotated[
-        float | None, typer.Option("--min-robustness", help="Robustness at least this (0-1).")
+        float | None,
+        typer.Option(
+            "--min-robustness",
+            help="Robustness (estimated probability of force closure, 0-1) at least this; "
+            "about 0.3 under the default model (README, Robustness).",
+        ),
     ] = None,
     kind: Annotated[
         str | None, typer.Option(help="human, sampled, imported or transferred.")
