@@ -99,3 +99,16 @@ def test_docs_pages_load_their_assets_from_the_app(client, page) -> None:
     for url in assets:
         r = client.get(url)
         assert r.status_code == 200 and len(r.content) > 10_000, url
+
+
+def test_the_grasp_example_is_one_grasp() -> None:
+    # Points, pose and width of the documented grasp agree with the pose convention.
+    import numpy as np
+
+    from segxfer.grasp import contact_points, grasp_poses
+    from segxferd.api import schemas
+
+    g = EXAMPLES[schemas.GraspOut]
+    c, a, w = np.array([g["center"]]), np.array([g["axis"]]), np.array([g["width"]])
+    np.testing.assert_allclose(grasp_poses(c, a)[0], g["pose"], atol=1e-12)
+    np.testing.assert_allclose(contact_points(c, a, w)[0], [x["point"] for x in g["contacts"]])
