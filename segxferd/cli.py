@@ -870,5 +870,35 @@ def cancel(
         typer.echo(f"job {state.id} ({state.kind}) {state.status}")
 
 
+@app.command()
+def view(
+    category: Annotated[str, typer.Argument(help="Category name or id.")],
+    url: UrlOpt = None,
+    host: Annotated[str, typer.Option(help="Interface the viewer listens on.")] = "127.0.0.1",
+    port: Annotated[
+        int, typer.Option(help="The viewer's port (the next free one when it is taken).")
+    ] = 8080,
+    log_level: Annotated[str, typer.Option(help="Log level of the viewer's messages.")] = "info",
+) -> None:
+    """Open an interactive 3D view of a category in the browser, until Ctrl-C.
+
+    Faces coloured by cluster, segment boundaries, grippers coloured by robustness;
+    filters; click a gripper for its record and provenance. Reads everything from the
+    service at --url; needs the viewer extra (pip install 'segxfer[viewer]').
+    """
+    try:
+        from segxferd.viewer import Viewer
+    except ModuleNotFoundError as exc:
+        if exc.name != "viser":
+            raise
+        raise _fail("the viewer needs viser: pip install 'segxfer[viewer]'") from exc
+    _log_to_stderr(log_level)
+    with _client(url) as client:
+        found = _resolve_category(client, category, create=False, params=None)
+        viewer = Viewer(client, found.id, host=host, port=port)
+        _note(f"segxfer: category {found.name!r} at {viewer.url} (Ctrl-C stops)")
+        viewer.serve_forever()
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

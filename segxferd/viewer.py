@@ -369,6 +369,8 @@ class Viewer:
         self.server = viser.ViserServer(host=host, port=port, label="segxfer", verbose=False)
         self.host = host
         self.server.scene.set_up_direction("+z")
+        # no share button: it would tunnel the view through viser's public relay
+        self.server.gui.configure_theme(show_share_button=False)
         self._build_scene()
         self._build_gui()
         self._frame_all()

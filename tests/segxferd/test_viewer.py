@@ -6,11 +6,14 @@ on a selection, a filter and a jump to the source.
 
 from __future__ import annotations
 
+import httpx
 import numpy as np
 import pytest
 import trimesh
+from typer.testing import CliRunner
 
 from segxfer.grasp import grasp_poses
+from segxferd import cli
 from segxferd.api.schemas import TransferOut
 
 viewer = pytest.importorskip("segxferd.viewer", reason="viser is not installed")
@@ -134,8 +137,7 @@ def test_select_filter_and_jump(demo_api, view):
     view._min_r.value = 0.3
     shown = view.apply_filters()
     expected = {
-        g.id
-        for g in api.iter_grasps(category_id=category_id, kind="sampled", min_robustness=0.3)
+        g.id for g in api.iter_grasps(category_id=category_id, kind="sampled", min_robustness=0.3)
     }
     assert shown == expected and shown
     assert all(view._handles[g].visible == (g in shown) for g in view.data.grasps)
@@ -143,3 +145,19 @@ def test_select_filter_and_jump(demo_api, view):
     view._kind.value = viewer.ANY
     view._min_r.value = 0.0
     assert view.apply_filters() == set(view.data.grasps)
+
+
+def test_the_api_root_page_says_how_to_open_the_viewer(demo_api):
+    api, _ = demo_api
+    page = httpx.get(api.base_url + "/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert f"segxfer view CATEGORY --url {api.base_url}" in page.text
+    assert 'href="docs"' in page.text
+    assert httpx.get(api.base_url + "/docs").status_code == 200
+
+
+def test_segxfer_view_refuses_an_unknown_category(demo_api):
+    api, _ = demo_api
+    result = CliRunner().invoke(cli.app, ["view", "no-such-category", "--url", api.base_url])
+    assert result.exit_code == 1
+    assert "no category 'no-such-category'" in result.output
