@@ -61,8 +61,8 @@ log = logging.getLogger(__name__)
 #: Most meshes and grasps one view loads (the rest are left out, and the view says so).
 MAX_MESHES = 64
 MAX_GRASPS = 2000
-#: Most failure reasons listed above one mesh.
-MAX_FAILURE_LINES = 8
+#: Most failure reasons listed above one mesh (the GUI's panel lists them all).
+MAX_FAILURE_LINES = 4
 
 #: The "no filter" entry of the label and kind dropdowns.
 ANY = "(any)"
@@ -406,7 +406,7 @@ class Viewer:
             failures = self.data.failures.get(view.mesh.id, [])
             text = f"{view.mesh.name} (mesh {view.mesh.id})"
             if failures:
-                text += "\nno grasp from:\n" + describe_failures(failures)
+                text += "\nfailed transfers onto it:\n" + describe_failures(failures)
             scene.add_label(
                 f"{root}/name", text, position=(centre[0], centre[1], top[2] * 1.15 + 0.01)
             )

@@ -6,6 +6,9 @@ on a selection, a filter and a jump to the source.
 
 from __future__ import annotations
 
+import ast
+from pathlib import Path
+
 import httpx
 import numpy as np
 import pytest
@@ -161,3 +164,17 @@ def test_segxfer_view_refuses_an_unknown_category(demo_api):
     result = CliRunner().invoke(cli.app, ["view", "no-such-category", "--url", api.base_url])
     assert result.exit_code == 1
     assert "no category 'no-such-category'" in result.output
+
+
+def test_the_viewer_reads_only_through_the_api():
+    # a client, not a second data path: no store, workers, API app or database driver
+    tree = ast.parse(Path(viewer.__file__).read_text())
+    imported = {
+        n.module if isinstance(n, ast.ImportFrom) else a.name
+        for n in ast.walk(tree)
+        if isinstance(n, (ast.Import, ast.ImportFrom))
+        for a in (n.names if isinstance(n, ast.Import) else [n])
+    }
+    service = {m for m in imported if m and m.startswith("segxferd")}
+    assert service == {"segxferd.client", "segxferd.api.schemas"}
+    assert not {m for m in imported if m and m.split(".")[0] in {"sqlalchemy", "fastapi"}}
