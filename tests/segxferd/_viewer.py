@@ -3,7 +3,8 @@ in-process worker) on a SQLite file, with the demo category processed.
 
 ``demo_api`` (module scope) yields a :class:`~segxferd.client.Client` of it and the
 demo category's id once its jobs are done; the viewer reads it over HTTP like any
-client. ``viewer_port`` is a free port for the viewer's own server.
+client. ``demo_viewer`` (module scope) is a :class:`~segxferd.viewer.Viewer` of it on a
+free port, stopped afterwards (skipped when viser is not installed).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from segxferd.demo import DEMO_CATEGORY
 from segxferd.service import create_service
 from segxferd.settings import Settings
 
-__all__ = ["demo_api", "viewer_port"]
+__all__ = ["demo_api", "demo_viewer"]
 
 #: Seconds the demo may take to be processed on a loaded machine.
 READY_TIMEOUT = 300
@@ -31,11 +32,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def viewer_port() -> int:
-    return _free_port()
 
 
 @pytest.fixture(scope="module")
@@ -73,3 +69,14 @@ def demo_api(tmp_path_factory) -> Iterator[tuple[Client, int]]:
         api.close()
         server.should_exit = True
         thread.join(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def demo_viewer(demo_api):
+    viewer = pytest.importorskip("segxferd.viewer", reason="viser is not installed")
+    api, category_id = demo_api
+    view = viewer.Viewer(api, category_id, port=_free_port())
+    try:
+        yield view
+    finally:
+        view.stop()

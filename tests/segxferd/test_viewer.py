@@ -99,13 +99,8 @@ def test_failures_are_described_with_their_reason():
 
 
 @pytest.fixture(scope="module")
-def view(demo_api, viewer_port):
-    api, category_id = demo_api
-    v = viewer.Viewer(api, category_id, port=viewer_port)
-    try:
-        yield v
-    finally:
-        v.stop()
+def view(demo_viewer):
+    return demo_viewer
 
 
 def test_the_view_holds_the_category_as_the_api_has_it(demo_api, view):

@@ -68,13 +68,8 @@ def _wait(what: str, fn, timeout: float = 60.0, poll: float = 0.2):
 
 
 @pytest.fixture(scope="module")
-def viewer(demo_api, viewer_port):
-    api, category_id = demo_api
-    view = viewer_module.Viewer(api, category_id, port=viewer_port)
-    try:
-        yield view
-    finally:
-        view.stop()
+def viewer(demo_viewer):
+    return demo_viewer
 
 
 @pytest.fixture(scope="module")
