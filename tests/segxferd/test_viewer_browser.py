@@ -130,3 +130,34 @@ def test_clicking_a_gripper_shows_its_provenance(viewer, page):
     page.get_by_role("button", name="Jump to source").click()
     _wait("the source highlighted", lambda: viewer._source == source, timeout=30)
     assert tuple(viewer._handles[source].color) == viewer_module.SOURCE
+
+
+@pytest.mark.parametrize(
+    ("path", "rendered"), [("/docs", ".opblock"), ("/redoc", "[data-section-id]")]
+)
+def test_the_api_docs_render_with_no_network(viewer, page, path, rendered):
+    # Swagger UI and ReDoc come from the service itself (fastapi-offline): with every
+    # request to another host refused, the pages still render every operation. The
+    # one outside request is ReDoc's footer logo (an image on its CDN, compiled into
+    # its bundle): offline only that picture is missing.
+    base = str(viewer.api.base_url).rstrip("/")
+    outside: list[str] = []
+
+    def only_the_service(route):
+        if route.request.url.startswith(base):
+            route.continue_()
+        else:
+            outside.append((route.request.resource_type, route.request.url))
+            route.abort()
+
+    context = page.context.browser.new_context()
+    docs = context.new_page()
+    try:
+        docs.route("**/*", only_the_service)
+        docs.goto(base + path, wait_until="domcontentloaded", timeout=60_000)
+        docs.wait_for_selector(rendered, timeout=60_000)
+        n = docs.locator(rendered).count()
+        assert n >= 20, f"{path}: {n} operations rendered"
+        assert [url for kind, url in outside if kind != "image"] == [], outside
+    finally:
+        context.close()
