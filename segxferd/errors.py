@@ -30,8 +30,10 @@ __all__ = [
     "CursorError",
     "DatabaseNotReadyError",
     "EmptyUploadError",
+    "ExportTooLargeError",
     "GraspInputError",
     "GraspNotFoundError",
+    "ImportFormatError",
     "Invalid",
     "InvalidArchiveError",
     "InvalidMeshError",
@@ -324,6 +326,32 @@ class TooManyFacesError(Invalid, status=413, slug="too-many-faces"):
 
 class UnsupportedFileTypeError(Invalid, status=415, slug="unsupported-file-type"):
     """A file that is neither a supported mesh format nor a zip."""
+
+
+# --------------------------------------------------------------------------- exports
+
+
+class ExportTooLargeError(Invalid, status=413, slug="export-too-large"):
+    """A category with more grasps than one export may hold (``SEGXFER_MAX_EXPORT_GRASPS``)."""
+
+    def __init__(self, category_id: int, n_grasps: int, limit: int) -> None:
+        self.category_id = category_id
+        super().__init__(
+            f"category {category_id} has {n_grasps} grasps; an export holds at most {limit} "
+            "(SEGXFER_MAX_EXPORT_GRASPS)",
+            n_grasps=n_grasps,
+            limit=limit,
+        )
+
+
+class ImportFormatError(Invalid, slug="invalid-import"):
+    """An import file that cannot be imported; ``field`` names where (``"line 3.kind"``,
+    ``"grasps/transforms"``), ``reason`` what is wrong."""
+
+    def __init__(self, field: str, reason: str) -> None:
+        self.field = field
+        self.reason = reason
+        super().__init__(f"{field}: {reason}", field=field, reason=reason)
 
 
 # --------------------------------------------------------------------------- 503

@@ -27,7 +27,9 @@ class Settings(StoreSettings):
         (per mesh), ``SEGXFER_MAX_FILES`` (per upload), ``SEGXFER_PAGE_LIMIT`` (largest
         ``limit`` of a paged list), ``SEGXFER_THREADS`` (threads running requests' database
     work; more only contend for the GIL, the database pool is sized to match),
-    ``SEGXFER_POOL_PRE_PING`` (test each pooled connection before use: survives a
+    ``SEGXFER_MAX_EXPORT_GRASPS`` (most grasps of one category export; a larger
+    category is answered 413), ``SEGXFER_MAX_IMPORT_GRASPS`` (most grasps one import
+    file may add), ``SEGXFER_POOL_PRE_PING`` (test each pooled connection before use: survives a
     database restart without one failed request per stale connection, at one more
     round trip per request — about a fifth of a grasp query on Postgres; off by
     default, a dropped connection is replaced when it fails).
@@ -41,6 +43,8 @@ class Settings(StoreSettings):
     max_file_bytes: int = Field(default=64 * 1024 * 1024, gt=0)
     max_faces: int = Field(default=200_000, gt=0)
     max_files: int = Field(default=200, gt=0)
+    max_export_grasps: int = Field(default=200_000, gt=0)
+    max_import_grasps: int = Field(default=50_000, gt=0)
     page_limit: int = Field(default=500, gt=0)
     threads: int = Field(default=2, gt=0)
     pool_pre_ping: bool = False
