@@ -1,0 +1,392 @@
+"""Exports (JSON Lines, ACRONYM HDF5, GLB, GraspNet rows) and imports (JSON Lines,
+ACRONYM) of a processed category.
+
+One category is built once per module on a SQLite file: three synthetic mugs segmented
+by the real ``segment_category`` job, a labelled handle grasp propagated by the real
+``propagate_grasps`` job (so there are transferred grasps with provenance and label
+copies), a second, unpropagated grasp and an affordance label on a cluster. The
+import tests re-create it in a fresh database on SQLite and on Postgres.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import trimesh
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxfer.datasets.synthetic import make_category
+from segxfer.grasp import POSE_CONVENTION, grasp_poses
+from segxfer.grasp import Grasp as LibraryGrasp
+from segxferd.errors import CategoryExistsError, ExportTooLargeError, ImportFormatError
+from segxferd.store.db import make_engine, make_sessionmaker, session_scope, upgrade
+from segxferd.store.exports import (
+    GRASPNET_HEIGHT,
+    MAX_GLYPHS,
+    CategoryExport,
+    ExportFormat,
+    glb_scene,
+    graspnet_rows,
+    iter_jsonl,
+    load_export,
+    write_export,
+)
+from segxferd.store.grasps import add_grasps
+from segxferd.store.imports import import_acronym, import_jsonl
+from segxferd.store.labels import add_cluster_label, add_grasp_label
+from segxferd.store.models import Cluster, GraspKind, Mesh, Segmentation
+from segxferd.store.repo import add_mesh, create_category, load_category_meshes
+from segxferd.workers import Worker, insert_job
+from segxferd.workers.handlers import make_handlers
+
+pytest_plugins = ["tests.segxferd._db"]
+
+SM = sessionmaker[Session]
+PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
+
+
+def _off(m) -> tuple[str, bytes]:
+    text = trimesh.Trimesh(m.vertices, m.faces, process=False).export(file_type="off")
+    return f"{m.name}.off", text.encode() if isinstance(text, str) else text
+
+
+def _run(factory: SM, kind: str, payload: dict) -> None:
+    with session_scope(factory) as s:
+        insert_job(s, kind, payload)
+    worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=[kind])
+    assert worker.run(max_jobs=1) == 1
+
+
+def _handle_spec(s: Session, mesh_id: int) -> dict:
+    """A center+axis line across the handle of a mug (the jaws squeeze its thickness)."""
+    mesh = s.get(Mesh, mesh_id)
+    seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one()
+    v = mesh.vertices * mesh.scale
+    centres = v[mesh.faces].mean(axis=1)
+    handle = max(range(len(seg.segments)), key=lambda j: centres[seg.labels == j, 0].mean())
+    pts = centres[seg.labels == handle]
+    x = pts[:, 0].max() - 0.002
+    z = pts[pts[:, 0] > x - 0.004, 2].mean()
+    return {"center": [float(x), 0.0, float(z)], "axis": [0.0, 1.0, 0.0]}
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> tuple[SM, int]:
+    """The processed category on a SQLite file: (session factory, category id)."""
+    path = tmp_path_factory.mktemp("export-source") / "source.db"
+    engine = make_engine(f"sqlite:///{path}")
+    upgrade(engine)
+    factory = make_sessionmaker(engine)
+    with session_scope(factory) as s:
+        cat = create_category(s, "mugs", PARAMS)
+        for name, data in map(_off, make_category("mug", 3, seed=0, target_faces=1500)):
+            add_mesh(s, cat, name, data, "off")
+        cat_id = cat.id
+    _run(factory, "segment_category", {"category_id": cat_id})
+    with session_scope(factory) as s:
+        first, second, _ = load_category_meshes(s, cat_id)
+        (handle,) = add_grasps(s, first, [_handle_spec(s, first.id)], GraspKind.HUMAN)
+        add_grasp_label(s, handle.id, "hand-over")
+        add_grasps(s, second, [_handle_spec(s, second.id)], GraspKind.SAMPLED)
+        cluster = s.scalars(select(Cluster).where(Cluster.category_id == cat_id)).first()
+        add_cluster_label(s, cluster.id, "contain")
+        handle_id = handle.id
+    _run(factory, "propagate_grasps", {"grasp_ids": [handle_id]})
+    yield factory, cat_id
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def snapshot(source) -> CategoryExport:
+    factory, cat_id = source
+    with factory() as s:
+        return load_export(s, cat_id, max_grasps=1000)
+
+
+def _zip(tmp_path: Path, export: CategoryExport, fmt: ExportFormat) -> zipfile.ZipFile:
+    path = tmp_path / f"export.{fmt.value}.zip"
+    write_export(export, fmt, path)
+    return zipfile.ZipFile(path)
+
+
+def test_the_snapshot_has_lineage_labels_and_provenance(snapshot: CategoryExport) -> None:
+    kinds = [g["kind"] for g in snapshot.grasps]
+    assert kinds.count("transferred") == 2 and kinds.count("human") == 1
+    for g in snapshot.grasps:
+        if g["kind"] == "transferred":
+            assert g["transfer"]["method"] == "segment" and g["transfer"]["reason"] is None
+            assert g["transfer"]["target_segment_index"] is not None
+            assert {lab["name"] for lab in g["labels"]} >= {"hand-over"}
+            assert 0 <= g["robustness"] <= 1 and 0 < g["confidence"] < 1
+        np.testing.assert_allclose(g["pose"], grasp_poses([g["center"]], [g["axis"]])[0])
+    assert snapshot.cluster_labels[0]["name"] == "contain"
+
+
+def test_export_over_the_bound_is_refused_naming_it(source) -> None:
+    factory, cat_id = source
+    with factory() as s, pytest.raises(ExportTooLargeError, match="SEGXFER_MAX_EXPORT_GRASPS"):
+        load_export(s, cat_id, max_grasps=2)
+
+
+def test_jsonl_states_units_and_convention_and_has_one_record_per_grasp(snapshot) -> None:
+    records = [json.loads(line) for line in iter_jsonl(snapshot)]
+    header = records[0]
+    assert header["record"] == "header" and header["units"] == "m"
+    assert header["pose_convention"] == POSE_CONVENTION
+    assert header["category"]["params"] == PARAMS
+    types = [r["record"] for r in records]
+    assert types.count("mesh") == 3 and types.count("grasp") == len(snapshot.grasps)
+    assert types.count("cluster_label") == 1
+
+
+def _lineage(grasps: list[dict], key) -> list[tuple]:
+    """Each grasp as comparable values, its parent and root as indices in the list."""
+    index = {key(g): i for i, g in enumerate(grasps)}
+    return [
+        (
+            g["kind"],
+            None if g["parent_id"] is None else index[g["parent_id"]],
+            None if g["root_id"] is None else index[g["root_id"]],
+            round(g["width"], 9),
+            g["robustness"],
+            g["confidence"],
+            sorted((lab["name"], lab["kind"], lab["direct"]) for lab in g["labels"]),
+        )
+        for g in grasps
+    ]
+
+
+def test_jsonl_round_trip_into_a_fresh_database(snapshot, factory: SM, tmp_path: Path) -> None:
+    lines = list(iter_jsonl(snapshot))
+    with session_scope(factory) as s:
+        result = import_jsonl(s, lines, max_grasps=1000, max_faces=20_000)
+        new_id = result.category.id
+        assert result.grasps == len(snapshot.grasps) and result.labels == 1
+        assert result.cluster_labels_skipped == 1 and result.transfers_merged == 0
+        assert [j.kind for j in result.jobs] == ["segment_category"]
+    with factory() as s:
+        again = load_export(s, new_id, max_grasps=1000)
+    assert again.category["name"] == "mugs" and again.category["params"] == PARAMS
+    assert [m.sha256 for m in again.meshes] == [m.sha256 for m in snapshot.meshes]
+    assert [m.scale for m in again.meshes] == [m.scale for m in snapshot.meshes]
+    # Same grasps (poses, contacts, kinds, robustness), same lineage, same task labels.
+    old_mesh = {m.id: k for k, m in enumerate(snapshot.meshes)}
+    new_mesh = {m.id: k for k, m in enumerate(again.meshes)}
+    assert [old_mesh[g["mesh_id"]] for g in snapshot.grasps] == [
+        new_mesh[g["mesh_id"]] for g in again.grasps
+    ]
+    np.testing.assert_allclose(
+        [g["pose"] for g in again.grasps], [g["pose"] for g in snapshot.grasps], atol=1e-12
+    )
+    for a, b in zip(again.grasps, snapshot.grasps, strict=True):
+        assert [c["face"] for c in a["contacts"]] == [c["face"] for c in b["contacts"]]
+    assert _lineage(again.grasps, lambda g: g["id"]) == _lineage(snapshot.grasps, lambda g: g["id"])
+    # The transfers that made them, with their provenance.
+    keys = ("method", "contacts", "lcp", "rms", "path", "fallback", "repaired")
+    made = [{k: g["transfer"][k] for k in keys} for g in snapshot.grasps if g["transfer"]]
+    assert made == [{k: g["transfer"][k] for k in keys} for g in again.grasps if g["transfer"]]
+    np.testing.assert_allclose(
+        [g["transfer"]["transform"] for g in again.grasps if g["transfer"]],
+        [g["transfer"]["transform"] for g in snapshot.grasps if g["transfer"]],
+    )
+    assert len(again.failed_transfers) == len(snapshot.failed_transfers)
+
+    # A second import under the same name is a conflict; under another name it works.
+    with pytest.raises(CategoryExistsError), session_scope(factory) as s:
+        import_jsonl(s, lines, max_grasps=1000, max_faces=20_000)
+    with session_scope(factory) as s:
+        assert import_jsonl(s, lines, name="mugs-2", max_grasps=1000, max_faces=20_000).grasps
+
+
+@pytest.mark.parametrize(
+    ("mutate", "field"),
+    [
+        (lambda r: r.pop(0), "line 1"),
+        (lambda r: r[0].update(units="mm"), "line 1.units"),
+        (lambda r: r[0].update(version=99), "line 1.format"),
+        (lambda r: r[1].update(data_base64="AAAA"), "line 2.data_base64"),
+        (lambda r: r[-1].update(contacts=[{"face": 10**6, "barycentric": [1, 0, 0]}] * 2), "face"),
+        (lambda r: r[-1].update(parent_id=987654), "parent_id"),
+    ],
+)
+def test_jsonl_import_refuses_bad_files_naming_the_field(
+    snapshot, factory: SM, mutate, field
+) -> None:
+    records = [json.loads(line) for line in iter_jsonl(snapshot)]
+    records = [r for r in records if r["record"] != "failed_transfer"]
+    mutate(records)
+    with pytest.raises(ImportFormatError) as info, session_scope(factory) as s:
+        import_jsonl(s, [json.dumps(r) for r in records], max_grasps=1000, max_faces=20_000)
+    assert field in info.value.field
+    with factory() as s:
+        assert s.scalars(select(Mesh)).first() is None  # rolled back whole
+
+
+def test_jsonl_import_bounds_the_grasps(snapshot, factory: SM) -> None:
+    with pytest.raises(ImportFormatError, match="MAX_IMPORT"), session_scope(factory) as s:
+        import_jsonl(s, list(iter_jsonl(snapshot)), max_grasps=2, max_faces=20_000)
+
+
+def test_acronym_h5_reads_back_with_h5py_and_acronym_keys(snapshot, tmp_path: Path) -> None:
+    z = _zip(tmp_path, snapshot, ExportFormat.ACRONYM)
+    manifest = json.loads(z.read("manifest.json"))
+    assert manifest["units"] == "m" and manifest["pose_convention"] == POSE_CONVENTION
+    first = snapshot.meshes[0]
+    entry = next(e for e in manifest["files"] if e["mesh_id"] == first.id)
+    # Only h5py and ACRONYM's documented keys (acronym_tools.load_mesh / load_grasps).
+    with h5py.File(io.BytesIO(z.read(entry["path"])), "r") as f:
+        transforms = np.array(f["grasps/transforms"])
+        robustness = np.array(f["grasps/qualities/segxfer/robustness"])
+        mesh_file = f["object/file"][()].decode()
+        scale = float(f["object/scale"][()])
+        assert f.attrs["units"] == "m" and f.attrs["pose_convention"] == POSE_CONVENTION
+        assert f["gripper/type"][()].decode() == snapshot.gripper.name
+    mine = [g for g in snapshot.grasps if g["mesh_id"] == first.id]
+    assert transforms.shape == (len(mine), 4, 4) and entry["n_grasps"] == len(mine)
+    np.testing.assert_allclose(transforms, [g["pose"] for g in mine])
+    np.testing.assert_array_equal(np.isnan(robustness), [g["robustness"] is None for g in mine])
+    # ACRONYM's loader: the file named by object/file, scaled by object/scale; the
+    # transforms' x axis closes the jaws on its surface at the stored contacts.
+    mesh = trimesh.load(io.BytesIO(z.read(mesh_file)), file_type="off").apply_scale(scale)
+    np.testing.assert_allclose(mesh.bounds, [first.vertices.min(0), first.vertices.max(0)])
+    for T, g in zip(transforms, mine, strict=True):
+        c1, c2 = (np.asarray(c["point"]) for c in g["contacts"])
+        np.testing.assert_allclose(T[:3, 3] + T[:3, 0] * g["width"] / 2, c2, atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3] - T[:3, 0] * g["width"] / 2, c1, atol=1e-12)
+
+
+def test_acronym_import_brings_grasps_in_as_imported(snapshot, factory: SM, tmp_path) -> None:
+    """Our own ACRONYM file (tcp_offset 0) and an ACRONYM-style one (panda frame: origin
+    0.1034 m behind the fingertips, a flex success flag) both close on the mesh."""
+    with session_scope(factory) as s:
+        import_jsonl(s, list(iter_jsonl(snapshot)), max_grasps=1000, max_faces=20_000)
+    z = _zip(tmp_path, snapshot, ExportFormat.ACRONYM)
+    entry = json.loads(z.read("manifest.json"))["files"][0]
+    data = z.read(entry["path"])
+    with factory() as s:
+        mesh_id = s.scalars(select(Mesh.id).order_by(Mesh.id)).first()
+    with session_scope(factory) as s:
+        out = import_acronym(s, mesh_id, data, max_grasps=100)
+        assert out.read == entry["n_grasps"] and out.tcp_offset == 0.0
+        assert len(out.grasps) == out.read and not out.skipped
+        assert {g.kind for g in out.grasps} == {GraspKind.IMPORTED}
+        source = [g for g in snapshot.grasps if g["mesh_id"] == snapshot.meshes[0].id]
+        np.testing.assert_allclose(
+            [g.width for g in out.grasps], [g["width"] for g in source], atol=1e-9
+        )
+
+    poses = np.array([g["pose"] for g in source])
+    panda = poses.copy()
+    panda[:, :3, 3] -= 0.1034 * poses[:, :3, 2]  # ACRONYM's origin: the hand's base
+    panda = np.concatenate([panda, panda[:1]])
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        f["grasps/transforms"] = panda
+        f["grasps/qualities/flex/object_in_gripper"] = np.r_[np.ones(len(source)), 0]
+        f["object/file"] = "meshes/Mug/x.obj"
+        f["object/scale"] = 1.0
+    with session_scope(factory) as s:
+        out = import_acronym(s, mesh_id, buf.getvalue(), max_grasps=100)
+        assert out.read == len(source) + 1 and out.unsuccessful == 1
+        np.testing.assert_allclose(
+            [g.center for g in out.grasps], [g["center"] for g in source], atol=1e-9
+        )
+    with pytest.raises(ImportFormatError, match="HDF5"), session_scope(factory) as s:
+        import_acronym(s, mesh_id, b"not hdf5", max_grasps=100)
+    with pytest.raises(ImportFormatError, match="MAX_IMPORT"), session_scope(factory) as s:
+        import_acronym(s, mesh_id, buf.getvalue(), max_grasps=1)
+
+
+def test_glb_opens_with_the_mesh_and_one_node_per_glyph(snapshot, tmp_path: Path) -> None:
+    z = _zip(tmp_path, snapshot, ExportFormat.GLB)
+    manifest = json.loads(z.read("manifest.json"))
+    assert manifest["max_glyphs"] == MAX_GLYPHS and manifest["units"] == "m"
+    for entry in manifest["files"]:
+        scene = trimesh.load(io.BytesIO(z.read(entry["path"])), file_type="glb", process=False)
+        assert isinstance(scene, trimesh.Scene)
+        assert len(scene.graph.nodes_geometry) == 1 + entry["n_glyphs"]
+        assert entry["n_glyphs"] == min(entry["n_grasps"], MAX_GLYPHS)
+        body = scene.geometry["mesh"]
+        assert len(body.faces) == len(snapshot.meshes[entry["object_id"]].faces)
+        # Faces are coloured by cluster: as many colours as clusters on the mesh.
+        clusters = snapshot.meshes[entry["object_id"]].face_cluster
+        colours = np.unique(body.visual.face_colors[:, :3], axis=0)
+        assert len(colours) == len(np.unique(clusters))
+        doc = json.loads(_gltf_json(z.read(entry["path"])))
+        extras = json.dumps(doc)
+        assert "pose_convention" in extras and '"units": "m"' in extras.replace('":"', '": "')
+
+
+def _gltf_json(glb: bytes) -> bytes:
+    """The JSON chunk of a GLB file (header 12 bytes, chunk length + type, then JSON)."""
+    length = int.from_bytes(glb[12:16], "little")
+    return glb[20 : 20 + length]
+
+
+def test_glb_caps_the_glyphs(snapshot) -> None:
+    mesh = snapshot.meshes[0]
+    idx = np.repeat(np.flatnonzero(snapshot.mesh_ids == mesh.id), 40)
+    scene = glb_scene(snapshot, mesh, idx)
+    assert len(scene.graph.nodes_geometry) <= 1 + MAX_GLYPHS
+
+
+def test_graspnet_rows_convert_the_frame_on_a_known_grasp() -> None:
+    """A grasp closing along world x, approached top-down (world -z): GraspNet's x is
+    the approach (-z), its y the closing axis (+x), z = x cross y (-y)."""
+    rows = graspnet_rows(
+        np.array([[0.1, 0.2, 0.3]]),
+        np.array([[1.0, 0, 0]]),
+        np.array([0.04]),
+        np.array([0.75]),
+        object_id=2,
+        finger_depth=0.02,
+    )
+    assert rows.shape == (1, 17)
+    score, width, height, depth = rows[0, :4]
+    assert (score, width, height, depth) == (0.75, 0.04, GRASPNET_HEIGHT, 0.01)
+    R = rows[0, 4:13].reshape(3, 3)
+    np.testing.assert_allclose(R[:, 0], [0, 0, -1], atol=1e-12)  # approach
+    np.testing.assert_allclose(R[:, 1], [1, 0, 0], atol=1e-12)  # closing
+    np.testing.assert_allclose(R[:, 2], [0, -1, 0], atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(rows[0, 13:16], [0.1, 0.2, 0.3])
+    assert rows[0, 16] == 2
+    # graspnetAPI's fingertips (t + depth * x) are segxfer's (center + finger_depth/2 * z).
+    np.testing.assert_allclose(rows[0, 13:16] + depth * R[:, 0], [0.1, 0.2, 0.29])
+    assert graspnet_rows(np.zeros((1, 3)), [[0, 1.0, 0]], [0.01], [np.nan], 0, 0.02)[0, 0] == -1
+
+
+def test_graspnet_npy_rows_match_the_grasps(snapshot, tmp_path: Path) -> None:
+    z = _zip(tmp_path, snapshot, ExportFormat.GRASPNET)
+    manifest = json.loads(z.read("manifest.json"))
+    assert manifest["units"] == "m" and len(manifest["columns"]) == 17
+    assert "graspnet_frame" in manifest and manifest["pose_convention"] == POSE_CONVENTION
+    by_id = {g["id"]: g for g in snapshot.grasps}
+    for entry in manifest["files"]:
+        rows = np.load(io.BytesIO(z.read(entry["path"])), allow_pickle=False)
+        assert rows.shape == (entry["n_grasps"], 17)
+        assert set(rows[:, 16]) <= {entry["object_id"]}
+        for row, gid in zip(rows, entry["grasp_ids"], strict=True):
+            g = by_id[gid]
+            np.testing.assert_allclose(row[13:16], g["center"])
+            np.testing.assert_allclose(row[4:13].reshape(3, 3)[:, 1], g["axis"], atol=1e-12)
+            assert row[1] == pytest.approx(g["width"])
+
+
+def test_library_pose_closes_back_on_the_mesh(snapshot) -> None:
+    """The exported pose is the one Grasp.from_pose reads: the jaws close on the same
+    contacts (what the ACRONYM import relies on)."""
+    mesh = snapshot.meshes[0]
+    body = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    for g in snapshot.grasps:
+        if g["mesh_id"] != mesh.id:
+            continue
+        back = LibraryGrasp.from_pose(body, np.asarray(g["pose"]), snapshot.gripper)
+        assert back.width == pytest.approx(g["width"], abs=1e-9)
