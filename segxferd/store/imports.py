@@ -176,13 +176,17 @@ def _parse(line_no: int, raw: bytes | str) -> tuple[str, Any] | None:
     if not isinstance(data, Mapping) or not isinstance(data.get("record"), str):
         raise ImportFormatError(f"line {line_no}", "must be an object with a 'record' name")
     kind = data["record"]
-    if kind == "cluster_label":
-        return kind, data
-    model = _MODELS.get(kind)
-    if model is None:
+    if kind != "cluster_label" and kind not in _MODELS:
         raise ImportFormatError(f"line {line_no}.record", f"unknown record type {kind!r}")
+    return kind, data
+
+
+def _validate(line_no: int, kind: str, data: Any) -> Any:
+    """A parsed record checked against its model (``cluster_label`` records as they are)."""
+    if kind == "cluster_label":
+        return data
     try:
-        return kind, model.model_validate(data)
+        return _MODELS[kind].model_validate(data)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
@@ -286,10 +290,11 @@ def import_jsonl(
         parsed = _parse(line_no, raw)
         if parsed is None:
             continue
-        kind, rec = parsed
+        kind, data = parsed
+        if header is None and kind != "header":
+            raise ImportFormatError(f"line {line_no}", "the first record must be the header")
+        rec = _validate(line_no, kind, data)
         if header is None:
-            if kind != "header":
-                raise ImportFormatError(f"line {line_no}", "the first record must be the header")
             header = rec
             if (header.format, header.version) != (JSONL_FORMAT, FORMAT_VERSION):
                 raise ImportFormatError(
