@@ -30,6 +30,7 @@ __all__ = [
     "CursorError",
     "DatabaseNotReadyError",
     "EmptyUploadError",
+    "ExportNotReadyError",
     "ExportTooLargeError",
     "GraspInputError",
     "GraspNotFoundError",
@@ -42,6 +43,7 @@ __all__ = [
     "LabelError",
     "LabelNotFoundError",
     "MeshNotFoundError",
+    "NotAnExportError",
     "NotFound",
     "NotSegmentedError",
     "PropagatedLabelError",
@@ -341,6 +343,25 @@ class ExportTooLargeError(Invalid, status=413, slug="export-too-large"):
             "(SEGXFER_MAX_EXPORT_GRASPS)",
             n_grasps=n_grasps,
             limit=limit,
+        )
+
+
+class NotAnExportError(NotFound, slug="not-an-export"):
+    """A job id that names no ``export_category`` job."""
+
+    def __init__(self, job_id: int, kind: str) -> None:
+        self.job_id = job_id
+        super().__init__(f"job {job_id} is a {kind} job, not an export_category job")
+
+
+class ExportNotReadyError(Conflict, slug="export-not-ready"):
+    """An export job that has not succeeded (yet): poll ``GET /v1/jobs/{id}``."""
+
+    def __init__(self, job_id: int, status: str) -> None:
+        self.job_id = job_id
+        super().__init__(
+            f"export job {job_id} is {status}; its file is served once it has succeeded",
+            job_status=status,
         )
 
 

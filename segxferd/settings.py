@@ -28,7 +28,8 @@ class Settings(StoreSettings):
         ``limit`` of a paged list), ``SEGXFER_THREADS`` (threads running requests' database
     work; more only contend for the GIL, the database pool is sized to match),
     ``SEGXFER_MAX_EXPORT_GRASPS`` (most grasps of one category export; a larger
-    category is answered 413), ``SEGXFER_MAX_IMPORT_GRASPS`` (most grasps one import
+    category is answered 413), ``SEGXFER_EXPORT_SYNC_GRASPS`` (a category with more
+    grasps is exported by an ``export_category`` job, answered 202), ``SEGXFER_MAX_IMPORT_GRASPS`` (most grasps one import
     file may add), ``SEGXFER_POOL_PRE_PING`` (test each pooled connection before use: survives a
     database restart without one failed request per stale connection, at one more
     round trip per request — about a fifth of a grasp query on Postgres; off by
@@ -44,6 +45,7 @@ class Settings(StoreSettings):
     max_faces: int = Field(default=200_000, gt=0)
     max_files: int = Field(default=200, gt=0)
     max_export_grasps: int = Field(default=200_000, gt=0)
+    export_sync_grasps: int = Field(default=20_000, gt=0)
     max_import_grasps: int = Field(default=50_000, gt=0)
     page_limit: int = Field(default=500, gt=0)
     threads: int = Field(default=2, gt=0)

@@ -67,6 +67,7 @@ __all__ = [
     "GRASPNET_HEIGHT",
     "JSONL_FORMAT",
     "MAX_GLYPHS",
+    "MEDIA",
     "CategoryExport",
     "ExportFormat",
     "MeshExport",

@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from datetime import datetime
 from enum import StrEnum
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import update
@@ -32,6 +32,7 @@ __all__ = [
     "PAYLOADS",
     "AddMesh",
     "AlignCategory",
+    "ExportCategory",
     "InvalidJobPayload",
     "JobKind",
     "JobPayload",
@@ -67,6 +68,8 @@ class JobKind(StrEnum):
     SAMPLE_GRASPS = "sample_grasps"
     #: Transfer original grasps to every matching segment (:mod:`segxferd.workers.propagate`).
     PROPAGATE_GRASPS = "propagate_grasps"
+    #: Write a category's export to a file under the data dir (:mod:`segxferd.workers.export`).
+    EXPORT_CATEGORY = "export_category"
 
 
 #: A row id: a strict positive integer (JSON booleans and strings are refused).
@@ -131,10 +134,26 @@ class PropagateGrasps(JobPayload):
     category_id: RowId | None = None
 
 
+class ExportCategory(JobPayload):
+    """``export_category``: the category and the format (``jsonl``, ``acronym``, ``glb``,
+    ``graspnet``; :class:`segxferd.store.exports.ExportFormat`) of a large export."""
+
+    kind: ClassVar[str] = JobKind.EXPORT_CATEGORY
+    category_id: RowId
+    format: Literal["jsonl", "acronym", "glb", "graspnet"]
+
+
 #: The payload model of each job kind.
 PAYLOADS: dict[JobKind, type[JobPayload]] = {
     model.kind: model  # type: ignore[misc]
-    for model in (SegmentCategory, AlignCategory, AddMesh, SampleGrasps, PropagateGrasps)
+    for model in (
+        SegmentCategory,
+        AlignCategory,
+        AddMesh,
+        SampleGrasps,
+        PropagateGrasps,
+        ExportCategory,
+    )
 }
 
 

@@ -15,7 +15,8 @@ previous output in one transaction, so a re-run leaves the same rows, not more, 
 failure leaves nothing partial. Geometry runs outside any database transaction; only
 the final write holds one. One module per job: :mod:`~segxferd.workers.segment`,
 :mod:`~segxferd.workers.align`, :mod:`~segxferd.workers.add_mesh`,
-:mod:`~segxferd.workers.sample`, :mod:`~segxferd.workers.propagate`.
+:mod:`~segxferd.workers.sample`, :mod:`~segxferd.workers.propagate`,
+:mod:`~segxferd.workers.export`.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from segxferd.settings import Settings
 from segxferd.store.jobs import InvalidJobPayload, JobKind, JobPayload, parse_payload
 from segxferd.workers.add_mesh import add_mesh
 from segxferd.workers.align import align_category
+from segxferd.workers.export import export_category
 from segxferd.workers.propagate import propagate_grasps
 from segxferd.workers.queue import Handler, JobContext, PermanentJobError
 from segxferd.workers.sample import sample_grasps
@@ -48,6 +50,7 @@ JOBS: dict[JobKind, JobFunction] = {
     JobKind.ADD_MESH: add_mesh,
     JobKind.SAMPLE_GRASPS: sample_grasps,
     JobKind.PROPAGATE_GRASPS: propagate_grasps,
+    JobKind.EXPORT_CATEGORY: export_category,
 }
 
 
