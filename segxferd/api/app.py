@@ -26,7 +26,7 @@ from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.openapi import install_openapi
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
-from segxferd.api.routes import categories, grasps, health, jobs, labels, meshes
+from segxferd.api.routes import categories, exports, grasps, health, jobs, labels, meshes
 from segxferd.settings import Settings
 from segxferd.store.db import make_engine, make_read_sessionmaker, make_sessionmaker, upgrade
 
@@ -118,6 +118,7 @@ def create_app(
             {"name": "grasps", "description": "Add, sample, transfer, query, provenance."},
             {"name": "labels", "description": "Task labels on grasps, affordances on clusters."},
             {"name": "jobs", "description": "Background work: progress and cancellation."},
+            {"name": "exports", "description": "Exports and imports of categories and grasps."},
             {"name": "health", "description": "Liveness and readiness."},
         ],
     )
@@ -128,7 +129,7 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
     install_problem_handlers(app)
-    for module in (health, categories, meshes, grasps, labels, jobs):
+    for module in (health, exports, categories, meshes, grasps, labels, jobs):
         app.include_router(module.router)
     install_openapi(app)
     return app

@@ -19,12 +19,14 @@ import h5py
 import numpy as np
 import pytest
 import trimesh
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.datasets.synthetic import make_category
 from segxfer.grasp import POSE_CONVENTION, grasp_poses
 from segxfer.grasp import Grasp as LibraryGrasp
+from segxferd.api.app import create_app
 from segxferd.errors import CategoryExistsError, ExportTooLargeError, ImportFormatError
 from segxferd.store.db import make_engine, make_sessionmaker, session_scope, upgrade
 from segxferd.store.exports import (
@@ -45,8 +47,9 @@ from segxferd.store.models import Cluster, GraspKind, Mesh, Segmentation
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
+from tests.segxferd._apihelpers import make_settings
 
-pytest_plugins = ["tests.segxferd._db"]
+pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 
 SM = sessionmaker[Session]
 PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
@@ -390,3 +393,101 @@ def test_library_pose_closes_back_on_the_mesh(snapshot) -> None:
             continue
         back = LibraryGrasp.from_pose(body, np.asarray(g["pose"]), snapshot.gripper)
         assert back.width == pytest.approx(g["width"], abs=1e-9)
+
+
+# --------------------------------------------------------------------------- the API
+
+
+def _jsonl(snapshot: CategoryExport) -> bytes:
+    return b"".join(iter_jsonl(snapshot))
+
+
+def _import(api: TestClient, snapshot: CategoryExport, **params) -> dict:
+    r = api.post(
+        "/v1/categories/import",
+        params=params,
+        files={"file": ("mugs.jsonl", _jsonl(snapshot), "application/x-ndjson")},
+    )
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def test_api_import_then_export_every_format(api: TestClient, snapshot) -> None:
+    out = _import(api, snapshot)
+    assert out["grasps"] == len(snapshot.grasps) and out["labels"] == 1
+    assert out["category"]["name"] == "mugs" and out["category"]["status"] == "pending"
+    assert [j["kind"] for j in out["jobs"]] == ["segment_category"]
+    cat = out["category"]["id"]
+    assert (
+        api.post("/v1/categories/import", files={"file": ("m.jsonl", _jsonl(snapshot))}).status_code
+        == 409
+    )
+
+    r = api.get(f"/v1/categories/{cat}/export")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("application/x-ndjson")
+    assert "mugs.jsonl" in r.headers["content-disposition"]
+    records = [json.loads(line) for line in r.text.splitlines()]
+    assert records[0]["units"] == "m" and records[0]["pose_convention"] == POSE_CONVENTION
+    assert sum(rec["record"] == "grasp" for rec in records) == len(snapshot.grasps)
+    for fmt in ("acronym", "glb", "graspnet"):
+        r = api.get(f"/v1/categories/{cat}/export", params={"format": fmt})
+        assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+        manifest = json.loads(zipfile.ZipFile(io.BytesIO(r.content)).read("manifest.json"))
+        assert manifest["units"] == "m" and len(manifest["files"]) == 3
+    assert api.get(f"/v1/categories/{cat}/export", params={"format": "obj"}).status_code == 422
+    assert api.get("/v1/categories/9999/export").status_code == 404
+
+    bad = api.post("/v1/categories/import", files={"file": ("x.jsonl", b'{"record": "mesh"}\n')})
+    assert bad.status_code == 422 and bad.json()["field"] == "line 1"
+
+
+def test_api_acronym_import_onto_a_mesh(api: TestClient, snapshot, tmp_path) -> None:
+    out = _import(api, snapshot)
+    mesh_id = out["mesh_ids"][0]
+    z = _zip(tmp_path, snapshot, ExportFormat.ACRONYM)
+    entry = json.loads(z.read("manifest.json"))["files"][0]
+    r = api.post(
+        f"/v1/meshes/{mesh_id}/grasps/import",
+        files={"file": ("m.h5", z.read(entry["path"]), "application/x-hdf5")},
+    )
+    assert r.status_code == 201, r.text
+    body = r.json()
+    assert body["read"] == entry["n_grasps"] == len(body["grasp_ids"]) and body["jobs"] == []
+    kinds = {api.get(f"/v1/grasps/{g}").json()["kind"] for g in body["grasp_ids"]}
+    assert kinds == {"imported"}
+    r = api.post(
+        f"/v1/meshes/{mesh_id}/grasps/import",
+        params={"propagate": True},
+        files={"file": ("m.h5", z.read(entry["path"]))},
+    )
+    assert r.status_code == 409  # the imported category is not segmented yet
+    r = api.post(f"/v1/meshes/{mesh_id}/grasps/import", files={"file": ("m.h5", b"nope")})
+    assert r.status_code == 422 and r.json()["field"] == "file"
+
+
+def test_api_large_export_is_a_job_and_over_the_bound_413(engine, tmp_path, snapshot) -> None:
+    settings = make_settings(tmp_path, export_sync_grasps=1, max_export_grasps=len(snapshot.grasps))
+    with TestClient(create_app(settings, engine=engine), raise_server_exceptions=False) as api:
+        cat = _import(api, snapshot)["category"]["id"]
+        r = api.get(f"/v1/categories/{cat}/export", params={"format": "graspnet"})
+        assert r.status_code == 202 and r.json()["kind"] == "export_category"
+        job_id = r.json()["id"]
+        assert api.get(f"/v1/exports/{job_id}").status_code == 409
+        factory = api.app.state.factory
+        handlers = make_handlers(factory, settings=settings)
+        assert Worker(factory, handlers, kinds=["export_category"]).run(max_jobs=1) == 1
+        job = api.get(f"/v1/jobs/{job_id}").json()
+        assert job["status"] == "succeeded", job
+        assert job["result"]["grasps"] == len(snapshot.grasps)
+        r = api.get(f"/v1/exports/{job_id}")
+        assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+        names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
+        assert "manifest.json" in names and sum(n.endswith(".npy") for n in names) == 3
+        segment_job = api.get("/v1/jobs", params={"kind": "segment_category"}).json()["items"][0]
+        r = api.get(f"/v1/exports/{segment_job['id']}")
+        assert r.status_code == 404 and "not an export_category job" in r.json()["detail"]
+
+    small = make_settings(tmp_path, max_export_grasps=1)
+    with TestClient(create_app(small, engine=engine), raise_server_exceptions=False) as api:
+        r = api.get(f"/v1/categories/{cat}/export")
+        assert r.status_code == 413 and "SEGXFER_MAX_EXPORT_GRASPS" in r.json()["detail"]
