@@ -33,6 +33,7 @@ from typing import Any, TypeVar
 import httpx
 from pydantic import BaseModel
 
+from segxferd.api.export_schemas import CategoryImported, GraspsImported
 from segxferd.api.schemas import (
     CategoryOut,
     ClusterOut,
@@ -612,3 +613,88 @@ class Client:
                 time.sleep(min(poll, left))
             else:
                 time.sleep(poll)
+
+    # ------------------------------------------------------------------ exports and imports
+
+    def _download(self, path: str, dest: Path, **params: Any) -> httpx.Response:
+        """Stream a GET into ``dest`` (a 2xx other than 200 is returned unread)."""
+        with self._http.stream("GET", self._prefix + path, params=_query(**params)) as r:
+            if r.is_error:
+                r.read()
+                raise _error(r)
+            if r.status_code != 200:
+                r.read()
+                return r
+            with Path(dest).open("wb") as f:
+                for chunk in r.iter_bytes():
+                    f.write(chunk)
+            return r
+
+    def export(
+        self,
+        category_id: int,
+        dest: str | os.PathLike[str],
+        format: str = "jsonl",
+        *,
+        timeout: float | None = None,
+        on_progress: Callable[[JobOut], Any] | None = None,
+    ) -> Path:
+        """Export a category to the file ``dest``: ``jsonl`` (JSON Lines), or a zip of
+        ``acronym`` HDF5, ``glb`` or ``graspnet`` ``.npy`` files with a manifest.
+
+        A large category is exported by a job (the service answers 202): it is waited
+        for (``timeout``, ``on_progress`` as in :meth:`wait`) and its file downloaded.
+        Returns ``dest``.
+        """
+        dest = Path(dest)
+        r = self._download(f"/v1/categories/{int(category_id)}/export", dest, format=format)
+        if r.status_code == 202:
+            job = self.wait(JobOut.model_validate(r.json()), timeout, on_progress=on_progress)
+            self._download(f"/v1/exports/{job.id}", dest)
+        return dest
+
+    @staticmethod
+    def _file(source: FileSpec) -> tuple[str, bytes]:
+        if isinstance(source, tuple):
+            return source
+        path = Path(source)
+        return path.name, path.read_bytes()
+
+    def import_category(self, source: FileSpec, name: str | None = None) -> CategoryImported:
+        """Re-create a category from its JSON Lines export (a path or ``(name, bytes)``):
+        meshes, grasps with their lineage and provenance, task labels; ``name``
+        overrides the exported name. The returned jobs segment the new meshes."""
+        file_name, data = self._file(source)
+        r = self._request(
+            "POST",
+            "/v1/categories/import",
+            params=_query(name=name),
+            files={"file": (file_name, data, "application/x-ndjson")},
+        )
+        return CategoryImported.model_validate(r.json())
+
+    def import_grasps(
+        self,
+        mesh_id: int,
+        source: FileSpec,
+        format: str = "acronym",
+        *,
+        tcp_offset: float | None = None,
+        successful_only: bool = True,
+        propagate: bool = False,
+    ) -> GraspsImported:
+        """Import ACRONYM-style grasps (an ``.h5`` path or ``(name, bytes)``) onto a mesh
+        as kind ``imported`` (see ``POST /v1/meshes/{id}/grasps/import``)."""
+        file_name, data = self._file(source)
+        r = self._request(
+            "POST",
+            f"/v1/meshes/{int(mesh_id)}/grasps/import",
+            params=_query(
+                format=format,
+                tcp_offset=tcp_offset,
+                successful_only=successful_only,
+                propagate=propagate,
+            ),
+            files={"file": (file_name, data, "application/x-hdf5")},
+        )
+        return GraspsImported.model_validate(r.json())
