@@ -11,7 +11,9 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * ``segxfer db upgrade`` migrates the database to the current schema;
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
-  ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``.
+  ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``,
+  ``export`` (a category as JSON Lines, ACRONYM HDF5, GLB or GraspNet rows) and ``import``
+  (a category from its JSON Lines export, or ACRONYM grasps onto a mesh).
   ``--json`` prints the API's JSON instead of a table. An error answer prints the
   problem's detail and exits 1.
 
@@ -898,6 +900,112 @@ def view(
         viewer = Viewer(client, found.id, host=host, port=port)
         _note(f"segxfer: category {found.name!r} at {viewer.url} (Ctrl-C stops)")
         viewer.serve_forever()
+
+
+EXPORT_SUFFIXES = {
+    "jsonl": ".jsonl",
+    "acronym": ".acronym.zip",
+    "glb": ".glb.zip",
+    "graspnet": ".graspnet.zip",
+}
+
+
+@app.command("export")
+def export_cmd(
+    category: Annotated[str, typer.Argument(help="Category name or id.")],
+    format: Annotated[
+        str, typer.Option("--format", "-f", help="jsonl, acronym, glb or graspnet.")
+    ] = "jsonl",
+    output: Annotated[
+        Path | None,
+        typer.Option("--output", "-o", help="File to write (default: <category><suffix>)."),
+    ] = None,
+    url: UrlOpt = None,
+) -> None:
+    """Export a category: JSON Lines (every grasp, labels, provenance; re-importable), or
+    a zip of ACRONYM HDF5, GLB or GraspNet .npy files, one per mesh, with a manifest."""
+    if format not in EXPORT_SUFFIXES:
+        raise _fail(f"--format must be one of {', '.join(EXPORT_SUFFIXES)}, got {format!r}")
+    with _client(url) as client:
+        cat = _resolve_category(client, category, False, None)
+        dest = output or Path(f"{cat.name}{EXPORT_SUFFIXES[format]}")
+        client.export(cat.id, dest, format)
+    typer.echo(f"wrote {dest} ({dest.stat().st_size} bytes, {format})")
+
+
+@app.command("import")
+def import_cmd(
+    file: Annotated[Path, typer.Argument(help="A JSON Lines export, or an ACRONYM .h5 file.")],
+    format: Annotated[
+        str,
+        typer.Option("--format", "-f", help="jsonl (a category) or acronym (grasps onto --mesh)."),
+    ] = "jsonl",
+    name: Annotated[
+        str | None, typer.Option(help="jsonl: the new category's name (default: the exported).")
+    ] = None,
+    mesh: Annotated[int | None, typer.Option(help="acronym: the mesh id to add them to.")] = None,
+    tcp_offset: Annotated[
+        float | None,
+        typer.Option(help="acronym: metres along each pose's z to the fingertips' middle."),
+    ] = None,
+    all_grasps: Annotated[
+        bool, typer.Option("--all", help="acronym: also grasps that failed in simulation.")
+    ] = False,
+    propagate: Annotated[
+        bool, typer.Option("--propagate", help="acronym: transfer them to the category.")
+    ] = False,
+    wait: Annotated[
+        bool, typer.Option("--wait", help="Follow the jobs until they finish.")
+    ] = False,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Import a category from its JSON Lines export, or ACRONYM-style grasps onto a mesh
+    (kind imported)."""
+    if not file.is_file():
+        raise _fail(f"{file}: no such file")
+    if format not in ("jsonl", "acronym"):
+        raise _fail(f"--format must be jsonl or acronym, got {format!r}")
+    if format == "acronym" and mesh is None:
+        raise _fail("--format acronym needs --mesh ID (the mesh the grasps are on)")
+    with _client(url) as client:
+        if format == "jsonl":
+            result: Any = client.import_category(file, name=name)
+            message = (
+                f"category {result.category.name!r} (id {result.category.id}): "
+                f"{len(result.mesh_ids)} meshes, {result.grasps} grasps, {result.transfers} "
+                f"transfers, {result.labels} task labels"
+                + (
+                    f"; {result.cluster_labels_skipped} cluster labels not restored (label "
+                    "the clusters again once segmented)"
+                    if result.cluster_labels_skipped
+                    else ""
+                )
+            )
+        else:
+            result = client.import_grasps(
+                mesh,
+                file,
+                tcp_offset=tcp_offset,
+                successful_only=not all_grasps,
+                propagate=propagate,
+            )
+            skipped = sum(result.skipped.values())
+            message = (
+                f"mesh {mesh}: {len(result.grasp_ids)} of {result.read} grasps imported "
+                f"({result.unsuccessful} failed in simulation, {skipped} did not close on "
+                f"the mesh: {result.skipped or 'none'})"
+            )
+        finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
+    if as_json:
+        _print_json(result)
+    else:
+        typer.echo(message)
+        if result.jobs and not wait:
+            typer.echo("queued: " + ", ".join(f"job {j.id} ({j.kind})" for j in result.jobs))
+        _report_jobs(finals, as_json)
+    if any(j.status != "succeeded" for j in finals):
+        raise typer.Exit(1)
 
 
 if __name__ == "__main__":  # pragma: no cover

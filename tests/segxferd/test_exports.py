@@ -22,11 +22,14 @@ import trimesh
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
+from typer.testing import CliRunner
 
+import segxferd.cli as cli
 from segxfer.datasets.synthetic import make_category
 from segxfer.grasp import POSE_CONVENTION, grasp_poses
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxferd.api.app import create_app
+from segxferd.client import Client
 from segxferd.errors import CategoryExistsError, ExportTooLargeError, ImportFormatError
 from segxferd.store.db import make_engine, make_sessionmaker, session_scope, upgrade
 from segxferd.store.exports import (
@@ -53,6 +56,7 @@ pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 
 SM = sessionmaker[Session]
 PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
+runner = CliRunner()
 
 
 def _off(m) -> tuple[str, bytes]:
@@ -491,3 +495,41 @@ def test_api_large_export_is_a_job_and_over_the_bound_413(engine, tmp_path, snap
     with TestClient(create_app(small, engine=engine), raise_server_exceptions=False) as api:
         r = api.get(f"/v1/categories/{cat}/export")
         assert r.status_code == 413 and "SEGXFER_MAX_EXPORT_GRASPS" in r.json()["detail"]
+
+
+def test_cli_import_export_and_acronym_import(api: TestClient, snapshot, tmp_path, monkeypatch):
+    """`segxfer import` / `segxfer export` through the typed client, as the README shows."""
+    monkeypatch.setattr(cli, "make_client", lambda url: Client(http=api))
+    source = tmp_path / "mugs.jsonl"
+    source.write_bytes(_jsonl(snapshot))
+    result = runner.invoke(cli.app, ["import", str(source), "--name", "cups"])
+    assert result.exit_code == 0, result.output
+    assert "category 'cups'" in result.output and "1 cluster labels not restored" in result.output
+
+    out = tmp_path / "again.jsonl"
+    result = runner.invoke(cli.app, ["export", "cups", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in out.read_bytes().splitlines()]
+    assert sum(r["record"] == "grasp" for r in records) == len(snapshot.grasps)
+    assert records[0]["category"]["name"] == "cups"
+    result = runner.invoke(
+        cli.app, ["export", "cups", "--format", "acronym", "-o", str(tmp_path / "a.zip")]
+    )
+    assert result.exit_code == 0, result.output
+    z = zipfile.ZipFile(tmp_path / "a.zip")
+    entry = json.loads(z.read("manifest.json"))["files"][0]
+    h5 = tmp_path / "mesh.h5"
+    h5.write_bytes(z.read(entry["path"]))
+    with h5py.File(h5, "r") as f:
+        assert f["grasps/transforms"].shape == (entry["n_grasps"], 4, 4)
+
+    result = runner.invoke(
+        cli.app,
+        ["import", str(h5), "--format", "acronym", "--mesh", str(entry["mesh_id"]), "--json"],
+    )
+    assert result.exit_code == 0, result.output
+    assert len(json.loads(result.stdout)["grasp_ids"]) == entry["n_grasps"]
+    missing = runner.invoke(cli.app, ["import", str(h5), "--format", "acronym"])
+    assert missing.exit_code == 1 and "--mesh" in missing.output
+    bad = runner.invoke(cli.app, ["export", "cups", "--format", "obj"])
+    assert bad.exit_code == 1 and "--format" in bad.output
