@@ -47,6 +47,7 @@ from segxferd.errors import (
     GraspInputError,
     ImportFormatError,
     InvalidMeshError,
+    TooLargeError,
     TooManyFacesError,
 )
 from segxferd.store.exports import FORMAT_VERSION, JSONL_FORMAT
@@ -73,6 +74,9 @@ log = logging.getLogger(__name__)
 #: offset. :func:`import_acronym` moves each transform there before closing the jaws,
 #: unless the file says otherwise (segxfer's own exports carry ``tcp_offset = 0``).
 ACRONYM_PANDA_TCP = 0.1034
+
+#: The width of ``categories.name``.
+MAX_CATEGORY_NAME = 200
 
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 _Vec3 = Annotated[list[_Finite], Field(min_length=3, max_length=3)]
@@ -109,7 +113,7 @@ class _TransferRecord(_Record):
     target_mesh_id: int
     method: str = Field(min_length=1, max_length=16)
     contacts: str = Field(min_length=1, max_length=16)
-    transform: list[_Vec3 | list[_Finite]] | None = None
+    transform: list[list[_Finite]] | None = Field(default=None, max_length=4)
     lcp: _Finite | None = None
     rms: _Finite | None = None
     path: str = Field(min_length=1, max_length=16)
@@ -120,7 +124,7 @@ class _TransferRecord(_Record):
 
 
 class _LabelRecord(_Record):
-    name: str
+    name: str = Field(max_length=1000)
     kind: LabelKind
     direct: bool
 
@@ -242,6 +246,7 @@ def import_jsonl(
     name: str | None = None,
     max_grasps: int,
     max_faces: int,
+    max_file_bytes: int,
 ) -> CategoryImport:
     """Re-create a category from a JSON Lines export (see the module notes).
 
@@ -256,6 +261,8 @@ def import_jsonl(
         Most grasp records (``SEGXFER_MAX_IMPORT_GRASPS``).
     max_faces : int
         Most faces per mesh (``SEGXFER_MAX_FACES``).
+    max_file_bytes : int
+        Most bytes of one mesh file (``SEGXFER_MAX_FILE_BYTES``).
 
     Raises
     ------
@@ -263,9 +270,9 @@ def import_jsonl(
         A line that is not a record of the format, a record out of order (a grasp
         before its mesh or its parent), a mesh whose bytes do not match its sha256,
         a grasp whose contacts do not fit its mesh, more than ``max_grasps`` grasps.
-    CategoryExistsError, CategoryParamsError, InvalidMeshError, TooManyFacesError
-        The name is taken; the exported params are refused; a mesh file is invalid or
-        too large.
+    CategoryExistsError, CategoryParamsError, InvalidMeshError, TooManyFacesError, TooLargeError
+        The name is taken; the exported params are refused; a mesh file is invalid, has
+        too many faces or too many bytes.
     """
     header: _Header | None = None
     result: CategoryImport | None = None
@@ -304,9 +311,12 @@ def import_jsonl(
                 )
             params = dict(header.category.get("params") or {})
             gripper = category_params(params).gripper
-            new_name = name or str(header.category.get("name") or "")
-            if not new_name:
-                raise ImportFormatError("line 1.category.name", "no category name")
+            new_name = (name or str(header.category.get("name") or "")).strip()
+            if not 1 <= len(new_name) <= MAX_CATEGORY_NAME:
+                raise ImportFormatError(
+                    "line 1.category.name",
+                    f"a category name is 1 to {MAX_CATEGORY_NAME} characters, got {len(new_name)}",
+                )
             try:
                 with session.begin_nested():
                     category = create_category(session, new_name, params)
@@ -318,6 +328,11 @@ def import_jsonl(
             raise ImportFormatError(f"line {line_no}", "a second header")
         if kind == "mesh":
             data = _mesh_bytes(line_no, rec)
+            if len(data) > max_file_bytes:
+                raise TooLargeError(
+                    f"line {line_no} ({rec.name}): {len(data)} bytes, over the limit of "
+                    f"{max_file_bytes} (SEGXFER_MAX_FILE_BYTES)"
+                )
             try:
                 mesh = add_mesh(session, result.category, rec.name, data, rec.format)
             except MeshError as exc:

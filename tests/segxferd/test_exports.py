@@ -57,6 +57,8 @@ pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 SM = sessionmaker[Session]
 PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
 runner = CliRunner()
+#: The bounds of the store-level imports in these tests.
+LIMITS = {"max_grasps": 1000, "max_faces": 20_000, "max_file_bytes": 10**7}
 
 
 def _off(m) -> tuple[str, bytes]:
@@ -173,7 +175,7 @@ def _lineage(grasps: list[dict], key) -> list[tuple]:
 def test_jsonl_round_trip_into_a_fresh_database(snapshot, factory: SM, tmp_path: Path) -> None:
     lines = list(iter_jsonl(snapshot))
     with session_scope(factory) as s:
-        result = import_jsonl(s, lines, max_grasps=1000, max_faces=20_000)
+        result = import_jsonl(s, lines, **LIMITS)
         new_id = result.category.id
         assert result.grasps == len(snapshot.grasps) and result.labels == 1
         assert result.cluster_labels_skipped == 1 and result.transfers_merged == 0
@@ -207,9 +209,9 @@ def test_jsonl_round_trip_into_a_fresh_database(snapshot, factory: SM, tmp_path:
 
     # A second import under the same name is a conflict; under another name it works.
     with pytest.raises(CategoryExistsError), session_scope(factory) as s:
-        import_jsonl(s, lines, max_grasps=1000, max_faces=20_000)
+        import_jsonl(s, lines, **LIMITS)
     with session_scope(factory) as s:
-        assert import_jsonl(s, lines, name="mugs-2", max_grasps=1000, max_faces=20_000).grasps
+        assert import_jsonl(s, lines, name="mugs-2", **LIMITS).grasps
 
 
 @pytest.mark.parametrize(
@@ -230,7 +232,13 @@ def test_jsonl_import_refuses_bad_files_naming_the_field(
     records = [r for r in records if r["record"] != "failed_transfer"]
     mutate(records)
     with pytest.raises(ImportFormatError) as info, session_scope(factory) as s:
-        import_jsonl(s, [json.dumps(r) for r in records], max_grasps=1000, max_faces=20_000)
+        import_jsonl(
+            s,
+            [json.dumps(r) for r in records],
+            max_grasps=1000,
+            max_faces=20_000,
+            max_file_bytes=10**7,
+        )
     assert field in info.value.field
     with factory() as s:
         assert s.scalars(select(Mesh)).first() is None  # rolled back whole
@@ -238,7 +246,7 @@ def test_jsonl_import_refuses_bad_files_naming_the_field(
 
 def test_jsonl_import_bounds_the_grasps(snapshot, factory: SM) -> None:
     with pytest.raises(ImportFormatError, match="MAX_IMPORT"), session_scope(factory) as s:
-        import_jsonl(s, list(iter_jsonl(snapshot)), max_grasps=2, max_faces=20_000)
+        import_jsonl(s, list(iter_jsonl(snapshot)), **{**LIMITS, "max_grasps": 2})
 
 
 def test_acronym_h5_reads_back_with_h5py_and_acronym_keys(snapshot, tmp_path: Path) -> None:
@@ -273,7 +281,7 @@ def test_acronym_import_brings_grasps_in_as_imported(snapshot, factory: SM, tmp_
     """Our own ACRONYM file (tcp_offset 0) and an ACRONYM-style one (panda frame: origin
     0.1034 m behind the fingertips, a flex success flag) both close on the mesh."""
     with session_scope(factory) as s:
-        import_jsonl(s, list(iter_jsonl(snapshot)), max_grasps=1000, max_faces=20_000)
+        import_jsonl(s, list(iter_jsonl(snapshot)), **LIMITS)
     z = _zip(tmp_path, snapshot, ExportFormat.ACRONYM)
     entry = json.loads(z.read("manifest.json"))["files"][0]
     data = z.read(entry["path"])

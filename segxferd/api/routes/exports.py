@@ -163,6 +163,7 @@ def import_category(
                 name=name,
                 max_grasps=settings.max_import_grasps,
                 max_faces=settings.max_faces,
+                max_file_bytes=settings.max_file_bytes,
             )
             return CategoryImported(
                 category=category_out(
