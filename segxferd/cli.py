@@ -92,6 +92,7 @@ UrlOpt = Annotated[
     ),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of a table.")]
+WaitOpt = Annotated[bool, typer.Option("--wait", help="Follow the jobs until they finish.")]
 CategoryArg = Annotated[int, typer.Argument(help="Category id.")]
 
 
@@ -470,9 +471,7 @@ def upload(
         float | None,
         typer.Option(help="Metres of each mesh's longest oriented extent (as --units)."),
     ] = None,
-    wait: Annotated[
-        bool, typer.Option("--wait", help="Follow the jobs until they finish.")
-    ] = False,
+    wait: WaitOpt = False,
     url: UrlOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
@@ -954,9 +953,7 @@ def import_cmd(
     propagate: Annotated[
         bool, typer.Option("--propagate", help="acronym: transfer them to the category.")
     ] = False,
-    wait: Annotated[
-        bool, typer.Option("--wait", help="Follow the jobs until they finish.")
-    ] = False,
+    wait: WaitOpt = False,
     url: UrlOpt = None,
     as_json: JsonOpt = False,
 ) -> None:

@@ -46,11 +46,12 @@ from segxferd.store.exports import (
 from segxferd.store.grasps import add_grasps
 from segxferd.store.imports import import_acronym, import_jsonl
 from segxferd.store.labels import add_cluster_label, add_grasp_label
-from segxferd.store.models import Cluster, GraspKind, Mesh, Segmentation
+from segxferd.store.models import Cluster, GraspKind, Mesh
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
 from tests.segxferd._apihelpers import make_settings
+from tests.segxferd._grasphelpers import handle_spec
 
 pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 
@@ -73,19 +74,6 @@ def _run(factory: SM, kind: str, payload: dict) -> None:
     assert worker.run(max_jobs=1) == 1
 
 
-def _handle_spec(s: Session, mesh_id: int) -> dict:
-    """A center+axis line across the handle of a mug (the jaws squeeze its thickness)."""
-    mesh = s.get(Mesh, mesh_id)
-    seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one()
-    v = mesh.vertices * mesh.scale
-    centres = v[mesh.faces].mean(axis=1)
-    handle = max(range(len(seg.segments)), key=lambda j: centres[seg.labels == j, 0].mean())
-    pts = centres[seg.labels == handle]
-    x = pts[:, 0].max() - 0.002
-    z = pts[pts[:, 0] > x - 0.004, 2].mean()
-    return {"center": [float(x), 0.0, float(z)], "axis": [0.0, 1.0, 0.0]}
-
-
 @pytest.fixture(scope="module")
 def source(tmp_path_factory) -> tuple[SM, int]:
     """The processed category on a SQLite file: (session factory, category id)."""
@@ -101,9 +89,9 @@ def source(tmp_path_factory) -> tuple[SM, int]:
     _run(factory, "segment_category", {"category_id": cat_id})
     with session_scope(factory) as s:
         first, second, _ = load_category_meshes(s, cat_id)
-        (handle,) = add_grasps(s, first, [_handle_spec(s, first.id)], GraspKind.HUMAN)
+        (handle,) = add_grasps(s, first, [handle_spec(s, first.id)], GraspKind.HUMAN)
         add_grasp_label(s, handle.id, "hand-over")
-        add_grasps(s, second, [_handle_spec(s, second.id)], GraspKind.SAMPLED)
+        add_grasps(s, second, [handle_spec(s, second.id)], GraspKind.SAMPLED)
         cluster = s.scalars(select(Cluster).where(Cluster.category_id == cat_id)).first()
         add_cluster_label(s, cluster.id, "contain")
         handle_id = handle.id

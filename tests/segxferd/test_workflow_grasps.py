@@ -38,6 +38,7 @@ from segxferd.store.models import (
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
+from tests.segxferd._grasphelpers import handle_spec
 
 pytest_plugins = ["tests.segxferd._db"]
 
@@ -104,16 +105,7 @@ def _processed(factory: SM, mug_files) -> tuple[int, list[int]]:
 def _handle_spec(factory: SM, mesh_id: int) -> dict:
     """A center+axis line across the handle of a mug: the jaws squeeze its thickness."""
     with factory() as s:
-        mesh = s.get(Mesh, mesh_id)
-        seg = s.scalars(select(Segmentation).where(Segmentation.mesh_id == mesh_id)).one()
-        v = mesh.vertices * mesh.scale
-        centres = v[mesh.faces].mean(axis=1)
-        # The handle is the segment farther out along +x.
-        handle = max(range(len(seg.segments)), key=lambda j: centres[seg.labels == j, 0].mean())
-        pts = centres[seg.labels == handle]
-    x = pts[:, 0].max() - 0.002
-    z = pts[pts[:, 0] > x - 0.004, 2].mean()
-    return {"center": [float(x), 0.0, float(z)], "axis": [0.0, 1.0, 0.0]}
+        return handle_spec(s, mesh_id)
 
 
 def _add_human(factory: SM, mesh_id: int, label: str | None = None) -> int:
