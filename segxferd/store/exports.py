@@ -363,6 +363,7 @@ def load_export(session: Session, category_id: int, max_grasps: int) -> Category
                 "kind": GraspKind(row.kind).value,
                 "parent_id": row.parent_id,
                 "root_id": row.root_id,
+                "segment_id": row.segment_id,
                 "segment_index": seg_index,
                 "cluster_index": cluster_index,
                 "contacts": [
@@ -381,6 +382,7 @@ def load_export(session: Session, category_id: int, max_grasps: int) -> Category
                 "confidence": row.confidence,
                 "labels": labels[row.id],
                 "transfer": made_by.get(row.id),
+                "job_id": row.job_id,
                 "created_at": row.created_at.isoformat(),
             }
         )

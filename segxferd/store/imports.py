@@ -309,7 +309,10 @@ def import_jsonl(
                     f"{header.format!r} version {header.version}, expected {JSONL_FORMAT!r} "
                     f"version {FORMAT_VERSION}",
                 )
-            params = dict(header.category.get("params") or {})
+            params = header.category.get("params") or {}
+            if not isinstance(params, Mapping):
+                raise ImportFormatError("line 1.category.params", "must be an object")
+            params = dict(params)
             gripper = category_params(params).gripper
             new_name = (name or str(header.category.get("name") or "")).strip()
             if not 1 <= len(new_name) <= MAX_CATEGORY_NAME:

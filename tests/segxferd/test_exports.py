@@ -475,7 +475,8 @@ def test_api_large_export_is_a_job_and_over_the_bound_413(engine, tmp_path, snap
         assert api.get(f"/v1/exports/{job_id}").status_code == 409
         factory = api.app.state.factory
         handlers = make_handlers(factory, settings=settings)
-        assert Worker(factory, handlers, kinds=["export_category"]).run(max_jobs=1) == 1
+        worker = Worker(factory, handlers, kinds=["export_category"])
+        assert worker.run(max_jobs=1) == 1
         job = api.get(f"/v1/jobs/{job_id}").json()
         assert job["status"] == "succeeded", job
         assert job["result"]["grasps"] == len(snapshot.grasps)
@@ -483,6 +484,13 @@ def test_api_large_export_is_a_job_and_over_the_bound_413(engine, tmp_path, snap
         assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
         names = zipfile.ZipFile(io.BytesIO(r.content)).namelist()
         assert "manifest.json" in names and sum(n.endswith(".npy") for n in names) == 3
+        # The client waits for the job (here run between its polls) and downloads the file.
+        dest = Client(http=api).export(
+            cat, tmp_path / "c.jsonl", "jsonl", on_progress=lambda _: worker.run_once()
+        )
+        assert sum(b'"record":"grasp"' in line for line in dest.read_bytes().splitlines()) == len(
+            snapshot.grasps
+        )
         segment_job = api.get("/v1/jobs", params={"kind": "segment_category"}).json()["items"][0]
         r = api.get(f"/v1/exports/{segment_job['id']}")
         assert r.status_code == 404 and "not an export_category job" in r.json()["detail"]
