@@ -50,6 +50,10 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.TooManyFacesError("a.off: 9 faces", file="a.off"), 413, "too-many-faces"),
     (errors.UnsupportedFileTypeError("a.doc: no", file="a.doc"), 415, "unsupported-file-type"),
     (errors.DatabaseNotReadyError("database unreachable"), 503, "not-ready"),
+    (errors.ExportTooLargeError(7, 300, 200), 413, "export-too-large"),
+    (errors.NotAnExportError(7, "segment_category"), 404, "not-an-export"),
+    (errors.ExportNotReadyError(7, "running"), 409, "export-not-ready"),
+    (errors.ImportFormatError("line 3.kind", "not a grasp kind"), 422, "invalid-import"),
 ]
 
 #: Errors no handler answers as a 4xx: a route that meets one did not expect it.
