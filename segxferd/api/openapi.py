@@ -28,6 +28,7 @@ from typing import Any
 from fastapi import FastAPI
 from pydantic import BaseModel, ConfigDict, Field
 
+from segxferd.api import export_schemas as xs
 from segxferd.api import schemas as s
 
 __all__ = ["EXAMPLES", "ProblemOut", "install_openapi"]
@@ -245,6 +246,26 @@ EXAMPLES: dict[type[BaseModel], dict[str, Any]] = {
     s.GraspsCreated: {
         "grasps": [{**_GRASP, "kind": "human", "parent_id": None, "confidence": None}],
         "job": _job(kind="propagate_grasps", payload={"grasp_ids": [17], "replan": False}),
+    },
+    xs.CategoryImported: {
+        "category": {**_CATEGORY, "id": 7, "status": "pending", "counts": None},
+        "mesh_ids": [31, 32, 33, 34],
+        "grasps": 40,
+        "transfers": 36,
+        "labels": 1,
+        "cluster_labels_skipped": 0,
+        "transfers_merged": 0,
+        "jobs": [_job(id=51, payload={"category_id": 7, "force": False})],
+    },
+    xs.GraspsImported: {
+        "mesh_id": 5,
+        "grasp_ids": [61, 62, 63],
+        "read": 4,
+        "unsuccessful": 0,
+        "skipped": {"width": 1},
+        "tcp_offset": 0.1034,
+        "scale_factor": 1.0,
+        "jobs": [],
     },
     s.HealthOut: {"status": "ok"},
     s.ReadyOut: {"status": "ready", "database": "sqlite", "schema": "0006"},

@@ -15,12 +15,13 @@ import tempfile
 from typing import Annotated
 
 from fastapi import APIRouter, File, Query, UploadFile, status
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from starlette.background import BackgroundTask
 
 from segxferd.api.convert import category_out, job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.export_schemas import CategoryImported, GraspsImported
+from segxferd.api.schemas import JobOut
 from segxferd.errors import (
     ExportNotReadyError,
     ExportTooLargeError,
@@ -54,13 +55,14 @@ def _filename(name: str, fmt: ExportFormat) -> str:
 @router.get(
     "/v1/categories/{category_id}/export",
     summary="Export a category's grasps (JSON Lines, ACRONYM HDF5, GLB, GraspNet rows)",
+    response_class=Response,
     responses={
         200: {
             "description": "the export: JSON Lines, or a zip with manifest.json and one "
             "file per mesh",
             "content": {"application/x-ndjson": {}, "application/zip": {}},
         },
-        202: {"description": "a large category: an export_category job", "model": None},
+        202: {"description": "a large category: an export_category job", "model": JobOut},
         404: {"description": "no such category"},
         413: {"description": "more grasps than SEGXFER_MAX_EXPORT_GRASPS"},
     },
@@ -107,7 +109,12 @@ def export(
 @router.get(
     "/v1/exports/{job_id}",
     summary="The file of a finished export_category job",
+    response_class=Response,
     responses={
+        200: {
+            "description": "the export the job wrote (as the export route answers it)",
+            "content": {"application/x-ndjson": {}, "application/zip": {}},
+        },
         404: {"description": "no such job, or not an export job"},
         409: {"description": "the job has not succeeded"},
     },
