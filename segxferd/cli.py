@@ -978,6 +978,12 @@ def import_cmd(
                     if result.cluster_labels_skipped
                     else ""
                 )
+                + (
+                    f"; {result.cluster_labels_pending} cluster labels restored by the "
+                    "segmentation job when it reproduces the exported clusters"
+                    if result.cluster_labels_pending
+                    else ""
+                )
             )
         else:
             result = client.import_grasps(

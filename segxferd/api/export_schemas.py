@@ -19,8 +19,13 @@ class CategoryImported(BaseModel):
     transfers: int = Field(description="transfer rows re-created (successes and failures)")
     labels: int = Field(description="direct task labels re-created (their copies follow)")
     cluster_labels_skipped: int = Field(
-        description="affordance labels on clusters, not restored: the clusters exist "
-        "only after the queued segmentation"
+        description="affordance labels on clusters that cannot be restored (the file "
+        "lacks the meshes' segment clusters)"
+    )
+    cluster_labels_pending: int = Field(
+        default=0,
+        description="affordance labels the queued segmentation puts back on their "
+        "clusters when it reproduces the exported one (its result says how many)",
     )
     transfers_merged: int = Field(
         description="transfers whose (source, target mesh, method) repeats an earlier "

@@ -59,6 +59,7 @@ from segxferd.store.models import (
 from segxferd.store.params import category_params
 from segxferd.store.queries import transfer_dict
 from segxferd.store.repo import get_category
+from segxferd.store.segmentations import segment_clusters
 
 __all__ = [
     "FORMAT_VERSION",
@@ -165,6 +166,8 @@ class MeshExport:
     vertices: np.ndarray
     faces: np.ndarray
     face_cluster: np.ndarray
+    #: The cluster index of each segment, by segment index (None: not segmented).
+    segment_clusters: list[int] | None = None
 
     @property
     def stem(self) -> str:
@@ -274,6 +277,7 @@ def load_export(session: Session, category_id: int, max_grasps: int) -> Category
         )
     )
     clusters = _face_clusters(session, [m.id for m in mesh_rows])
+    per_segment = segment_clusters(session, [m.id for m in mesh_rows])
     meshes = [
         MeshExport(
             id=m.id,
@@ -286,6 +290,7 @@ def load_export(session: Session, category_id: int, max_grasps: int) -> Category
             vertices=np.asarray(m.vertices, dtype=np.float64) * float(m.scale),
             faces=np.asarray(m.faces, dtype=np.int64),
             face_cluster=clusters.get(m.id, np.full(len(m.faces), -1, dtype=np.int64)),
+            segment_clusters=per_segment.get(m.id),
         )
         for m in mesh_rows
     ]
@@ -446,6 +451,7 @@ def iter_jsonl(export: CategoryExport) -> Iterator[bytes]:
                 "units": m.units,
                 "n_vertices": len(m.vertices),
                 "n_faces": len(m.faces),
+                "segment_clusters": m.segment_clusters,
                 "data_base64": base64.b64encode(m.data).decode(),
             }
         )

@@ -8,10 +8,13 @@
   each transferred grasp, and the failed attempts) and the direct task labels, whose
   lineage copies are derived again (:func:`segxferd.store.labels.add_grasp_label`).
   Segment ids are not exported: the new meshes are segmented by the ``segment_category``
-  job the import queues (:func:`segxferd.store.workflows.jobs_for_new_meshes`), so the
-  grasps' ``segment_id`` and the transfers' segment ids are NULL, and the affordance
-  labels on clusters (``cluster_label`` records) are counted, not restored: the clusters
-  do not exist until that job has run.
+  job the import queues, so the transfers' segment ids are NULL. The affordance labels
+  on clusters (``cluster_label`` records) travel in that job's payload with every mesh's
+  exported segment clusters: when its segmentation reproduces them (the same files and
+  parameters do) the job puts each label back on its cluster and gives the grasps their
+  segments, so the labels reach them (``cluster_labels_pending``); otherwise, or from a
+  file without the mesh records' ``segment_clusters``, they are counted as not restored
+  (the job's ``cluster_labels_not_restored``, the import's ``cluster_labels_skipped``).
 - :func:`import_acronym` adds the grasps of an ACRONYM-style HDF5 file to a mesh as kind
   ``imported``: each ``grasps/transforms`` pose closes the category's gripper on the
   mesh along its x axis (:meth:`segxfer.grasp.Grasp.from_pose`).
@@ -52,9 +55,25 @@ from segxferd.errors import (
 )
 from segxferd.store.exports import FORMAT_VERSION, JSONL_FORMAT
 from segxferd.store.grasps import add_grasps, grasp_from_spec, library_to_row_values
-from segxferd.store.jobs import MAX_GRASP_IDS, PropagateGrasps, enqueue
+from segxferd.store.jobs import (
+    MAX_GRASP_IDS,
+    ClusterLabelSpec,
+    MeshClusters,
+    PropagateGrasps,
+    SegmentCategory,
+    enqueue,
+)
 from segxferd.store.labels import add_grasp_label
-from segxferd.store.models import Category, Grasp, GraspKind, Job, LabelKind, Mesh, Transfer
+from segxferd.store.models import (
+    Category,
+    CategoryStatus,
+    Grasp,
+    GraspKind,
+    Job,
+    LabelKind,
+    Mesh,
+    Transfer,
+)
 from segxferd.store.params import category_params
 from segxferd.store.repo import add_mesh, create_category, get_mesh, mesh_geometry
 from segxferd.store.workflows import ensure_ready, jobs_for_new_meshes
@@ -100,6 +119,14 @@ class _MeshRecord(_Record):
     format: str = Field(min_length=1, max_length=16)
     scale: _Finite = Field(gt=0)
     data_base64: str
+    segment_clusters: list[Annotated[int, Field(ge=-1, le=10_000)]] | None = Field(
+        default=None, max_length=10_000
+    )
+
+
+class _ClusterLabelRecord(_Record):
+    cluster_index: int = Field(ge=0, le=10_000)
+    name: str = Field(min_length=1, max_length=100)
 
 
 class _Contact(_Record):
@@ -147,6 +174,7 @@ _MODELS: dict[str, type[_Record]] = {
     "mesh": _MeshRecord,
     "grasp": _GraspRecord,
     "failed_transfer": _TransferRecord,
+    "cluster_label": _ClusterLabelRecord,
 }
 
 
@@ -164,6 +192,7 @@ class CategoryImport:
     transfers: int = 0
     labels: int = 0
     cluster_labels_skipped: int = 0
+    cluster_labels_pending: int = 0
     transfers_merged: int = 0
     id_map: dict[int, int] = field(default_factory=dict)
     jobs: list[Job] = field(default_factory=list)
@@ -180,15 +209,13 @@ def _parse(line_no: int, raw: bytes | str) -> tuple[str, Any] | None:
     if not isinstance(data, Mapping) or not isinstance(data.get("record"), str):
         raise ImportFormatError(f"line {line_no}", "must be an object with a 'record' name")
     kind = data["record"]
-    if kind != "cluster_label" and kind not in _MODELS:
+    if kind not in _MODELS:
         raise ImportFormatError(f"line {line_no}.record", f"unknown record type {kind!r}")
     return kind, data
 
 
 def _validate(line_no: int, kind: str, data: Any) -> Any:
-    """A parsed record checked against its model (``cluster_label`` records as they are)."""
-    if kind == "cluster_label":
-        return data
+    """A parsed record checked against its model."""
     try:
         return _MODELS[kind].model_validate(data)
     except ValidationError as exc:
@@ -280,6 +307,8 @@ def import_jsonl(
     geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     ids: dict[int, int] = {}
     labels: list[tuple[int, str]] = []
+    cluster_labels: list[tuple[int, str]] = []
+    mesh_records: list[tuple[Mesh, _MeshRecord]] = []
     transfer_keys: set[tuple[int, int, str]] = set()
     gripper = None
     line_no = 0
@@ -348,10 +377,11 @@ def import_jsonl(
             if rec.id in meshes:
                 raise ImportFormatError(f"line {line_no}.id", f"mesh {rec.id} appears twice")
             meshes[rec.id] = mesh
+            mesh_records.append((mesh, rec))
             geometry[rec.id] = mesh_geometry(mesh)
             result.meshes.append(mesh)
         elif kind == "cluster_label":
-            result.cluster_labels_skipped += 1
+            cluster_labels.append((rec.cluster_index, rec.name))
         elif kind == "grasp":
             if len(ids) >= max_grasps:
                 raise ImportFormatError(
@@ -379,7 +409,7 @@ def import_jsonl(
     result.grasps = len(ids)
     result.labels = len(labels)
     result.id_map = ids
-    result.jobs = jobs_for_new_meshes(session, result.category, result.meshes)
+    result.jobs = _segmentation_jobs(session, result, mesh_records, cluster_labels)
     log.info(
         "imported category %d %r: %d meshes, %d grasps, %d transfers, %d labels "
         "(%d cluster labels and %d merged transfers not restored)",
@@ -393,6 +423,34 @@ def import_jsonl(
         result.transfers_merged,
     )
     return result
+
+
+def _segmentation_jobs(
+    session: Session,
+    result: CategoryImport,
+    mesh_records: list[tuple[Mesh, _MeshRecord]],
+    cluster_labels: list[tuple[int, str]],
+) -> list[Job]:
+    """The new category's ``segment_category`` job. With affordance labels in the file
+    and every mesh's exported segment clusters, the job puts them back on their clusters
+    if its segmentation reproduces the exported one (same segments in the same clusters;
+    the same files and parameters give it); else they are counted as not restored."""
+    if not cluster_labels:
+        return jobs_for_new_meshes(session, result.category, result.meshes)
+    if any(rec.segment_clusters is None for _, rec in mesh_records):
+        result.cluster_labels_skipped = len(cluster_labels)
+        return jobs_for_new_meshes(session, result.category, result.meshes)
+    result.category.status = CategoryStatus.PENDING
+    result.cluster_labels_pending = len(cluster_labels)
+    payload = SegmentCategory(
+        category_id=result.category.id,
+        restore_labels=[ClusterLabelSpec(cluster_index=i, name=n) for i, n in cluster_labels],
+        expected_clusters=[
+            MeshClusters(mesh_id=mesh.id, clusters=list(rec.segment_clusters or []))
+            for mesh, rec in mesh_records
+        ],
+    )
+    return [enqueue(session, payload)]
 
 
 def _mesh_bytes(line_no: int, rec: _MeshRecord) -> bytes:

@@ -32,10 +32,12 @@ __all__ = [
     "PAYLOADS",
     "AddMesh",
     "AlignCategory",
+    "ClusterLabelSpec",
     "ExportCategory",
     "InvalidJobPayload",
     "JobKind",
     "JobPayload",
+    "MeshClusters",
     "PropagateGrasps",
     "SampleGrasps",
     "SegmentCategory",
@@ -85,13 +87,37 @@ class JobPayload(BaseModel):
     kind: ClassVar[str]
 
 
+class ClusterLabelSpec(BaseModel):
+    """An affordance label to put on the cluster of index ``cluster_index``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    cluster_index: int = Field(ge=0, le=10_000)
+    name: str = Field(min_length=1, max_length=100)
+
+
+class MeshClusters(BaseModel):
+    """The cluster index of each segment of a mesh (by segment index; -1: none)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+    mesh_id: RowId
+    clusters: list[Annotated[int, Field(ge=-1, le=10_000)]] = Field(max_length=10_000)
+
+
 class SegmentCategory(JobPayload):
     """``segment_category``: ``force`` re-segments a category that is already ready
-    (and deletes its transferred grasps, whose transfers went with the old segments)."""
+    (and deletes its transferred grasps, whose transfers went with the old segments).
+
+    ``restore_labels`` (an imported category's affordance labels) are put on their
+    clusters only when the segmentation reproduces ``expected_clusters`` exactly (every
+    mesh's segments in the same clusters as when the labels were given); then the
+    category's grasps without a segment also get theirs, so the labels reach them.
+    """
 
     kind: ClassVar[str] = JobKind.SEGMENT_CATEGORY
     category_id: RowId
     force: bool = False
+    restore_labels: list[ClusterLabelSpec] = Field(default_factory=list, max_length=1000)
+    expected_clusters: list[MeshClusters] = Field(default_factory=list, max_length=100_000)
 
 
 class AlignCategory(JobPayload):

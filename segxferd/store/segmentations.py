@@ -43,6 +43,8 @@ __all__ = [
     "input_face_labels",
     "load_mesh_data",
     "replace_category_results",
+    "restore_cluster_labels",
+    "segment_clusters",
     "segment_id_map",
     "segment_rows",
     "segmented_mesh_ids",
@@ -416,3 +418,77 @@ def segment_rows(session: Session, segmentation: Segmentation) -> list[Segment]:
             .order_by(Segment.index)
         )
     )
+
+
+def segment_clusters(session: Session, mesh_ids: Sequence[int]) -> dict[int, list[int]]:
+    """``{mesh id: [cluster index of each segment, by segment index (-1: none)]}`` for
+    the segmented ones of ``mesh_ids``."""
+    out: dict[int, dict[int, int]] = {}
+    for mesh_id, index, cluster_index in session.execute(
+        select(Segmentation.mesh_id, Segment.index, Cluster.index)
+        .join(Segment, Segment.segmentation_id == Segmentation.id)
+        .outerjoin(Cluster, Cluster.id == Segment.cluster_id)
+        .where(Segmentation.mesh_id.in_(mesh_ids))
+    ):
+        out.setdefault(int(mesh_id), {})[int(index)] = (
+            -1 if cluster_index is None else cluster_index
+        )
+    return {m: [by[i] for i in range(max(by) + 1)] for m, by in out.items() if by}
+
+
+def restore_cluster_labels(
+    session: Session,
+    category_id: int,
+    expected: Mapping[int, Sequence[int]],
+    labels: Sequence[tuple[int, str]],
+) -> tuple[int, str | None]:
+    """Put affordance ``labels`` (``(cluster index, name)``) back on a re-segmented
+    category's clusters, in the caller's transaction, when its segmentation reproduces
+    ``expected`` (``{mesh id: cluster index per segment}``) exactly; the category's
+    grasps without a segment first get the segment of their first contact's face (as
+    an added mesh's grasps do), so the labels reach them.
+
+    Returns ``(labels restored, None)``, or ``(0, why not)`` naming the first mesh whose
+    segments or clusters differ.
+    """
+    from segxferd.store.labels import add_cluster_label  # labels import this module
+
+    mesh_ids = list(
+        session.scalars(select(Mesh.id).where(Mesh.category_id == category_id).order_by(Mesh.id))
+    )
+    got = segment_clusters(session, mesh_ids)
+    for mesh_id in mesh_ids:
+        if list(expected.get(mesh_id, [])) != got.get(mesh_id, []):
+            return 0, (
+                f"mesh {mesh_id}: segments in clusters {got.get(mesh_id)}, expected "
+                f"{list(expected.get(mesh_id, []))}"
+            )
+    segments = {
+        (int(m), int(i)): int(sid)
+        for m, i, sid in session.execute(
+            select(Segmentation.mesh_id, Segment.index, Segment.id)
+            .join(Segment, Segment.segmentation_id == Segmentation.id)
+            .where(Segmentation.mesh_id.in_(mesh_ids))
+        )
+    }
+    face_labels = dict(
+        session.execute(
+            select(Segmentation.mesh_id, Segmentation.labels).where(
+                Segmentation.mesh_id.in_(mesh_ids)
+            )
+        ).all()
+    )
+    for grasp in session.scalars(
+        select(Grasp).where(Grasp.mesh_id.in_(mesh_ids), Grasp.segment_id.is_(None))
+    ):
+        index = int(np.asarray(face_labels[grasp.mesh_id])[grasp.c1_face])
+        grasp.segment_id = segments[(grasp.mesh_id, index)]
+    session.flush()
+    cluster_ids = dict(
+        session.execute(
+            select(Cluster.index, Cluster.id).where(Cluster.category_id == category_id)
+        ).all()
+    )
+    for index, name in labels:
+        add_cluster_label(session, cluster_ids[index], name)
+    return len(labels), None

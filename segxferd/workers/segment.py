@@ -11,6 +11,7 @@ then queues ``align_category``.
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -26,6 +27,7 @@ from segxferd.store.repo import get_category, load_category_meshes, mesh_size_wa
 from segxferd.store.segmentations import (
     delete_transferred_grasps,
     replace_category_results,
+    restore_cluster_labels,
     stored_counts,
 )
 from segxferd.workers.fanout import fanout
@@ -44,7 +46,7 @@ def segment_category(
     payload: SegmentCategory,
     factory: sessionmaker[Session],
     settings: Settings | None = None,
-) -> dict[str, int]:
+) -> dict[str, Any]:
     """Segment and cluster every mesh of the category ``payload.category_id``.
 
     Runs :func:`segxfer.segmentation.segment_category` (the category's
@@ -72,9 +74,9 @@ def segment_category(
     ValueError
         The category's meshes changed while it ran (retried: the rerun recomputes).
     """
-    category_id, force = payload.category_id, payload.force
+    category_id = payload.category_id
     try:
-        return _segment_category(ctx, factory, settings, category_id, force)
+        return _segment_category(ctx, factory, settings, payload)
     except (PermanentJobError, ServiceError) as exc:  # both fail the job for good
         _mark_failed(factory, category_id, str(exc))
         raise
@@ -96,9 +98,9 @@ def _segment_category(
     ctx: JobContext,
     factory: sessionmaker[Session],
     settings: Settings | None,
-    category_id: int,
-    force: bool,
-) -> dict[str, int]:
+    payload: SegmentCategory,
+) -> dict[str, Any]:
+    category_id, force = payload.category_id, payload.force
     # Read, then release the connection: the geometry below holds no transaction.
     with session_scope(factory) as session:
         category = get_category(session, category_id)
@@ -147,13 +149,39 @@ def _segment_category(
             seg_params={"segmentation": seg_params.as_dict(), "seed": seed},
             cluster_params={"seed": seed, **cluster_kwargs},
         )
+        restored = _restore_labels(session, payload)
         # Register the same-cluster segment pairs ahead of the first grasp.
         enqueue(session, AlignCategory(category_id=category_id))
-    result = {
+    result: dict[str, Any] = {
         "meshes": n,
         "segments": len(X),
         "clusters": clusters.n_clusters,
         "warnings": warnings,
     }
+    if payload.restore_labels:
+        result["cluster_labels_restored"] = restored
+        result["cluster_labels_not_restored"] = len(payload.restore_labels) - restored
     log.info("category %d segmented: %s", category_id, result)
     return result
+
+
+def _restore_labels(session: Session, payload: SegmentCategory) -> int:
+    """The payload's affordance labels back on their clusters, when the segmentation
+    reproduced the exported one (:func:`~segxferd.store.segmentations.restore_cluster_labels`)."""
+    if not payload.restore_labels:
+        return 0
+    restored, why_not = restore_cluster_labels(
+        session,
+        payload.category_id,
+        {m.mesh_id: m.clusters for m in payload.expected_clusters},
+        [(lab.cluster_index, lab.name) for lab in payload.restore_labels],
+    )
+    if why_not is not None:
+        log.warning(
+            "category %d: %d affordance labels not restored, the segmentation differs "
+            "from the exported one (%s)",
+            payload.category_id,
+            len(payload.restore_labels),
+            why_not,
+        )
+    return restored

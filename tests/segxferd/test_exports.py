@@ -46,7 +46,7 @@ from segxferd.store.exports import (
 from segxferd.store.grasps import add_grasps
 from segxferd.store.imports import import_acronym, import_jsonl
 from segxferd.store.labels import add_cluster_label, add_grasp_label
-from segxferd.store.models import Cluster, GraspKind, Mesh
+from segxferd.store.models import Cluster, GraspKind, Job, JobStatus, Mesh
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
@@ -166,8 +166,10 @@ def test_jsonl_round_trip_into_a_fresh_database(snapshot, factory: SM, tmp_path:
         result = import_jsonl(s, lines, **LIMITS)
         new_id = result.category.id
         assert result.grasps == len(snapshot.grasps) and result.labels == 1
-        assert result.cluster_labels_skipped == 1 and result.transfers_merged == 0
+        assert result.cluster_labels_skipped == 0 and result.transfers_merged == 0
+        assert result.cluster_labels_pending == 1
         assert [j.kind for j in result.jobs] == ["segment_category"]
+        job_id = result.jobs[0].id
     with factory() as s:
         again = load_export(s, new_id, max_grasps=1000)
     assert again.category["name"] == "mugs" and again.category["params"] == PARAMS
@@ -194,6 +196,38 @@ def test_jsonl_round_trip_into_a_fresh_database(snapshot, factory: SM, tmp_path:
         [g["transfer"]["transform"] for g in snapshot.grasps if g["transfer"]],
     )
     assert len(again.failed_transfers) == len(snapshot.failed_transfers)
+
+    # The queued segmentation reproduces the exported one (the same files, parameters
+    # and seed): the affordance label is back on its cluster and reaches the grasps on
+    # its segments, as in the source.
+    worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=["segment_category"])
+    assert worker.run(max_jobs=1) == 1
+    with factory() as s:
+        job = s.get(Job, job_id)
+        assert job.status == JobStatus.SUCCEEDED, job.error
+        assert job.result["cluster_labels_restored"] == 1
+        assert job.result["cluster_labels_not_restored"] == 0
+        restored = load_export(s, new_id, max_grasps=1000)
+    assert [m.segment_clusters for m in restored.meshes] == [
+        m.segment_clusters for m in snapshot.meshes
+    ]
+    assert [(c["cluster_index"], c["name"]) for c in restored.cluster_labels] == [
+        (c["cluster_index"], c["name"]) for c in snapshot.cluster_labels
+    ]
+
+    def affordances(export: CategoryExport) -> list[tuple[int, list[str]]]:
+        return [
+            (k, sorted(lab["name"] for lab in g["labels"] if lab["kind"] == "affordance"))
+            for k, g in enumerate(export.grasps)
+        ]
+
+    assert affordances(restored) == affordances(snapshot)
+    # Every grasp is on a segment again, the originals on the ones they had.
+    assert all(g["segment_index"] is not None for g in restored.grasps)
+    originals = [k for k, g in enumerate(snapshot.grasps) if g["kind"] != "transferred"]
+    assert [restored.grasps[k]["segment_index"] for k in originals] == [
+        snapshot.grasps[k]["segment_index"] for k in originals
+    ]
 
     # A second import under the same name is a conflict; under another name it works.
     with pytest.raises(CategoryExistsError), session_scope(factory) as s:
@@ -508,7 +542,10 @@ def test_cli_import_export_and_acronym_import(api: TestClient, snapshot, tmp_pat
     source.write_bytes(_jsonl(snapshot))
     result = runner.invoke(cli.app, ["import", str(source), "--name", "cups"])
     assert result.exit_code == 0, result.output
-    assert "category 'cups'" in result.output and "1 cluster labels not restored" in result.output
+    assert (
+        "category 'cups'" in result.output
+        and "1 cluster labels restored by the segmentation job" in result.output
+    )
 
     out = tmp_path / "again.jsonl"
     result = runner.invoke(cli.app, ["export", "cups", "-o", str(out)])
@@ -537,3 +574,33 @@ def test_cli_import_export_and_acronym_import(api: TestClient, snapshot, tmp_pat
     assert missing.exit_code == 1 and "--mesh" in missing.output
     bad = runner.invoke(cli.app, ["export", "cups", "--format", "obj"])
     assert bad.exit_code == 1 and "--format" in bad.output
+
+
+def test_cluster_labels_come_back_only_onto_the_exported_clusters(snapshot, factory: SM) -> None:
+    records = [json.loads(line) for line in iter_jsonl(snapshot)]
+    # A file without the meshes' segment clusters: the labels cannot be placed.
+    bare = [{k: v for k, v in r.items() if k != "segment_clusters"} for r in records]
+    with session_scope(factory) as s:
+        result = import_jsonl(s, [json.dumps(r) for r in bare], name="bare", **LIMITS)
+        assert (result.cluster_labels_skipped, result.cluster_labels_pending) == (1, 0)
+    # Segment clusters that the new segmentation does not reproduce: not restored.
+    for r in records:
+        if r["record"] == "mesh":
+            r["segment_clusters"] = [c + 7 for c in r["segment_clusters"]]
+    with session_scope(factory) as s:
+        result = import_jsonl(s, [json.dumps(r) for r in records], name="other", **LIMITS)
+        assert result.cluster_labels_pending == 1
+        cat_id, job_id = result.category.id, result.jobs[0].id
+    worker = Worker(factory, make_handlers(factory), lease_seconds=30, kinds=["segment_category"])
+    assert worker.run(max_jobs=2) == 2  # the two imports' segmentations, oldest first
+    with factory() as s:
+        job = s.get(Job, job_id)
+        assert job.status == JobStatus.SUCCEEDED, job.error
+        assert (
+            job.result["cluster_labels_restored"],
+            job.result["cluster_labels_not_restored"],
+        ) == (
+            0,
+            1,
+        )
+        assert load_export(s, cat_id, max_grasps=1000).cluster_labels == []

@@ -181,6 +181,7 @@ def import_category(
                 transfers=result.transfers,
                 labels=result.labels,
                 cluster_labels_skipped=result.cluster_labels_skipped,
+                cluster_labels_pending=result.cluster_labels_pending,
                 transfers_merged=result.transfers_merged,
                 jobs=[job_out(j) for j in result.jobs],
             )
