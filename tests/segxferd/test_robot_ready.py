@@ -21,7 +21,7 @@ from segxferd.api.schemas import GraspOut
 from segxferd.client import Client
 from segxferd.service import create_service
 from segxferd.settings import Settings
-from segxferd.store.models import Job, Mesh
+from segxferd.store.models import Job, JobStatus, Mesh
 from segxferd.store.repo import mesh_geometry
 from tests.segxferd._apihelpers import run_jobs
 
@@ -218,6 +218,16 @@ def test_an_implausible_size_is_warned_in_the_upload_and_the_job(api: TestClient
     with api.app.state.factory() as s:
         job = s.scalars(select(Job).where(Job.kind == "segment_category")).one()
         assert job.result["warnings"] == [big["warnings"][0], tiny["warnings"][0]]
+    # A mesh added to the processed category: its add_mesh job says the same.
+    later = api.post(f"/v1/categories/{cat}/meshes", files=_files([_box((2.5, 0.4, 0.3))]))
+    assert later.status_code == 202, later.text
+    (added,) = later.json()["meshes"]
+    assert "longest side 2.5 m" in added["warnings"][0]
+    run_jobs(api)
+    with api.app.state.factory() as s:
+        job = s.scalars(select(Job).where(Job.kind == "add_mesh")).one()
+        assert job.status == JobStatus.SUCCEEDED, job.error
+        assert job.result["warnings"] == added["warnings"]
 
 
 @pytest.mark.parametrize("form", ["center_axis", "contacts"])
