@@ -10,7 +10,8 @@ these dicts), in one of three forms, all in metres on the mesh's
   surface, within :func:`surface_tolerance` (the face is the closest one; add
   ``"face"`` to name it yourself);
 - ``{"center": [x, y, z], "axis": [x, y, z]}`` — the jaws of the gripper closed along
-  the unit ``axis`` through ``center`` (:meth:`segxfer.grasp.Grasp.from_center_axis`).
+  the unit ``axis`` through ``center`` (:meth:`segxfer.grasp.Grasp.from_center_axis`;
+  an axis within :data:`SPEC_AXIS_RTOL` of unit length is normalised).
 
 Contact forms may be mixed within one spec; a key whose value is None counts as
 absent. Every error is a :class:`GraspInputError`
@@ -37,7 +38,7 @@ import trimesh
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from segxfer.grasp import AXIS_ATOL, Contact, GraspError, GripperSpec
+from segxfer.grasp import Contact, GraspError, GripperSpec
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.scale import UNITS, longest_side
 from segxferd.errors import GraspInputError
@@ -65,6 +66,9 @@ log = logging.getLogger(__name__)
 #: Kinds :func:`add_grasps` accepts; ``transferred`` rows come from :func:`write_transfers`.
 ADDABLE_KINDS = frozenset({GraspKind.HUMAN, GraspKind.IMPORTED, GraspKind.SAMPLED})
 
+#: A spec's ``axis`` may be this far from unit length (it is then normalised): an axis
+#: written with 4 decimals is off by up to ~2e-4, which the library's 1e-6 refuses.
+SPEC_AXIS_RTOL = 1e-3
 #: A contact point may be this far off the surface, as a fraction of the bbox diagonal …
 SURFACE_RTOL = 1e-4
 #: … or this many metres, whichever is larger.
@@ -226,8 +230,9 @@ def _from_spec(spec: Any, surface: _Surface, gripper: GripperSpec) -> LibraryGra
         center = _vector3("center", spec["center"])
         axis = _vector3("axis", spec["axis"])
         norm = float(np.linalg.norm(axis))
-        if abs(norm - 1.0) > AXIS_ATOL:
+        if abs(norm - 1.0) > SPEC_AXIS_RTOL:
             raise GraspInputError("axis", f"not a unit vector (norm {norm:.6g})")
+        axis = axis / norm  # a hand-typed axis with a few decimals is meant as unit
         try:
             grasp = LibraryGrasp.from_center_axis(surface.mesh, center, axis, gripper)
             grasp.validate(surface.vertices, surface.faces, gripper)

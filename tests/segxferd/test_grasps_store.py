@@ -296,3 +296,15 @@ def test_write_transfers_is_idempotent_and_job_grasps_cascade(
         assert delete_job_grasps(s, job_id) == 1
     # The sampled grasp went with its transfers and the grasp transferred from it.
     assert (_count(factory, Grasp), _count(factory, Transfer), _count(factory, Job)) == (0, 0, 1)
+
+
+def test_a_nearly_unit_axis_is_normalised(mug, handle_line) -> None:
+    # An axis typed with 4 decimals (norm off by ~2e-4) is meant as a unit vector.
+    axis = np.asarray(handle_line["axis"], dtype=np.float64)
+    rounded = np.round(axis * (1 + 4e-4), 4).tolist()
+    _, v, f = mug
+    exact = grasp_from_spec(handle_line, v, f, GRIPPER)
+    near = grasp_from_spec({**handle_line, "axis": rounded}, v, f, GRIPPER)
+    assert abs(np.linalg.norm(rounded) - 1) > 1e-6
+    np.testing.assert_allclose(near.axis, exact.axis, atol=2e-3)
+    assert abs(near.width - exact.width) < 1e-3
