@@ -38,7 +38,7 @@ import trimesh
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from segxfer.grasp import Contact, GraspError, GripperSpec
+from segxfer.grasp import AXIS_ATOL, Contact, GraspError, GripperSpec
 from segxfer.grasp import Grasp as LibraryGrasp
 from segxfer.scale import UNITS, longest_side
 from segxferd.errors import GraspInputError
@@ -232,7 +232,8 @@ def _from_spec(spec: Any, surface: _Surface, gripper: GripperSpec) -> LibraryGra
         norm = float(np.linalg.norm(axis))
         if abs(norm - 1.0) > SPEC_AXIS_RTOL:
             raise GraspInputError("axis", f"not a unit vector (norm {norm:.6g})")
-        axis = axis / norm  # a hand-typed axis with a few decimals is meant as unit
+        if abs(norm - 1.0) > AXIS_ATOL:  # typed with a few decimals: meant as unit
+            axis = axis / norm
         try:
             grasp = LibraryGrasp.from_center_axis(surface.mesh, center, axis, gripper)
             grasp.validate(surface.vertices, surface.faces, gripper)
