@@ -230,25 +230,22 @@ def _nan(value: float | None) -> float:
     return float("nan") if value is None else float(value)
 
 
-def _face_clusters(session: Session, mesh_ids: list[int]) -> dict[int, np.ndarray]:
-    """``mesh id -> (m,) int64`` cluster index per face (-1 where none)."""
-    out: dict[int, np.ndarray] = {}
-    segs = session.execute(
-        select(Segmentation.id, Segmentation.mesh_id, Segmentation.labels).where(
-            Segmentation.mesh_id.in_(mesh_ids)
-        )
-    ).all()
-    for seg_id, mesh_id, labels in segs:
-        labels = np.asarray(labels, dtype=np.int64)
-        rows = session.execute(
-            select(Segment.index, Cluster.index)
-            .outerjoin(Cluster, Cluster.id == Segment.cluster_id)
-            .where(Segment.segmentation_id == seg_id)
+def _face_clusters(session: Session, per_segment: dict[int, list[int]]) -> dict[int, np.ndarray]:
+    """``mesh id -> (m,) int64`` cluster index per face (-1 where none), from each
+    segmented mesh's cluster index per segment (``per_segment``) and its face labels."""
+    labels = dict(
+        session.execute(
+            select(Segmentation.mesh_id, Segmentation.labels).where(
+                Segmentation.mesh_id.in_(list(per_segment))
+            )
         ).all()
-        lut = np.full(max([int(labels.max(initial=-1)) + 1, *[i + 1 for i, _ in rows]]), -1)
-        for index, cluster_index in rows:
-            lut[index] = -1 if cluster_index is None else cluster_index
-        out[mesh_id] = lut[labels] if len(labels) else labels
+    )
+    out: dict[int, np.ndarray] = {}
+    for mesh_id, clusters in per_segment.items():
+        face_labels = np.asarray(labels[mesh_id], dtype=np.int64)
+        lut = np.full(max(int(face_labels.max(initial=-1)) + 1, len(clusters)), -1)
+        lut[: len(clusters)] = clusters
+        out[mesh_id] = lut[face_labels]
     return out
 
 
@@ -276,8 +273,8 @@ def load_export(session: Session, category_id: int, max_grasps: int) -> Category
             .order_by(Mesh.id)
         )
     )
-    clusters = _face_clusters(session, [m.id for m in mesh_rows])
     per_segment = segment_clusters(session, [m.id for m in mesh_rows])
+    clusters = _face_clusters(session, per_segment)
     meshes = [
         MeshExport(
             id=m.id,

@@ -22,6 +22,7 @@ from segxfer.clustering import SegmentClusters
 from segxfer.segmentation import CategorySegmentation, MeshSegmentation
 from segxfer.selection import CategoryReference
 from segxferd.errors import CategoryNotFoundError, NotSegmentedError
+from segxferd.store.labels import add_cluster_label
 from segxferd.store.models import (
     Category,
     CategoryStatus,
@@ -451,8 +452,6 @@ def restore_cluster_labels(
     Returns ``(labels restored, None)``, or ``(0, why not)`` naming the first mesh whose
     segments or clusters differ.
     """
-    from segxferd.store.labels import add_cluster_label  # labels import this module
-
     mesh_ids = list(
         session.scalars(select(Mesh.id).where(Mesh.category_id == category_id).order_by(Mesh.id))
     )

@@ -23,7 +23,6 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-import numpy as np
 import trimesh
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -94,7 +93,7 @@ def sample_grasps(
         n,
         params.gripper,
         params.sampler,
-        seed=np.random.default_rng(np.random.SeedSequence([seed, mesh_id])),
+        seed=seeded(seed, mesh_id),
     )
     specs, grasps = [], []
     for g in sampled.grasps:
