@@ -9,6 +9,8 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * ``segxfer worker`` runs a job worker on ``SEGXFER_DATABASE_URL`` (scale out by
   starting more);
 * ``segxfer db upgrade`` migrates the database to the current schema;
+* ``segxfer backup`` / ``segxfer restore`` write and read back one archive of the
+  database and the data dir (:mod:`segxferd.store.backup`);
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
   ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``,
@@ -398,6 +400,61 @@ def db_upgrade() -> None:
     finally:
         engine.dispose()
     out.print(f"database {_db_where(settings.database_url)} is at the current schema")
+
+
+def _backup_summary(verb: str, path: Path, m: Any) -> str:
+    return (
+        f"{verb} {path}: {m.backend} database at schema revision {m.schema_revision}, "
+        f"{sum(m.tables.values())} rows in {len(m.tables)} tables, {len(m.files)} data files"
+    )
+
+
+@app.command("backup")
+def backup_cmd(
+    path: Annotated[Path, typer.Argument(help="The archive to write (a .tar.gz).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing archive.")] = False,
+) -> None:
+    """Back up SEGXFER_DATABASE_URL and the files under SEGXFER_DATA_DIR into one archive.
+
+    Safe while the service runs: SQLite is copied with its online backup API, Postgres
+    with pg_dump (custom format), each one consistent snapshot.
+    """
+    from segxferd.errors import ServiceError
+    from segxferd.settings import Settings
+    from segxferd.store.backup import backup
+
+    settings = Settings()
+    try:
+        manifest = backup(settings.database_url, settings.data_dir, path, force=force)
+    except ServiceError as exc:
+        raise _fail(str(exc)) from exc
+    typer.echo(_backup_summary("backup", path, manifest))
+
+
+@app.command("restore")
+def restore_cmd(
+    path: Annotated[Path, typer.Argument(help="An archive written by `segxfer backup`.")],
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace a database or data dir that holds data.")
+    ] = False,
+) -> None:
+    """Restore SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR from a backup archive (stop the
+    service first).
+
+    Refuses an archive of another backend or a newer schema revision, and a target that
+    holds data unless --force; checks everything before replacing anything, and
+    migrates an older archive to the current schema.
+    """
+    from segxferd.errors import ServiceError
+    from segxferd.settings import Settings
+    from segxferd.store.backup import restore
+
+    settings = Settings()
+    try:
+        manifest = restore(path, settings.database_url, settings.data_dir, force=force)
+    except ServiceError as exc:
+        raise _fail(str(exc)) from exc
+    typer.echo(_backup_summary("restored", path, manifest))
 
 
 # --------------------------------------------------------------------------- client verbs

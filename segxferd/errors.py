@@ -21,6 +21,8 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 __all__ = [
+    "BackupError",
+    "BackupToolMissingError",
     "CategoryExistsError",
     "CategoryNotFoundError",
     "CategoryNotReadyError",
@@ -49,6 +51,7 @@ __all__ = [
     "PropagatedLabelError",
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
+    "RestoreRefusedError",
     "ServiceError",
     "TooLargeError",
     "TooManyFacesError",
@@ -380,3 +383,30 @@ class ImportFormatError(Invalid, slug="invalid-import"):
 
 class DatabaseNotReadyError(Unavailable, slug="not-ready"):
     """The database is unreachable or its schema is not at the migrations' head."""
+
+
+# --------------------------------------------------------------------------- backups
+# Raised by ``segxfer backup`` / ``segxfer restore`` (store/backup.py), never by a route.
+
+
+class BackupError(Invalid, slug="invalid-backup"):
+    """A backup archive that cannot be written or read back: the detail names the
+    archive (and its member) and the reason."""
+
+
+class BackupToolMissingError(BackupError, slug="backup-tool-missing"):
+    """A Postgres backup or restore needs ``pg_dump``/``pg_restore``/``psql`` and one
+    is not installed; ``tool`` names it."""
+
+    def __init__(self, tool: str) -> None:
+        self.tool = tool
+        super().__init__(
+            f"{tool} not found on PATH (install the PostgreSQL client tools, e.g. the "
+            "Debian package postgresql-client, matching the server's major version)",
+            tool=tool,
+        )
+
+
+class RestoreRefusedError(Conflict, slug="restore-refused"):
+    """A restore that would lose data or cannot be applied: a non-empty target without
+    ``--force``, an archive from a newer schema revision or of another backend."""

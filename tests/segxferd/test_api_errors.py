@@ -54,6 +54,9 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.NotAnExportError(7, "segment_category"), 404, "not-an-export"),
     (errors.ExportNotReadyError(7, "running"), 409, "export-not-ready"),
     (errors.ImportFormatError("line 3.kind", "not a grasp kind"), 422, "invalid-import"),
+    (errors.BackupError("b.tar: no manifest.json"), 422, "invalid-backup"),
+    (errors.BackupToolMissingError("pg_dump"), 422, "backup-tool-missing"),
+    (errors.RestoreRefusedError("the target database holds rows"), 409, "restore-refused"),
 ]
 
 #: Errors no handler answers as a 4xx: a route that meets one did not expect it.
