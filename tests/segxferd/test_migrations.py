@@ -1,0 +1,129 @@
+"""Every migration down and up on a populated database, on SQLite and Postgres.
+
+The store is filled at head through the normal store API and the real jobs (every
+table holds rows, :mod:`tests.segxferd._populate`), then walked one revision at a time
+down to the first and back up to head, over whatever revisions exist
+(``alembic.script.ScriptDirectory``, so a new migration is covered when it lands). At
+every step each row of a table that exists on both sides keeps its id and the value
+of every column that exists on both sides: a migration may add or drop a table or a
+column, never change or lose other data. Back at head the schema equals the models,
+the surviving data still serves the store, and the walk to ``base`` and up again ends
+empty at head.
+"""
+
+from __future__ import annotations
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import Engine, inspect, select, text
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxferd.store.db import alembic_config, downgrade, make_sessionmaker, session_scope, upgrade
+from segxferd.store.models import Grasp, Mesh, metadata
+from segxferd.store.queries import list_grasps
+from segxferd.store.repo import add_mesh, get_category
+from tests.segxferd._populate import populate, row_counts
+
+pytest_plugins = ["tests.segxferd._db"]
+
+SM = sessionmaker[Session]
+
+
+def _revisions() -> list[str]:
+    """Every revision, oldest first (one line of history: no branches)."""
+    script = ScriptDirectory.from_config(alembic_config())
+    assert len(script.get_heads()) == 1, script.get_heads()
+    return [r.revision for r in reversed(list(script.walk_revisions()))]
+
+
+def _rows(engine: Engine) -> dict[str, dict[int, dict[str, str]]]:
+    """Every row of every table but ``alembic_version``: table → id → column → repr."""
+    out: dict[str, dict[int, dict[str, str]]] = {}
+    with engine.connect() as conn:
+        insp = inspect(conn)
+        for table in insp.get_table_names():
+            if table == "alembic_version":
+                continue
+            cols = [c["name"] for c in insp.get_columns(table)]
+            quoted = ", ".join(f'"{c}"' for c in cols)
+            rows = conn.execute(text(f'SELECT {quoted} FROM "{table}"')).mappings().all()
+            out[table] = {int(r["id"]): {c: repr(r[c]) for c in cols} for r in rows}
+    return out
+
+
+def _assert_kept(before: dict, after: dict, step: str) -> None:
+    """Rows of the tables on both sides keep their ids and their common columns' values."""
+    for table in before.keys() & after.keys():
+        old, new = before[table], after[table]
+        assert old.keys() == new.keys(), f"{step}: {table} ids changed"
+        common = next(iter(old.values())).keys() & next(iter(new.values())).keys() if old else ()
+        for row_id, row in old.items():
+            kept = {c: row[c] for c in common}
+            assert kept == {c: new[row_id][c] for c in common}, f"{step}: {table} {row_id}"
+
+
+def _grasp_ids(session: Session, mesh_id: int) -> list[int]:
+    """The mesh's grasps in the API's order (best first), by id."""
+    return [g["id"] for g in list_grasps(session, mesh_id=mesh_id, limit=100).items]
+
+
+def _version(engine: Engine) -> str | None:
+    with engine.connect() as conn:
+        if "alembic_version" not in inspect(conn).get_table_names():
+            return None
+        return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+
+
+# SQLite cannot reflect the expression index ix_grasps_mesh_rank (migration 0004);
+# test_store checks that it exists at head.
+@pytest.mark.filterwarnings("ignore:.*expression-based index")
+def test_every_migration_down_and_up_keeps_the_data(engine: Engine, tmp_path) -> None:
+    revisions = _revisions()
+    assert revisions[0] == "0001" and len(revisions) >= 6
+    upgrade(engine)
+    factory: SM = make_sessionmaker(engine)
+    cat_id = populate(factory, tmp_path / "data")
+    counts = row_counts(engine)
+    assert all(counts.values()), counts  # every table holds rows
+    with factory() as s:
+        mesh_ids = [m.id for m in s.scalars(select(Mesh).order_by(Mesh.id))]
+        grasps_before = {m: _grasp_ids(s, m) for m in mesh_ids}
+    assert sum(map(len, grasps_before.values())) == counts["grasps"]
+
+    # Down one revision at a time to the first, then up one at a time to head.
+    path = [*reversed(revisions[:-1]), *revisions[1:]]
+    for target in path:
+        before = _rows(engine)
+        step = f"{_version(engine)} -> {target}"
+        if revisions.index(target) < revisions.index(_version(engine)):
+            downgrade(engine, target)
+        else:
+            upgrade(engine, target)
+        assert _version(engine) == target, step
+        _assert_kept(before, _rows(engine), step)
+    assert _version(engine) == revisions[-1]
+
+    # The schema at head is the models' again (indexes and constraints put back) ...
+    with engine.connect() as conn:
+        mc = MigrationContext.configure(conn, opts={"compare_type": True})
+        assert compare_metadata(mc, metadata) == []
+    # ... and the rows of the first revision's tables are all there and usable.
+    after = row_counts(engine)
+    first_tables = {"categories", "meshes", "segmentations", "segments", "clusters"}
+    first_tables |= {"cluster_models", "grasps", "labels", "transfers", "jobs"}
+    assert {t: after[t] for t in first_tables} == {t: counts[t] for t in first_tables}
+    with factory() as s:
+        assert {m: _grasp_ids(s, m) for m in mesh_ids} == grasps_before
+    with session_scope(factory) as s:  # the content-address constraint is back
+        mesh = s.get(Mesh, mesh_ids[0])
+        again = add_mesh(s, get_category(s, cat_id), "again.off", mesh.data, mesh.format)
+        assert again.id == mesh_ids[0]
+        assert s.scalar(select(Grasp.id).order_by(Grasp.id.desc()).limit(1)) is not None
+
+    downgrade(engine, "base")
+    assert set(inspect(engine).get_table_names()) <= {"alembic_version"}
+    upgrade(engine)
+    assert _version(engine) == revisions[-1]
+    assert set(row_counts(engine).values()) == {0}
