@@ -42,7 +42,14 @@ from pathlib import Path, PurePosixPath
 from typing import IO, Literal
 
 from alembic.script import ScriptDirectory
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeInt,
+    ValidationError,
+    field_validator,
+)
 from sqlalchemy import URL, Connection, Engine, create_engine, inspect, text
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import NullPool
@@ -88,7 +95,7 @@ class Manifest(BaseModel):
     #: Postgres: the schema the store's tables were dumped from (SQLite: ``main``).
     schema_name: str = Field(max_length=63, pattern=r"^[A-Za-z_][A-Za-z0-9_$]*$")
     created_at: dt.datetime
-    tables: dict[str, int]
+    tables: dict[str, NonNegativeInt]
     database: FileEntry
     files: dict[str, FileEntry]
 
@@ -100,16 +107,6 @@ class Manifest(BaseModel):
             if not name or p.is_absolute() or ".." in p.parts or "\\" in name or "\0" in name:
                 raise ValueError(f"file {name!r} is not a relative path inside the data dir")
         return files
-
-    @field_validator("tables")
-    @classmethod
-    def _known_tables(cls, tables: dict[str, int]) -> dict[str, int]:
-        for name, rows in tables.items():
-            if name not in metadata.tables:
-                raise ValueError(f"table {name!r} is not a table of the store")
-            if rows < 0:
-                raise ValueError(f"table {name!r}: negative row count {rows}")
-        return tables
 
 
 # --------------------------------------------------------------------------- helpers
@@ -583,7 +580,15 @@ def restore(
             f"{archive} is at schema revision {manifest.schema_revision}, which this segxfer "
             f"does not know (its head is {head}): restore it with a newer segxfer"
         )
+    unknown = sorted(set(manifest.tables) - set(metadata.tables))
+    if unknown:
+        raise BackupError(
+            f"{archive}/{MANIFEST}: tables: {unknown[0]!r} is not a table of the store"
+        )
     data_dir = Path(data_dir).resolve()
+    clash = [r for r in manifest.files if _clashes(data_dir, url, r)]
+    if clash:
+        raise BackupError(f"{archive}/{MANIFEST}: files: {clash[0]!r} would overwrite the database")
     held = _target_contents(url, data_dir, {archive})
     if held and not force:
         raise RestoreRefusedError(
@@ -616,6 +621,12 @@ def restore(
         len(manifest.files),
     )
     return manifest
+
+
+def _clashes(data_dir: Path, url: URL, rel: str) -> bool:
+    """Whether the data file ``rel`` would land on the database or a staging folder."""
+    dest = (data_dir / rel).resolve()
+    return dest in _excluded(data_dir, url) or rel.split("/")[0].startswith(STAGING_PREFIX)
 
 
 def _swap_files(data_dir: Path, url: URL, staged: Path, aside: Path, skip: set[Path]) -> None:

@@ -209,12 +209,29 @@ def _rewrite(archive: Path, dest: Path, edit_manifest=None, edit_member=None) ->
             r"is not a relative path inside the data dir",
         ),
         (
+            {"edit_manifest": lambda m: m | {"tables": m["tables"] | {"secrets": 1}}},
+            BackupError,
+            r"tables: 'secrets' is not a table of the store",
+        ),
+        (
+            {"edit_manifest": lambda m: m | {"files": {".segxfer-restore-x/f": m["database"]}}},
+            BackupError,
+            r"files: '.segxfer-restore-x/f' would overwrite the database",
+        ),
+        (
             {"edit_member": lambda b: b[:-1] + b"!"},
             BackupError,
             r"files/exports/job-4.jsonl: size or sha256 differs from the manifest",
         ),
     ],
-    ids=["newer-revision", "unknown-format", "path-escapes", "corrupt-file"],
+    ids=[
+        "newer-revision",
+        "unknown-format",
+        "path-escapes",
+        "unknown-table",
+        "onto-staging",
+        "corrupt-file",
+    ],
 )
 def test_bad_archives_are_refused_leaving_the_target_as_it_was(
     populated, tmp_path: Path, edit, error, match
@@ -243,6 +260,13 @@ def test_archive_of_the_other_backend_and_non_archives_are_refused(tmp_path: Pat
         RestoreRefusedError, match="holds a sqlite database; the target is postgresql"
     ):
         bk.restore(archive, pg, tmp_path / "pg")
+    onto_db = _rewrite(
+        archive,
+        tmp_path / "onto-db.tar.gz",
+        edit_manifest=lambda m: m | {"files": {"segxfer.db": m["database"]}},
+    )
+    with pytest.raises(BackupError, match=r"'segxfer\.db' would overwrite the database"):
+        bk.restore(onto_db, site.url, site.data_dir, force=True)
     junk = tmp_path / "junk.tar.gz"
     junk.write_bytes(b"not a tar")
     with pytest.raises(BackupError, match="not a readable backup archive"):
