@@ -414,7 +414,7 @@ def backup_cmd(
     path: Annotated[Path, typer.Argument(help="The archive to write (a .tar.gz).")],
     force: Annotated[bool, typer.Option("--force", help="Replace an existing archive.")] = False,
 ) -> None:
-    """Back up SEGXFER_DATABASE_URL and the files under SEGXFER_DATA_DIR into one archive.
+    """Back up SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR into one archive.
 
     Safe while the service runs: SQLite is copied with its online backup API, Postgres
     with pg_dump (custom format), each one consistent snapshot.
@@ -438,12 +438,11 @@ def restore_cmd(
         bool, typer.Option("--force", help="Replace a database or data dir that holds data.")
     ] = False,
 ) -> None:
-    """Restore SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR from a backup archive (stop the
-    service first).
+    """Restore SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR from a backup archive.
 
-    Refuses an archive of another backend or a newer schema revision, and a target that
-    holds data unless --force; checks everything before replacing anything, and
-    migrates an older archive to the current schema.
+    Stop the service first. Refuses an archive of another backend or a newer schema
+    revision, and a target that holds data unless --force; checks everything before
+    replacing anything, and migrates an older archive to the current schema.
     """
     from segxferd.errors import ServiceError
     from segxferd.settings import Settings
