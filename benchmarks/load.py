@@ -7,7 +7,7 @@ database created for the run and dropped after it). Setup (untimed): a category 
 three synthetic mugs is uploaded and processed, and grasps are sampled on each mug to
 give the writers valid grasp specs.
 
-Load, for ``--seconds`` (default 90), from threads of this process, each with its own
+Load, for ``--seconds`` (default 75), from threads of this process, each with its own
 keep-alive httpx client and no retries:
 
 * ``--readers`` threads (default 3): ``GET /v1/meshes/{id}/grasps?limit=50`` and, one
@@ -593,7 +593,7 @@ def run(args) -> dict:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pg-url", default=PG_URL, help="a database on the server to use")
-    parser.add_argument("--seconds", type=float, default=90)
+    parser.add_argument("--seconds", type=float, default=75)
     parser.add_argument("--readers", type=int, default=3)
     parser.add_argument("--writers", type=int, default=2)
     parser.add_argument("--upload-every", type=float, default=15.0)
@@ -609,6 +609,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--json", type=Path, help="also write the report here")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per request
     report = run(args)
     text_ = json.dumps(report, indent=2)
     sys.stdout.write(text_ + "\n")
