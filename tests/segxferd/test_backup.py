@@ -319,12 +319,16 @@ def test_cli_backup_and_restore(tmp_path: Path, monkeypatch) -> None:
     with session_scope(make_sessionmaker(engine)) as s:
         create_category(s, "mugs", {})
     engine.dispose()
+    partial = source.data_dir / "exports" / "job-3.jsonl.part"  # an export being written
+    partial.parent.mkdir()
+    partial.write_text("half an export")
     archive = tmp_path / "b.tar.gz"
     monkeypatch.setenv("SEGXFER_DATA_DIR", str(source.data_dir))
     monkeypatch.setenv("SEGXFER_DATABASE_URL", source.url)
     result = runner.invoke(cli.app, ["backup", str(archive)])
     assert result.exit_code == 0, result.output
     assert "sqlite database at schema revision" in result.output and "1 rows" in result.output
+    assert "0 data files" in result.output and bk.read_manifest(archive).files == {}
     # Into the same, non-empty site: refused, exit 1, with the reason.
     result = runner.invoke(cli.app, ["restore", str(archive)])
     assert result.exit_code == 1 and "pass --force" in result.output
