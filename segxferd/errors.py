@@ -21,6 +21,9 @@ from __future__ import annotations
 from typing import Any, ClassVar
 
 __all__ = [
+    "ApiKeyError",
+    "ApiKeyNotFoundError",
+    "AuthenticationError",
     "BackupError",
     "BackupToolMissingError",
     "CategoryExistsError",
@@ -29,11 +32,13 @@ __all__ = [
     "CategoryParamsError",
     "ClusterNotFoundError",
     "Conflict",
+    "CrossOriginError",
     "CursorError",
     "DatabaseNotReadyError",
     "EmptyUploadError",
     "ExportNotReadyError",
     "ExportTooLargeError",
+    "Forbidden",
     "GraspInputError",
     "GraspNotFoundError",
     "ImportFormatError",
@@ -52,11 +57,13 @@ __all__ = [
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
     "RestoreRefusedError",
+    "ScopeError",
     "ServiceError",
     "TooLargeError",
     "TooManyFacesError",
     "TooManyFilesError",
     "TransferredGraspError",
+    "Unauthorized",
     "Unavailable",
     "UnsafeArchiveError",
     "UnsupportedFileTypeError",
@@ -410,3 +417,62 @@ class BackupToolMissingError(BackupError, slug="backup-tool-missing"):
 class RestoreRefusedError(Conflict, slug="restore-refused"):
     """A restore that would lose data or cannot be applied: a non-empty target without
     ``--force``, an archive from a newer schema revision or of another backend."""
+# --------------------------------------------------------------------------- access
+# API keys (segxferd.store.keys) and the checks of segxferd.api.auth / api.origins.
+
+
+class Unauthorized(ServiceError, status=401, slug="unauthorized"):
+    """The request carries no valid credentials (401)."""
+
+
+class Forbidden(ServiceError, status=403, slug="forbidden"):
+    """The request is refused whoever sends it, or for the key that sent it (403)."""
+
+
+class AuthenticationError(Unauthorized):
+    """A request without a valid API key: none sent, malformed, unknown or revoked.
+
+    ``headers`` is the ``WWW-Authenticate`` challenge (RFC 6750) the answer carries.
+    """
+
+    def __init__(self, detail: str, *, invalid_token: bool = False) -> None:
+        super().__init__(detail)
+        challenge = 'Bearer realm="segxfer"'
+        if invalid_token:
+            challenge += ', error="invalid_token"'
+        self.headers = {"WWW-Authenticate": challenge}
+
+
+class ScopeError(Forbidden, slug="insufficient-scope"):
+    """A valid key whose scope is below what the request needs."""
+
+    def __init__(self, needed: str, key_id: str, scope: str) -> None:
+        self.needed = needed
+        super().__init__(
+            f"this request needs scope {needed!r}; key {key_id} has scope {scope!r}",
+            needed_scope=needed,
+            scope=scope,
+        )
+
+
+class CrossOriginError(Forbidden, slug="cross-origin"):
+    """An unsafe request (POST, PUT, PATCH, DELETE) from a browser page of another origin."""
+
+    def __init__(self, origin: str) -> None:
+        super().__init__(
+            f"Origin {origin!r} is neither this service's origin nor in "
+            "SEGXFER_ALLOWED_ORIGINS; cross-origin changes are refused",
+            origin=origin,
+        )
+
+
+class ApiKeyError(Invalid, slug="invalid-api-key"):
+    """An API key argument that cannot be used (a bad scope, name or token format)."""
+
+
+class ApiKeyNotFoundError(NotFound, slug="api-key-not-found"):
+    """No API key has that id."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        super().__init__(f"no API key {key!r}")

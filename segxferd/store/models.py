@@ -48,6 +48,7 @@ from sqlalchemy.types import TypeDecorator
 from segxferd.store.arrays import NumpyArchive, NumpyArray
 
 __all__ = [
+    "ApiKey",
     "Base",
     "Category",
     "CategoryStatus",
@@ -573,3 +574,25 @@ class Job(Base):
     updated_at: Mapped[datetime] = mapped_column(
         UTCDateTime(), default=utcnow, onupdate=utcnow, server_default=func.now()
     )
+
+
+class ApiKey(Base):
+    """An API key (:mod:`segxferd.store.keys`): only the SHA-256 of its secret is stored.
+
+    ``key_id`` is the public part of the token (``sgx_<key_id>_<secret>``) that a
+    request's key is looked up by; ``scope`` is ``read``, ``write`` or ``admin``; a
+    key with ``revoked_at`` set is refused. Rows are never deleted, so a revoked key
+    stays listed and its id is never reused.
+    """
+
+    __tablename__ = "api_keys"
+    __table_args__ = (CheckConstraint("scope IN ('read', 'write', 'admin')", name="scope_known"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    key_id: Mapped[str] = mapped_column(String(32), unique=True)
+    name: Mapped[str] = mapped_column(String(100))
+    scope: Mapped[str] = mapped_column(String(8))
+    secret_hash: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = _created_at()
+    last_used_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())

@@ -57,6 +57,11 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.BackupError("b.tar: no manifest.json"), 422, "invalid-backup"),
     (errors.BackupToolMissingError("pg_dump"), 422, "backup-tool-missing"),
     (errors.RestoreRefusedError("the target database holds rows"), 409, "restore-refused"),
+    (errors.AuthenticationError("invalid API key", invalid_token=True), 401, "unauthorized"),
+    (errors.ScopeError("write", "0123456789ab", "read"), 403, "insufficient-scope"),
+    (errors.CrossOriginError("https://evil.example"), 403, "cross-origin"),
+    (errors.ApiKeyError("scope: 'root' is not one of read, write, admin"), 422, "invalid-api-key"),
+    (errors.ApiKeyNotFoundError("0123456789ab"), 404, "api-key-not-found"),
 ]
 
 #: Errors no handler answers as a 4xx: a route that meets one did not expect it.
@@ -68,7 +73,14 @@ UNCONVERTED: dict[str, Exception] = {
     "IntegrityError": IntegrityError("INSERT robustness", {}, Exception("NOT NULL")),
 }
 
-FAMILIES = (errors.NotFound, errors.Conflict, errors.Invalid, errors.Unavailable)
+FAMILIES = (
+    errors.NotFound,
+    errors.Conflict,
+    errors.Invalid,
+    errors.Unavailable,
+    errors.Unauthorized,
+    errors.Forbidden,
+)
 
 
 def _concrete(cls: type) -> set[type]:
