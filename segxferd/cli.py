@@ -46,6 +46,7 @@ from rich.table import Table
 from rich.text import Text
 
 import segxfer.cli as library
+from segxferd.cli_keys import check_serve_access, keys_app
 from segxferd.client import FINAL_STATES, ApiError, Client, JobFailed, NotFound
 
 __all__ = ["app", "main", "make_client"]
@@ -67,6 +68,7 @@ app.registered_commands += library.app.registered_commands
 
 db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
+app.add_typer(keys_app, name="keys")
 
 err = Console(stderr=True, soft_wrap=True)
 
@@ -90,6 +92,15 @@ UrlOpt = Annotated[
         "--url",
         envvar="SEGXFER_URL",
         help="The service's URL [default: http://127.0.0.1:8000].",
+        show_envvar=True,
+    ),
+]
+KeyOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--key",
+        envvar="SEGXFER_API_KEY",
+        help="API key sent as Authorization: Bearer (segxfer keys create) [default: none].",
         show_envvar=True,
     ),
 ]
@@ -122,9 +133,12 @@ def _fail(message: str) -> typer.Exit:
 
 
 @contextmanager
-def _client(url: str | None) -> Iterator[Client]:
-    """A client; API errors, unreachable servers and failed jobs exit 1 with a message."""
+def _client(url: str | None, key: str | None = None) -> Iterator[Client]:
+    """A client (sending ``key`` when given); API errors, unreachable servers and failed
+    jobs exit 1 with a message."""
     client = make_client(url)
+    if key:
+        client.api_key = key
     try:
         yield client
     except ApiError as exc:
@@ -293,8 +307,18 @@ def serve(
         ),
     ] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
+    insecure_open: Annotated[
+        bool,
+        typer.Option(
+            "--insecure-open",
+            help="Serve a non-loopback address even without API keys (anyone may write).",
+        ),
+    ] = False,
 ) -> None:
-    """Run the HTTP API (docs at /docs); on SQLite with an in-process worker by default."""
+    """Run the HTTP API (docs at /docs); on SQLite with an in-process worker by default.
+
+    Open (no key needed) only on 127.0.0.1/localhost/::1 while the database has no API
+    key; any other address refuses to start without one unless --insecure-open."""
     import uvicorn
 
     from segxferd.service import create_service
@@ -311,6 +335,7 @@ def serve(
     )
     if not worker:
         _note("segxfer: jobs wait for a `segxfer worker` on the same database")
+    check_serve_access(host, insecure_open, settings)
     application = create_service(settings, worker=worker, demo=demo)
     uvicorn.run(application, host=host, port=port, log_level=log_level)
 
@@ -529,6 +554,7 @@ def upload(
     ] = None,
     wait: WaitOpt = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Upload meshes into a category (created when missing); --wait follows the processing."""
@@ -543,7 +569,7 @@ def upload(
     paths = _expand(files)
     size = {"units": units, "scale": scale, "physical_size": physical_size}
     size = {k: v for k, v in size.items() if v is not None}
-    with _client(url) as client:
+    with _client(url, key) as client:
         cat = _resolve_category(client, category, create, parsed, size)
         result = client.upload(cat.id, paths, **size)
         finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
@@ -588,9 +614,9 @@ def upload(
 
 
 @app.command()
-def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def categories(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """List the categories with their status and counts."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         rows = client.categories()
     if as_json:
         _print_json(rows)
@@ -628,9 +654,11 @@ def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
 
 
 @app.command()
-def meshes(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def meshes(
+    category: CategoryArg, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False
+) -> None:
     """List the meshes of a category."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         rows = client.meshes(category)
     _show(
         rows,
@@ -645,14 +673,16 @@ def meshes(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) 
 
 
 @app.command()
-def clusters(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def clusters(
+    category: CategoryArg, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False
+) -> None:
     """List the clusters of a category: how many meshes each covers, how big its parts are.
 
     A cluster's "area share" is the median share of its segments in their meshes'
     area: on mugs the handles' cluster is the one with a small share, the bodies'
     the one near 1. Label a cluster with ``segxfer label-cluster ID NAME``.
     """
-    with _client(url) as client:
+    with _client(url, key) as client:
         found = client.clusters(category)
         meshes_ = client.meshes(category)
         segments = [s for m in meshes_ if m.segmented for s in client.segments(m.id)]
@@ -750,10 +780,11 @@ def grasps(
     ] = None,
     limit: Annotated[int, typer.Option(help="At most this many.")] = 50,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Grasps of a mesh, most robust first."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         page = client.grasps(
             mesh,
             label=label,
@@ -776,10 +807,11 @@ def grasps(
 def grasp(
     grasp_id: Annotated[int, typer.Argument(metavar="ID", help="Grasp id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """One grasp with its provenance: where it came from, and where it went."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         g = client.grasp(grasp_id, provenance=True)
     if as_json:
         _print_json(g)
@@ -836,10 +868,11 @@ def label(
     grasp_id: Annotated[int, typer.Argument(metavar="GRASP", help="Grasp id.")],
     task: Annotated[str, typer.Argument(help="Task label, e.g. pour.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Label a grasp with a task; every grasp of its lineage carries it."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         created = client.label_grasp(grasp_id, task)
     _label_out(created, as_json)
 
@@ -849,10 +882,11 @@ def label_cluster(
     cluster_id: Annotated[int, typer.Argument(metavar="CLUSTER", help="Cluster id.")],
     affordance: Annotated[str, typer.Argument(help="Affordance label, e.g. handle.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Label a cluster with an affordance; the grasps on its segments carry it."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         created = client.label_cluster(cluster_id, affordance)
     _label_out(created, as_json)
 
@@ -861,10 +895,11 @@ def label_cluster(
 def unlabel(
     label_id: Annotated[int, typer.Argument(metavar="LABEL_ID", help="Label id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Remove a direct label and everything it propagated."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         client.remove_label(label_id)
     if as_json:
         _print_json({"removed": label_id})
@@ -881,10 +916,11 @@ def jobs(
     category: Annotated[int | None, typer.Option(help="Only this category's jobs.")] = None,
     limit: Annotated[int, typer.Option(help="At most this many, newest first.")] = 50,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """List jobs, newest first."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         page = client.jobs(status=status, kind=kind, category=category, limit=limit)
     if as_json:
         _print_json(page)
@@ -897,10 +933,11 @@ def job(
     job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
     wait: Annotated[bool, typer.Option("--wait", help="Follow it until it finishes.")] = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """A job's status, progress and result; --wait follows it (exit 1 if it fails)."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         state = _follow(client, [job_id])[0] if wait else client.job(job_id)
     if as_json:
         _print_json(state)
@@ -916,10 +953,11 @@ def job(
 def cancel(
     job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Cancel a queued or running job."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         state = client.cancel_job(job_id)
     if as_json:
         _print_json(state)
@@ -931,6 +969,7 @@ def cancel(
 def view(
     category: Annotated[str, typer.Argument(help="Category name or id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     host: Annotated[str, typer.Option(help="Interface the viewer listens on.")] = "127.0.0.1",
     port: Annotated[
         int, typer.Option(help="The viewer's port (the next free one when it is taken).")
@@ -950,7 +989,7 @@ def view(
             raise
         raise _fail("the viewer needs viser: pip install 'segxfer[viewer]'") from exc
     _log_to_stderr(log_level)
-    with _client(url) as client:
+    with _client(url, key) as client:
         found = _resolve_category(client, category, create=False, params=None)
         viewer = Viewer(client, found.id, host=host, port=port)
         _note(f"segxfer: category {found.name!r} at {viewer.url} (Ctrl-C stops)")
@@ -976,12 +1015,13 @@ def export_cmd(
         typer.Option("--output", "-o", help="File to write (default: <category><suffix>)."),
     ] = None,
     url: UrlOpt = None,
+    key: KeyOpt = None,
 ) -> None:
     """Export a category: JSON Lines (every grasp, labels, provenance; re-importable), or
     a zip of ACRONYM HDF5, GLB or GraspNet .npy files, one per mesh, with a manifest."""
     if format not in EXPORT_SUFFIXES:
         raise _fail(f"--format must be one of {', '.join(EXPORT_SUFFIXES)}, got {format!r}")
-    with _client(url) as client:
+    with _client(url, key) as client:
         cat = _resolve_category(client, category, False, None)
         dest = output or Path(f"{cat.name}{EXPORT_SUFFIXES[format]}")
         client.export(cat.id, dest, format)
@@ -1011,6 +1051,7 @@ def import_cmd(
     ] = False,
     wait: WaitOpt = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Import a category from its JSON Lines export, or ACRONYM-style grasps onto a mesh
@@ -1021,7 +1062,7 @@ def import_cmd(
         raise _fail(f"--format must be jsonl or acronym, got {format!r}")
     if format == "acronym" and mesh is None:
         raise _fail("--format acronym needs --mesh ID (the mesh the grasps are on)")
-    with _client(url) as client:
+    with _client(url, key) as client:
         if format == "jsonl":
             result: Any = client.import_category(file, name=name)
             message = (

@@ -180,6 +180,10 @@ class Client:
     http : httpx.Client, optional
         A client to send requests with — e.g. a ``starlette.testclient.TestClient`` in
         tests; it is not closed by :meth:`close`.
+    api_key : str, optional
+        Sent as ``Authorization: Bearer <key>`` on every request. Default:
+        ``$SEGXFER_API_KEY``; none (an open service) when that is unset or empty. The
+        attribute :attr:`api_key` may be changed later.
 
     Use as a context manager, or call :meth:`close`.
     """
@@ -190,7 +194,9 @@ class Client:
         *,
         timeout: float = 30.0,
         http: httpx.Client | None = None,
+        api_key: str | None = None,
     ) -> None:
+        self.api_key = api_key or os.environ.get("SEGXFER_API_KEY") or None
         self._owned = http is None
         if http is None:
             self.base_url = (base_url or os.environ.get("SEGXFER_URL") or DEFAULT_URL).rstrip("/")
@@ -218,8 +224,13 @@ class Client:
     def __repr__(self) -> str:
         return f"Client({self.base_url!r})"
 
+    def _auth_headers(self) -> dict[str, str]:
+        return {"Authorization": f"Bearer {self.api_key}"} if self.api_key else {}
+
     def _request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
-        response = self._http.request(method, self._prefix + path, **kwargs)
+        response = self._http.request(
+            method, self._prefix + path, headers=self._auth_headers(), **kwargs
+        )
         if response.is_error:
             raise _error(response)
         return response
@@ -618,7 +629,9 @@ class Client:
 
     def _download(self, path: str, dest: Path, **params: Any) -> httpx.Response:
         """Stream a GET into ``dest`` (a 2xx other than 200 is returned unread)."""
-        with self._http.stream("GET", self._prefix + path, params=_query(**params)) as r:
+        with self._http.stream(
+            "GET", self._prefix + path, params=_query(**params), headers=self._auth_headers()
+        ) as r:
             if r.is_error:
                 r.read()
                 raise _error(r)

@@ -9,7 +9,10 @@ docker-compose file or a shell sets everything the same way::
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import NoDecode
 
 from segxferd.store.settings import StoreSettings
 
@@ -38,6 +41,15 @@ class Settings(StoreSettings):
         Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
         empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
         -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS``.
+
+        Access (:mod:`segxferd.api.auth`): ``SEGXFER_AUTH`` (``auto``: API keys required
+        once the database has one, open until then; ``keys``: always required;
+        ``open``: never checked), ``SEGXFER_ALLOWED_ORIGINS`` (comma-separated origins,
+        besides the service's own, whose browser pages may POST/DELETE),
+        ``SEGXFER_BOOTSTRAP_KEY`` (an ``sgx_…`` token created as an admin key on start
+        when the database has no key), ``SEGXFER_AUTH_CACHE_SECONDS`` (how long a
+        verified key is trusted without a database look-up: a revocation takes effect
+        within it).
     """
 
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
@@ -55,3 +67,18 @@ class Settings(StoreSettings):
     n_jobs: int = 1
     lease_seconds: float = Field(default=60.0, gt=0)
     poll_seconds: float = Field(default=0.5, gt=0)
+
+    auth: Literal["auto", "keys", "open"] = "auto"
+    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    bootstrap_key: SecretStr | None = None
+    auth_cache_seconds: float = Field(default=5.0, ge=0, le=300)
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        """``"https://a.org, http://b:8000"`` → each origin, trailing ``/`` removed."""
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v.strip()]
+        if isinstance(value, list):
+            return [str(v).strip().rstrip("/").lower() for v in value]
+        return value

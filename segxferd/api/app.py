@@ -22,8 +22,10 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer import __version__
+from segxferd.api.auth import PROTECTED, Authenticator, AuthMiddleware
 from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.openapi import install_openapi
+from segxferd.api.origins import OriginMiddleware
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
 from segxferd.api.routes import categories, exports, grasps, health, jobs, labels, meshes
@@ -91,6 +93,7 @@ def create_app(
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
         if migrate:
             upgrade(engine)
+        app.state.auth.start()  # the bootstrap key, and the access mode's log line
         if on_startup is not None:
             on_startup(factory, settings)
         stop = threading.Event()
@@ -126,10 +129,13 @@ def create_app(
     app.state.engine = engine
     app.state.factory = factory
     app.state.read_factory = make_read_sessionmaker(engine)
+    app.state.auth = Authenticator(settings, factory, app.state.read_factory)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(AuthMiddleware)  # keys checked before a body is read
+    app.add_middleware(OriginMiddleware, allowed=settings.allowed_origins)
     app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
     install_problem_handlers(app)
     for module in (health, exports, categories, meshes, grasps, labels, jobs):
-        app.include_router(module.router)
+        app.include_router(module.router, **({} if module is health else PROTECTED))
     install_openapi(app)
     return app

@@ -79,7 +79,12 @@ def install_problem_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def _service(request: Request, exc: ServiceError) -> JSONResponse:
         return problem_response(
-            exc.status, exc.slug, exc.detail, request.url.path, **exc.extensions
+            exc.status,
+            exc.slug,
+            exc.detail,
+            request.url.path,
+            headers=getattr(exc, "headers", None),  # a 401's WWW-Authenticate
+            **exc.extensions,
         )
 
     @app.exception_handler(RequestValidationError)

@@ -24,6 +24,9 @@ def mug_off(n: int = 3, target_faces: int = 1200, seed: int = 0) -> list[tuple[s
 
 
 def make_settings(tmp_path: Path, **overrides) -> Settings:
+    """Settings on ``tmp_path``; open (``auth="open"``) unless ``auth`` is given: the
+    key checks are tested in ``test_auth.py``."""
+    overrides.setdefault("auth", "open")
     return Settings(
         data_dir=tmp_path, database_url=f"sqlite:///{tmp_path / 'unused.db'}", **overrides
     )
