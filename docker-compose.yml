@@ -1,5 +1,12 @@
 # segxfer on Postgres with separate API and worker containers.
 #
+# Two secrets come from the environment (or a .env file beside this one), never
+# from this file: POSTGRES_PASSWORD (URL-safe characters, e.g. `openssl rand -hex 24`)
+# and SEGXFER_BOOTSTRAP_KEY, the first API key, created as an admin key (stored
+# hashed) when the database has none; without it the API refuses to start. Make one
+# with `docker compose run --rm --no-deps api segxfer keys generate` (or `segxfer keys
+# generate` wherever segxfer is installed).
+#
 #   docker compose up --build                    # postgres, api (:8000), one worker
 #   docker compose up --scale worker=3           # three workers claiming jobs
 #   SEGXFER_DASK_SCHEDULER=tcp://scheduler:8786 \
@@ -16,7 +23,7 @@ x-segxfer: &segxfer
   restart: unless-stopped
 
 x-database: &database
-  SEGXFER_DATABASE_URL: postgresql+psycopg://segxfer:segxfer@postgres:5432/segxfer
+  SEGXFER_DATABASE_URL: "postgresql+psycopg://segxfer:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD (see the top of docker-compose.yml)}@postgres:5432/segxfer"
 
 services:
   postgres:
@@ -24,7 +31,7 @@ services:
     restart: unless-stopped
     environment:
       POSTGRES_USER: segxfer
-      POSTGRES_PASSWORD: segxfer
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD (see the top of docker-compose.yml)}
       POSTGRES_DB: segxfer
     volumes:
       - pgdata:/var/lib/postgresql/data
@@ -39,6 +46,9 @@ services:
     command: ["segxfer", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-worker"]
     environment:
       <<: *database
+      # the API refuses to listen on 0.0.0.0 without a key (segxfer serve)
+      SEGXFER_BOOTSTRAP_KEY: ${SEGXFER_BOOTSTRAP_KEY:-}
+      SEGXFER_ALLOWED_ORIGINS: ${SEGXFER_ALLOWED_ORIGINS:-}
     ports:
       - "8000:8000"
     depends_on:

@@ -73,6 +73,12 @@ class Settings(StoreSettings):
     bootstrap_key: SecretStr | None = None
     auth_cache_seconds: float = Field(default=5.0, ge=0, le=300)
 
+    @field_validator("bootstrap_key", mode="before")
+    @classmethod
+    def _unset_if_empty(cls, value: object) -> object:
+        """An empty ``SEGXFER_BOOTSTRAP_KEY`` (docker-compose's default) is no key."""
+        return None if isinstance(value, str) and not value.strip() else value
+
     @field_validator("allowed_origins", mode="before")
     @classmethod
     def _split_origins(cls, value: object) -> object:

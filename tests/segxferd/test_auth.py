@@ -447,6 +447,10 @@ def test_serve_with_keys_starts_anywhere_and_keys_mode_needs_one(tmp_path, serve
     boot = {**env, "SEGXFER_BOOTSTRAP_KEY": keys.generate_token()}
     assert runner.invoke(cli.app, ["serve", "--host", "0.0.0.0"], env=boot).exit_code == 0
     assert runner.invoke(cli.app, ["serve", "--host", "0.0.0.0"], env=env).exit_code == 0
+    # docker-compose passes an empty SEGXFER_BOOTSTRAP_KEY when none is set: no key
+    empty = {**env, "SEGXFER_DATA_DIR": str(tmp_path / "empty"), "SEGXFER_BOOTSTRAP_KEY": ""}
+    refused = runner.invoke(cli.app, ["serve", "--host", "0.0.0.0"], env=empty)
+    assert refused.exit_code == 2 and "refusing to serve" in refused.output
     fresh = {"SEGXFER_DATA_DIR": str(tmp_path / "fresh"), "SEGXFER_DATABASE_URL": ""}
     bad = runner.invoke(cli.app, ["serve"], env={**fresh, "SEGXFER_BOOTSTRAP_KEY": "pw"})
     assert bad.exit_code == 2 and "SEGXFER_BOOTSTRAP_KEY" in bad.output
