@@ -19,15 +19,17 @@ import ipaddress
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
-from sqlalchemy.orm import Session
 
 from segxferd.errors import ServiceError
+
+if TYPE_CHECKING:  # SQLAlchemy is imported by the verbs that use it, not by the CLI
+    from sqlalchemy.orm import Session
 
 __all__ = ["check_serve_access", "is_loopback", "keys_app"]
 
