@@ -16,6 +16,7 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
+import anyio
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, inspect, select, text
@@ -455,3 +456,40 @@ def test_serve_with_keys_starts_anywhere_and_keys_mode_needs_one(tmp_path, serve
     bad = runner.invoke(cli.app, ["serve"], env={**fresh, "SEGXFER_BOOTSTRAP_KEY": "pw"})
     assert bad.exit_code == 2 and "SEGXFER_BOOTSTRAP_KEY" in bad.output
     assert len(served) == 2
+
+
+def test_an_anonymous_upload_is_refused_before_its_body_is_read(tmp_path) -> None:
+    """The 401 comes from the middleware, before a route (or FastAPI's form parser)
+    reads a byte of the body: an anonymous client cannot make the server read one."""
+    app = create_app(make_settings(tmp_path, auth="keys"), migrate=False)
+    reads: list[dict] = []
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        reads.append({})
+        return {"type": "http.request", "body": b"x" * 1024, "more_body": True}
+
+    async def send(message: dict) -> None:
+        sent.append(message)
+
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": "/v1/categories/1/meshes",
+        "raw_path": b"/v1/categories/1/meshes",
+        "root_path": "",
+        "query_string": b"",
+        "headers": [
+            (b"host", b"testserver"),
+            (b"content-type", b"multipart/form-data; boundary=x"),
+            (b"content-length", b"100000000"),
+        ],
+        "client": ("127.0.0.1", 1),
+        "server": ("testserver", 80),
+    }
+    anyio.run(app, scope, receive, send)
+    assert reads == []
+    assert sent[0]["type"] == "http.response.start" and sent[0]["status"] == 401
