@@ -3,7 +3,8 @@ in-process worker) on a SQLite file, with the demo category processed.
 
 ``demo_api`` (module scope) yields a :class:`~segxferd.client.Client` of it and the
 demo category's id once its jobs are done; the viewer reads it over HTTP like any
-client. ``demo_viewer`` (module scope) is a :class:`~segxferd.viewer.Viewer` of it on a
+client. The service requires API keys (its bootstrap key, :data:`API_KEY`, which the
+client sends), so the viewer is tested against a keyed service. ``demo_viewer`` (module scope) is a :class:`~segxferd.viewer.Viewer` of it on a
 free port, stopped afterwards (skipped when viser is not installed).
 """
 
@@ -22,7 +23,10 @@ from segxferd.demo import DEMO_CATEGORY
 from segxferd.service import create_service
 from segxferd.settings import Settings
 
-__all__ = ["demo_api", "demo_viewer"]
+__all__ = ["API_KEY", "demo_api", "demo_viewer"]
+
+#: The admin key the viewer tests' service is started with (SEGXFER_BOOTSTRAP_KEY).
+API_KEY = "sgx_0123456789ab_" + "v" * 43
 
 #: Seconds the demo may take to be processed on a loaded machine.
 READY_TIMEOUT = 300
@@ -37,13 +41,15 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def demo_api(tmp_path_factory) -> Iterator[tuple[Client, int]]:
     tmp = tmp_path_factory.mktemp("viewer-service")
-    settings = Settings(data_dir=tmp, database_url=f"sqlite:///{tmp}/db.sqlite")
+    settings = Settings(
+        data_dir=tmp, database_url=f"sqlite:///{tmp}/db.sqlite", auth="keys", bootstrap_key=API_KEY
+    )
     app = create_service(settings, worker=True, demo=True)
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, name="viewer-test-api", daemon=True)
     thread.start()
-    api = Client(f"http://127.0.0.1:{port}")
+    api = Client(f"http://127.0.0.1:{port}", api_key=API_KEY)
     try:
         deadline = time.monotonic() + READY_TIMEOUT
         category = None

@@ -156,9 +156,13 @@ def test_the_api_root_page_says_how_to_open_the_viewer(demo_api):
 
 def test_segxfer_view_refuses_an_unknown_category(demo_api):
     api, _ = demo_api
-    result = CliRunner().invoke(cli.app, ["view", "no-such-category", "--url", api.base_url])
+    args = ["view", "no-such-category", "--url", api.base_url]
+    result = CliRunner().invoke(cli.app, [*args, "--key", api.api_key])
     assert result.exit_code == 1
     assert "no category 'no-such-category'" in result.output
+    # the service requires keys: without one the viewer is refused, naming why
+    result = CliRunner().invoke(cli.app, args, env={"SEGXFER_API_KEY": ""})
+    assert result.exit_code == 1 and "401 unauthorized" in result.output
 
 
 def test_the_viewer_reads_only_through_the_api():
