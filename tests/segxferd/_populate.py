@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from segxfer.datasets.synthetic import make_category
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import add_grasps
+from segxferd.store.keys import create_key, revoke_key
 from segxferd.store.labels import add_cluster_label, add_grasp_label
 from segxferd.store.models import Cluster, GraspKind, metadata
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
@@ -62,6 +63,9 @@ def populate(factory: sessionmaker[Session], data_dir: Path, name: str = "mugs")
     _run_all(factory, data_dir)
     with session_scope(factory) as s:
         insert_job(s, "export_category", {"category_id": cat_id, "format": "jsonl"})
+        create_key(s, "lab robot", "write")
+        revoked, _ = create_key(s, "old laptop", "read")
+        revoke_key(s, revoked.key_id)
     _run_all(factory, data_dir)
     return cat_id
 
