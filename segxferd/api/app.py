@@ -23,12 +23,15 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer import __version__
 from segxferd.api.auth import PROTECTED, Authenticator, AuthMiddleware
+from segxferd.api.http_limits import BodyTimeoutMiddleware, ConcurrencyLimitMiddleware
 from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.openapi import install_openapi
 from segxferd.api.origins import OriginMiddleware
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
 from segxferd.api.routes import categories, exports, grasps, health, jobs, labels, meshes
+from segxferd.api.security_headers import SecurityHeadersMiddleware
+from segxferd.api.server_errors import ServerErrorsMiddleware
 from segxferd.settings import Settings
 from segxferd.store.db import make_engine, make_read_sessionmaker, make_sessionmaker, upgrade
 
@@ -131,9 +134,17 @@ def create_app(
     app.state.read_factory = make_read_sessionmaker(engine)
     app.state.auth = Authenticator(settings, factory, app.state.read_factory)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(BodyTimeoutMiddleware, idle_seconds=settings.body_timeout_seconds)
     app.add_middleware(AuthMiddleware)  # keys checked before a body is read
     app.add_middleware(OriginMiddleware, allowed=settings.allowed_origins)
+    app.add_middleware(ServerErrorsMiddleware)  # a 500 is a normal response: keep-alive survives
+    app.add_middleware(
+        ConcurrencyLimitMiddleware,
+        max_requests=settings.max_concurrent_requests,
+        retry_after=settings.retry_after_seconds,
+    )
     app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
+    app.add_middleware(SecurityHeadersMiddleware)
     install_problem_handlers(app)
     for module in (health, exports, categories, meshes, grasps, labels, jobs):
         app.include_router(module.router, **({} if module is health else PROTECTED))

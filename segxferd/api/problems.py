@@ -4,8 +4,11 @@ A body is ``{"type", "title", "status", "detail", "instance"}`` plus extension m
 where they help (``errors`` for request validation, ``file`` for a rejected upload).
 A route or the store raises a :class:`segxferd.errors.ServiceError`; one handler here
 answers every one with its status and type, so a route never formats an error itself.
-Anything else that escapes a route is a bug: ``500``, logged with the request id
-(:mod:`segxferd.api.request_id`), which the body names as ``request_id``.
+A database that cannot answer (down, unreachable, locked) is ``503`` with
+``Retry-After``, as is every 503 service error. Anything else that escapes a route is a
+bug: ``500``, logged with the request id (:mod:`segxferd.api.request_id`), which the
+body names as ``request_id``; it is sent as an ordinary response
+(:mod:`segxferd.api.server_errors`), so the connection stays usable.
 """
 
 from __future__ import annotations
@@ -14,22 +17,31 @@ import logging
 from http import HTTPStatus
 from typing import Any
 
+import psycopg
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from segxferd.api.request_id import HEADER as REQUEST_ID_HEADER
 from segxferd.api.request_id import request_id
-from segxferd.errors import ServiceError
+from segxferd.errors import DatabaseNotReadyError, ServiceError
 
-__all__ = ["PROBLEM_TYPE_BASE", "install_problem_handlers", "problem_response"]
+__all__ = [
+    "DATABASE_UNAVAILABLE",
+    "PROBLEM_TYPE_BASE",
+    "install_problem_handlers",
+    "internal_error_response",
+    "problem_response",
+    "retry_after_seconds",
+]
 
 log = logging.getLogger(__name__)
 
 #: Base of the ``type`` URIs (documented in the README's API section).
 PROBLEM_TYPE_BASE = "https://segxfer.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
+DEFAULT_RETRY_AFTER = 5
 
 
 def problem_response(
@@ -78,12 +90,15 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ServiceError)
     async def _service(request: Request, exc: ServiceError) -> JSONResponse:
+        headers = dict(getattr(exc, "headers", None) or {})  # a 401's WWW-Authenticate
+        if exc.status == 503:
+            headers["Retry-After"] = str(retry_after_seconds(request))
         return problem_response(
             exc.status,
             exc.slug,
             exc.detail,
             request.url.path,
-            headers=getattr(exc, "headers", None),  # a 401's WWW-Authenticate
+            headers=headers,
             **exc.extensions,
         )
 
@@ -105,22 +120,66 @@ def install_problem_handlers(app: FastAPI) -> None:
             headers=getattr(exc, "headers", None),
         )
 
-    @app.exception_handler(Exception)
-    async def _crash(request: Request, exc: Exception) -> JSONResponse:
-        rid = request_id(request.scope)
-        log.error(
-            "unhandled error on %s %s (request %s)",
-            request.method,
-            request.url.path,
-            rid,
-            exc_info=exc,
-            extra={"request_id": rid},
-        )
-        return problem_response(
-            500,
-            "internal",
-            "internal server error",
-            request.url.path,
-            headers={REQUEST_ID_HEADER: rid},
-            request_id=rid,
-        )
+    for cls in DATABASE_UNAVAILABLE:
+        app.add_exception_handler(cls, _database_unavailable)
+
+
+#: Driver and pool errors that mean the database cannot answer now (down, restarting,
+#: unreachable, locked, pool exhausted): a ``503`` with ``Retry-After``, not a 500.
+DATABASE_UNAVAILABLE: tuple[type[Exception], ...] = (
+    sa_exc.OperationalError,
+    sa_exc.InterfaceError,
+    sa_exc.DisconnectionError,
+    sa_exc.TimeoutError,
+    psycopg.OperationalError,
+    psycopg.InterfaceError,
+)
+
+
+def retry_after_seconds(request: Request) -> int:
+    """The ``Retry-After`` of a 503 (``SEGXFER_RETRY_AFTER_SECONDS``, default 5)."""
+    settings = getattr(request.app.state, "settings", None)
+    return int(getattr(settings, "retry_after_seconds", DEFAULT_RETRY_AFTER))
+
+
+async def _database_unavailable(request: Request, exc: Exception) -> JSONResponse:
+    log.warning(
+        "database unavailable on %s %s: %s",
+        request.method,
+        request.url.path,
+        type(exc).__name__,
+        exc_info=exc,
+    )
+    return problem_response(
+        503,
+        DatabaseNotReadyError.slug,
+        f"database unavailable ({type(exc).__name__}); retry later",
+        request.url.path,
+        headers={"Retry-After": str(retry_after_seconds(request))},
+    )
+
+
+def internal_error_response(scope: dict[str, Any], exc: BaseException) -> JSONResponse:
+    """The ``500`` problem for ``exc`` that escaped a route, logged with the request id.
+
+    Sent by :class:`segxferd.api.server_errors.ServerErrorsMiddleware` as an ordinary
+    response, so the server keeps the connection usable; it passes through
+    :class:`~segxferd.api.request_id.RequestIdMiddleware`, which adds the header.
+    """
+    rid = request_id(scope)
+    path = scope.get("path", "")
+    log.error(
+        "unhandled error on %s %s (request %s)",
+        scope.get("method", ""),
+        path,
+        rid,
+        exc_info=exc,
+        extra={"request_id": rid},
+    )
+    return problem_response(
+        500,
+        "internal",
+        "internal server error",
+        path,
+        request_id=rid,
+    )

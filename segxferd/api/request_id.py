@@ -32,8 +32,8 @@ class RequestIdMiddleware:
     """Give each HTTP request its id (:func:`request_id`) and every response the
     ``X-Request-ID`` header.
 
-    A response sent by the outermost error handler (the ``500``) does not pass through
-    here: that handler sets the header itself.
+    The ``500`` of an unhandled error (:mod:`segxferd.api.server_errors`) is sent inside
+    this middleware, so it carries the header too.
     """
 
     def __init__(self, app: Any):
