@@ -321,6 +321,7 @@ def serve(
     key; any other address refuses to start without one unless --insecure-open."""
     import uvicorn
 
+    from segxferd.api.server import uvicorn_config
     from segxferd.service import create_service
     from segxferd.settings import Settings
 
@@ -337,7 +338,8 @@ def serve(
         _note("segxfer: jobs wait for a `segxfer worker` on the same database")
     check_serve_access(host, insecure_open, settings)
     application = create_service(settings, worker=worker, demo=demo)
-    uvicorn.run(application, host=host, port=port, log_level=log_level)
+    config = uvicorn_config(application, settings, host=host, port=port, log_level=log_level)
+    uvicorn.Server(config).run()
 
 
 @app.command("worker")

@@ -88,3 +88,17 @@ class Settings(StoreSettings):
         if isinstance(value, list):
             return [str(v).strip().rstrip("/").lower() for v in value]
         return value
+    # HTTP (segxferd/api/server.py, segxferd/api/http_limits.py): ``Retry-After`` of a
+    # 503; a request head must be complete within header_timeout_seconds (else the
+    # connection is closed) and at most max_header_bytes (else 431); a body that sends
+    # nothing for body_timeout_seconds is 408; idle keep-alive connections close after
+    # keep_alive_seconds; uvicorn holds at most max_connections (a plain 503 past it);
+    # at most max_concurrent_requests data requests run at once (503 problem past it;
+    # /healthz and /readyz are never counted).
+    retry_after_seconds: int = Field(default=5, gt=0, le=3600)
+    header_timeout_seconds: float = Field(default=10.0, gt=0, le=600)
+    max_header_bytes: int = Field(default=64 * 1024, ge=1024, le=1024 * 1024)
+    body_timeout_seconds: float = Field(default=30.0, gt=0, le=3600)
+    keep_alive_seconds: int = Field(default=5, gt=0, le=600)
+    max_connections: int = Field(default=512, gt=0)
+    max_concurrent_requests: int = Field(default=64, gt=0)

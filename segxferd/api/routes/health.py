@@ -14,6 +14,8 @@ from __future__ import annotations
 from html import escape
 from typing import Any
 
+import anyio
+import anyio.to_thread
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from fastapi import APIRouter, Request
@@ -57,7 +59,8 @@ def root(request: Request) -> HTMLResponse:
 
 
 @router.get("/healthz", response_model=HealthOut, summary="Liveness: the process answers")
-def healthz() -> dict[str, str]:
+async def healthz() -> dict[str, str]:
+    # async: answered on the event loop, never waiting for the request thread pool
     return {"status": "ok"}
 
 
@@ -67,8 +70,15 @@ def healthz() -> dict[str, str]:
     summary="Readiness: the database is reachable and migrated",
     responses={503: {"description": "database unreachable or not migrated"}},
 )
-def readyz(request: Request) -> Any:
-    engine = request.app.state.engine
+async def readyz(request: Request) -> Any:
+    # its own one-thread limiter: uploads filling the request thread pool cannot starve it
+    state = request.app.state
+    if getattr(state, "health_limiter", None) is None:
+        state.health_limiter = anyio.CapacityLimiter(1)
+    return await anyio.to_thread.run_sync(_ready, state.engine, limiter=state.health_limiter)
+
+
+def _ready(engine: Any) -> JSONResponse:
     try:
         with engine.connect() as conn:
             conn.execute(text("SELECT 1"))

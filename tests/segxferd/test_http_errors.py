@@ -1,0 +1,128 @@
+"""How the API answers what is not a client's fault: a database that cannot answer is
+``503`` problem+json with ``Retry-After`` (never a 500), on SQLite and on Postgres; and
+every response carries the security headers, JSON ones ``Cache-Control: no-store``."""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.exc import OperationalError
+
+from segxferd.api.app import create_app
+from segxferd.api.security_headers import CONTENT_SECURITY_POLICY
+from segxferd.store.db import make_engine
+from tests.segxferd._apihelpers import make_settings
+from tests.segxferd._db import PG_URL
+
+PROBLEM = "application/problem+json"
+#: A data route and the readiness probe: both need the database.
+NEEDS_DB = ["/v1/categories", "/v1/jobs", "/readyz"]
+
+
+def _assert_unavailable(resp) -> None:
+    assert resp.status_code == 503, resp.text
+    assert resp.headers["content-type"] == PROBLEM
+    assert resp.headers["retry-after"] == "5"
+    body = resp.json()
+    assert body["status"] == 503 and body["type"].endswith("/not-ready")
+    assert "SELECT" not in body["detail"] and "/" not in body["detail"]
+
+
+def test_sqlite_database_unreachable_is_503(tmp_path: Path) -> None:
+    gone = tmp_path / "no-such-dir" / "segxfer.db"  # SQLite cannot open it: an outage
+    engine = make_engine(f"sqlite:///{gone}")
+    app = create_app(make_settings(tmp_path), engine=engine, migrate=False)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        for path in NEEDS_DB:
+            _assert_unavailable(client.get(path))
+        assert client.get("/healthz").status_code == 200  # the process itself is alive
+    engine.dispose()
+
+
+def test_sqlite_unmigrated_database_is_503(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'empty.db'}")  # never migrated: no tables
+    app = create_app(make_settings(tmp_path), engine=engine, migrate=False)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        for path in NEEDS_DB:
+            _assert_unavailable(client.get(path))
+    engine.dispose()
+
+
+@pytest.fixture
+def pg_database() -> Iterator[tuple[str, object]]:
+    """A new Postgres database's URL and an admin engine (skipped without a server)."""
+    admin = make_engine(PG_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
+    try:
+        with admin.connect():
+            pass
+    except OperationalError as exc:
+        admin.dispose()
+        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
+    name = f"segxfer_outage_{secrets.token_hex(6)}"
+    with admin.connect() as conn:
+        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield name, admin
+    finally:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
+
+
+def test_postgres_outage_is_503_then_recovers(tmp_path: Path, pg_database) -> None:
+    name, admin = pg_database
+    url = admin.url.set(database=name).render_as_string(hide_password=False)
+    engine = make_engine(url, connect_args={"connect_timeout": 3})
+    app = create_app(make_settings(tmp_path), engine=engine)
+    with TestClient(app, raise_server_exceptions=False) as client:
+        assert client.get("/v1/categories").status_code == 200
+        with admin.connect() as conn:  # the database goes away under the open pool
+            conn.exec_driver_sql(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+            conn.exec_driver_sql(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s",
+                (name,),
+            )
+        for path in NEEDS_DB:
+            _assert_unavailable(client.get(path))
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+        assert client.get("/v1/categories").status_code == 200  # no restart needed
+        assert client.get("/readyz").status_code == 200
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    tmp = tmp_path_factory.mktemp("headers")
+    settings = make_settings(tmp)
+    settings.database_url = f"sqlite:///{tmp / 'h.db'}"
+    with TestClient(create_app(settings), raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.mark.parametrize(
+    ("path", "json"),
+    [
+        ("/", False),
+        ("/docs", False),
+        ("/redoc", False),
+        ("/openapi.json", True),
+        ("/healthz", True),
+        ("/v1/categories", True),
+        ("/v1/meshes/4242", True),  # a 404 problem
+        ("/no/such/route", True),
+    ],
+)
+def test_every_response_has_the_security_headers(client: TestClient, path: str, json) -> None:
+    resp = client.get(path)
+    assert resp.headers["x-content-type-options"] == "nosniff"
+    assert resp.headers["x-frame-options"] == "DENY"
+    assert resp.headers["referrer-policy"] == "no-referrer"
+    assert resp.headers["content-security-policy"] == CONTENT_SECURITY_POLICY
+    assert "frame-ancestors 'none'" in CONTENT_SECURITY_POLICY
+    assert (resp.headers.get("cache-control") == "no-store") is json, resp.headers
