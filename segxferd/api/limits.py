@@ -46,7 +46,14 @@ class BodyLimitMiddleware:
             return message
 
         async def tracked_send(message: dict) -> None:
+            # The route's own answer to the cut-off body (FastAPI: 400 "error parsing
+            # the body") is replaced by the 413.
             nonlocal response_started
+            if too_big:
+                if message["type"] == "http.response.start" and not response_started:
+                    response_started = True
+                    await self._refuse(scope, send, seen)
+                return
             if message["type"] == "http.response.start":
                 response_started = True
             await send(message)
