@@ -154,10 +154,18 @@ def test_the_api_docs_render_with_no_network(viewer, page, path, rendered):
     docs = context.new_page()
     try:
         docs.route("**/*", only_the_service)
+        # the service's Content-Security-Policy (segxferd/api/security_headers.py)
+        # must not block anything the page needs (it blocks ReDoc's outside logo too)
+        refused: list[str] = []
+        docs.on(
+            "console",
+            lambda m: refused.append(m.text) if "Content Security Policy" in m.text else None,
+        )
         docs.goto(base + path, wait_until="domcontentloaded", timeout=60_000)
         docs.wait_for_selector(rendered, timeout=60_000)
         n = docs.locator(rendered).count()
         assert n >= 20, f"{path}: {n} operations rendered"
         assert [url for kind, url in outside if kind != "image"] == [], outside
+        assert [m for m in refused if not m.startswith("Loading the image 'https://")] == []
     finally:
         context.close()
