@@ -284,14 +284,37 @@ _MULTIPART_EXAMPLE = {"files": ["mug_01.off", "mugs.zip"]}
 #: The problem example of each status the API answers.
 _PROBLEMS: dict[int, tuple[str, str]] = {
     400: ("invalid-cursor", "cursor: not a cursor this API made"),
+    401: ("unauthorized", "missing API key: send Authorization: Bearer <key>"),
+    403: ("forbidden", "this API key lacks the write scope"),
+    408: ("body-timeout", "the request body sent nothing for 30 s"),
     404: ("not-found", "mesh 4242 not found"),
     409: ("not-ready", "sampling grasps on mesh 5: category 2 is processing, not ready"),
     413: ("too-large", "mug.off: 212 MB, over the limit of 200 MB (SEGXFER_MAX_UPLOAD_BYTES)"),
     415: ("unsupported-file-type", "notes.txt: not a mesh file (OFF, OBJ, STL, PLY, GLB, zip)"),
     422: ("validation", "body.n: Input should be less than or equal to 1000"),
     500: ("internal", "internal server error"),
-    503: ("not-ready", "database unreachable"),
+    503: ("not-ready", "database unavailable (OperationalError); retry later"),
 }
+
+
+#: What any operation may answer, documented on each (an operation documenting the
+#: status itself keeps its own description): the transport and service-wide limits
+#: (``segxferd/api/http_limits.py``, ``limits.py``), the database being unavailable,
+#: access (API keys, when configured) and a server fault.
+COMMON_RESPONSES: dict[int, str] = {
+    400: "the request cannot be read (a malformed body or cursor)",
+    401: "no valid API key (when the service requires keys)",
+    403: "the API key lacks the scope this operation needs",
+    408: "the request body stalled (SEGXFER_BODY_TIMEOUT_SECONDS)",
+    413: "the request body is over its limit",
+    422: "a request field is invalid (each named in errors)",
+    503: "the database is unavailable or the service is busy: retry after Retry-After",
+    500: "a server fault (logged with the request id)",
+}
+#: Only operations taking parameters or a body can send something invalid.
+INPUT_RESPONSES = frozenset({400, 422})
+#: Only operations with a request body can have it stall.
+BODY_RESPONSES = frozenset({408})
 
 
 def _problem_example(status: int) -> dict[str, Any]:
@@ -332,7 +355,7 @@ def _example_of(schema: Mapping[str, Any], examples: Mapping[str, Any]) -> Any:
 
 
 def _problem_response(description: str, status: int) -> dict[str, Any]:
-    return {
+    response: dict[str, Any] = {
         "description": description,
         "content": {
             "application/problem+json": {
@@ -341,6 +364,37 @@ def _problem_response(description: str, status: int) -> dict[str, Any]:
             }
         },
     }
+    if status == 503:
+        response["headers"] = {
+            "Retry-After": {
+                "description": "seconds to wait before retrying (SEGXFER_RETRY_AFTER_SECONDS)",
+                "required": True,
+                "schema": {"type": "integer", "minimum": 1},
+            }
+        }
+    return response
+
+
+def _multipart_example(schema: Mapping[str, Any]) -> dict[str, Any]:
+    """The example of a multipart form: its file field(s) named by file name."""
+    if "files" in schema.get("properties", {}):
+        return _MULTIPART_EXAMPLE
+    return {"file": "mugs.jsonl"}
+
+
+def _form_schema(schema: dict[str, Any]) -> None:
+    """State what a multipart form can send: a required list has at least one part (no
+    part is a missing field), and an optional field is absent rather than ``null`` (a
+    form part has no null)."""
+    for prop_name, prop in schema.get("properties", {}).items():
+        if prop_name in schema.get("required", ()) and prop.get("type") == "array":
+            prop.setdefault("minItems", 1)
+        variants = prop.get("anyOf")
+        if variants and {"type": "null"} in variants:
+            rest = [v for v in variants if v != {"type": "null"}]
+            if len(rest) == 1:
+                del prop["anyOf"]
+                prop.update(rest[0])
 
 
 def _document(doc: dict[str, Any]) -> dict[str, Any]:
@@ -355,7 +409,9 @@ def _document(doc: dict[str, Any]) -> dict[str, Any]:
         if name in examples and "examples" not in schema:
             schema["examples"] = [examples[name]]
         elif name.startswith("Body_") and "examples" not in schema:
-            schema["examples"] = [_MULTIPART_EXAMPLE]
+            schema["examples"] = [_multipart_example(schema)]
+        if name.startswith("Body_"):
+            _form_schema(schema)
     for path, operations in doc.get("paths", {}).items():
         for operation in operations.values():
             for media, body in operation.get("requestBody", {}).get("content", {}).items():
@@ -364,13 +420,19 @@ def _document(doc: dict[str, Any]) -> dict[str, Any]:
                     if example is not None:
                         body.setdefault("example", example)
                 elif media == "multipart/form-data":
-                    body.setdefault("example", _MULTIPART_EXAMPLE)
+                    ref = body.get("schema", {}).get("$ref", "")
+                    form = components.get(ref.rsplit("/", 1)[-1], {})
+                    body.setdefault("example", _multipart_example(form))
             responses = operation.setdefault("responses", {})
             if "{" in path and "_id}" in path:
                 responses.setdefault("404", {"description": "no such row (the id is named)"})
-            responses.setdefault(
-                "500", {"description": "a server fault (logged with the request id)"}
-            )
+            has_input = bool(operation.get("parameters") or operation.get("requestBody"))
+            for code, description in COMMON_RESPONSES.items():
+                if code in INPUT_RESPONSES and not has_input:
+                    continue
+                if code in BODY_RESPONSES and "requestBody" not in operation:
+                    continue
+                responses.setdefault(str(code), {"description": description})
             for code, response in list(responses.items()):
                 status = int(code)
                 if status >= 400:

@@ -13,14 +13,23 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from segxfer.conventions import POSE_CONVENTION
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 T = TypeVar("T")
 
-_LABEL_NAME = Field(min_length=1, max_length=100, examples=["pour"])
+#: A label name: no control character, not blank. ``store/labels.py`` checks it (its
+#: 422 names the character and position); the schema states it so a client (and
+#: schemathesis) knows before sending.
+_LABEL_PATTERN = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
+_LABEL_NAME = Field(
+    min_length=1,
+    max_length=100,
+    examples=["pour"],
+    json_schema_extra={"pattern": _LABEL_PATTERN},
+)
 
 
 class Page(BaseModel, Generic[T]):
@@ -234,8 +243,8 @@ class GraspsCreate(BaseModel):
     )
     grasps: Annotated[list[ContactsGrasp | CenterAxisGrasp], Field(min_length=1, max_length=1000)]
     kind: Literal["human", "imported"] = "human"
-    propagate: bool = True
-    replan: bool = False
+    propagate: StrictBool = True
+    replan: StrictBool = False
     labels: list[Annotated[str, _LABEL_NAME]] = Field(
         default_factory=list, description="task labels given to every new grasp"
     )
@@ -245,13 +254,13 @@ class SampleRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     n: int = Field(default=20, ge=1, le=1000)
     seed: int = 0
-    propagate: bool = True
-    replan: bool = False
+    propagate: StrictBool = True
+    replan: StrictBool = False
 
 
 class TransferRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    replan: bool = False
+    replan: StrictBool = False
 
 
 class ContactOut(BaseModel):

@@ -199,7 +199,10 @@ class CategoryImport:
 
 
 def _parse(line_no: int, raw: bytes | str) -> tuple[str, Any] | None:
-    text = raw.decode() if isinstance(raw, bytes) else raw
+    try:
+        text = raw.decode() if isinstance(raw, bytes) else raw
+    except UnicodeDecodeError as exc:
+        raise ImportFormatError(f"line {line_no}", f"not UTF-8 text: {exc.reason}") from None
     if not text.strip():
         return None
     try:

@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 
 from segxfer.errors import MeshError
 from segxfer.scale import MeshSize
+from segxferd.api.content_disposition import attachment
 from segxferd.api.convert import job_out, mesh_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.schemas import (
@@ -183,7 +184,7 @@ def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
     "/v1/meshes/{mesh_id}/file",
     summary="Download the uploaded file, byte for byte",
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {t: {} for t in sorted(set(_MEDIA_TYPES.values()))}}},
 )
 def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
@@ -195,7 +196,7 @@ def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
             mesh.data,
             media_type=_MEDIA_TYPES.get(mesh.format, "application/octet-stream"),
             headers={
-                "Content-Disposition": f'attachment; filename="{filename}"',
+                "Content-Disposition": attachment(filename),
                 "ETag": f'"{mesh.sha256}"',
             },
         )
