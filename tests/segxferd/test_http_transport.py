@@ -10,7 +10,10 @@ Every wait is bounded by a socket or client timeout that only a failure reaches.
 from __future__ import annotations
 
 import http.client
+import os
 import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,7 +25,7 @@ from fastapi import FastAPI
 
 from segxferd.api.app import create_app
 from tests.segxferd._apihelpers import make_settings
-from tests.segxferd._server import serving
+from tests.segxferd._server import free_port, serving
 
 PROBLEM = "application/problem+json"
 #: Failure bound of every wait below: nothing should take near this long.
@@ -171,3 +174,35 @@ def test_a_keep_alive_connection_then_idle_is_closed(tmp_path: Path) -> None:
         assert conn.getresponse().read() == b'{"status":"ok"}'
         assert conn.sock.recv(1) == b""  # closed by the server once idle
         conn.close()
+
+
+def test_segxfer_serve_applies_the_transport_limits(tmp_path: Path) -> None:
+    """The command itself (not only this module's server) cuts off a trickling head."""
+    port = free_port()
+    env = {
+        **os.environ,
+        "SEGXFER_DATABASE_URL": f"sqlite:///{tmp_path / 'serve.db'}",
+        "SEGXFER_DATA_DIR": str(tmp_path),
+        "SEGXFER_HEADER_TIMEOUT_SECONDS": "1",
+    }
+    argv = [sys.executable, "-m", "segxferd.cli", "serve", "--port", str(port), "--no-worker"]
+    log = (tmp_path / "serve.log").open("wb")
+    proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=BOUND) as client:
+            for _ in range(int(BOUND * 10)):
+                try:
+                    if client.get("/healthz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    threading.Event().wait(0.1)
+            else:
+                raise AssertionError((tmp_path / "serve.log").read_text())
+            assert client.get("/healthz").headers["x-content-type-options"] == "nosniff"
+        with socket.create_connection(("127.0.0.1", port), timeout=BOUND) as s:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+            assert _read_all(s) == b""
+    finally:
+        proc.terminate()
+        proc.wait(BOUND)
+        log.close()
