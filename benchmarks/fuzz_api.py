@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import secrets
 import sys
 import tempfile
@@ -57,8 +58,18 @@ def run(backend: str, url: str, data_dir: Path, max_examples: int) -> None:
     log.info("%s: statuses %s", backend, dict(sorted(report.statuses.items())))
     log.info("%s: refusals no schema can state %s", backend, dict(report.excused))
     for (title, op), text in sorted(report.failures.items()):
-        first = text.splitlines()[0] if text else ""
-        log.info("%s: FAIL %s | %s | %s", backend, title, op, first[:200])
+        status = re.search(r"^\[(\d{3})\]", text, re.M)
+        instance = re.search(r'"instance":"([^"]*)"', text)
+        detail = re.search(r'"detail":"([^"]{0,160})', text)
+        log.info(
+            "%s: FAIL %s | %s | %s %s %s",
+            backend,
+            title,
+            op,
+            status.group(1) if status else "",
+            instance.group(1) if instance else "",
+            detail.group(1) if detail else "",
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
