@@ -417,6 +417,8 @@ class BackupToolMissingError(BackupError, slug="backup-tool-missing"):
 class RestoreRefusedError(Conflict, slug="restore-refused"):
     """A restore that would lose data or cannot be applied: a non-empty target without
     ``--force``, an archive from a newer schema revision or of another backend."""
+
+
 # --------------------------------------------------------------------------- access
 # API keys (segxferd.store.keys) and the checks of segxferd.api.auth / api.origins.
 

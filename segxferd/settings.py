@@ -88,6 +88,7 @@ class Settings(StoreSettings):
         if isinstance(value, list):
             return [str(v).strip().rstrip("/").lower() for v in value]
         return value
+
     # HTTP (segxferd/api/server.py, segxferd/api/http_limits.py): ``Retry-After`` of a
     # 503; a request head must be complete within header_timeout_seconds (else the
     # connection is closed) and at most max_header_bytes (else 431); a body that sends
