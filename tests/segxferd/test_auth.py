@@ -411,11 +411,16 @@ def test_keys_commands(tmp_path) -> None:
 
 @pytest.fixture
 def served(monkeypatch) -> list[dict]:
-    """``uvicorn.run`` replaced by a recorder: serve checks access, then 'runs'."""
+    """``uvicorn.Server.run`` replaced by a recorder: serve checks access, then 'runs'."""
     import uvicorn
 
     calls: list[dict] = []
-    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append(kw))
+
+    def record(server: uvicorn.Server, sockets: object = None) -> None:
+        config = server.config
+        calls.append({"host": config.host, "port": config.port, "log_level": config.log_level})
+
+    monkeypatch.setattr(uvicorn.Server, "run", record)
     return calls
 
 
