@@ -12,7 +12,7 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
   ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``,
-  ``export`` (a category as JSON Lines, ACRONYM HDF5, GLB or GraspNet rows) and ``import``
+  ``process`` (queue a category's segmentation again), ``export`` (a category as JSON Lines, ACRONYM HDF5, GLB or GraspNet rows) and ``import``
   (a category from its JSON Lines export, or ACRONYM grasps onto a mesh).
   ``--json`` prints the API's JSON instead of a table. An error answer prints the
   problem's detail and exits 1.
@@ -862,13 +862,40 @@ def cancel(
     url: UrlOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Cancel a queued or running job."""
+    """Cancel a queued or running job (a running one's process is killed)."""
     with _client(url) as client:
         state = client.cancel_job(job_id)
     if as_json:
         _print_json(state)
     else:
         typer.echo(f"job {state.id} ({state.kind}) {state.status}")
+
+
+@app.command()
+def process(
+    category: CategoryArg,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Re-segment a ready category (deletes transferred grasps)."),
+    ] = False,
+    wait: WaitOpt = False,
+    url: UrlOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Queue a category's segmentation again: after it failed or was cancelled (or, with
+    --force, on a ready one); --wait follows it (exit 1 if it fails)."""
+    with _client(url) as client:
+        cat = _resolve_category(client, category, False, None)
+        state = client.process_category(cat.id, force=force)
+        final = _follow(client, [state.id])[0] if wait else state
+    if as_json:
+        _print_json(final)
+    else:
+        typer.echo(
+            f"category {cat.name} (id {cat.id}): job {final.id} ({final.kind}) {final.status}"
+        )
+    if wait and final.status != "succeeded":
+        raise typer.Exit(1)
 
 
 @app.command()

@@ -570,6 +570,14 @@ class Client:
             "/v1/jobs", JobOut, status=status, kind=kind, category=category, limit=limit
         )
 
+    def process_category(self, category_id: int, force: bool = False) -> JobOut:
+        """Queue the category's segmentation again (after a failed or cancelled one;
+        ``force`` re-segments a ready one); :class:`Conflict` when one is queued or
+        running, or there is nothing to do."""
+        return JobOut.model_validate(
+            self._post(f"/v1/categories/{category_id}/process", params=_query(force=force))
+        )
+
     def cancel_job(self, job: JobOut | int) -> JobOut:
         """Cancel a queued or running job (:class:`Conflict` when it already finished)."""
         return JobOut.model_validate(self._post(f"/v1/jobs/{_job_id(job)}/cancel"))

@@ -380,3 +380,21 @@ class ImportFormatError(Invalid, slug="invalid-import"):
 
 class DatabaseNotReadyError(Unavailable, slug="not-ready"):
     """The database is unreachable or its schema is not at the migrations' head."""
+
+
+class SegmentationQueuedError(Conflict, slug="segmentation-queued"):
+    """The category's segmentation is already queued or running: follow that job."""
+
+    def __init__(self, category_id: int, job_id: int) -> None:
+        self.category_id = category_id
+        self.job_id = job_id
+        super().__init__(
+            f"category {category_id}'s segmentation is already queued or running "
+            f"(job {job_id}); follow it with GET /v1/jobs/{job_id}",
+            job_id=job_id,
+        )
+
+
+class NothingToProcessError(Conflict, slug="nothing-to-process"):
+    """The category has nothing a segmentation would change: no meshes, or it is
+    ``ready`` and re-segmenting was not asked for (``force``)."""

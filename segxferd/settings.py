@@ -37,7 +37,15 @@ class Settings(StoreSettings):
 
         Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
         empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
-        -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS``.
+        -1 = all cores), ``SEGXFER_LEASE_SECONDS``, ``SEGXFER_POLL_SECONDS`` (also how
+        often a running job's row is read for a cancel).
+
+        Job limits (each job runs in a child process, :mod:`segxferd.workers.isolation`):
+        ``SEGXFER_JOB_TIME_LIMIT`` (seconds of wall time, then the job is killed and
+        failed), ``SEGXFER_JOB_MEMORY_LIMIT`` (bytes, ``RLIMIT_DATA`` of the child and of
+        each of its fan-out processes), ``SEGXFER_JOB_SHUTDOWN_GRACE`` (seconds a running
+        job may still finish after the worker is told to stop; then it is killed and
+        given back to the queue).
     """
 
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
@@ -55,3 +63,7 @@ class Settings(StoreSettings):
     n_jobs: int = 1
     lease_seconds: float = Field(default=60.0, gt=0)
     poll_seconds: float = Field(default=0.5, gt=0)
+
+    job_time_limit: float = Field(default=3600.0, gt=0, le=7 * 24 * 3600)
+    job_memory_limit: int = Field(default=4 * 1024**3, ge=256 * 1024**2, le=2**50)
+    job_shutdown_grace: float = Field(default=10.0, ge=0, le=3600)

@@ -26,7 +26,16 @@ from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.openapi import install_openapi
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
-from segxferd.api.routes import categories, exports, grasps, health, jobs, labels, meshes
+from segxferd.api.routes import (
+    categories,
+    exports,
+    grasps,
+    health,
+    jobs,
+    labels,
+    meshes,
+    processing,
+)
 from segxferd.settings import Settings
 from segxferd.store.db import make_engine, make_read_sessionmaker, make_sessionmaker, upgrade
 
@@ -129,7 +138,7 @@ def create_app(
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
     install_problem_handlers(app)
-    for module in (health, exports, categories, meshes, grasps, labels, jobs):
+    for module in (health, exports, categories, processing, meshes, grasps, labels, jobs):
         app.include_router(module.router)
     install_openapi(app)
     return app

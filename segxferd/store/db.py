@@ -9,6 +9,7 @@ URLs use psycopg 3.
 from __future__ import annotations
 
 import logging
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -29,6 +30,7 @@ __all__ = [
     "make_engine",
     "make_sessionmaker",
     "normalize_url",
+    "reopen_args",
     "session_scope",
     "upgrade",
 ]
@@ -85,9 +87,27 @@ def make_engine(url: str | URL | None = None, **kwargs: Any) -> Engine:
             Path(u.database).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(u, **kwargs)
         _sqlite_setup(engine)
-        return engine
-    kwargs.setdefault("pool_pre_ping", True)
-    return create_engine(u, **kwargs)
+    else:
+        kwargs.setdefault("pool_pre_ping", True)
+        engine = create_engine(u, **kwargs)
+    _CONNECT_ARGS[engine.dialect] = dict(kwargs.get("connect_args") or {})
+    return engine
+
+
+#: The ``connect_args`` each engine was made with, by its dialect (one per engine, shared
+#: with its ``execution_options`` copies and kept across ``dispose``).
+_CONNECT_ARGS: weakref.WeakKeyDictionary[Any, dict[str, Any]] = weakref.WeakKeyDictionary()
+
+
+def reopen_args(bind: Engine) -> tuple[str, dict[str, Any]]:
+    """``(url, connect_args)`` to open the database of ``bind`` (an engine from
+    :func:`make_engine`, or a copy of it with execution options) in another process:
+    the URL with its password, and the connection arguments it was made with (a
+    Postgres ``search_path``, a SQLite timeout)."""
+    return (
+        bind.url.render_as_string(hide_password=False),
+        dict(_CONNECT_ARGS.get(bind.dialect, {})),
+    )
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

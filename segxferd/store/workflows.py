@@ -9,7 +9,9 @@ writes and the jobs it queues commit together or not at all.
   category, else one ``segment_category``, reusing a queued or running one);
 - grasps: :func:`add_grasps_with_labels` (stored, labelled, optionally propagated),
   :func:`queue_sampling`, :func:`queue_transfer`;
-- readiness: :func:`ensure_ready`, one rule for the API and the jobs.
+- readiness: :func:`ensure_ready`, one rule for the API and the jobs;
+- a category's segmentation by hand, and after it stopped: :func:`queue_segmentation`
+  (``POST /v1/categories/{id}/process``), :func:`cancel_job`, :func:`settle_segmentation`.
 """
 
 from __future__ import annotations
@@ -20,7 +22,13 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from segxferd.errors import CategoryNotReadyError, TransferredGraspError
+from segxferd.errors import (
+    CategoryNotFoundError,
+    CategoryNotReadyError,
+    NothingToProcessError,
+    SegmentationQueuedError,
+    TransferredGraspError,
+)
 from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import (
     AddMesh,
@@ -28,6 +36,7 @@ from segxferd.store.jobs import (
     PropagateGrasps,
     SampleGrasps,
     SegmentCategory,
+    cancel,
     enqueue,
 )
 from segxferd.store.labels import add_grasp_label, get_grasp
@@ -36,11 +45,14 @@ from segxferd.store.repo import get_category, get_mesh
 
 __all__ = [
     "add_grasps_with_labels",
+    "cancel_job",
     "ensure_ready",
     "jobs_for_new_meshes",
     "pending_segment_job",
     "queue_sampling",
+    "queue_segmentation",
     "queue_transfer",
+    "settle_segmentation",
 ]
 
 
@@ -170,4 +182,85 @@ def queue_transfer(session: Session, grasp_id: int, *, replan: bool = False) -> 
     return enqueue(
         session,
         PropagateGrasps(grasp_ids=[grasp_id], replan=replan, category_id=category.id),
+    )
+
+
+def queue_segmentation(session: Session, category_id: int, *, force: bool = False) -> Job:
+    """Queue the category's ``segment_category`` job again (``POST
+    /v1/categories/{id}/process``) and set it ``pending``: after a failed or cancelled
+    segmentation, or, with ``force``, to re-segment a ``ready`` one (its transferred
+    grasps are deleted, their transfers went with the old segments).
+
+    Raises
+    ------
+    CategoryNotFoundError
+        No such category (404).
+    SegmentationQueuedError
+        Its segmentation is already queued or running (409, the job's id named).
+    NothingToProcessError
+        It has no meshes, or it is ``ready`` and ``force`` was not given (409).
+    """
+    # the row locked (Postgres): two concurrent requests cannot both queue one
+    category = session.scalar(select(Category).where(Category.id == category_id).with_for_update())
+    if category is None:
+        raise CategoryNotFoundError(category_id)
+    queued = pending_segment_job(session, category_id)
+    if queued is not None:
+        raise SegmentationQueuedError(category_id, queued.id)
+    has_mesh = session.scalar(select(Mesh.id).where(Mesh.category_id == category_id).limit(1))
+    if has_mesh is None:
+        raise NothingToProcessError(
+            f"category {category_id} has no meshes to segment: upload some first"
+        )
+    if category.status == CategoryStatus.READY and not force:
+        raise NothingToProcessError(
+            f"category {category_id} is already ready; pass force=true to re-segment it "
+            "(its transferred grasps are deleted)"
+        )
+    category.status = CategoryStatus.PENDING
+    category.error = None
+    return enqueue(session, SegmentCategory(category_id=category_id, force=force))
+
+
+def cancel_job(session: Session, job_id: int) -> bool:
+    """Cancel a queued or running job (:func:`segxferd.store.jobs.cancel`) and settle
+    what it leaves (:func:`settle_segmentation`); ``False`` when it already finished
+    or does not exist."""
+    if not cancel(session, job_id):
+        return False
+    settle_segmentation(session, job_id)
+    return True
+
+
+def settle_segmentation(session: Session, job_id: int) -> None:
+    """After job ``job_id`` ended: when it is a ``segment_category`` that failed or was
+    cancelled, and no other one of its category is queued or running, a category left
+    ``pending`` or ``processing`` becomes ``failed`` with an error saying what happened
+    and that ``POST /v1/categories/{id}/process`` runs it again. Anything else: nothing.
+
+    Idempotent (the worker calls it after every job that did not succeed, the cancel
+    route in its transaction). A ``ready`` category stays ready: a cancelled forced
+    re-segmentation left its results as they were.
+    """
+    job = session.get(Job, job_id)
+    if job is None or job.kind != JobKind.SEGMENT_CATEGORY:
+        return
+    if job.status not in (JobStatus.FAILED, JobStatus.CANCELLED):
+        return
+    category_id = (job.payload or {}).get("category_id")
+    if not isinstance(category_id, int) or isinstance(category_id, bool):
+        return
+    category = session.get(Category, category_id)
+    if category is None or category.status not in (
+        CategoryStatus.PENDING,
+        CategoryStatus.PROCESSING,
+    ):
+        return
+    if pending_segment_job(session, category_id) is not None:
+        return
+    what = "was cancelled" if job.status == JobStatus.CANCELLED else f"failed: {job.error}"
+    category.status = CategoryStatus.FAILED
+    category.error = (
+        f"segmentation job {job.id} {what}; POST /v1/categories/{category_id}/process "
+        "(segxfer process) runs it again"
     )

@@ -59,6 +59,7 @@ __all__ = [
     "fail",
     "heartbeat",
     "insert_job",
+    "release",
 ]
 
 log = logging.getLogger(__name__)
@@ -371,6 +372,35 @@ def fail(
     return ok
 
 
+def release(factory: sessionmaker[Session], job_id: int, worker_id: str) -> bool:
+    """Give a running job back to the queue (``queued``, runnable now, lease cleared,
+    this attempt not counted), if ``worker_id`` still owns it.
+
+    For a worker that stops before its job finished (a shutdown): another worker
+    claims it at once instead of waiting for the lease to lapse. Commits its own
+    transaction; ``False`` when the lease was lost or the job cancelled.
+    """
+    now = utcnow()
+    with factory() as session, session.begin():
+        res = session.execute(
+            update(Job)
+            .where(_owned(job_id, worker_id))
+            .values(
+                status=JobStatus.QUEUED,
+                lease_owner=None,
+                lease_expires_at=None,
+                run_after=now,
+                attempts=Job.attempts - 1,
+                updated_at=now,
+            ),
+            execution_options={"synchronize_session": False},
+        )
+        ok = res.rowcount == 1
+    if ok:
+        log.info("worker %s gave job %d back to the queue", worker_id, job_id)
+    return ok
+
+
 # --------------------------------------------------------------------------- Worker
 
 
@@ -475,6 +505,8 @@ class Worker:
         self.kinds = list(kinds) if kinds is not None else None
         self.backoff_base = backoff_base
         self.backoff_cap = backoff_cap
+        #: Set while :meth:`run` is asked to stop (a subclass may stop a running job).
+        self.stopping = threading.Event()
 
     def _why_lost(self, job_id: int) -> type[JobInterrupted]:
         with self.factory() as session:
@@ -567,6 +599,7 @@ class Worker:
         or the database is unreachable (logged). Returns the number of jobs processed.
         """
         stop_event = stop_event or threading.Event()
+        self.stopping = stop_event
         done = 0
         while not stop_event.is_set() and (max_jobs is None or done < max_jobs):
             try:

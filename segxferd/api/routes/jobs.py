@@ -10,9 +10,9 @@ from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.schemas import JobOut, Page
 from segxferd.errors import JobFinishedError, JobNotFoundError
-from segxferd.store.jobs import cancel as cancel_job
 from segxferd.store.models import Job, JobStatus
 from segxferd.store.queries import decode_id_cursor, job_rows
+from segxferd.store.workflows import cancel_job
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -57,7 +57,10 @@ def get(job_id: int, db: ReadSessionFactoryDep) -> JobOut:
 @router.post(
     "/{job_id}/cancel",
     response_model=JobOut,
-    summary="Cancel a queued or running job",
+    summary="Cancel a queued or running job (its process is killed)",
+    description="A running job's process is killed within about a second "
+    "(SEGXFER_POLL_SECONDS). A cancelled segmentation leaves its category `failed`, "
+    "saying so; `POST /v1/categories/{id}/process` queues it again.",
     responses={409: {"description": "the job already finished"}},
 )
 def cancel(job_id: int, db: SessionFactoryDep) -> JobOut:

@@ -1,0 +1,72 @@
+"""Job handlers for tests/segxferd/test_job_limits.py, run in the worker's child
+processes (which import this module to find them: it imports little, so a child starts
+fast). Each writes its pid to the payload's ``pid_file`` first."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from segxferd.workers.handlers import make_handlers
+from segxferd.workers.queue import Handler, JobContext
+
+__all__ = ["test_handlers"]
+
+
+def _write_pid(ctx: JobContext) -> None:
+    Path(ctx.payload["pid_file"]).write_text(str(os.getpid()))
+
+
+def _sleep(ctx: JobContext) -> dict[str, Any]:
+    """Writes its pid, then sleeps without ever reporting progress (stuck geometry)."""
+    _write_pid(ctx)
+    while True:
+        time.sleep(0.05)
+
+
+def _hog(ctx: JobContext) -> dict[str, Any]:
+    """Allocates (and touches) ``mib`` MiB."""
+    _write_pid(ctx)
+    block = np.ones(ctx.payload["mib"] * 1024 * 1024 // 8)
+    return {"sum": float(block.sum())}
+
+
+def _segv(ctx: JobContext) -> dict[str, Any]:
+    _write_pid(ctx)
+    os.kill(os.getpid(), signal.SIGSEGV)
+    return {}
+
+
+def _echo(ctx: JobContext) -> dict[str, Any]:
+    ctx.progress(0.5, "half way")
+    return {"pid": os.getpid(), "n": ctx.payload["n"]}
+
+
+def test_handlers(factory: sessionmaker[Session], *, settings: Any = None) -> Mapping[str, Handler]:
+    """The real handlers plus the test kinds; ``segment_category`` can be swapped for
+    :func:`_sleep` by a payload key ``stall``."""
+    real = make_handlers(factory, settings=settings)
+
+    def segment(ctx: JobContext) -> Mapping[str, Any]:
+        if "stall" in ctx.payload:
+            return _sleep(ctx)
+        return real["segment_category"](ctx)
+
+    return {
+        **real,
+        "segment_category": segment,
+        "sleep": _sleep,
+        "hog": _hog,
+        "segv": _segv,
+        "echo": _echo,
+    }
+
+
+test_handlers.__test__ = False  # type: ignore[attr-defined]  # not a test for pytest
