@@ -885,7 +885,7 @@ def process(
     """Queue a category's segmentation again: after it failed or was cancelled (or, with
     --force, on a ready one); --wait follows it (exit 1 if it fails)."""
     with _client(url) as client:
-        cat = _resolve_category(client, category, False, None)
+        cat = client.category(category)
         state = client.process_category(cat.id, force=force)
         final = _follow(client, [state.id])[0] if wait else state
     if as_json:

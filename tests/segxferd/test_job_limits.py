@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -354,3 +355,42 @@ def test_a_segmentation_killed_by_the_time_limit_leaves_the_category_failed(
         assert (
             f"segmentation job {job_id} failed: killed: exceeded the time limit" in category.error
         )
+
+
+# --------------------------------------------------------------------------- client and CLI
+
+
+def test_client_and_cli_process_a_cancelled_category(tmp_path, monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    import segxferd.cli as cli
+    from segxferd.client import Client, Conflict
+    from segxferd.service import create_service, make_worker
+    from segxferd.settings import Settings
+
+    settings = Settings(data_dir=tmp_path, database_url=f"sqlite:///{tmp_path}/db.sqlite")
+    with TestClient(create_service(settings, worker=False)) as http:
+        api = Client(http=http)
+        cat = api.create_category("mugs")
+        job = api.upload(cat.id, mug_off(2)).jobs[0]
+        api.cancel_job(job)
+        state = api.category(cat.id)
+        assert state.status == "failed" and "was cancelled" in state.error
+        again = api.process_category(cat.id)
+        assert again.kind == "segment_category" and again.status == "queued"
+        with pytest.raises(Conflict) as queued:
+            api.process_category(cat.id)
+        assert queued.value.slug == "segmentation-queued"
+        api.cancel_job(again)
+
+        monkeypatch.setattr(cli, "make_client", lambda url: api)
+        runner = CliRunner()
+        result = runner.invoke(cli.app, ["process", str(cat.id)])
+        assert result.exit_code == 0, result.output
+        assert "(segment_category) queued" in result.output
+        worker = make_worker(http.app.state.factory, settings, poll_interval=0.01)
+        while worker.run_once():
+            pass
+        assert api.category(cat.id).status == "ready"
+        refused = runner.invoke(cli.app, ["process", str(cat.id)])
+        assert refused.exit_code == 1 and "force=true" in refused.output
