@@ -329,9 +329,10 @@ def worker_cmd(
 ) -> None:
     """Run a job worker on SEGXFER_DATABASE_URL until SIGINT/SIGTERM (or --max-jobs).
 
-    Migrates the database first. The first signal lets the current job finish, then
-    stops; a second one exits at once (the job's lease lapses and another worker
-    claims it again).
+    Migrates the database first. Each job runs in a child process, killed on cancel
+    or past SEGXFER_JOB_TIME_LIMIT / SEGXFER_JOB_MEMORY_LIMIT. The first signal gives
+    the current job SEGXFER_JOB_SHUTDOWN_GRACE seconds to finish, then kills it and
+    gives it back to the queue; a second one does so at once.
     """
     import threading
 
@@ -365,8 +366,9 @@ def worker_cmd(
             stop.set()
             os.write(
                 2,
-                f"segxfer worker: {name}, stopping after the current job "
-                "(again to exit at once)\n".encode(),
+                f"segxfer worker: {name}, stopping: the current job has "
+                f"{settings.job_shutdown_grace:g} s to finish, then it is given back "
+                "(again to stop at once)\n".encode(),
             )
 
         previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}

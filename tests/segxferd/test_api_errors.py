@@ -40,6 +40,12 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.CategoryExistsError("mugs"), 409, "conflict"),
     (errors.NotSegmentedError(7), 409, "not-segmented"),
     (errors.JobFinishedError(7, "succeeded"), 409, "job-finished"),
+    (errors.SegmentationQueuedError(3, 7), 409, "segmentation-queued"),
+    (
+        errors.NothingToProcessError("category 3 has no meshes to segment"),
+        409,
+        "nothing-to-process",
+    ),
     (errors.TransferredGraspError(9, 8, 7), 422, "transferred-grasp"),
     (errors.InvalidMeshError("a.off: not a mesh", file="a.off"), 422, "invalid-mesh"),
     (errors.InvalidArchiveError("a.zip: unreadable", file="a.zip"), 422, "invalid-archive"),
