@@ -394,3 +394,38 @@ def test_client_and_cli_process_a_cancelled_category(tmp_path, monkeypatch) -> N
         assert api.category(cat.id).status == "ready"
         refused = runner.invoke(cli.app, ["process", str(cat.id)])
         assert refused.exit_code == 1 and "force=true" in refused.output
+
+
+# --------------------------------------------------------------------------- Dask fan-out
+
+
+def test_a_job_child_fans_out_to_a_dask_cluster(tmp_path) -> None:
+    """With ``SEGXFER_DASK_SCHEDULER`` the job's child is the Dask client: the per-mesh
+    candidates run as the cluster's tasks and the results equal a local run's."""
+    distributed = pytest.importorskip("distributed", reason="dask.distributed not installed")
+    from segxferd.api.app import create_app
+    from segxferd.service import make_worker
+    from segxferd.settings import Settings
+
+    files = mug_off(2)
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None
+    ) as cluster:  # two threads: with one, joblib runs the work in the client
+        counts = {}
+        for name, scheduler in (("local", ""), ("dask", cluster.scheduler_address)):
+            settings = Settings(
+                data_dir=tmp_path / name,
+                database_url=f"sqlite:///{tmp_path / name}/db.sqlite",
+                dask_scheduler=scheduler,
+            )
+            app = create_app(settings)
+            with TestClient(app) as api:
+                cat = _category(api, name)
+                _upload(api, cat, files)
+                worker = make_worker(app.state.factory, settings, poll_interval=0.01)
+                while worker.run_once():
+                    pass
+                assert api.get(f"/v1/categories/{cat}").json()["status"] == "ready"
+                counts[name] = _counts(api, cat)
+        assert any("mesh_candidates" in p for p in cluster.scheduler.task_prefixes)
+    assert counts["dask"] == counts["local"] and counts["local"][0] > 0
