@@ -89,6 +89,9 @@ MakeHandlers = Callable[..., Mapping[str, Handler]]
 #: Seconds between ``SIGTERM`` and ``SIGKILL`` when a child is killed.
 TERM_GRACE_SECONDS = 2.0
 
+#: Seconds a child may take to exit after it sent its outcome, then it is killed.
+EXIT_GRACE_SECONDS = 30.0
+
 #: The modules the fork server imports once, so that each child starts warm.
 _PRELOAD = ["segxferd.workers.isolation", "segxferd.workers.handlers"]
 
@@ -278,8 +281,7 @@ class ChildProcessWorker(Worker):
                 retry=False,
             )
             return True
-        self._supervise(job)
-        if self.after_job is not None:
+        if not self._supervise(job) and self.after_job is not None:
             try:
                 with self.factory() as session, session.begin():
                     self.after_job(session, job.id)
@@ -312,8 +314,9 @@ class ChildProcessWorker(Worker):
             ).one_or_none()
         return row is not None and row[0] == JobStatus.RUNNING and row[1] == self.worker_id
 
-    def _supervise(self, job: Job) -> None:
-        """Start the job's child, watch it, and record the job's outcome."""
+    def _supervise(self, job: Job) -> bool:
+        """Start the job's child, watch it, and record the job's outcome; ``True`` when
+        it succeeded."""
         result_r, result_w = self._mp.Pipe(duplex=False)
         alive_r, alive_w = self._mp.Pipe(duplex=False)
         proc = self._mp.Process(
@@ -344,7 +347,7 @@ class ChildProcessWorker(Worker):
                     pass
             result_r.close()
             alive_w.close()
-        self._record(job, proc.exitcode, outcome, stopped)
+        return self._record(job, proc.exitcode, outcome, stopped)
 
     def _watch(
         self, job: Job, proc: multiprocessing.process.BaseProcess, result_r: Connection
@@ -357,6 +360,7 @@ class ChildProcessWorker(Worker):
         next_beat = started + beat_every
         shutdown_at: float | None = None
         outcome: tuple[Any, ...] | None = None
+        sent_at: float | None = None
         while True:
             ready = wait([proc.sentinel, result_r], timeout=self.poll_interval)
             if result_r in ready and outcome is None:
@@ -366,9 +370,13 @@ class ChildProcessWorker(Worker):
                     pass
             if proc.sentinel in ready:
                 return outcome, None
-            if outcome is not None:
-                continue  # sent; the child is closing its engine and exiting
             now = time.monotonic()
+            if outcome is not None:  # sent; the child is closing its engine and exiting
+                sent_at = sent_at if sent_at is not None else now
+                if now - sent_at > EXIT_GRACE_SECONDS:
+                    _kill_group(proc)
+                    return outcome, None
+                continue
             if now >= deadline:
                 _kill_group(proc)
                 return None, "time"
@@ -402,13 +410,16 @@ class ChildProcessWorker(Worker):
         exitcode: int | None,
         outcome: tuple[Any, ...] | None,
         stopped: str | None,
-    ) -> None:
-        """Turn what the child said (or how it ended) into the job's outcome."""
+    ) -> bool:
+        """Turn what the child said (or how it ended) into the job's outcome; ``True``
+        when it succeeded."""
         jid, me = job.id, self.worker_id
         if outcome is not None:
             what = outcome[0]
             if what == "ok":
-                if not complete(self.factory, jid, me, outcome[1]):
+                if complete(self.factory, jid, me, outcome[1]):
+                    return True
+                else:
                     log.warning(
                         "job %d finished but its result was discarded: %s",
                         jid,
@@ -435,7 +446,7 @@ class ChildProcessWorker(Worker):
                     backoff_base=self.backoff_base,
                     backoff_cap=self.backoff_cap,
                 )
-            return
+            return False
         if stopped == "time":
             error = (
                 f"killed: exceeded the time limit of {self.limits.time_limit:g} s "
@@ -473,3 +484,4 @@ class ChildProcessWorker(Worker):
                 backoff_base=self.backoff_base,
                 backoff_cap=self.backoff_cap,
             )
+        return False
