@@ -429,3 +429,55 @@ def test_a_job_child_fans_out_to_a_dask_cluster(tmp_path) -> None:
                 counts[name] = _counts(api, cat)
         assert any("mesh_candidates" in p for p in cluster.scheduler.task_prefixes)
     assert counts["dask"] == counts["local"] and counts["local"][0] > 0
+
+
+_WORKER_SCRIPT = """
+import sys
+from segxferd.store.db import make_engine, make_sessionmaker
+from tests.segxferd.test_job_limits import _worker
+
+def main():
+    factory = make_sessionmaker(make_engine(sys.argv[1]))
+    worker = _worker(factory)
+    worker.lease_seconds = 2.0
+    worker.run_once()
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def test_a_sigkilled_worker_takes_its_child_along_and_the_job_is_redelivered(tmp_path) -> None:
+    """A worker process SIGKILLed mid-job: its child notices (the worker's pipe closes)
+    and kills itself, so nothing extends the lease, and the job is claimed again."""
+    import subprocess
+    import sys
+
+    from segxferd.store.db import make_engine, make_sessionmaker, upgrade
+    from segxferd.workers.queue import claim
+
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    engine = make_engine(url)
+    upgrade(engine)
+    factory = make_sessionmaker(engine)
+    pid_file = tmp_path / "pid"
+    job_id = _queue(factory, "sleep", pid_file=str(pid_file))
+    script = tmp_path / "worker.py"
+    script.write_text(_WORKER_SCRIPT)
+    root = Path(__file__).resolve().parents[2]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+    worker = subprocess.Popen([sys.executable, str(script), url], env=env, cwd=root)
+    try:
+        child = _pid(pid_file)
+        worker.kill()
+        worker.wait(WAIT)
+        _poll(lambda: not _alive(child))
+        job = _poll(lambda: claim(factory, "another", lease_seconds=30), timeout=WAIT)
+        assert job.id == job_id and job.attempts == 2
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+        engine.dispose()
