@@ -9,6 +9,8 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * ``segxfer worker`` runs a job worker on ``SEGXFER_DATABASE_URL`` (scale out by
   starting more);
 * ``segxfer db upgrade`` migrates the database to the current schema;
+* ``segxfer backup`` / ``segxfer restore`` write and read back one archive of the
+  database and the data dir (:mod:`segxferd.store.backup`);
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
   ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``,
@@ -44,6 +46,7 @@ from rich.table import Table
 from rich.text import Text
 
 import segxfer.cli as library
+from segxferd.cli_keys import check_serve_access, keys_app
 from segxferd.client import FINAL_STATES, ApiError, Client, JobFailed, NotFound
 
 __all__ = ["app", "main", "make_client"]
@@ -65,6 +68,7 @@ app.registered_commands += library.app.registered_commands
 
 db_app = typer.Typer(help="The service's database.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
+app.add_typer(keys_app, name="keys")
 
 err = Console(stderr=True, soft_wrap=True)
 
@@ -88,6 +92,15 @@ UrlOpt = Annotated[
         "--url",
         envvar="SEGXFER_URL",
         help="The service's URL [default: http://127.0.0.1:8000].",
+        show_envvar=True,
+    ),
+]
+KeyOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--key",
+        envvar="SEGXFER_API_KEY",
+        help="API key sent as Authorization: Bearer (segxfer keys create) [default: none].",
         show_envvar=True,
     ),
 ]
@@ -120,9 +133,12 @@ def _fail(message: str) -> typer.Exit:
 
 
 @contextmanager
-def _client(url: str | None) -> Iterator[Client]:
-    """A client; API errors, unreachable servers and failed jobs exit 1 with a message."""
+def _client(url: str | None, key: str | None = None) -> Iterator[Client]:
+    """A client (sending ``key`` when given); API errors, unreachable servers and failed
+    jobs exit 1 with a message."""
     client = make_client(url)
+    if key:
+        client.api_key = key
     try:
         yield client
     except ApiError as exc:
@@ -291,10 +307,21 @@ def serve(
         ),
     ] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn's log level.")] = "info",
+    insecure_open: Annotated[
+        bool,
+        typer.Option(
+            "--insecure-open",
+            help="Serve a non-loopback address even without API keys (anyone may write).",
+        ),
+    ] = False,
 ) -> None:
-    """Run the HTTP API (docs at /docs); on SQLite with an in-process worker by default."""
+    """Run the HTTP API (docs at /docs); on SQLite with an in-process worker by default.
+
+    Open (no key needed) only on 127.0.0.1/localhost/::1 while the database has no API
+    key; any other address refuses to start without one unless --insecure-open."""
     import uvicorn
 
+    from segxferd.api.server import uvicorn_config
     from segxferd.service import create_service
     from segxferd.settings import Settings
 
@@ -309,8 +336,10 @@ def serve(
     )
     if not worker:
         _note("segxfer: jobs wait for a `segxfer worker` on the same database")
+    check_serve_access(host, insecure_open, settings)
     application = create_service(settings, worker=worker, demo=demo)
-    uvicorn.run(application, host=host, port=port, log_level=log_level)
+    config = uvicorn_config(application, settings, host=host, port=port, log_level=log_level)
+    uvicorn.Server(config).run()
 
 
 @app.command("worker")
@@ -402,6 +431,60 @@ def db_upgrade() -> None:
     out.print(f"database {_db_where(settings.database_url)} is at the current schema")
 
 
+def _backup_summary(verb: str, path: Path, m: Any) -> str:
+    return (
+        f"{verb} {path}: {m.backend} database at schema revision {m.schema_revision}, "
+        f"{sum(m.tables.values())} rows in {len(m.tables)} tables, {len(m.files)} data files"
+    )
+
+
+@app.command("backup")
+def backup_cmd(
+    path: Annotated[Path, typer.Argument(help="The archive to write (a .tar.gz).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing archive.")] = False,
+) -> None:
+    """Back up SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR into one archive.
+
+    Safe while the service runs: SQLite is copied with its online backup API, Postgres
+    with pg_dump (custom format), each one consistent snapshot.
+    """
+    from segxferd.errors import ServiceError
+    from segxferd.settings import Settings
+    from segxferd.store.backup import backup
+
+    settings = Settings()
+    try:
+        manifest = backup(settings.database_url, settings.data_dir, path, force=force)
+    except ServiceError as exc:
+        raise _fail(str(exc)) from exc
+    typer.echo(_backup_summary("backup", path, manifest))
+
+
+@app.command("restore")
+def restore_cmd(
+    path: Annotated[Path, typer.Argument(help="An archive written by `segxfer backup`.")],
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace a database or data dir that holds data.")
+    ] = False,
+) -> None:
+    """Restore SEGXFER_DATABASE_URL and SEGXFER_DATA_DIR from a backup archive.
+
+    Stop the service first. Refuses an archive of another backend or a newer schema
+    revision, and a target that holds data unless --force; checks everything before
+    replacing anything, and migrates an older archive to the current schema.
+    """
+    from segxferd.errors import ServiceError
+    from segxferd.settings import Settings
+    from segxferd.store.backup import restore
+
+    settings = Settings()
+    try:
+        manifest = restore(path, settings.database_url, settings.data_dir, force=force)
+    except ServiceError as exc:
+        raise _fail(str(exc)) from exc
+    typer.echo(_backup_summary("restored", path, manifest))
+
+
 # --------------------------------------------------------------------------- client verbs
 
 
@@ -475,6 +558,7 @@ def upload(
     ] = None,
     wait: WaitOpt = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Upload meshes into a category (created when missing); --wait follows the processing."""
@@ -489,7 +573,7 @@ def upload(
     paths = _expand(files)
     size = {"units": units, "scale": scale, "physical_size": physical_size}
     size = {k: v for k, v in size.items() if v is not None}
-    with _client(url) as client:
+    with _client(url, key) as client:
         cat = _resolve_category(client, category, create, parsed, size)
         result = client.upload(cat.id, paths, **size)
         finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
@@ -534,9 +618,9 @@ def upload(
 
 
 @app.command()
-def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def categories(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False) -> None:
     """List the categories with their status and counts."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         rows = client.categories()
     if as_json:
         _print_json(rows)
@@ -574,9 +658,11 @@ def categories(url: UrlOpt = None, as_json: JsonOpt = False) -> None:
 
 
 @app.command()
-def meshes(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def meshes(
+    category: CategoryArg, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False
+) -> None:
     """List the meshes of a category."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         rows = client.meshes(category)
     _show(
         rows,
@@ -591,14 +677,16 @@ def meshes(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) 
 
 
 @app.command()
-def clusters(category: CategoryArg, url: UrlOpt = None, as_json: JsonOpt = False) -> None:
+def clusters(
+    category: CategoryArg, url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False
+) -> None:
     """List the clusters of a category: how many meshes each covers, how big its parts are.
 
     A cluster's "area share" is the median share of its segments in their meshes'
     area: on mugs the handles' cluster is the one with a small share, the bodies'
     the one near 1. Label a cluster with ``segxfer label-cluster ID NAME``.
     """
-    with _client(url) as client:
+    with _client(url, key) as client:
         found = client.clusters(category)
         meshes_ = client.meshes(category)
         segments = [s for m in meshes_ if m.segmented for s in client.segments(m.id)]
@@ -696,10 +784,11 @@ def grasps(
     ] = None,
     limit: Annotated[int, typer.Option(help="At most this many.")] = 50,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Grasps of a mesh, most robust first."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         page = client.grasps(
             mesh,
             label=label,
@@ -722,10 +811,11 @@ def grasps(
 def grasp(
     grasp_id: Annotated[int, typer.Argument(metavar="ID", help="Grasp id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """One grasp with its provenance: where it came from, and where it went."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         g = client.grasp(grasp_id, provenance=True)
     if as_json:
         _print_json(g)
@@ -782,10 +872,11 @@ def label(
     grasp_id: Annotated[int, typer.Argument(metavar="GRASP", help="Grasp id.")],
     task: Annotated[str, typer.Argument(help="Task label, e.g. pour.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Label a grasp with a task; every grasp of its lineage carries it."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         created = client.label_grasp(grasp_id, task)
     _label_out(created, as_json)
 
@@ -795,10 +886,11 @@ def label_cluster(
     cluster_id: Annotated[int, typer.Argument(metavar="CLUSTER", help="Cluster id.")],
     affordance: Annotated[str, typer.Argument(help="Affordance label, e.g. handle.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Label a cluster with an affordance; the grasps on its segments carry it."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         created = client.label_cluster(cluster_id, affordance)
     _label_out(created, as_json)
 
@@ -807,10 +899,11 @@ def label_cluster(
 def unlabel(
     label_id: Annotated[int, typer.Argument(metavar="LABEL_ID", help="Label id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Remove a direct label and everything it propagated."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         client.remove_label(label_id)
     if as_json:
         _print_json({"removed": label_id})
@@ -827,10 +920,11 @@ def jobs(
     category: Annotated[int | None, typer.Option(help="Only this category's jobs.")] = None,
     limit: Annotated[int, typer.Option(help="At most this many, newest first.")] = 50,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """List jobs, newest first."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         page = client.jobs(status=status, kind=kind, category=category, limit=limit)
     if as_json:
         _print_json(page)
@@ -843,10 +937,11 @@ def job(
     job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
     wait: Annotated[bool, typer.Option("--wait", help="Follow it until it finishes.")] = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """A job's status, progress and result; --wait follows it (exit 1 if it fails)."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         state = _follow(client, [job_id])[0] if wait else client.job(job_id)
     if as_json:
         _print_json(state)
@@ -862,10 +957,11 @@ def job(
 def cancel(
     job_id: Annotated[int, typer.Argument(metavar="ID", help="Job id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Cancel a queued or running job (a running one's process is killed)."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         state = client.cancel_job(job_id)
     if as_json:
         _print_json(state)
@@ -882,11 +978,12 @@ def process(
     ] = False,
     wait: WaitOpt = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Queue a category's segmentation again: after it failed or was cancelled (or, with
     --force, on a ready one); --wait follows it (exit 1 if it fails)."""
-    with _client(url) as client:
+    with _client(url, key) as client:
         cat = client.category(category)
         state = client.process_category(cat.id, force=force)
         final = _follow(client, [state.id])[0] if wait else state
@@ -904,6 +1001,7 @@ def process(
 def view(
     category: Annotated[str, typer.Argument(help="Category name or id.")],
     url: UrlOpt = None,
+    key: KeyOpt = None,
     host: Annotated[str, typer.Option(help="Interface the viewer listens on.")] = "127.0.0.1",
     port: Annotated[
         int, typer.Option(help="The viewer's port (the next free one when it is taken).")
@@ -923,7 +1021,7 @@ def view(
             raise
         raise _fail("the viewer needs viser: pip install 'segxfer[viewer]'") from exc
     _log_to_stderr(log_level)
-    with _client(url) as client:
+    with _client(url, key) as client:
         found = _resolve_category(client, category, create=False, params=None)
         viewer = Viewer(client, found.id, host=host, port=port)
         _note(f"segxfer: category {found.name!r} at {viewer.url} (Ctrl-C stops)")
@@ -949,12 +1047,13 @@ def export_cmd(
         typer.Option("--output", "-o", help="File to write (default: <category><suffix>)."),
     ] = None,
     url: UrlOpt = None,
+    key: KeyOpt = None,
 ) -> None:
     """Export a category: JSON Lines (every grasp, labels, provenance; re-importable), or
     a zip of ACRONYM HDF5, GLB or GraspNet .npy files, one per mesh, with a manifest."""
     if format not in EXPORT_SUFFIXES:
         raise _fail(f"--format must be one of {', '.join(EXPORT_SUFFIXES)}, got {format!r}")
-    with _client(url) as client:
+    with _client(url, key) as client:
         cat = _resolve_category(client, category, False, None)
         dest = output or Path(f"{cat.name}{EXPORT_SUFFIXES[format]}")
         client.export(cat.id, dest, format)
@@ -984,6 +1083,7 @@ def import_cmd(
     ] = False,
     wait: WaitOpt = False,
     url: UrlOpt = None,
+    key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Import a category from its JSON Lines export, or ACRONYM-style grasps onto a mesh
@@ -994,7 +1094,7 @@ def import_cmd(
         raise _fail(f"--format must be jsonl or acronym, got {format!r}")
     if format == "acronym" and mesh is None:
         raise _fail("--format acronym needs --mesh ID (the mesh the grasps are on)")
-    with _client(url) as client:
+    with _client(url, key) as client:
         if format == "jsonl":
             result: Any = client.import_category(file, name=name)
             message = (

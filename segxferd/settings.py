@@ -9,7 +9,10 @@ docker-compose file or a shell sets everything the same way::
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import NoDecode
 
 from segxferd.store.settings import StoreSettings
 
@@ -46,6 +49,15 @@ class Settings(StoreSettings):
         each of its fan-out processes), ``SEGXFER_JOB_SHUTDOWN_GRACE`` (seconds a running
         job may still finish after the worker is told to stop; then it is killed and
         given back to the queue).
+
+        Access (:mod:`segxferd.api.auth`): ``SEGXFER_AUTH`` (``auto``: API keys required
+        once the database has one, open until then; ``keys``: always required;
+        ``open``: never checked), ``SEGXFER_ALLOWED_ORIGINS`` (comma-separated origins,
+        besides the service's own, whose browser pages may POST/DELETE),
+        ``SEGXFER_BOOTSTRAP_KEY`` (an ``sgx_…`` token created as an admin key on start
+        when the database has no key), ``SEGXFER_AUTH_CACHE_SECONDS`` (how long a
+        verified key is trusted without a database look-up: a revocation takes effect
+        within it).
     """
 
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)
@@ -67,3 +79,39 @@ class Settings(StoreSettings):
     job_time_limit: float = Field(default=3600.0, gt=0, le=7 * 24 * 3600)
     job_memory_limit: int = Field(default=4 * 1024**3, ge=256 * 1024**2, le=2**50)
     job_shutdown_grace: float = Field(default=10.0, ge=0, le=3600)
+
+    auth: Literal["auto", "keys", "open"] = "auto"
+    allowed_origins: Annotated[list[str], NoDecode] = Field(default_factory=list)
+    bootstrap_key: SecretStr | None = None
+    auth_cache_seconds: float = Field(default=5.0, ge=0, le=300)
+
+    @field_validator("bootstrap_key", mode="before")
+    @classmethod
+    def _unset_if_empty(cls, value: object) -> object:
+        """An empty ``SEGXFER_BOOTSTRAP_KEY`` (docker-compose's default) is no key."""
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("allowed_origins", mode="before")
+    @classmethod
+    def _split_origins(cls, value: object) -> object:
+        """``"https://a.org, http://b:8000"`` → each origin, trailing ``/`` removed."""
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v.strip()]
+        if isinstance(value, list):
+            return [str(v).strip().rstrip("/").lower() for v in value]
+        return value
+
+    # HTTP (segxferd/api/server.py, segxferd/api/http_limits.py): ``Retry-After`` of a
+    # 503; a request head must be complete within header_timeout_seconds (else the
+    # connection is closed) and at most max_header_bytes (else 431); a body that sends
+    # nothing for body_timeout_seconds is 408; idle keep-alive connections close after
+    # keep_alive_seconds; uvicorn holds at most max_connections (a plain 503 past it);
+    # at most max_concurrent_requests data requests run at once (503 problem past it;
+    # /healthz and /readyz are never counted).
+    retry_after_seconds: int = Field(default=5, gt=0, le=3600)
+    header_timeout_seconds: float = Field(default=10.0, gt=0, le=600)
+    max_header_bytes: int = Field(default=64 * 1024, ge=1024, le=1024 * 1024)
+    body_timeout_seconds: float = Field(default=30.0, gt=0, le=3600)
+    keep_alive_seconds: int = Field(default=5, gt=0, le=600)
+    max_connections: int = Field(default=512, gt=0)
+    max_concurrent_requests: int = Field(default=64, gt=0)

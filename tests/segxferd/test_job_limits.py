@@ -383,7 +383,7 @@ def test_client_and_cli_process_a_cancelled_category(tmp_path, monkeypatch) -> N
         assert queued.value.slug == "segmentation-queued"
         api.cancel_job(again)
 
-        monkeypatch.setattr(cli, "make_client", lambda url: api)
+        monkeypatch.setattr(cli, "make_client", lambda *args, **kwargs: api)
         runner = CliRunner()
         result = runner.invoke(cli.app, ["process", str(cat.id)])
         assert result.exit_code == 0, result.output
