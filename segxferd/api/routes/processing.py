@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Path, Query, status
 from fastapi.responses import JSONResponse
 
 from segxferd.api.convert import job_out
@@ -14,6 +14,9 @@ from segxferd.api.schemas import JobOut
 from segxferd.store.workflows import queue_segmentation
 
 router = APIRouter(prefix="/v1/categories", tags=["categories"])
+
+#: The ids a category can have: ``categories.id`` is a 32-bit INTEGER on Postgres.
+CategoryId = Annotated[int, Path(ge=1, le=2**31 - 1, description="the category's id")]
 
 
 @router.post(
@@ -30,7 +33,7 @@ router = APIRouter(prefix="/v1/categories", tags=["categories"])
     },
 )
 def process(
-    category_id: int,
+    category_id: CategoryId,
     db: SessionFactoryDep,
     force: Annotated[
         bool,
