@@ -14,7 +14,7 @@ lives here and registers the library's commands (``segment``, ``demo``, ``transf
 * client verbs talk to a running service (``--url``, default ``$SEGXFER_URL`` or
   ``http://127.0.0.1:8000``): ``upload``, ``categories``, ``meshes``, ``grasps``,
   ``grasp``, ``clusters``, ``label``, ``label-cluster``, ``unlabel``, ``jobs``, ``job``, ``cancel``,
-  ``export`` (a category as JSON Lines, ACRONYM HDF5, GLB or GraspNet rows) and ``import``
+  ``process`` (queue a category's segmentation again), ``export`` (a category as JSON Lines, ACRONYM HDF5, GLB or GraspNet rows) and ``import``
   (a category from its JSON Lines export, or ACRONYM grasps onto a mesh).
   ``--json`` prints the API's JSON instead of a table. An error answer prints the
   problem's detail and exits 1.
@@ -358,9 +358,10 @@ def worker_cmd(
 ) -> None:
     """Run a job worker on SEGXFER_DATABASE_URL until SIGINT/SIGTERM (or --max-jobs).
 
-    Migrates the database first. The first signal lets the current job finish, then
-    stops; a second one exits at once (the job's lease lapses and another worker
-    claims it again).
+    Migrates the database first. Each job runs in a child process, killed on cancel
+    or past SEGXFER_JOB_TIME_LIMIT / SEGXFER_JOB_MEMORY_LIMIT. The first signal gives
+    the current job SEGXFER_JOB_SHUTDOWN_GRACE seconds to finish, then kills it and
+    gives it back to the queue; a second one does so at once.
     """
     import threading
 
@@ -394,8 +395,9 @@ def worker_cmd(
             stop.set()
             os.write(
                 2,
-                f"segxfer worker: {name}, stopping after the current job "
-                "(again to exit at once)\n".encode(),
+                f"segxfer worker: {name}, stopping: the current job has "
+                f"{settings.job_shutdown_grace:g} s to finish, then it is given back "
+                "(again to stop at once)\n".encode(),
             )
 
         previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -958,13 +960,41 @@ def cancel(
     key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Cancel a queued or running job."""
+    """Cancel a queued or running job (a running one's process is killed)."""
     with _client(url, key) as client:
         state = client.cancel_job(job_id)
     if as_json:
         _print_json(state)
     else:
         typer.echo(f"job {state.id} ({state.kind}) {state.status}")
+
+
+@app.command()
+def process(
+    category: CategoryArg,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Re-segment a ready category (deletes transferred grasps)."),
+    ] = False,
+    wait: WaitOpt = False,
+    url: UrlOpt = None,
+    key: KeyOpt = None,
+    as_json: JsonOpt = False,
+) -> None:
+    """Queue a category's segmentation again: after it failed or was cancelled (or, with
+    --force, on a ready one); --wait follows it (exit 1 if it fails)."""
+    with _client(url, key) as client:
+        cat = client.category(category)
+        state = client.process_category(cat.id, force=force)
+        final = _follow(client, [state.id])[0] if wait else state
+    if as_json:
+        _print_json(final)
+    else:
+        typer.echo(
+            f"category {cat.name} (id {cat.id}): job {final.id} ({final.kind}) {final.status}"
+        )
+    if wait and final.status != "succeeded":
+        raise typer.Exit(1)
 
 
 @app.command()

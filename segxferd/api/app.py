@@ -29,7 +29,16 @@ from segxferd.api.openapi import install_openapi
 from segxferd.api.origins import OriginMiddleware
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
-from segxferd.api.routes import categories, exports, grasps, health, jobs, labels, meshes
+from segxferd.api.routes import (
+    categories,
+    exports,
+    grasps,
+    health,
+    jobs,
+    labels,
+    meshes,
+    processing,
+)
 from segxferd.api.security_headers import SecurityHeadersMiddleware
 from segxferd.api.server_errors import ServerErrorsMiddleware
 from segxferd.settings import Settings
@@ -146,7 +155,7 @@ def create_app(
     app.add_middleware(RequestIdMiddleware)  # outside the body limit: its 413 gets an id too
     app.add_middleware(SecurityHeadersMiddleware)
     install_problem_handlers(app)
-    for module in (health, exports, categories, meshes, grasps, labels, jobs):
+    for module in (health, exports, categories, processing, meshes, grasps, labels, jobs):
         app.include_router(module.router, **({} if module is health else PROTECTED))
     install_openapi(app)
     return app
