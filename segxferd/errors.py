@@ -230,8 +230,12 @@ class PropagatedLabelError(Conflict, slug="propagated-label"):
 # --------------------------------------------------------------------------- 4xx input
 
 
-class CursorError(Invalid, status=400, slug="invalid-cursor"):
-    """A pagination cursor that this service did not produce (or for another list)."""
+class CursorError(Invalid, slug="invalid-cursor"):
+    """A pagination cursor that this service did not produce (or for another list);
+    the body's ``field`` is ``"cursor"``."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, field="cursor")
 
 
 class CategoryParamsError(Invalid, slug="invalid-params"):

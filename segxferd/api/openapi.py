@@ -283,7 +283,7 @@ _MULTIPART_EXAMPLE = {"files": ["mug_01.off", "mugs.zip"]}
 
 #: The problem example of each status the API answers.
 _PROBLEMS: dict[int, tuple[str, str]] = {
-    400: ("invalid-cursor", "cursor: not a cursor this API made"),
+    400: ("unsafe-archive", "mugs.zip: member '../x.off' points outside the archive ('..')"),
     401: ("unauthorized", "missing API key: send Authorization: Bearer <key>"),
     403: ("forbidden", "this API key lacks the write scope"),
     408: ("body-timeout", "the request body sent nothing for 30 s"),

@@ -42,6 +42,7 @@ from sqlalchemy.orm import Session
 from segxfer.grasp import contact_points, grasp_poses
 from segxferd.errors import CursorError
 from segxferd.store.arrays import load_stacked
+from segxferd.store.ids import in_id_range, parse_id
 from segxferd.store.models import (
     Category,
     Cluster,
@@ -78,6 +79,9 @@ __all__ = [
 #: Sort key standing in for NULL robustness: below every real value in [0, 1].
 _NULL_ROBUSTNESS = -1.0
 
+#: Longest cursor text decoded at all (one encodes two numbers in ~40 characters).
+_MAX_CURSOR_CHARS = 200
+
 
 def encode_cursor(robustness: float | None, grasp_id: int) -> str:
     """The opaque cursor after a row with ``robustness`` (None for NULL) and ``grasp_id``."""
@@ -87,26 +91,40 @@ def encode_cursor(robustness: float | None, grasp_id: int) -> str:
 
 
 def decode_cursor(cursor: str) -> tuple[float, int]:
-    """``(sort key, id)`` of a cursor from :func:`encode_cursor`; :class:`CursorError`."""
+    """``(sort key, id)`` of a cursor from :func:`encode_cursor`; :class:`CursorError`
+    (422 naming ``cursor``) for anything else, an id outside ``1..MAX_ID`` or a key
+    that is not a finite number included."""
+    bad = CursorError(f"cursor {cursor[:64]!r} is not a cursor of this list")
+    if len(cursor) > _MAX_CURSOR_CHARS or not cursor.isascii():
+        raise bad
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4))
         key, grasp_id = json.loads(raw)
-        key, grasp_id = float(key), int(grasp_id)
     except (binascii.Error, ValueError, TypeError) as exc:
-        raise CursorError(f"cursor {cursor!r} is not a cursor of this list") from exc
+        raise bad from exc
+    if isinstance(key, bool) or not isinstance(key, (int, float)):
+        raise bad
+    if isinstance(grasp_id, bool) or not isinstance(grasp_id, int) or not in_id_range(grasp_id):
+        raise bad
+    key = float(key)
     if not np.isfinite(key):
-        raise CursorError(f"cursor {cursor!r} is not a cursor of this list")
+        raise bad
     return key, grasp_id
 
 
 def decode_id_cursor(cursor: str | None) -> int | None:
     """The id in a list cursor of the id-ordered lists (categories, meshes, jobs,
-    labels); :class:`CursorError` for anything else."""
+    labels): plain ASCII digits of an id in ``1..MAX_ID``; :class:`CursorError` (422
+    naming ``cursor``) for anything else."""
     if cursor is None:
         return None
-    if not cursor.isdigit() or len(cursor) > 18:
-        raise CursorError(f"cursor {cursor!r} is not a cursor of this list")
-    return int(cursor)
+    try:
+        value = parse_id(cursor)
+    except ValueError:
+        value = 0
+    if not in_id_range(value):
+        raise CursorError(f"cursor {cursor[:64]!r} is not a cursor of this list")
+    return value
 
 
 @dataclass(frozen=True)

@@ -363,14 +363,14 @@ def test_upload_to_unknown_category_is_404(api: TestClient) -> None:
     _problem(api.post("/v1/categories/999/meshes", files=_files(mug_off(1))), 404)
 
 
-def test_bad_cursor_is_400(api: TestClient) -> None:
+def test_bad_cursor_is_422(api: TestClient) -> None:
     cat = _category(api)
-    _problem(api.get(f"/v1/categories/{cat}/grasps", params={"cursor": "!!nope"}), 400)
+    _problem(api.get(f"/v1/categories/{cat}/grasps", params={"cursor": "!!nope"}), 422)
 
 
 @pytest.mark.parametrize("path", ["/v1/categories", "/v1/jobs", "/v1/labels"])
-def test_bad_id_cursor_is_400(api: TestClient, path: str) -> None:
-    _problem(api.get(path, params={"cursor": "abc"}), 400)
+def test_bad_id_cursor_is_422(api: TestClient, path: str) -> None:
+    _problem(api.get(path, params={"cursor": "abc"}), 422)
 
 
 # --------------------------------------------------------------------------- grasps

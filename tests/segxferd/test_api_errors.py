@@ -32,7 +32,7 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.CategoryNotReadyError("category 7 is pending, not ready", "pending"), 409, "not-ready"),
     (errors.ReferenceMismatchError("category 7: eta_r differs"), 409, "reference-mismatch"),
     (errors.PropagatedLabelError(8, 7), 409, "propagated-label"),
-    (errors.CursorError("cursor 'x' is not a cursor of this list"), 400, "invalid-cursor"),
+    (errors.CursorError("cursor 'x' is not a cursor of this list"), 422, "invalid-cursor"),
     (errors.CategoryParamsError("seed", "must be >= 0"), 422, "invalid-params"),
     (errors.GraspInputError("axis", "not a unit vector", 2), 422, "invalid-grasp"),
     (errors.UploadSizeError("units", "must be one of mm, cm, m, in"), 422, "invalid-upload-size"),

@@ -9,6 +9,7 @@ from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.ids import CategoryId
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.errors import CategoryExistsError
 from segxferd.store.params import validate_category_params
@@ -69,7 +70,7 @@ def list_categories(
     summary="Get a category with its status and counts",
     responses={404: {"description": "no such category"}},
 )
-def get(category_id: int, db: ReadSessionFactoryDep) -> CategoryOut:
+def get(category_id: CategoryId, db: ReadSessionFactoryDep) -> CategoryOut:
     with db() as session:
         category = get_category(session, category_id)
         return category_out(category, category_counts(session, category_id))
@@ -80,7 +81,7 @@ def get(category_id: int, db: ReadSessionFactoryDep) -> CategoryOut:
     response_model=list[ClusterOut],
     summary="Clusters of a category: their segments and affordance labels",
 )
-def clusters(category_id: int, db: ReadSessionFactoryDep) -> list[ClusterOut]:
+def clusters(category_id: CategoryId, db: ReadSessionFactoryDep) -> list[ClusterOut]:
     with db() as session:
         get_category(session, category_id)
         return [

@@ -21,6 +21,7 @@ from starlette.background import BackgroundTask
 from segxferd.api.convert import category_out, job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.export_schemas import CategoryImported, GraspsImported
+from segxferd.api.ids import CategoryId, JobId, MeshId
 from segxferd.api.schemas import JobOut
 from segxferd.errors import (
     ExportNotReadyError,
@@ -68,7 +69,7 @@ def _filename(name: str, fmt: ExportFormat) -> str:
     },
 )
 def export(
-    category_id: int,
+    category_id: CategoryId,
     db: SessionFactoryDep,
     settings: SettingsDep,
     format: Annotated[ExportFormat, Query(description="jsonl, acronym, glb or graspnet")] = (
@@ -119,7 +120,7 @@ def export(
         409: {"description": "the job has not succeeded"},
     },
 )
-def export_file(job_id: int, db: ReadSessionFactoryDep, settings: SettingsDep) -> FileResponse:
+def export_file(job_id: JobId, db: ReadSessionFactoryDep, settings: SettingsDep) -> FileResponse:
     with db() as session:
         job = session.get(Job, job_id)
         if job is None:
@@ -199,7 +200,7 @@ def import_category(
     },
 )
 def import_grasps(
-    mesh_id: int,
+    mesh_id: MeshId,
     db: SessionFactoryDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description="an ACRONYM-style .h5 grasp file")],

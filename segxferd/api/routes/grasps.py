@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.ids import CategoryId, FilterId, GraspId, MeshId
 from segxferd.api.schemas import (
     GraspDetail,
     GraspOut,
@@ -60,7 +61,7 @@ def _job_response(body: Any) -> JSONResponse:
         422: {"description": "an invalid grasp (the index, field and reason named)"},
     },
 )
-def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse:
+def add(mesh_id: MeshId, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
             rows, job = add_grasps_with_labels(
@@ -90,7 +91,7 @@ def add(mesh_id: int, body: GraspsCreate, db: SessionFactoryDep) -> JSONResponse
     summary="Sample antipodal grasps on a mesh (a job), then propagate them",
     responses={404: {"description": "no such mesh"}, 409: {"description": "not processed"}},
 )
-def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResponse:
+def sample(mesh_id: MeshId, body: SampleRequest, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
             job = queue_sampling(
@@ -107,7 +108,7 @@ def sample(mesh_id: int, body: SampleRequest, db: SessionFactoryDep) -> JSONResp
     summary="(Re-)transfer an original grasp to every matching segment (a job)",
     responses={404: {"description": "no such grasp"}, 422: {"description": "a transferred grasp"}},
 )
-def transfer(grasp_id: int, body: TransferRequest, db: SessionFactoryDep) -> JSONResponse:
+def transfer(grasp_id: GraspId, body: TransferRequest, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:
         with session.begin():
             out = job_out(queue_transfer(session, grasp_id, replan=body.replan))
@@ -127,7 +128,7 @@ def _with_labels(session: Session, items: list[dict[str, Any]]) -> list[dict[str
     summary="Get a grasp, with its provenance chain up (to the original) and down",
 )
 def get(
-    grasp_id: int,
+    grasp_id: GraspId,
     db: ReadSessionFactoryDep,
     provenance: Annotated[bool, Query(description="include the provenance chains")] = True,
 ) -> GraspDetail:
@@ -149,7 +150,7 @@ def get(
     response_model=list[TransferOut],
     summary="Every transfer attempted from this grasp, failures included",
 )
-def transfers(grasp_id: int, db: ReadSessionFactoryDep) -> list[TransferOut]:
+def transfers(grasp_id: GraspId, db: ReadSessionFactoryDep) -> list[TransferOut]:
     with db() as session:
         get_grasp(session, grasp_id)
         return [TransferOut(**transfer_dict(t)) for t in transfers_from(session, grasp_id)]
@@ -191,7 +192,7 @@ MinCQ = Annotated[
     ),
 ]
 KindQ = Annotated[Kind | None, Query(description="only grasps of this kind")]
-ClusterQ = Annotated[int | None, Query(description="only grasps on segments of this cluster")]
+ClusterQ = Annotated[FilterId | None, Query(description="only grasps on segments of this cluster")]
 LimitQ = Annotated[int, Query(ge=1, description="page size (capped by SEGXFER_PAGE_LIMIT)")]
 CursorQ = Annotated[str | None, Query(description="next_cursor of the previous page")]
 LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
@@ -237,7 +238,7 @@ ListQueryDep = Annotated[ListQuery, Depends(list_query)]
     response_model=Page[GraspOut],
     summary="Grasps of a mesh, most robust first, with filters",
 )
-def mesh_grasps(mesh_id: int, db: ReadSessionFactoryDep, q: ListQueryDep) -> Response:
+def mesh_grasps(mesh_id: MeshId, db: ReadSessionFactoryDep, q: ListQueryDep) -> Response:
     with db() as session:
         response, empty = _page(
             session, q.labels, mesh_id=mesh_id, filters=q.filters, limit=q.limit, cursor=q.cursor
@@ -252,7 +253,9 @@ def mesh_grasps(mesh_id: int, db: ReadSessionFactoryDep, q: ListQueryDep) -> Res
     response_model=Page[GraspOut],
     summary="Grasps of every mesh of a category, most robust first, with filters",
 )
-def category_grasps(category_id: int, db: ReadSessionFactoryDep, q: ListQueryDep) -> Response:
+def category_grasps(
+    category_id: CategoryId, db: ReadSessionFactoryDep, q: ListQueryDep
+) -> Response:
     with db() as session:
         get_category(session, category_id)
         response, _ = _page(

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Query
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.ids import FilterId, JobId
 from segxferd.api.schemas import JobOut, Page
 from segxferd.errors import JobFinishedError, JobNotFoundError
 from segxferd.store.models import Job, JobStatus
@@ -25,7 +26,7 @@ def list_jobs(
         Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()
     ] = None,
     kind: Annotated[str | None, Query(max_length=64)] = None,
-    category: Annotated[int | None, Query(description="jobs of this category")] = None,
+    category: Annotated[FilterId | None, Query(description="jobs of this category")] = None,
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[JobOut]:
@@ -46,7 +47,7 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobOut, summary="Get a job")
-def get(job_id: int, db: ReadSessionFactoryDep) -> JobOut:
+def get(job_id: JobId, db: ReadSessionFactoryDep) -> JobOut:
     with db() as session:
         job = session.get(Job, job_id)
         if job is None:
@@ -63,7 +64,7 @@ def get(job_id: int, db: ReadSessionFactoryDep) -> JobOut:
     "saying so; `POST /v1/categories/{id}/process` queues it again.",
     responses={409: {"description": "the job already finished"}},
 )
-def cancel(job_id: int, db: SessionFactoryDep) -> JobOut:
+def cancel(job_id: JobId, db: SessionFactoryDep) -> JobOut:
     with db() as session:
         with session.begin():
             job = session.get(Job, job_id)

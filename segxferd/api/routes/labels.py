@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.ids import ClusterId, GraspId, LabelId
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
 from segxferd.store import labels as store
 from segxferd.store.models import Label, LabelKind, LabelTarget
@@ -30,7 +31,7 @@ def _created(session: Session, label: Label) -> LabelCreated:
     status_code=status.HTTP_201_CREATED,
     summary="Label a grasp with a task; the label reaches every grasp of its lineage",
 )
-def label_grasp(grasp_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
+def label_grasp(grasp_id: GraspId, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
     with db() as session:
         with session.begin():
             label = store.add_grasp_label(session, grasp_id, body.name)
@@ -42,7 +43,7 @@ def label_grasp(grasp_id: int, body: LabelCreate, db: SessionFactoryDep) -> Labe
     response_model=list[LabelOut],
     summary="Labels a grasp carries, direct and propagated (with their origin)",
 )
-def grasp_labels(grasp_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
+def grasp_labels(grasp_id: GraspId, db: ReadSessionFactoryDep) -> list[LabelOut]:
     with db() as session:
         return [label_out(x) for x in store.labels_of_grasp(session, grasp_id)]
 
@@ -53,7 +54,7 @@ def grasp_labels(grasp_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
     status_code=status.HTTP_201_CREATED,
     summary="Label a cluster with an affordance; its segments' grasps carry it",
 )
-def label_cluster(cluster_id: int, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
+def label_cluster(cluster_id: ClusterId, body: LabelCreate, db: SessionFactoryDep) -> LabelCreated:
     with db() as session:
         with session.begin():
             label = store.add_cluster_label(session, cluster_id, body.name)
@@ -65,7 +66,7 @@ def label_cluster(cluster_id: int, body: LabelCreate, db: SessionFactoryDep) -> 
     response_model=list[LabelOut],
     summary="Affordance labels of a cluster",
 )
-def cluster_labels(cluster_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]:
+def cluster_labels(cluster_id: ClusterId, db: ReadSessionFactoryDep) -> list[LabelOut]:
     with db() as session:
         return [label_out(x) for x in store.labels_of_cluster(session, cluster_id)]
 
@@ -77,7 +78,7 @@ def cluster_labels(cluster_id: int, db: ReadSessionFactoryDep) -> list[LabelOut]
     summary="Remove a direct label and everything it propagated",
     responses={409: {"description": "a propagated label: remove its origin instead"}},
 )
-def remove(label_id: int, db: SessionFactoryDep) -> Response:
+def remove(label_id: LabelId, db: SessionFactoryDep) -> Response:
     with db() as session:
         with session.begin():
             store.remove_label(session, label_id)

@@ -13,6 +13,7 @@ from segxfer.scale import MeshSize
 from segxferd.api.content_disposition import attachment
 from segxferd.api.convert import job_out, mesh_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.ids import CategoryId, MeshId
 from segxferd.api.schemas import (
     MeshOut,
     Page,
@@ -74,7 +75,7 @@ _MEDIA_TYPES = {
     },
 )
 def upload(
-    category_id: int,
+    category_id: CategoryId,
     db: SessionFactoryDep,
     settings: SettingsDep,
     files: Annotated[list[UploadFile], File(description="mesh files or zips")],
@@ -154,7 +155,7 @@ def _warnings(row: Mesh, size: MeshSize | None, asked: dict[str, Any], created: 
     summary="List the meshes of a category",
 )
 def list_meshes(
-    category_id: int,
+    category_id: CategoryId,
     db: ReadSessionFactoryDep,
     settings: SettingsDep,
     limit: Annotated[int, Query(ge=1)] = 100,
@@ -174,7 +175,7 @@ def list_meshes(
 
 
 @router.get("/v1/meshes/{mesh_id}", response_model=MeshOut, summary="Get a mesh")
-def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
+def get(mesh_id: MeshId, db: ReadSessionFactoryDep) -> MeshOut:
     with db() as session:
         mesh = get_mesh(session, mesh_id)
         return mesh_out(mesh, bool(segmented_mesh_ids(session, [mesh_id])))
@@ -186,7 +187,7 @@ def get(mesh_id: int, db: ReadSessionFactoryDep) -> MeshOut:
     response_class=Response,
     responses={200: {"content": {t: {} for t in sorted(set(_MEDIA_TYPES.values()))}}},
 )
-def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
+def download(mesh_id: MeshId, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
         mesh = get_mesh_file(session, mesh_id)
         filename = mesh.name.rsplit("/", 1)[-1]
@@ -208,7 +209,7 @@ def download(mesh_id: int, db: ReadSessionFactoryDep) -> Response:
     summary="Per-face segment labels (stored faces and the file's own faces)",
     responses={409: {"description": "not segmented yet"}},
 )
-def segmentation(mesh_id: int, db: ReadSessionFactoryDep) -> SegmentationOut:
+def segmentation(mesh_id: MeshId, db: ReadSessionFactoryDep) -> SegmentationOut:
     with db() as session:
         seg = get_segmentation(session, mesh_id)
         labels = np.asarray(seg.labels, dtype=np.int64)
@@ -227,7 +228,7 @@ def segmentation(mesh_id: int, db: ReadSessionFactoryDep) -> SegmentationOut:
     summary="Segments of a mesh with their cluster",
     responses={409: {"description": "not segmented yet"}},
 )
-def segments(mesh_id: int, db: ReadSessionFactoryDep) -> list[SegmentOut]:
+def segments(mesh_id: MeshId, db: ReadSessionFactoryDep) -> list[SegmentOut]:
     with db() as session:
         seg = get_segmentation(session, mesh_id)
         counts = np.bincount(np.asarray(seg.labels, dtype=np.int64))
