@@ -268,6 +268,10 @@ def _to_numbers(tokens: np.ndarray, dtype: type, label: str, what: str) -> np.nd
         return tokens.astype(dtype)
     except ValueError as exc:
         raise MeshFormatError(label, f"invalid {what}: {exc}") from exc
+    except OverflowError:
+        raise MeshFormatError(
+            label, f"invalid {what}: a number beyond the 64-bit integer range"
+        ) from None
 
 
 def _strip_comments(data: bytes) -> bytes:

@@ -67,6 +67,11 @@ from segxfer.errors import (
 
 __all__ = ["Mesh", "mesh_from_arrays"]
 
+#: Largest absolute vertex coordinate accepted (file units): squared distances of
+#: coordinates near 1e154 overflow float64, and no physical object is 1e9 units across
+#: in any unit a mesh file uses (1e9 mm is 1000 km).
+MAX_COORDINATE = 1e9
+
 logger = logging.getLogger(__name__)
 
 #: Vertices closer than this fraction of the bounding-box diagonal are merged.
@@ -561,6 +566,14 @@ def _build_mesh(
             label,
             f"{len(non_finite)} of {len(vertices)} vertices have non-finite coordinates "
             f"(NaN or infinity); first: vertex {int(non_finite[0])}",
+        )
+    huge = np.flatnonzero((np.abs(vertices) > MAX_COORDINATE).any(axis=1))
+    if len(huge):
+        raise MeshGeometryError(
+            label,
+            f"{len(huge)} of {len(vertices)} vertices have a coordinate beyond "
+            f"+-{MAX_COORDINATE:g} file units (distances between them would overflow); "
+            f"first: vertex {int(huge[0])}",
         )
     out_of_range = np.flatnonzero(((triangles < 0) | (triangles >= len(vertices))).any(axis=1))
     if len(out_of_range):
