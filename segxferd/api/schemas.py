@@ -16,20 +16,21 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from segxfer.conventions import POSE_CONVENTION
+from segxferd.store.text import plain_text
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 T = TypeVar("T")
 
-#: A label name: no control character, not blank. ``store/labels.py`` checks it (its
-#: 422 names the character and position); the schema states it so a client (and
-#: schemathesis) knows before sending.
+#: Not blank and no control character: ``store/labels.py`` checks it (its 422 names the
+#: character and position); the schema states it so a client (and schemathesis) knows.
 _LABEL_PATTERN = r"^[^\x00-\x1f\x7f-\x9f]*[^\s\x00-\x1f\x7f-\x9f][^\x00-\x1f\x7f-\x9f]*$"
-_LABEL_NAME = Field(
-    min_length=1,
-    max_length=100,
-    examples=["pour"],
-    json_schema_extra={"pattern": _LABEL_PATTERN},
-)
+_LABEL_NAME = Field(examples=["pour"], json_schema_extra={"pattern": _LABEL_PATTERN})
+#: A label name: 1-100 characters (the width of ``labels.name``), no control characters.
+LabelName = plain_text(100)
+#: A category name: 1-200 characters (``categories.name``), no control characters.
+CategoryName = plain_text(200)
+#: A job kind as a filter: up to 64 characters (``jobs.kind``), no control characters.
+JobKindText = plain_text(64)
 
 
 class Page(BaseModel, Generic[T]):
@@ -52,7 +53,7 @@ class CategoryCreate(BaseModel):
         },
     )
 
-    name: str = Field(min_length=1, max_length=200)
+    name: CategoryName
     params: dict[str, Any] = Field(
         default_factory=dict,
         description=(
@@ -245,7 +246,7 @@ class GraspsCreate(BaseModel):
     kind: Literal["human", "imported"] = "human"
     propagate: StrictBool = True
     replan: StrictBool = False
-    labels: list[Annotated[str, _LABEL_NAME]] = Field(
+    labels: list[Annotated[LabelName, _LABEL_NAME]] = Field(
         default_factory=list, description="task labels given to every new grasp"
     )
 
@@ -358,7 +359,7 @@ class GraspsCreated(BaseModel):
 
 class LabelCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = _LABEL_NAME
+    name: LabelName = _LABEL_NAME
 
 
 class LabelCreated(LabelOut):

@@ -76,6 +76,7 @@ from segxferd.store.models import (
 )
 from segxferd.store.params import category_params
 from segxferd.store.repo import add_mesh, create_category, get_mesh, mesh_geometry
+from segxferd.store.text import plain_text, text_problem
 from segxferd.store.workflows import ensure_ready, jobs_for_new_meshes
 
 __all__ = [
@@ -114,9 +115,9 @@ class _Header(_Record):
 
 class _MeshRecord(_Record):
     id: int
-    name: str = Field(min_length=1, max_length=255)
+    name: plain_text(255)
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
-    format: str = Field(min_length=1, max_length=16)
+    format: plain_text(16)
     scale: _Finite = Field(gt=0)
     data_base64: str
     segment_clusters: list[Annotated[int, Field(ge=-1, le=10_000)]] | None = Field(
@@ -126,7 +127,7 @@ class _MeshRecord(_Record):
 
 class _ClusterLabelRecord(_Record):
     cluster_index: int = Field(ge=0, le=10_000)
-    name: str = Field(min_length=1, max_length=100)
+    name: plain_text(100)
 
 
 class _Contact(_Record):
@@ -138,20 +139,20 @@ class _TransferRecord(_Record):
     source_grasp_id: int
     result_grasp_id: int | None = None
     target_mesh_id: int
-    method: str = Field(min_length=1, max_length=16)
-    contacts: str = Field(min_length=1, max_length=16)
+    method: plain_text(16)
+    contacts: plain_text(16)
     transform: list[list[_Finite]] | None = Field(default=None, max_length=4)
     lcp: _Finite | None = None
     rms: _Finite | None = None
-    path: str = Field(min_length=1, max_length=16)
-    reason: str | None = Field(default=None, max_length=32)
+    path: plain_text(16)
+    reason: plain_text(32, min_length=0) | None = None
     repaired: bool = False
-    fallback: str | None = Field(default=None, max_length=16)
+    fallback: plain_text(16, min_length=0) | None = None
     seconds: _Finite | None = None
 
 
 class _LabelRecord(_Record):
-    name: str = Field(max_length=1000)
+    name: plain_text(1000, min_length=0)
     kind: LabelKind
     direct: bool
 
@@ -352,6 +353,8 @@ def import_jsonl(
                     "line 1.category.name",
                     f"a category name is 1 to {MAX_CATEGORY_NAME} characters, got {len(new_name)}",
                 )
+            if text_problem(new_name) is not None:
+                raise ImportFormatError("line 1.category.name", text_problem(new_name))
             try:
                 with session.begin_nested():
                     category = create_category(session, new_name, params)

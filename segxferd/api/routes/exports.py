@@ -22,7 +22,7 @@ from segxferd.api.convert import category_out, job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.export_schemas import CategoryImported, GraspsImported
 from segxferd.api.ids import CategoryId, JobId, MeshId
-from segxferd.api.schemas import JobOut
+from segxferd.api.schemas import CategoryName, JobOut
 from segxferd.errors import (
     ExportNotReadyError,
     ExportTooLargeError,
@@ -158,9 +158,7 @@ def import_category(
     db: SessionFactoryDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description="a JSON Lines export")],
-    name: Annotated[
-        str | None, Query(min_length=1, max_length=200, description="default: the exported name")
-    ] = None,
+    name: Annotated[CategoryName | None, Query(description="default: the exported name")] = None,
 ) -> CategoryImported:
     data = file.file.read()
     with db() as session:

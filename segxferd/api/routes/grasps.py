@@ -20,6 +20,7 @@ from segxferd.api.schemas import (
     GraspsCreate,
     GraspsCreated,
     JobOut,
+    LabelName,
     Page,
     SampleRequest,
     TransferOut,
@@ -168,7 +169,7 @@ def _page(session: Session, with_labels: bool, **kwargs: Any) -> tuple[Response,
 
 
 LabelQ = Annotated[
-    str | None, Query(description="only grasps carrying this label", examples=["pour"])
+    LabelName | None, Query(description="only grasps carrying this label", examples=["pour"])
 ]
 MinRQ = Annotated[
     float | None,

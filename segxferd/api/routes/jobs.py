@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.ids import FilterId, JobId
-from segxferd.api.schemas import JobOut, Page
+from segxferd.api.schemas import JobKindText, JobOut, Page
 from segxferd.errors import JobFinishedError, JobNotFoundError
 from segxferd.store.models import Job, JobStatus
 from segxferd.store.queries import decode_id_cursor, job_rows
@@ -25,7 +25,7 @@ def list_jobs(
     status: Annotated[
         Literal["queued", "running", "succeeded", "failed", "cancelled"] | None, Query()
     ] = None,
-    kind: Annotated[str | None, Query(max_length=64)] = None,
+    kind: Annotated[JobKindText | None, Query()] = None,
     category: Annotated[FilterId | None, Query(description="jobs of this category")] = None,
     limit: Annotated[int, Query(ge=1)] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,

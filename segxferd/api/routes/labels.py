@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from segxferd.api.convert import label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.ids import ClusterId, GraspId, LabelId
-from segxferd.api.schemas import LabelCreate, LabelCreated, LabelOut, Page
+from segxferd.api.schemas import LabelCreate, LabelCreated, LabelName, LabelOut, Page
 from segxferd.store import labels as store
 from segxferd.store.models import Label, LabelKind, LabelTarget
 from segxferd.store.queries import decode_id_cursor
@@ -89,7 +89,7 @@ def remove(label_id: LabelId, db: SessionFactoryDep) -> Response:
 def list_labels(
     db: ReadSessionFactoryDep,
     settings: SettingsDep,
-    name: Annotated[str | None, Query(max_length=100)] = None,
+    name: Annotated[LabelName | None, Query()] = None,
     kind: Annotated[Literal["task", "affordance"] | None, Query()] = None,
     target: Annotated[Literal["grasp", "cluster"] | None, Query()] = None,
     direct_only: Annotated[bool, Query(description="omit propagated copies")] = True,
