@@ -115,3 +115,16 @@ class Settings(StoreSettings):
     keep_alive_seconds: int = Field(default=5, gt=0, le=600)
     max_connections: int = Field(default=512, gt=0)
     max_concurrent_requests: int = Field(default=64, gt=0)
+    # Bounded inputs (issue 14): SEGXFER_MAX_JSON_BYTES caps every request body that is
+    # not a multipart upload (SEGXFER_MAX_UPLOAD_BYTES caps those);
+    # SEGXFER_MAX_UNZIPPED_BYTES the mesh bytes of one upload after unzipping, and
+    # SEGXFER_MAX_ZIP_RATIO a zip member's unpacked size over its packed size (both
+    # checked while inflating, before a byte past them is held); SEGXFER_PARSE_PROCESSES
+    # the processes parsing uploaded meshes, each parse bounded by
+    # SEGXFER_PARSE_SECONDS (CPU) and SEGXFER_PARSE_MEMORY_BYTES (address space).
+    max_json_bytes: int = Field(default=1024 * 1024, gt=0)
+    max_unzipped_bytes: int = Field(default=512 * 1024 * 1024, gt=0)
+    max_zip_ratio: float = Field(default=100.0, gt=1)
+    parse_processes: int = Field(default=1, gt=0)
+    parse_seconds: float = Field(default=60.0, gt=0)
+    parse_memory_bytes: int = Field(default=4 * 1024**3, gt=0)

@@ -27,6 +27,7 @@ from segxferd.api.http_limits import BodyTimeoutMiddleware, ConcurrencyLimitMidd
 from segxferd.api.limits import BodyLimitMiddleware
 from segxferd.api.openapi import install_openapi
 from segxferd.api.origins import OriginMiddleware
+from segxferd.api.parse_pool import ParsePool
 from segxferd.api.problems import install_problem_handlers
 from segxferd.api.request_id import RequestIdMiddleware
 from segxferd.api.routes import (
@@ -97,6 +98,9 @@ def create_app(
         )
     )
     factory = make_sessionmaker(engine)
+    parse_pool = ParsePool(
+        settings.parse_processes, settings.parse_seconds, settings.parse_memory_bytes
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -116,6 +120,7 @@ def create_app(
             stop.set()
             if thread is not None:
                 thread.join(timeout=settings.lease_seconds)
+            parse_pool.close()
             if owned_engine:
                 engine.dispose()
 
@@ -142,6 +147,7 @@ def create_app(
     app.state.factory = factory
     app.state.read_factory = make_read_sessionmaker(engine)
     app.state.auth = Authenticator(settings, factory, app.state.read_factory)
+    app.state.parse_pool = parse_pool
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(BodyTimeoutMiddleware, idle_seconds=settings.body_timeout_seconds)
     app.add_middleware(AuthMiddleware)  # keys checked before a body is read

@@ -19,9 +19,11 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from segxferd.api.parse_pool import ParsePool
 from segxferd.settings import Settings
 
 __all__ = [
+    "ParsePoolDep",
     "ReadSessionFactoryDep",
     "SessionFactoryDep",
     "SettingsDep",
@@ -49,3 +51,11 @@ async def get_settings(request: Request) -> Settings:
 SessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_session_factory)]
 ReadSessionFactoryDep = Annotated[sessionmaker[Session], Depends(get_read_session_factory)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+async def get_parse_pool(request: Request) -> ParsePool:
+    """The app's pool of mesh-parser processes (:mod:`segxferd.api.parse_pool`)."""
+    return request.app.state.parse_pool
+
+
+ParsePoolDep = Annotated[ParsePool, Depends(get_parse_pool)]

@@ -7,7 +7,6 @@ atomically. No FastAPI, no worker imports.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -18,7 +17,6 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, undefer
 
 from segxfer.errors import ParameterError
-from segxfer.io import load_mesh
 from segxfer.scale import MeshSize, longest_side, size_warning
 from segxfer.selection import CategoryReference
 from segxferd.errors import (
@@ -30,14 +28,17 @@ from segxferd.errors import (
     ReferenceNotFoundError,
     UploadSizeError,
 )
+from segxferd.store.meshfiles import ParsedMesh, parse_mesh_file, sha256_of
 from segxferd.store.models import Category, Grasp, Mesh, Segmentation
 from segxferd.store.params import size_params
 
 __all__ = [
     "add_mesh",
+    "add_parsed_mesh",
     "category_mesh_ids",
     "check_mesh",
     "create_category",
+    "find_mesh",
     "get_category",
     "get_grasp",
     "get_mesh",
@@ -48,6 +49,7 @@ __all__ = [
     "mesh_scale",
     "mesh_size_warning",
     "mesh_size_warnings",
+    "stored_sha256s",
     "upload_size",
 ]
 
@@ -205,7 +207,8 @@ def check_mesh(session: Session, mesh_id: int) -> None:
         raise MeshNotFoundError(mesh_id)
 
 
-def _find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:
+def find_mesh(session: Session, category_id: int, sha256: str) -> Mesh | None:
+    """The category's mesh whose file has ``sha256``, or None."""
     return session.scalars(
         select(Mesh).where(Mesh.category_id == category_id, Mesh.sha256 == sha256)
     ).one_or_none()
@@ -221,32 +224,54 @@ def add_mesh(
 ) -> Mesh:
     """Validate a mesh file and store it in ``category``; idempotent per content.
 
-    The bytes are parsed and validated with :func:`segxfer.io.load_mesh` first; a
-    :class:`segxfer.errors.MeshError` propagates unchanged and nothing is added. The
-    mesh is content-addressed by the sha256 of ``data``: uploading the same bytes to
-    the same category again returns the existing row (also when a concurrent upload
-    wins the race: the insert runs in a SAVEPOINT and the unique constraint decides).
+    A file already in the category (same sha256) is returned without parsing it again;
+    otherwise the bytes are parsed and validated with :func:`segxfer.io.load_mesh`
+    (a :class:`segxfer.errors.MeshError` propagates unchanged and nothing is added)
+    and stored by :func:`add_parsed_mesh`. The API parses in a process pool before its
+    transaction and calls :func:`add_parsed_mesh` itself.
+    """
+    data = bytes(data)
+    sha256 = sha256_of(data)
+    existing = find_mesh(session, category.id, sha256)
+    if existing is not None:
+        return existing
+    parsed = parse_mesh_file(data, file_type, name)  # MeshError: nothing stored
+    return add_parsed_mesh(session, category, name, data, file_type, parsed, size, sha256)
 
-    Stored: the original bytes and ``format``; the cleaned ``vertices`` ``(n, 3)
-    float64`` (duplicates merged) and ``faces`` ``(m, 3) int64`` (degenerate
-    triangles dropped, polygons fanned) that segmentation labels refer to; counts and
-    bounding box of the cleaned vertices (file units). ``scale`` (metres per file
-    unit) from ``size`` (default: the category's parameters; see :func:`upload_size`
-    and :func:`mesh_scale`); ``units`` what the rule declared
+
+def add_parsed_mesh(
+    session: Session,
+    category: Category,
+    name: str,
+    data: bytes,
+    file_type: str,
+    parsed: ParsedMesh,
+    size: MeshSize | None = None,
+    sha256: str | None = None,
+) -> Mesh:
+    """Store an already parsed mesh file in ``category``; idempotent per content.
+
+    The mesh is content-addressed by the sha256 of ``data``: the same bytes in the
+    same category again return the existing row (also when a concurrent upload wins
+    the race: the insert runs in a SAVEPOINT and the unique constraint decides).
+
+    Stored: the original bytes and ``format``; the cleaned ``vertices`` and ``faces``
+    of ``parsed`` that segmentation labels refer to; counts and bounding box of the
+    cleaned vertices (file units). ``scale`` (metres per file unit) from ``size``
+    (default: the category's parameters; see :func:`upload_size` and
+    :func:`mesh_scale`); ``units`` what the rule declared
     (:attr:`segxfer.scale.MeshSize.label`: ``"mm"``, ``"cm"``, ``"m"``, ``"in"``,
     ``"scale"`` or ``"physical_size"``; ``"m"`` when nothing is declared). A file
     already in the category keeps the scale it was stored with.
     """
     if size is None:
         size = size_params(category.params)
-    data = bytes(data)
-    mesh = load_mesh(data, file_type=file_type, name=name)  # MeshError: nothing stored
-    sha256 = hashlib.sha256(data).hexdigest()
-    existing = _find_mesh(session, category.id, sha256)
+    sha256 = sha256 or sha256_of(data)
+    existing = find_mesh(session, category.id, sha256)
     if existing is not None:
         return existing
-    vertices = np.array(mesh.vertices, dtype=np.float64)
-    faces = np.array(mesh.faces, dtype=np.int64)
+    vertices = parsed.vertices
+    faces = parsed.faces
     row = Mesh(
         category_id=category.id,
         name=name,
@@ -258,21 +283,34 @@ def add_mesh(
         bbox_max=vertices.max(axis=0),
         scale=mesh_scale(vertices, size),
         units=size.label,
-        data=data,
+        data=bytes(data),
         vertices=vertices,
         faces=faces,
-        n_input_faces=int(mesh.n_input_faces),
-        input_face_index=np.asarray(mesh.input_face_index, dtype=np.int64),
+        n_input_faces=int(parsed.n_input_faces),
+        input_face_index=parsed.input_face_index,
     )
     try:
         with session.begin_nested():
             session.add(row)
     except IntegrityError:
-        existing = _find_mesh(session, category.id, sha256)
+        existing = find_mesh(session, category.id, sha256)
         if existing is None:
             raise
         return existing
     return row
+
+
+def stored_sha256s(session: Session, category_id: int, sha256s: Sequence[str]) -> set[str]:
+    """Which of ``sha256s`` are already files of the category (reads only the hashes)."""
+    if not sha256s:
+        return set()
+    return set(
+        session.scalars(
+            select(Mesh.sha256).where(
+                Mesh.category_id == category_id, Mesh.sha256.in_(sorted(set(sha256s)))
+            )
+        )
+    )
 
 
 def load_category_meshes(session: Session, category_id: int) -> list[Mesh]:

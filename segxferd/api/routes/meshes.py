@@ -8,11 +8,15 @@ import numpy as np
 from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
-from segxfer.errors import MeshError
 from segxfer.scale import MeshSize
 from segxferd.api.content_disposition import attachment
 from segxferd.api.convert import job_out, mesh_out
-from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.deps import (
+    ParsePoolDep,
+    ReadSessionFactoryDep,
+    SessionFactoryDep,
+    SettingsDep,
+)
 from segxferd.api.ids import CategoryId, MeshId
 from segxferd.api.schemas import (
     MeshOut,
@@ -22,17 +26,19 @@ from segxferd.api.schemas import (
     UploadedMesh,
     UploadOut,
 )
-from segxferd.api.uploads import collect_mesh_files
-from segxferd.errors import InvalidMeshError, TooManyFacesError
+from segxferd.api.uploads import MeshFile, collect_mesh_files
+from segxferd.errors import TooManyFacesError
 from segxferd.store.models import Mesh
 from segxferd.store.queries import decode_id_cursor, mesh_rows
 from segxferd.store.repo import (
-    add_mesh,
+    add_parsed_mesh,
     category_mesh_ids,
+    find_mesh,
     get_category,
     get_mesh,
     get_mesh_file,
     mesh_size_warning,
+    stored_sha256s,
     upload_size,
 )
 from segxferd.store.segmentations import (
@@ -78,6 +84,7 @@ def upload(
     category_id: CategoryId,
     db: SessionFactoryDep,
     settings: SettingsDep,
+    pool: ParsePoolDep,
     files: Annotated[list[UploadFile], File(description="mesh files or zips")],
     units: Annotated[
         str | None,
@@ -92,46 +99,65 @@ def upload(
         Form(description="metres of each mesh's longest oriented-bounding-box extent"),
     ] = None,
 ) -> JSONResponse:
-    with db() as session:
-        mesh_files = collect_mesh_files(files, settings)
-        uploaded: list[UploadedMesh] = []
-        asked = {"units": units, "scale": scale, "physical_size": physical_size}
-        with session.begin():  # all or nothing: any bad file rolls every row back
-            category = get_category(session, category_id)
-            size = upload_size(category, asked)
-            known = category_mesh_ids(session, category_id)
-            new: list[Mesh] = []
-            rows: list[Mesh] = []
-            for f in mesh_files:
-                try:
-                    row = add_mesh(session, category, f.name, f.data, f.file_type, size)
-                except MeshError as exc:  # the client's file, named: the library says why
-                    raise InvalidMeshError(f"{f.name}: {exc}", file=f.name) from exc
-                if row.n_faces > settings.max_faces:
-                    raise TooManyFacesError(
-                        f"{f.name}: {row.n_faces} faces, over the limit of {settings.max_faces} "
-                        "(SEGXFER_MAX_FACES)",
-                        file=f.name,
-                    )
-                rows.append(row)
-                if row.id not in known and all(row.id != m.id for m in new):
-                    new.append(row)
-            jobs = jobs_for_new_meshes(session, category, new)
-            segmented = segmented_mesh_ids(session, [r.id for r in rows])
-            new_ids = {m.id for m in new}
-            seen: set[int] = set()
-            for row in rows:
-                created = row.id in new_ids and row.id not in seen
-                seen.add(row.id)
-                warnings = _warnings(row, size if created else None, asked, created)
-                uploaded.append(
-                    mesh_out(
-                        row, row.id in segmented, UploadedMesh, created=created, warnings=warnings
-                    )
+    mesh_files = collect_mesh_files(files, settings)  # streamed, capped, hashed
+    asked = {"units": units, "scale": scale, "physical_size": physical_size}
+    with db() as session:  # reads only: no write lock is held while parsing
+        category = get_category(session, category_id)
+        upload_size(category, asked)  # a bad size is refused before any parsing
+        stored = stored_sha256s(session, category_id, [f.sha256 for f in mesh_files])
+    unique: dict[str, MeshFile] = {}
+    for f in mesh_files:
+        if f.sha256 not in stored:
+            unique.setdefault(f.sha256, f)  # identical files are parsed once
+    to_parse = list(unique.values())
+    parsed = dict(
+        zip(
+            [f.sha256 for f in to_parse],
+            pool.parse([(f.name, f.data, f.file_type) for f in to_parse]),
+            strict=True,
+        )
+    )
+    for f in to_parse:
+        n_faces = len(parsed[f.sha256].faces)
+        if n_faces > settings.max_faces:
+            raise TooManyFacesError(
+                f"{f.name}: {n_faces} faces, over the limit of {settings.max_faces} "
+                "(SEGXFER_MAX_FACES)",
+                file=f.name,
+            )
+    uploaded: list[UploadedMesh] = []
+    with db() as session, session.begin():  # one short transaction: all or nothing
+        category = get_category(session, category_id)
+        size = upload_size(category, asked)
+        known = category_mesh_ids(session, category_id)
+        new: list[Mesh] = []
+        rows: list[Mesh] = []
+        for f in mesh_files:
+            if f.sha256 in parsed:
+                row = add_parsed_mesh(
+                    session, category, f.name, f.data, f.file_type, parsed[f.sha256], size, f.sha256
                 )
-            out = UploadOut(meshes=uploaded, jobs=[job_out(j) for j in jobs])
-        code = status.HTTP_202_ACCEPTED if out.jobs else status.HTTP_200_OK
-        return JSONResponse(out.model_dump(mode="json"), status_code=code)
+            else:
+                row = find_mesh(session, category_id, f.sha256)
+                if row is None:  # meshes are never deleted: a stored file stays stored
+                    raise RuntimeError(f"mesh {f.sha256} of category {category_id} vanished")
+            rows.append(row)
+            if row.id not in known and all(row.id != m.id for m in new):
+                new.append(row)
+        jobs = jobs_for_new_meshes(session, category, new)
+        segmented = segmented_mesh_ids(session, [r.id for r in rows])
+        new_ids = {m.id for m in new}
+        seen: set[int] = set()
+        for row in rows:
+            created = row.id in new_ids and row.id not in seen
+            seen.add(row.id)
+            warnings = _warnings(row, size if created else None, asked, created)
+            uploaded.append(
+                mesh_out(row, row.id in segmented, UploadedMesh, created=created, warnings=warnings)
+            )
+        out = UploadOut(meshes=uploaded, jobs=[job_out(j) for j in jobs])
+    code = status.HTTP_202_ACCEPTED if out.jobs else status.HTTP_200_OK
+    return JSONResponse(out.model_dump(mode="json"), status_code=code)
 
 
 def _warnings(row: Mesh, size: MeshSize | None, asked: dict[str, Any], created: bool) -> list[str]:

@@ -1,0 +1,161 @@
+"""Uploaded mesh files parsed in a pool of processes, each parse bounded.
+
+The API parses outside any database transaction and outside its own process: a
+file that makes the parser spin or allocate without end costs one pool process, not
+the server. Each process runs with an address-space limit (``RLIMIT_AS``,
+``SEGXFER_PARSE_MEMORY_BYTES``: an allocation past it is a ``MemoryError`` there),
+and each parse with a CPU-time limit (``RLIMIT_CPU``, ``SEGXFER_PARSE_SECONDS``: the
+kernel kills the process past it). A killed process breaks the pool; the pool is
+started again and every file whose parse was in flight is tried once more, so only
+the file that breaks it twice is refused (422 naming it and the limit).
+
+Processes come from a ``forkserver`` that has imported the parser once, so a new
+pool starts in milliseconds and no process is forked from the threaded server.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import resource
+import threading
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from segxfer.errors import MeshError
+from segxferd.errors import InvalidMeshError
+from segxferd.store.meshfiles import ParsedMesh, parse_mesh_file
+
+__all__ = ["ParsePool"]
+
+log = logging.getLogger(__name__)
+
+_PRELOAD = ["segxferd.store.meshfiles"]
+
+
+def _limit_memory(memory_bytes: int) -> None:
+    """Pool process initializer: cap the address space."""
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    limit = memory_bytes if hard == resource.RLIM_INFINITY else min(memory_bytes, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+
+
+def _parse_bounded(data: bytes, file_type: str, name: str, seconds: float) -> tuple[str, Any]:
+    """Parse in a pool process under a CPU-time limit of ``seconds`` from now.
+
+    Returns ``("ok", ParsedMesh)``, ``("mesh", reason)`` for a
+    :class:`~segxfer.errors.MeshError` or ``("memory", "")``; errors travel as text
+    (a ``MeshError`` does not survive pickling).
+    """
+    used = resource.getrusage(resource.RUSAGE_SELF)
+    spent = used.ru_utime + used.ru_stime
+    _, hard = resource.getrlimit(resource.RLIMIT_CPU)
+    resource.setrlimit(resource.RLIMIT_CPU, (int(spent + seconds) + 1, hard))
+    try:
+        return "ok", parse_mesh_file(data, file_type, name)
+    except MeshError as exc:
+        return "mesh", exc.reason
+    except MemoryError:
+        return "memory", ""
+    finally:
+        resource.setrlimit(resource.RLIMIT_CPU, (hard, hard))
+
+
+class ParsePool:
+    """A bounded pool of parser processes (see the module docstring).
+
+    ``processes`` pool size; ``seconds`` CPU seconds per parse; ``memory_bytes`` the
+    address space of each process. Started on first use, thread-safe.
+    """
+
+    def __init__(self, processes: int, seconds: float, memory_bytes: int) -> None:
+        self.processes = int(processes)
+        self.seconds = float(seconds)
+        self.memory_bytes = int(memory_bytes)
+        self._lock = threading.Lock()
+        self._executor: ProcessPoolExecutor | None = None
+
+    def _pool(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._executor is None:
+                context = multiprocessing.get_context("forkserver")
+                context.set_forkserver_preload(_PRELOAD)
+                self._executor = ProcessPoolExecutor(
+                    max_workers=self.processes,
+                    mp_context=context,
+                    initializer=_limit_memory,
+                    initargs=(self.memory_bytes,),
+                )
+            return self._executor
+
+    def _restart(self, broken: ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._executor is broken:
+                log.warning("a mesh parser process died; starting the parse pool again")
+                self._executor = None
+        broken.shutdown(wait=False, cancel_futures=True)
+
+    def close(self) -> None:
+        """Stop the pool's processes (the app's shutdown)."""
+        with self._lock:
+            executor, self._executor = self._executor, None
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    def parse(self, files: Sequence[tuple[str, bytes, str]]) -> list[ParsedMesh]:
+        """Parse ``(name, data, file_type)`` files, in order; all or nothing.
+
+        Raises :class:`~segxferd.errors.InvalidMeshError` naming the first file that
+        is not a valid mesh, needs more memory than the limit, or whose parse kills
+        its process twice (the CPU limit, or the kernel's out-of-memory killer).
+        """
+        results: list[ParsedMesh | None] = [None] * len(files)
+        pending = list(range(len(files)))
+        broke: set[int] = set()
+        while pending:
+            executor = self._pool()
+            futures: list[tuple[int, Future]] = [
+                (
+                    i,
+                    executor.submit(
+                        _parse_bounded, files[i][1], files[i][2], files[i][0], self.seconds
+                    ),
+                )
+                for i in pending
+            ]
+            retry: list[int] = []
+            for i, future in futures:
+                try:
+                    kind, value = future.result()
+                except BrokenProcessPool:
+                    retry.append(i)
+                    continue
+                if kind != "ok":
+                    for _, other in futures:
+                        other.cancel()
+                    raise self._refusal(files[i][0], kind, value)
+                results[i] = value
+            if retry:
+                self._restart(executor)
+                twice = [i for i in retry if i in broke]
+                if twice:
+                    raise self._refusal(files[twice[0]][0], "killed", "")
+                broke.update(retry)
+            pending = retry
+        return [r for r in results if r is not None]
+
+    def _refusal(self, name: str, kind: str, reason: str) -> InvalidMeshError:
+        if kind == "mesh":
+            return InvalidMeshError(f"{name}: {reason}", file=name)
+        if kind == "memory":
+            why = (
+                f"parsing it needs more than {self.memory_bytes} bytes (SEGXFER_PARSE_MEMORY_BYTES)"
+            )
+        else:
+            why = (
+                f"parsing it was stopped: over {self.seconds:g} CPU seconds "
+                "(SEGXFER_PARSE_SECONDS) or out of memory"
+            )
+        return InvalidMeshError(f"{name}: {why}", file=name)
