@@ -16,6 +16,7 @@ pool starts in milliseconds and no process is forked from the threaded server.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing
 import resource
 import threading
@@ -32,7 +33,9 @@ __all__ = ["ParsePool"]
 
 log = logging.getLogger(__name__)
 
-_PRELOAD = ["segxferd.store.meshfiles"]
+#: Imported once by the forkserver; ``__main__`` too, so a new process does not import
+#: the main script again (multiprocessing's preparation skips a main already loaded).
+_PRELOAD = ["__main__", "segxferd.store.meshfiles"]
 
 
 def _limit_memory(memory_bytes: int) -> None:
@@ -52,7 +55,10 @@ def _parse_bounded(data: bytes, file_type: str, name: str, seconds: float) -> tu
     used = resource.getrusage(resource.RUSAGE_SELF)
     spent = used.ru_utime + used.ru_stime
     _, hard = resource.getrlimit(resource.RLIMIT_CPU)
-    resource.setrlimit(resource.RLIMIT_CPU, (int(spent + seconds) + 1, hard))
+    soft = math.ceil(spent + seconds)
+    if hard != resource.RLIM_INFINITY:
+        soft = min(soft, hard)
+    resource.setrlimit(resource.RLIMIT_CPU, (soft, hard))
     try:
         return "ok", parse_mesh_file(data, file_type, name)
     except MeshError as exc:
