@@ -12,6 +12,7 @@ import json
 import subprocess
 import sys
 import textwrap
+import urllib.parse
 import zipfile
 from pathlib import Path
 
@@ -241,3 +242,48 @@ def test_a_zip_bomb_does_not_grow_the_server(tmp_path) -> None:
     assert result["meshes"] == 0
     assert result["zip"] < 4 * 1024 * 1024
     assert result["grew_kb"] < 200 * 1024, result
+
+
+@pytest.mark.parametrize(
+    ("name", "fallback"),
+    [
+        ("杯子.off", "__.off"),
+        ('evil.exe"; dummy=".off', "evil.exe__ dummy=_.off"),
+        ("naïve 100%.off", "na_ve 100_.off"),
+        ("plain-name.off", "plain-name.off"),
+    ],
+)
+def test_any_upload_name_downloads_with_an_rfc_6266_header(
+    api: TestClient, name: str, fallback: str
+) -> None:
+    cat = _category(api)
+    data = mug_off(1)[0][1]
+    boundary = "b0undary"  # the name's bytes as they are (httpx would percent-encode '"')
+    quoted = name.replace('"', '\\"')
+    body = (
+        (
+            f"--{boundary}\r\n"
+            f'Content-Disposition: form-data; name="files"; filename="{quoted}"\r\n'
+            "Content-Type: application/octet-stream\r\n\r\n"
+        ).encode()
+        + data
+        + f"\r\n--{boundary}--\r\n".encode()
+    )
+    resp = api.post(
+        f"/v1/categories/{cat}/meshes",
+        content=body,
+        headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert resp.status_code == 202, resp.text
+    mesh = resp.json()["meshes"][0]
+    assert mesh["name"] == name
+    down = api.get(f"/v1/meshes/{mesh['id']}/file")
+    assert down.status_code == 200
+    assert down.content == data
+    header = down.headers["content-disposition"]
+    assert header.isascii()
+    assert f'filename="{fallback}"' in header
+    parts = [p.strip() for p in header.split(";")]
+    assert parts[0] == "attachment" and len(parts) == 3  # nothing injected
+    encoded = parts[2].removeprefix("filename*=UTF-8''")
+    assert urllib.parse.unquote(encoded, errors="strict") == name

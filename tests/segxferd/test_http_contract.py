@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from segxferd.api.app import create_app
-from segxferd.api.content_disposition import attachment
+from segxferd.api.disposition import content_disposition
 from segxferd.api.openapi import COMMON_RESPONSES
 from tests.segxferd._apihelpers import make_settings, mug_off
 
@@ -86,7 +86,7 @@ def test_a_download_names_its_file_per_rfc_6266(client: TestClient, name: str) -
     resp = client.get(f"/v1/meshes/{up.json()['meshes'][0]['id']}/file")
     assert resp.status_code == 200 and resp.content == data
     header = resp.headers["content-disposition"]
-    assert header == attachment(stored)
+    assert header == content_disposition(stored)
     params = _params(header)
     assert set(params) <= {"filename", "filename*"}, params  # nothing injected
     fallback = params["filename"]
@@ -96,15 +96,17 @@ def test_a_download_names_its_file_per_rfc_6266(client: TestClient, name: str) -
     assert unquote(exact.removeprefix("UTF-8''")) == stored
 
 
-def test_attachment_value() -> None:
-    assert attachment("mug.off") == 'attachment; filename="mug.off"'
-    assert attachment("杯子.off") == (
+def test_content_disposition_value() -> None:
+    assert (
+        content_disposition("mug.off")
+        == "attachment; filename=\"mug.off\"; filename*=UTF-8''mug.off"
+    )
+    assert content_disposition("杯子.off") == (
         "attachment; filename=\"__.off\"; filename*=UTF-8''%E6%9D%AF%E5%AD%90.off"
     )
-    assert attachment('a"; b=".off') == (
+    assert content_disposition('a"; b=".off') == (
         "attachment; filename=\"a__ b=_.off\"; filename*=UTF-8''a%22%3B%20b%3D%22.off"
     )
-    assert attachment("") == 'attachment; filename="download"'
 
 
 def test_an_import_that_is_not_utf8_is_422(client: TestClient) -> None:

@@ -9,7 +9,6 @@ from fastapi import APIRouter, File, Form, Query, Response, UploadFile, status
 from fastapi.responses import JSONResponse
 
 from segxfer.scale import MeshSize
-from segxferd.api.content_disposition import attachment
 from segxferd.api.convert import job_out, mesh_out
 from segxferd.api.deps import (
     ParsePoolDep,
@@ -17,6 +16,7 @@ from segxferd.api.deps import (
     SessionFactoryDep,
     SettingsDep,
 )
+from segxferd.api.disposition import content_disposition
 from segxferd.api.ids import CategoryId, MeshId
 from segxferd.api.schemas import (
     MeshOut,
@@ -211,7 +211,7 @@ def get(mesh_id: MeshId, db: ReadSessionFactoryDep) -> MeshOut:
     "/v1/meshes/{mesh_id}/file",
     summary="Download the uploaded file, byte for byte",
     response_class=Response,
-    responses={200: {"content": {t: {} for t in sorted(set(_MEDIA_TYPES.values()))}}},
+    responses={200: {"content": {"application/octet-stream": {}}}},
 )
 def download(mesh_id: MeshId, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
@@ -223,7 +223,7 @@ def download(mesh_id: MeshId, db: ReadSessionFactoryDep) -> Response:
             mesh.data,
             media_type=_MEDIA_TYPES.get(mesh.format, "application/octet-stream"),
             headers={
-                "Content-Disposition": attachment(filename),
+                "Content-Disposition": content_disposition(filename),
                 "ETag": f'"{mesh.sha256}"',
             },
         )
