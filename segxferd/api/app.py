@@ -148,7 +148,11 @@ def create_app(
     app.state.read_factory = make_read_sessionmaker(engine)
     app.state.auth = Authenticator(settings, factory, app.state.read_factory)
     app.state.parse_pool = parse_pool
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_upload_bytes=settings.max_upload_bytes,
+        max_json_bytes=settings.max_json_bytes,
+    )
     app.add_middleware(BodyTimeoutMiddleware, idle_seconds=settings.body_timeout_seconds)
     app.add_middleware(AuthMiddleware)  # keys checked before a body is read
     app.add_middleware(OriginMiddleware, allowed=settings.allowed_origins)
