@@ -65,13 +65,26 @@ def problem_response(
     return JSONResponse(body, status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
+def _message(error: dict[str, Any]) -> str:
+    """A validation error's message in the field's terms: pydantic's own wording, or
+    the reason our validator gave without Python's exception name (``Value error,``,
+    ``Assertion failed,``)."""
+    kind = error.get("type", "")
+    msg = str(error.get("msg", ""))
+    if kind == "value_error":
+        return msg.removeprefix("Value error, ")
+    if kind == "assertion_error":
+        return "is invalid"
+    return msg
+
+
 def _validation_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     out = []
     for e in exc.errors():
         out.append(
             {
                 "loc": [str(p) for p in e.get("loc", ())],
-                "msg": e.get("msg", ""),
+                "msg": _message(e),
                 "type": e.get("type", ""),
             }
         )

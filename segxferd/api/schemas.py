@@ -48,6 +48,7 @@ class CategoryCreate(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [{"name": "mugs", "params": {"seed": 0, "physical_size": 0.12}}]
         },
@@ -201,27 +202,27 @@ class ClusterOut(BaseModel):
 
 
 class FaceContact(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     face: int = Field(ge=0)
     barycentric: Vec3
 
 
 class PointContact(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     point: Vec3
 
 
 class ContactsGrasp(BaseModel):
     """Two contacts, each a (face, barycentric) or a surface point (metres)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     contacts: Annotated[list[FaceContact | PointContact], Field(min_length=2, max_length=2)]
 
 
 class CenterAxisGrasp(BaseModel):
     """A jaw line: the jaws close along the unit ``axis`` through ``center`` (metres)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     center: Vec3
     axis: Vec3
 
@@ -231,6 +232,7 @@ class GraspsCreate(BaseModel):
 
     model_config = ConfigDict(
         extra="forbid",
+        strict=True,
         json_schema_extra={
             "examples": [
                 {
@@ -252,15 +254,15 @@ class GraspsCreate(BaseModel):
 
 
 class SampleRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     n: int = Field(default=20, ge=1, le=1000)
-    seed: int = 0
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="seeds the sampler")
     propagate: StrictBool = True
     replan: StrictBool = False
 
 
 class TransferRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     replan: StrictBool = False
 
 
@@ -358,7 +360,7 @@ class GraspsCreated(BaseModel):
 
 
 class LabelCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     name: LabelName = _LABEL_NAME
 
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from segxfer._validation import check_int_seed
 from segxfer.alignment import AlignmentParams
-from segxfer.clustering import cluster_segments
+from segxfer.clustering import COVARIANCE_TYPES, TRANSFORMS, cluster_segments
 from segxfer.errors import ParameterError
 from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams
@@ -129,6 +129,11 @@ _CLUSTERING_KEYS = frozenset(inspect.signature(cluster_segments).parameters) - {
     "X",
     "mesh_index",
     "seed",
+}
+_CLUSTERING_DEFAULTS = {
+    name: p.default
+    for name, p in inspect.signature(cluster_segments).parameters.items()
+    if p.default is not inspect.Parameter.empty
 }
 #: ``params["transfer"]`` keys.
 _TRANSFER_KEYS = frozenset(
@@ -232,8 +237,14 @@ def _section(params: Mapping[str, Any], name: str) -> dict[str, Any]:
     return dict(value)
 
 
+#: Largest magnitude of a numeric parameter :data:`BOUNDS` does not list (lengths in
+#: metres, angles, noise and tolerances are all far below it).
+MAX_MAGNITUDE = 1e6
+
+
 def _check_numbers(prefix: str, values: Mapping[str, Any]) -> None:
-    """Finite numbers, and within :data:`BOUNDS` where a bound is set."""
+    """Finite numbers, within :data:`BOUNDS` where a bound is set and within
+    ``±MAX_MAGNITUDE`` otherwise."""
     for key, value in values.items():
         name = f"{prefix}{key}"
         if isinstance(value, Mapping):
@@ -246,6 +257,8 @@ def _check_numbers(prefix: str, values: Mapping[str, Any]) -> None:
             low, high = BOUNDS[name]
             if not low <= value <= high:
                 raise CategoryParamsError(name, f"must be in [{low:g}, {high:g}], got {value!r}")
+        elif abs(value) > MAX_MAGNITUDE:
+            raise CategoryParamsError(name, f"must be within +-{MAX_MAGNITUDE:g}, got {value!r}")
 
 
 def _known(name: str, values: Mapping[str, Any], known: frozenset[str] | set[str]) -> None:
@@ -258,13 +271,41 @@ def _known(name: str, values: Mapping[str, Any], known: frozenset[str] | set[str
         )
 
 
+def _check_types(prefix: str, values: Mapping[str, Any], defaults: Mapping[str, Any]) -> None:
+    """A value whose default is a number must be a number, a bool a bool, a string a
+    string: the library's own check may meet a wrong type first as a ``TypeError``
+    whose text is Python's, not the field's."""
+    for key, value in values.items():
+        default = defaults.get(key)
+        if default is None or value is None:
+            continue
+        name = f"{prefix}{key}"
+        if isinstance(default, bool):
+            if not isinstance(value, bool):
+                raise CategoryParamsError(name, f"must be true or false, got {value!r}")
+        elif isinstance(default, Real):
+            if isinstance(value, bool) or not isinstance(value, Real):
+                raise CategoryParamsError(name, f"must be a number, got {value!r}")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise CategoryParamsError(name, f"must be a string, got {value!r}")
+
+
+def _field_defaults(cls: type) -> dict[str, Any]:
+    return {
+        f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING
+    }
+
+
 def _dataclass_params(name: str, cls: type, values: Mapping[str, Any]) -> Any:
     _known(name, values, {f.name for f in dataclasses.fields(cls)})
+    _check_types(f"{name}.", values, _field_defaults(cls))
     _check_numbers(f"{name}.", values)
     try:
         return cls(**values)
-    except (ParameterError, TypeError, ValueError) as exc:
+    except (ParameterError, ValueError) as exc:
         raise CategoryParamsError(name, str(exc)) from None
+    except TypeError:
+        raise CategoryParamsError(name, "a value of the wrong type") from None
 
 
 def _integer(name: str, value: Any, low: int) -> int:
@@ -349,8 +390,10 @@ def _transfer(
         )
     try:  # the transferer's own checks (contact rule, repair needs jaws, ranges)
         GraspTransferer({}, gripper=gripper, seed=seed, **transfer)
-    except (ParameterError, TypeError) as exc:
+    except ParameterError as exc:
         raise CategoryParamsError("transfer", str(exc)) from None
+    except TypeError:
+        raise CategoryParamsError("transfer", "a value of the wrong type") from None
     return transfer, fallback
 
 
@@ -376,11 +419,21 @@ def category_params(params: Mapping[str, Any] | None) -> CategoryParams:
     )
     clustering = _section(params, "clustering")
     _known("clustering", clustering, _CLUSTERING_KEYS)
+    _check_types("clustering.", clustering, _CLUSTERING_DEFAULTS)
     _check_numbers("clustering.", clustering)
+    for key, allowed in (("covariance_type", COVARIANCE_TYPES), ("transform", TRANSFORMS)):
+        if key in clustering and clustering[key] not in allowed:
+            raise CategoryParamsError(
+                f"clustering.{key}", f"must be one of {', '.join(allowed)}, got {clustering[key]!r}"
+            )
+    gripper_values = _section(params, "gripper")
+    _check_numbers("gripper.", gripper_values)
     try:
-        gripper = GripperSpec.from_dict(_section(params, "gripper"))
-    except (ParameterError, TypeError) as exc:
+        gripper = GripperSpec.from_dict(gripper_values)
+    except ParameterError as exc:
         raise CategoryParamsError("gripper", str(exc)) from None
+    except TypeError:
+        raise CategoryParamsError("gripper", "a value of the wrong type") from None
     robustness = _dataclass_params("robustness", RobustnessParams, _section(params, "robustness"))
     replan = _dataclass_params("replan", ReplanParams, _section(params, "replan"))
     sampler = _dataclass_params("sampler", SamplerParams, _section(params, "sampler"))

@@ -393,13 +393,15 @@ def _sampled_line(api: TestClient, mesh_id: int) -> tuple[list[float], list[floa
 
 
 def test_a_bad_label_on_new_grasps_is_a_422(api: TestClient) -> None:
-    """The store's LabelError (once a ValueError no handler took: a 500) names the reason."""
+    """A control character in a label is refused at the body (422 naming the label and
+    the character; the store's LabelError would say the same), nothing stored."""
     cat = _category(api)
     m0 = api.post(f"/v1/categories/{cat}/meshes", files=_files(mug_off(1))).json()["meshes"][0]
     center, axis, _ = _sampled_line(api, m0["id"])
     body = {"grasps": [{"center": center, "axis": axis}], "propagate": False, "labels": ["po\nur"]}
     problem = _problem(api.post(f"/v1/meshes/{m0['id']}/grasps", json=body), 422)
-    assert problem["type"].endswith("/invalid-label") and "U+000A" in problem["detail"]
+    assert problem["errors"][0]["loc"] == ["body", "labels", "0"]
+    assert "U+000A" in problem["detail"]
     with api.app.state.factory() as s:
         assert s.scalar(select(func.count(Grasp.id))) == 0  # the grasp went with it
 

@@ -49,6 +49,7 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.TransferredGraspError(9, 8, 7), 422, "transferred-grasp"),
     (errors.InvalidMeshError("a.off: not a mesh", file="a.off"), 422, "invalid-mesh"),
     (errors.InvalidArchiveError("a.zip: unreadable", file="a.zip"), 422, "invalid-archive"),
+    (errors.InvalidFileNameError("a\x00.off: NUL", file="a\x00.off"), 422, "invalid-file-name"),
     (errors.EmptyUploadError("the upload holds no mesh files"), 422, "empty-upload"),
     (errors.UnsafeArchiveError("a.zip: '..'", file="a.zip/../x"), 400, "unsafe-archive"),
     (errors.TooLargeError("a.off: over the limit", file="a.off"), 413, "too-large"),
@@ -102,7 +103,9 @@ def _concrete(cls: type) -> set[type]:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory: pytest.TempPathFactory) -> FastAPI:
     """The real app (its middleware and handlers) with routes that raise on demand."""
-    settings = make_settings(tmp_path_factory.mktemp("errors"), max_upload_bytes=1000)
+    settings = make_settings(
+        tmp_path_factory.mktemp("errors"), max_upload_bytes=1000, max_json_bytes=1000
+    )
     app = create_app(settings, migrate=False)
 
     @app.get("/raise/{index}")
