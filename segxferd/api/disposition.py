@@ -26,7 +26,12 @@ def _ascii_fallback(name: str) -> str:
     return out.strip() or "download"
 
 
-def content_disposition(filename: str, disposition: str = "attachment") -> str:
-    """The header value for a download named ``filename`` (any Unicode string)."""
+def content_disposition(
+    filename: str, disposition: str = "attachment", fallback: str | None = None
+) -> str:
+    """The header value for a download named ``filename`` (any Unicode string);
+    ``fallback`` the ASCII name for clients without RFC 8187 (default: ``filename``
+    with every unsafe character ``_``)."""
     encoded = quote(filename, safe=_ATTR_CHARS, encoding="utf-8", errors="strict")
-    return f"{disposition}; filename=\"{_ascii_fallback(filename)}\"; filename*=UTF-8''{encoded}"
+    ascii_name = _ascii_fallback(fallback if fallback is not None else filename)
+    return f"{disposition}; filename=\"{ascii_name}\"; filename*=UTF-8''{encoded}"

@@ -287,3 +287,13 @@ def test_any_upload_name_downloads_with_an_rfc_6266_header(
     assert parts[0] == "attachment" and len(parts) == 3  # nothing injected
     encoded = parts[2].removeprefix("filename*=UTF-8''")
     assert urllib.parse.unquote(encoded, errors="strict") == name
+
+
+def test_an_export_of_a_unicode_category_keeps_its_name(api: TestClient) -> None:
+    cat = api.post("/v1/categories", json={"name": "杯子"}).json()["id"]
+    resp = api.get(f"/v1/categories/{cat}/export", params={"format": "jsonl"})
+    assert resp.status_code == 200, resp.text
+    header = resp.headers["content-disposition"]
+    assert header.isascii()
+    assert 'filename="category.jsonl"' in header
+    assert header.endswith("filename*=UTF-8''" + urllib.parse.quote("杯子.jsonl"))

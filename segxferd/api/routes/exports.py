@@ -20,6 +20,7 @@ from starlette.background import BackgroundTask
 
 from segxferd.api.convert import category_out, job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.disposition import content_disposition
 from segxferd.api.export_schemas import CategoryImported, GraspsImported
 from segxferd.api.ids import CategoryId, JobId, MeshId
 from segxferd.api.schemas import CategoryName, JobOut
@@ -44,8 +45,6 @@ from segxferd.store.queries import category_counts
 from segxferd.store.repo import get_category
 
 router = APIRouter(tags=["exports"])
-
-_ATTACHMENT = 'attachment; filename="{}"'
 
 
 def _filename(name: str, fmt: ExportFormat) -> str:
@@ -92,7 +91,8 @@ def export(
         snapshot = load_export(session, category_id, settings.max_export_grasps)
         name = category.name
     media, _ = MEDIA[format]
-    headers = {"content-disposition": _ATTACHMENT.format(_filename(name, format))}
+    exact = name.replace("/", "_")[:100] + MEDIA[format][1]
+    headers = {"content-disposition": content_disposition(exact, fallback=_filename(name, format))}
     if format == ExportFormat.JSONL:
         return StreamingResponse(iter_jsonl(snapshot), media_type=media, headers=headers)
     fd, path = tempfile.mkstemp(suffix=MEDIA[format][1])
@@ -138,7 +138,7 @@ def export_file(job_id: JobId, db: ReadSessionFactoryDep, settings: SettingsDep)
         path,
         media_type=MEDIA[fmt][0],
         headers={
-            "content-disposition": _ATTACHMENT.format(f"category-{category_id}{MEDIA[fmt][1]}")
+            "content-disposition": content_disposition(f"category-{category_id}{MEDIA[fmt][1]}")
         },
     )
 
