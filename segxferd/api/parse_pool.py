@@ -10,7 +10,11 @@ started again and every file whose parse was in flight is tried once more, so on
 the file that breaks it twice is refused (422 naming it and the limit).
 
 Processes come from a ``forkserver`` that has imported the parser once, so a new
-pool starts in milliseconds and no process is forked from the threaded server.
+pool starts in milliseconds and no process is forked from the threaded server. As
+with any ``multiprocessing`` start method but ``fork``, the forkserver imports the
+main module: a script that serves the app in-process (``TestClient``,
+``uvicorn.run``) must do so under ``if __name__ == "__main__":`` (the ``segxfer``
+command, ``uvicorn`` and pytest do).
 """
 
 from __future__ import annotations
