@@ -54,6 +54,7 @@ __all__ = [
     "NotAnExportError",
     "NotFound",
     "NotSegmentedError",
+    "ParserUnavailableError",
     "PropagatedLabelError",
     "ReferenceMismatchError",
     "ReferenceNotFoundError",
@@ -504,3 +505,7 @@ class ApiKeyNotFoundError(NotFound, slug="api-key-not-found"):
 class InvalidFileNameError(Invalid, slug="invalid-file-name"):
     """An uploaded file's name (a zip member's ``archive.zip/member`` included) is over
     the 255 characters of ``meshes.name`` or holds a control character; ``file`` names it."""
+
+
+class ParserUnavailableError(Unavailable, slug="parser-unavailable"):
+    """The processes that parse uploaded meshes cannot be started (503: retry)."""

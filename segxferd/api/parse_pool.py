@@ -30,7 +30,7 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from segxfer.errors import MeshError
-from segxferd.errors import InvalidMeshError
+from segxferd.errors import InvalidMeshError, ParserUnavailableError
 from segxferd.store.meshfiles import ParsedMesh, parse_mesh_file
 
 __all__ = ["ParsePool"]
@@ -40,6 +40,9 @@ log = logging.getLogger(__name__)
 #: Imported once by the forkserver; ``__main__`` too, so a new process does not import
 #: the main script again (multiprocessing's preparation skips a main already loaded).
 _PRELOAD = ["__main__", "segxferd.store.meshfiles"]
+
+#: Pools started for one request whose submissions met a pool already broken.
+_MAX_STARTS = 3
 
 
 def _limit_memory(memory_bytes: int) -> None:
@@ -124,17 +127,27 @@ class ParsePool:
         results: list[ParsedMesh | None] = [None] * len(files)
         pending = list(range(len(files)))
         broke: set[int] = set()
+        starts = 0
         while pending:
             executor = self._pool()
-            futures: list[tuple[int, Future]] = [
-                (
-                    i,
-                    executor.submit(
-                        _parse_bounded, files[i][1], files[i][2], files[i][0], self.seconds
-                    ),
-                )
-                for i in pending
-            ]
+            try:
+                futures: list[tuple[int, Future]] = [
+                    (
+                        i,
+                        executor.submit(
+                            _parse_bounded, files[i][1], files[i][2], files[i][0], self.seconds
+                        ),
+                    )
+                    for i in pending
+                ]
+            except (BrokenProcessPool, RuntimeError):  # another request's parse broke it
+                self._restart(executor)
+                starts += 1
+                if starts > _MAX_STARTS:
+                    raise ParserUnavailableError(
+                        f"the mesh parser processes keep failing to start ({starts} tries)"
+                    ) from None
+                continue
             retry: list[int] = []
             for i, future in futures:
                 try:

@@ -57,6 +57,7 @@ CASES: list[tuple[errors.ServiceError, int, str]] = [
     (errors.TooManyFacesError("a.off: 9 faces", file="a.off"), 413, "too-many-faces"),
     (errors.UnsupportedFileTypeError("a.doc: no", file="a.doc"), 415, "unsupported-file-type"),
     (errors.DatabaseNotReadyError("database unreachable"), 503, "not-ready"),
+    (errors.ParserUnavailableError("the parser cannot start"), 503, "parser-unavailable"),
     (errors.ExportTooLargeError(7, 300, 200), 413, "export-too-large"),
     (errors.NotAnExportError(7, "segment_category"), 404, "not-an-export"),
     (errors.ExportNotReadyError(7, "running"), 409, "export-not-ready"),

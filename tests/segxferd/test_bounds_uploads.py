@@ -158,6 +158,19 @@ def test_a_parse_over_the_memory_limit_is_422() -> None:
         pool.close()
 
 
+def test_a_pool_found_shut_down_is_started_again() -> None:
+    """A pool another request's parse left broken or shut down is replaced, and the
+    files are parsed in the new one."""
+    name, data = mug_off(1)[0]
+    pool = ParsePool(1, 60, memory_bytes=4 * 1024**3)
+    try:
+        pool._pool().shutdown()  # as a concurrent restart leaves it
+        parsed = pool.parse([(name, data, "off")])
+        assert len(parsed[0].faces) > 0
+    finally:
+        pool.close()
+
+
 def _grid_off(n: int) -> bytes:
     """An n x n vertex grid surface as OFF (2 (n-1)^2 triangles)."""
     u, v = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))

@@ -113,18 +113,19 @@ def test_add_mesh_race_returns_the_winner(factory: SM, mug_files, monkeypatch) -
     import segxferd.store.repo as repo
 
     cat_id = _upload(factory, mug_files[:1])
-    real = repo._find_mesh
+    real = repo.find_mesh
     calls = []
 
     def miss_first(session, category_id, sha256):
+        # add_mesh looks before parsing, add_parsed_mesh before inserting: both miss
         calls.append(sha256)
-        return None if len(calls) == 1 else real(session, category_id, sha256)
+        return None if len(calls) <= 2 else real(session, category_id, sha256)
 
-    monkeypatch.setattr(repo, "_find_mesh", miss_first)
+    monkeypatch.setattr(repo, "find_mesh", miss_first)
     with session_scope(factory) as s:
         cat = s.get(Category, cat_id)
         row = add_mesh(s, cat, "late copy", mug_files[0][1], "off")  # savepoint rolled back
-        assert row.name == mug_files[0][0] and len(calls) == 2
+        assert row.name == mug_files[0][0] and len(calls) == 3
         add_mesh(s, cat, mug_files[1][0], mug_files[1][1], "off")  # outer txn still usable
     with factory() as s:
         assert s.scalar(select(func.count()).select_from(Mesh)) == 2

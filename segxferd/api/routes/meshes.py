@@ -74,6 +74,7 @@ _MEDIA_TYPES = {
         404: {"description": "no such category"},
         413: {"description": "a file, the body or the face count over its limit"},
         415: {"description": "not a mesh file"},
+        503: {"description": "the mesh parser processes cannot start; retry"},
         422: {
             "description": "a file that is not a valid mesh (the file and reason named), or "
             "a physical_size, scale or units that is invalid or conflicts with the category's"
