@@ -179,6 +179,7 @@ class ParsePool:
         else:
             why = (
                 f"parsing it was stopped: over {self.seconds:g} CPU seconds "
-                "(SEGXFER_PARSE_SECONDS) or out of memory"
+                f"(SEGXFER_PARSE_SECONDS) or over {self.memory_bytes} bytes of memory "
+                "(SEGXFER_PARSE_MEMORY_BYTES)"
             )
         return InvalidMeshError(f"{name}: {why}", file=name)
