@@ -502,6 +502,8 @@ class ApiKeyNotFoundError(NotFound, slug="api-key-not-found"):
     def __init__(self, key: str) -> None:
         self.key = key
         super().__init__(f"no API key {key!r}")
+
+
 class InvalidFileNameError(Invalid, slug="invalid-file-name"):
     """An uploaded file's name (a zip member's ``archive.zip/member`` included) is over
     the 255 characters of ``meshes.name`` or holds a control character; ``file`` names it."""
