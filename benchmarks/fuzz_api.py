@@ -30,19 +30,20 @@ from sqlalchemy.exc import OperationalError  # noqa: E402
 from segxferd.api.app import create_app  # noqa: E402
 from segxferd.settings import Settings  # noqa: E402
 from segxferd.store.db import make_engine  # noqa: E402
-from tests.segxferd._fuzz import fuzz, seed  # noqa: E402
+from tests.segxferd._fuzz import fuzz, keyed, seed  # noqa: E402
 
 log = logging.getLogger("fuzz_api")
 PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 
 
 def run(backend: str, url: str, data_dir: Path, max_examples: int) -> None:
-    settings = Settings(database_url=url, data_dir=data_dir, max_faces=20_000)
+    settings, token = keyed(Settings(database_url=url, data_dir=data_dir, max_faces=20_000))
     app = create_app(settings)
     start = time.perf_counter()
-    with TestClient(app, raise_server_exceptions=False) as client:
+    auth = {"Authorization": f"Bearer {token}"}
+    with TestClient(app, raise_server_exceptions=False, headers=auth) as client:
         seed(client)
-        report = fuzz(app, max_examples)
+        report = fuzz(app, max_examples, token=token)
     seconds = time.perf_counter() - start
     server_errors = sum(1 for title, _ in report.failures if title == "Server error")
     log.info(

@@ -13,12 +13,23 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, field_validator
 
 from segxfer.conventions import POSE_CONVENTION
+from segxferd.store.params import params_json_schema
 from segxferd.store.text import plain_text
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+def _integral_float(value: Any) -> Any:
+    """``4.0`` as ``4``: JSON Schema counts it an integer, a strict model would not."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+#: An integer of a strict request body: a JSON number with no fraction (``4`` or
+#: ``4.0``), never a string or a boolean.
+JsonInt = Annotated[int, BeforeValidator(_integral_float)]
 T = TypeVar("T")
 
 #: Not blank and no control character: ``store/labels.py`` checks it (its 422 names the
@@ -57,6 +68,7 @@ class CategoryCreate(BaseModel):
     name: CategoryName
     params: dict[str, Any] = Field(
         default_factory=dict,
+        json_schema_extra=params_json_schema(),
         description=(
             "Optional: seed; at most one of physical_size (m, longest extent every mesh is "
             "scaled to), scale (m per file unit) or units ('mm', 'cm', 'm', 'in'; none: "
@@ -71,6 +83,14 @@ class CategoryCreate(BaseModel):
         v = v.strip()
         if not v:
             raise ValueError("must not be blank")
+        return v
+
+    @field_validator("params")
+    @classmethod
+    def _integral_seed(cls, v: dict[str, Any]) -> dict[str, Any]:
+        """A ``seed`` of ``7.0`` is the integer JSON Schema says it is: stored as ``7``."""
+        if "seed" in v:
+            v = {**v, "seed": _integral_float(v["seed"])}
         return v
 
 
@@ -203,7 +223,7 @@ class ClusterOut(BaseModel):
 
 class FaceContact(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
-    face: int = Field(ge=0)
+    face: JsonInt = Field(ge=0)
     barycentric: Vec3
 
 
@@ -255,8 +275,8 @@ class GraspsCreate(BaseModel):
 
 class SampleRequest(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
-    n: int = Field(default=20, ge=1, le=1000)
-    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="seeds the sampler")
+    n: JsonInt = Field(default=20, ge=1, le=1000)
+    seed: JsonInt = Field(default=0, ge=0, le=2**63 - 1, description="seeds the sampler")
     propagate: StrictBool = True
     replan: StrictBool = False
 

@@ -60,6 +60,7 @@ __all__ = [
     "KNOWN_PARAMS",
     "CategoryParams",
     "category_params",
+    "params_json_schema",
     "params_of",
     "seeded",
     "segmentation_used",
@@ -490,3 +491,29 @@ def segmentation_used(
         return SegmentationParams(**dict(values)), int(stored.get("seed", params.seed))
     except (ParameterError, TypeError, ValueError) as exc:
         raise CategoryParamsError("segmentation", f"as stored: {exc}") from None
+
+
+def params_json_schema() -> dict[str, Any]:
+    """The JSON Schema of a category's ``params`` that the OpenAPI document states: the
+    top-level keys (no others), their types and :data:`BOUNDS`, at most one of
+    ``physical_size``/``scale``/``units``. A section (``segmentation``, ``transfer``, ...)
+    is an object whose keys and ranges :func:`category_params` checks (422 naming the
+    field); the document does not list them."""
+    sizes = ("physical_size", "scale", "units")
+    section = {"type": "object", "description": "checked by the service (422 naming the field)"}
+    props: dict[str, Any] = {
+        "seed": {"type": "integer", "minimum": BOUNDS["seed"][0], "maximum": BOUNDS["seed"][1]},
+        "units": {"type": "string", "enum": list(UNITS)},
+    }
+    for name in ("physical_size", "scale"):
+        low, high = BOUNDS[name]
+        props[name] = {"type": "number", "minimum": low, "maximum": high}
+    for name in KNOWN_PARAMS:
+        props.setdefault(name, dict(section))
+    pairs = [[a, b] for i, a in enumerate(sizes) for b in sizes[i + 1 :]]
+    return {
+        "type": "object",
+        "properties": props,
+        "additionalProperties": False,
+        "not": {"anyOf": [{"required": pair} for pair in pairs]},
+    }

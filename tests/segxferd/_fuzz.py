@@ -9,8 +9,10 @@ failure instead of stopping at the first (so one run reports them all).
 
 Checks excluded, and why:
 
-- ``ignored_auth``, ``object_level_authorization``: about authentication; the document
-  declares no security scheme to check against;
+- ``object_level_authorization``: whether one user can reach another's objects; every
+  key here sees the whole service (scopes, not owners), so there is nothing to check.
+  (``ignored_auth`` runs: the app is fuzzed with keys required, every case carrying an
+  admin key but those that leave the ``Authorization`` header out on purpose.)
 - ``use_after_free``, ``ensure_resource_availability``: stateful checks over links
   between operations; the document declares none and cases are generated one
   operation at a time.
@@ -26,15 +28,17 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
+from pydantic import SecretStr
 from schemathesis.checks import CHECKS, load_all_checks
 from schemathesis.generation.modes import GenerationMode
 
+from segxferd.store.keys import generate_token
 from tests.segxferd._apihelpers import mug_off, run_jobs
 
-__all__ = ["EXCLUDED", "FuzzReport", "fuzz", "seed"]
+__all__ = ["EXCLUDED", "FuzzReport", "fuzz", "keyed", "seed"]
 
 EXCLUDED = frozenset(
-    {"ignored_auth", "object_level_authorization", "use_after_free", "ensure_resource_availability"}
+    {"object_level_authorization", "use_after_free", "ensure_resource_availability"}
 )
 
 
@@ -43,7 +47,8 @@ REJECTED = "Schema-valid request rejected"
 #: Refusals of valid-per-schema requests that no schema can rule out, by problem slug:
 #: an opaque cursor this API did not issue, file contents (a mesh, a zip, an import
 #: file), and a grasp that does not fit its mesh (barycentric coordinates summing to
-#: 1, a contact on the surface, within the gripper's opening). Counted in the report.
+#: 1, a contact on the surface, within the gripper's opening). Counted in the report,
+#: as are refusals of a category parameter inside a section (``_in_section``).
 SCHEMA_CANNOT_SAY = frozenset(
     {
         "invalid-cursor",
@@ -118,7 +123,31 @@ def _rejection_slug(response: Any) -> str | None:
     return kind.rsplit("/", 1)[-1] or None
 
 
-def _run(operation: Any, mode: str, max_examples: int, excluded: list, report: FuzzReport) -> None:
+def keyed(settings: Any) -> tuple[Any, str]:
+    """``settings`` requiring API keys, with a bootstrap admin key; and that key."""
+    token = generate_token()
+    return settings.model_copy(update={"auth": "keys", "bootstrap_key": SecretStr(token)}), token
+
+
+def _in_section(response: Any) -> bool:
+    """A refused category parameter inside a section (``params.clustering.tol``): the
+    document states the top level of ``params`` (keys, types, bounds, exclusions) but
+    not each section's library parameters (:func:`segxferd.store.params.params_json_schema`)."""
+    try:
+        field_name = response.json().get("field", "")
+    except (ValueError, AttributeError):
+        return False
+    return isinstance(field_name, str) and field_name.count(".") >= 2
+
+
+def _run(
+    operation: Any,
+    mode: str,
+    max_examples: int,
+    excluded: list,
+    report: FuzzReport,
+    token: str | None,
+) -> None:
     @given(case=operation.as_strategy(generation_mode=GenerationMode(mode)))
     @settings(
         max_examples=max_examples,
@@ -129,6 +158,8 @@ def _run(operation: Any, mode: str, max_examples: int, excluded: list, report: F
     )
     def run(case: Any) -> None:
         report.cases += 1
+        if token is not None and "Authorization" in (case.headers or {}):
+            case.headers["Authorization"] = f"Bearer {token}"  # a generated one is no key
         response = case.call()
         report.statuses[response.status_code] += 1
         try:
@@ -139,6 +170,9 @@ def _run(operation: Any, mode: str, max_examples: int, excluded: list, report: F
             slug = _rejection_slug(response)
             if titles == {REJECTED} and slug in SCHEMA_CANNOT_SAY:
                 report.excused[slug] += 1
+                return
+            if titles == {REJECTED} and slug == "invalid-params" and _in_section(response):
+                report.excused["invalid-params (in a section)"] += 1
                 return
             for title in titles:
                 key = (title, f"{mode} {operation.label}")
@@ -154,9 +188,13 @@ def _run(operation: Any, mode: str, max_examples: int, excluded: list, report: F
 
 
 def fuzz(
-    app: Any, max_examples: int, modes: tuple[str, ...] = ("positive", "negative")
+    app: Any,
+    max_examples: int,
+    modes: tuple[str, ...] = ("positive", "negative"),
+    token: str | None = None,
 ) -> FuzzReport:
-    """Run schemathesis over every operation of ``app``'s document."""
+    """Run schemathesis over every operation of ``app``'s document; ``token`` is the
+    key sent by every case that carries an ``Authorization`` header (:func:`keyed`)."""
     load_all_checks()
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     excluded = [c for c in CHECKS.get_all() if getattr(c, "__name__", "") in EXCLUDED]
@@ -165,5 +203,5 @@ def fuzz(
         operation = result.ok()
         report.operations += 1
         for mode in modes:
-            _run(operation, mode, max_examples, excluded, report)
+            _run(operation, mode, max_examples, excluded, report, token)
     return report

@@ -107,7 +107,11 @@ def sample(mesh_id: MeshId, body: SampleRequest, db: SessionFactoryDep) -> JSONR
     response_model=JobOut,
     status_code=status.HTTP_202_ACCEPTED,
     summary="(Re-)transfer an original grasp to every matching segment (a job)",
-    responses={404: {"description": "no such grasp"}, 422: {"description": "a transferred grasp"}},
+    responses={
+        404: {"description": "no such grasp"},
+        409: {"description": "the grasp's category is not processed (or is being re-processed)"},
+        422: {"description": "a transferred grasp"},
+    },
 )
 def transfer(grasp_id: GraspId, body: TransferRequest, db: SessionFactoryDep) -> JSONResponse:
     with db() as session:

@@ -212,7 +212,7 @@ def get(mesh_id: MeshId, db: ReadSessionFactoryDep) -> MeshOut:
     "/v1/meshes/{mesh_id}/file",
     summary="Download the uploaded file, byte for byte",
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}}},
+    responses={200: {"content": {media: {} for media in sorted(set(_MEDIA_TYPES.values()))}}},
 )
 def download(mesh_id: MeshId, db: ReadSessionFactoryDep) -> Response:
     with db() as session:
