@@ -281,9 +281,10 @@ def test_a_cancelled_queued_segmentation_leaves_the_category_failed_and_process_
 
 def test_process_refuses_what_it_cannot_do(api: TestClient) -> None:
     assert api.post("/v1/categories/999999/process").status_code == 404
-    for out_of_range in ("0", str(2**31), str(2**63), "119511148577270941701690621952"):
-        too_big = api.post(f"/v1/categories/{out_of_range}/process")
-        assert too_big.status_code == 422, (out_of_range, too_big.text)
+    assert api.post("/v1/categories/0/process").status_code == 422  # not an id
+    for out_of_range in (str(2**31), str(2**63), "119511148577270941701690621952"):
+        too_big = api.post(f"/v1/categories/{out_of_range}/process")  # no row can have it
+        assert too_big.status_code == 404, (out_of_range, too_big.text)
     empty = _category(api, "empty")
     resp = api.post(f"/v1/categories/{empty}/process")
     assert resp.status_code == 409 and "no meshes" in resp.json()["detail"]

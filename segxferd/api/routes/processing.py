@@ -5,18 +5,16 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query, status
+from fastapi import APIRouter, Query, status
 from fastapi.responses import JSONResponse
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import SessionFactoryDep
+from segxferd.api.ids import CategoryId
 from segxferd.api.schemas import JobOut
 from segxferd.store.workflows import queue_segmentation
 
 router = APIRouter(prefix="/v1/categories", tags=["categories"])
-
-#: The ids a category can have: ``categories.id`` is a 32-bit INTEGER on Postgres.
-CategoryId = Annotated[int, Path(ge=1, le=2**31 - 1, description="the category's id")]
 
 
 @router.post(
