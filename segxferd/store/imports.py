@@ -64,6 +64,7 @@ from segxferd.store.jobs import (
     enqueue,
 )
 from segxferd.store.labels import add_grasp_label
+from segxferd.store.meshfiles import ParsedMesh
 from segxferd.store.models import (
     Category,
     CategoryStatus,
@@ -75,7 +76,13 @@ from segxferd.store.models import (
     Transfer,
 )
 from segxferd.store.params import category_params
-from segxferd.store.repo import add_mesh, create_category, get_mesh, mesh_geometry
+from segxferd.store.repo import (
+    add_mesh,
+    add_parsed_mesh,
+    create_category,
+    get_mesh,
+    mesh_geometry,
+)
 from segxferd.store.text import plain_text, text_problem
 from segxferd.store.workflows import ensure_ready, jobs_for_new_meshes
 
@@ -85,6 +92,7 @@ __all__ = [
     "CategoryImport",
     "import_acronym",
     "import_jsonl",
+    "jsonl_mesh_files",
 ]
 
 log = logging.getLogger(__name__)
@@ -278,6 +286,7 @@ def import_jsonl(
     max_grasps: int,
     max_faces: int,
     max_file_bytes: int,
+    parsed_meshes: Mapping[str, ParsedMesh] | None = None,
 ) -> CategoryImport:
     """Re-create a category from a JSON Lines export (see the module notes).
 
@@ -294,6 +303,9 @@ def import_jsonl(
         Most faces per mesh (``SEGXFER_MAX_FACES``).
     max_file_bytes : int
         Most bytes of one mesh file (``SEGXFER_MAX_FILE_BYTES``).
+    parsed_meshes : mapping of str to ParsedMesh, optional
+        Mesh files already parsed, by sha256 (:func:`jsonl_mesh_files`): stored without
+        parsing them here; any other mesh record is parsed in this transaction.
 
     Raises
     ------
@@ -365,14 +377,15 @@ def import_jsonl(
         if kind == "header":
             raise ImportFormatError(f"line {line_no}", "a second header")
         if kind == "mesh":
-            data = _mesh_bytes(line_no, rec)
-            if len(data) > max_file_bytes:
-                raise TooLargeError(
-                    f"line {line_no} ({rec.name}): {len(data)} bytes, over the limit of "
-                    f"{max_file_bytes} (SEGXFER_MAX_FILE_BYTES)"
-                )
+            data = _mesh_file_bytes(line_no, rec, max_file_bytes)
+            ready = (parsed_meshes or {}).get(rec.sha256)
             try:
-                mesh = add_mesh(session, result.category, rec.name, data, rec.format)
+                if ready is not None:  # parsed by the caller, outside this transaction
+                    mesh = add_parsed_mesh(
+                        session, result.category, rec.name, data, rec.format, ready
+                    )
+                else:
+                    mesh = add_mesh(session, result.category, rec.name, data, rec.format)
             except MeshError as exc:
                 raise InvalidMeshError(f"line {line_no} ({rec.name}): {exc}") from exc
             if mesh.n_faces > max_faces:
@@ -457,6 +470,41 @@ def _segmentation_jobs(
         ],
     )
     return [enqueue(session, payload)]
+
+
+def _mesh_file_bytes(line_no: int, rec: _MeshRecord, max_file_bytes: int) -> bytes:
+    """The mesh record's file, decoded, its sha256 checked, within ``max_file_bytes``."""
+    data = _mesh_bytes(line_no, rec)
+    if len(data) > max_file_bytes:
+        raise TooLargeError(
+            f"line {line_no} ({rec.name}): {len(data)} bytes, over the limit of "
+            f"{max_file_bytes} (SEGXFER_MAX_FILE_BYTES)"
+        )
+    return data
+
+
+def jsonl_mesh_files(
+    lines: Iterable[bytes | str], max_file_bytes: int
+) -> list[tuple[str, bytes, str, str]]:
+    """The well-formed mesh files of a JSON Lines export as ``(name, data, format,
+    sha256)``, decoded and checked as :func:`import_jsonl` checks them, without a
+    database: what a caller parses (in a process pool, outside any transaction) and
+    passes to :func:`import_jsonl` as ``parsed_meshes``. A line that is not a valid mesh
+    record is skipped here: the import refuses it in file order, naming it."""
+    out = []
+    for line_no, raw in enumerate(lines, start=1):
+        if (b'"mesh"' if isinstance(raw, bytes) else '"mesh"') not in raw:
+            continue  # not a mesh record
+        try:
+            parsed = _parse(line_no, raw)
+            if parsed is None or parsed[0] != "mesh":
+                continue
+            rec = _validate(line_no, "mesh", parsed[1])
+            data = _mesh_file_bytes(line_no, rec, max_file_bytes)
+        except (ImportFormatError, TooLargeError):
+            continue
+        out.append((rec.name, data, rec.format, rec.sha256))
+    return out
 
 
 def _mesh_bytes(line_no: int, rec: _MeshRecord) -> bytes:

@@ -150,8 +150,10 @@ def test_identical_files_are_parsed_once_and_stored_ones_not_again(api: TestClie
 
 def test_a_parse_over_the_memory_limit_is_422() -> None:
     """Past the address-space limit the parse fails with a MemoryError, or its
-    process dies (twice): either way a 422 naming the file and the setting."""
-    name, data = mug_off(1)[0]
+    process dies (twice): either way a 422 naming the file and the setting. The mesh is
+    large enough (30k faces: arrays of ~700 kB, each its own mapping) that the parse
+    cannot run in heap the forked process already holds."""
+    name, data = mug_off(1, target_faces=30_000)[0]
     pool = ParsePool(1, 60, memory_bytes=1)
     try:
         with pytest.raises(InvalidMeshError, match="SEGXFER_PARSE_MEMORY_BYTES") as info:

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from typer.testing import CliRunner
 
 import segxferd.cli as cli
+import segxferd.store.repo as repo
 from segxfer.datasets.synthetic import make_category
 from segxfer.grasp import POSE_CONVENTION, grasp_poses
 from segxfer.grasp import Grasp as LibraryGrasp
@@ -444,6 +445,28 @@ def _import(api: TestClient, snapshot: CategoryExport, **params) -> dict:
     )
     assert r.status_code == 202, r.text
     return r.json()
+
+
+def test_api_import_parses_its_meshes_in_the_pool_outside_any_transaction(
+    api: TestClient, snapshot, monkeypatch
+) -> None:
+    pool, engine = api.app.state.parse_pool, api.app.state.engine
+    calls: list[list[str]] = []
+    original = pool.parse
+
+    def parse(files):
+        assert engine.pool.checkedout() == 0, "a connection is held while parsing"
+        calls.append([name for name, _, _ in files])
+        return original(files)
+
+    def no_parse_in_the_transaction(*args, **kwargs):
+        raise AssertionError("a mesh file parsed inside the import's transaction")
+
+    monkeypatch.setattr(pool, "parse", parse)
+    monkeypatch.setattr(repo, "parse_mesh_file", no_parse_in_the_transaction)
+    out = _import(api, snapshot)
+    assert calls == [[m.name for m in snapshot.meshes]]
+    assert len(out["mesh_ids"]) == len(snapshot.meshes)
 
 
 def test_api_import_then_export_every_format(api: TestClient, snapshot) -> None:

@@ -134,9 +134,10 @@ def _chunks(data: bytes, size: int = 100) -> Iterator[bytes]:
 
 
 def test_an_over_limit_chunked_body_is_413_not_400(tmp_path: Path) -> None:
-    """A body without Content-Length, cut off at SEGXFER_MAX_UPLOAD_BYTES, answers 413
-    (FastAPI's own answer to the aborted read, 400, is replaced) and stores nothing."""
-    settings = make_settings(tmp_path, max_upload_bytes=1000)
+    """A body without Content-Length, cut off at its cap (SEGXFER_MAX_JSON_BYTES for
+    JSON, SEGXFER_MAX_UPLOAD_BYTES for an upload), answers 413 (FastAPI's own answer to
+    the aborted read, 400, is replaced) and stores nothing."""
+    settings = make_settings(tmp_path, max_upload_bytes=1000, max_json_bytes=1000)
     settings.database_url = f"sqlite:///{tmp_path / 'c.db'}"
     with TestClient(create_app(settings), raise_server_exceptions=False) as client:
         assert client.post("/v1/categories", json={"name": "mugs"}).status_code == 201
@@ -146,14 +147,19 @@ def test_an_over_limit_chunked_body_is_413_not_400(tmp_path: Path) -> None:
             f'--{b}\r\nContent-Disposition: form-data; name="files"; filename="a.off"\r\n'
             "Content-Type: application/octet-stream\r\n\r\nOFF\n" + " " * 3000 + f"\r\n--{b}--\r\n"
         ).encode()
-        for path, body, ctype in [
-            ("/v1/categories", json_body, "application/json"),
-            ("/v1/categories/1/meshes", multipart, f"multipart/form-data; boundary={b}"),
+        for path, body, ctype, setting in [
+            ("/v1/categories", json_body, "application/json", "SEGXFER_MAX_JSON_BYTES"),
+            (
+                "/v1/categories/1/meshes",
+                multipart,
+                f"multipart/form-data; boundary={b}",
+                "SEGXFER_MAX_UPLOAD_BYTES",
+            ),
         ]:
             resp = client.post(path, content=_chunks(body), headers={"content-type": ctype})
             assert resp.status_code == 413, resp.text
             assert resp.headers["content-type"] == PROBLEM
             assert resp.headers["connection"] == "close"
-            assert "SEGXFER_MAX_UPLOAD_BYTES" in resp.json()["detail"]
+            assert setting in resp.json()["detail"]
         assert [c["name"] for c in client.get("/v1/categories").json()["items"]] == ["mugs"]
         assert client.get("/v1/categories/1/meshes").json()["items"] == []

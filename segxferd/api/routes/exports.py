@@ -19,7 +19,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response, StreamingRes
 from starlette.background import BackgroundTask
 
 from segxferd.api.convert import category_out, job_out
-from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
+from segxferd.api.deps import ParsePoolDep, ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.disposition import content_disposition
 from segxferd.api.export_schemas import CategoryImported, GraspsImported
 from segxferd.api.ids import CategoryId, JobId, MeshId
@@ -38,7 +38,7 @@ from segxferd.store.exports import (
     load_export,
     write_export,
 )
-from segxferd.store.imports import import_acronym, import_jsonl
+from segxferd.store.imports import import_acronym, import_jsonl, jsonl_mesh_files
 from segxferd.store.jobs import ExportCategory, JobKind, enqueue
 from segxferd.store.models import Job, JobStatus
 from segxferd.store.queries import category_counts
@@ -157,19 +157,27 @@ def export_file(job_id: JobId, db: ReadSessionFactoryDep, settings: SettingsDep)
 def import_category(
     db: SessionFactoryDep,
     settings: SettingsDep,
+    pool: ParsePoolDep,
     file: Annotated[UploadFile, File(description="a JSON Lines export")],
     name: Annotated[CategoryName | None, Query(description="default: the exported name")] = None,
 ) -> CategoryImported:
-    data = file.file.read()
+    lines = file.file.read().splitlines()
+    # The mesh files are parsed first, in the parse pool, with no transaction open;
+    # the import then stores them in one short transaction.
+    files = {
+        sha: (n, d, fmt) for n, d, fmt, sha in jsonl_mesh_files(lines, settings.max_file_bytes)
+    }
+    parsed = dict(zip(files, pool.parse(list(files.values())), strict=True))
     with db() as session:
         with session.begin():
             result = import_jsonl(
                 session,
-                data.splitlines(),
+                lines,
                 name=name,
                 max_grasps=settings.max_import_grasps,
                 max_faces=settings.max_faces,
                 max_file_bytes=settings.max_file_bytes,
+                parsed_meshes=parsed,
             )
             return CategoryImported(
                 category=category_out(
