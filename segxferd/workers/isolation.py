@@ -75,6 +75,7 @@ from segxferd.workers.queue import (
     claim,
     complete,
     fail,
+    fail_unknown_kind,
     heartbeat,
     release,
 )
@@ -272,14 +273,7 @@ class ChildProcessWorker(Worker):
         if job is None:
             return False
         if job.kind not in self.handlers:
-            fail(
-                self.factory,
-                job.id,
-                self.worker_id,
-                f"unknown job kind {job.kind!r} (this worker handles: "
-                f"{', '.join(sorted(self.handlers)) or 'nothing'})",
-                retry=False,
-            )
+            fail_unknown_kind(self.factory, job, self.worker_id, self.handlers)
             return True
         if not self._supervise(job) and self.after_job is not None:
             try:
@@ -459,22 +453,13 @@ class ChildProcessWorker(Worker):
             release(self.factory, jid, me)
         elif stopped == "lost":
             log.info("job %d: killed its process: %s", jid, self._why_lost(jid).__doc__)
-        elif exitcode is not None and exitcode < 0:
-            name = signal.Signals(-exitcode).name
-            error = f"the job's process died of {name}"
-            if -exitcode == signal.SIGKILL:
-                error += " (the kernel's OOM killer, or someone else, killed it)"
-            log.warning("job %d (%s) attempt %d: %s", jid, job.kind, job.attempts, error)
-            fail(
-                self.factory,
-                jid,
-                me,
-                error,
-                backoff_base=self.backoff_base,
-                backoff_cap=self.backoff_cap,
-            )
-        else:
-            error = f"the job's process exited with code {exitcode} without a result"
+        else:  # died without a result: failed for this attempt, retried as usual
+            if exitcode is not None and exitcode < 0:
+                error = f"the job's process died of {signal.Signals(-exitcode).name}"
+                if -exitcode == signal.SIGKILL:
+                    error += " (the kernel's OOM killer, or someone else, killed it)"
+            else:
+                error = f"the job's process exited with code {exitcode} without a result"
             log.warning("job %d (%s) attempt %d: %s", jid, job.kind, job.attempts, error)
             fail(
                 self.factory,

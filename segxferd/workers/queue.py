@@ -57,6 +57,7 @@ __all__ = [
     "complete",
     "enqueue",
     "fail",
+    "fail_unknown_kind",
     "heartbeat",
     "insert_job",
     "release",
@@ -466,6 +467,20 @@ class JobContext:
 Handler = Callable[[JobContext], Mapping[str, Any] | None]
 
 
+def fail_unknown_kind(
+    factory: sessionmaker[Session], job: Job, worker_id: str, handlers: Mapping[str, Any]
+) -> None:
+    """Fail a claimed ``job`` for good: no handler of ``handlers`` runs its kind."""
+    fail(
+        factory,
+        job.id,
+        worker_id,
+        f"unknown job kind {job.kind!r} (this worker handles: "
+        f"{', '.join(sorted(handlers)) or 'nothing'})",
+        retry=False,
+    )
+
+
 class Worker:
     """Claims jobs and runs their handlers, one at a time.
 
@@ -533,14 +548,7 @@ class Worker:
             return False
         handler = self.handlers.get(job.kind)
         if handler is None:
-            fail(
-                self.factory,
-                job.id,
-                self.worker_id,
-                f"unknown job kind {job.kind!r} (this worker handles: "
-                f"{', '.join(sorted(self.handlers)) or 'nothing'})",
-                retry=False,
-            )
+            fail_unknown_kind(self.factory, job, self.worker_id, self.handlers)
             return True
         ctx = JobContext(
             job_id=job.id,
