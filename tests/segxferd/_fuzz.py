@@ -33,6 +33,7 @@ from schemathesis.checks import CHECKS, load_all_checks
 from schemathesis.generation.modes import GenerationMode
 
 from segxferd.store.keys import generate_token
+from segxferd.store.params import KNOWN_PARAMS
 from tests.segxferd._apihelpers import mug_off, run_jobs
 
 __all__ = ["EXCLUDED", "FuzzReport", "fuzz", "keyed", "seed"]
@@ -129,6 +130,11 @@ def keyed(settings: Any) -> tuple[Any, str]:
     return settings.model_copy(update={"auth": "keys", "bootstrap_key": SecretStr(token)}), token
 
 
+#: The sections of a category's ``params`` (the rest of its keys are scalars the
+#: schema states in full).
+_SECTIONS = frozenset(KNOWN_PARAMS) - {"seed", "physical_size", "scale", "units"}
+
+
 def _in_section(response: Any) -> bool:
     """A refused category parameter inside a section (``params.clustering.tol``): the
     document states the top level of ``params`` (keys, types, bounds, exclusions) but
@@ -137,7 +143,8 @@ def _in_section(response: Any) -> bool:
         field_name = response.json().get("field", "")
     except (ValueError, AttributeError):
         return False
-    return isinstance(field_name, str) and field_name.count(".") >= 2
+    parts = field_name.split(".") if isinstance(field_name, str) else []
+    return len(parts) >= 2 and parts[0] == "params" and parts[1] in _SECTIONS
 
 
 def _run(
