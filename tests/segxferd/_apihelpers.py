@@ -11,7 +11,7 @@ from segxfer.datasets.synthetic import make_category
 from segxferd.service import make_worker
 from segxferd.settings import Settings
 
-__all__ = ["make_settings", "mug_off", "run_jobs"]
+__all__ = ["make_settings", "mug_off", "record_parses", "run_jobs"]
 
 
 def mug_off(n: int = 3, target_faces: int = 1200, seed: int = 0) -> list[tuple[str, bytes]]:
@@ -40,3 +40,19 @@ def run_jobs(client: TestClient, max_jobs: int = 50) -> int:
     while done < max_jobs and worker.run_once():
         done += 1
     return done
+
+
+def record_parses(api: TestClient) -> list[list[str]]:
+    """Wrap ``api``'s (a TestClient's) parse pool: record the file names of each call,
+    and fail a parse that runs while a database connection is checked out."""
+    pool, engine = api.app.state.parse_pool, api.app.state.engine
+    calls: list[list[str]] = []
+    original = pool.parse
+
+    def parse(files):
+        assert engine.pool.checkedout() == 0, "a connection is held while parsing"
+        calls.append([name for name, _, _ in files])
+        return original(files)
+
+    pool.parse = parse
+    return calls

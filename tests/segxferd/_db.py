@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import secrets
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 from sqlalchemy import Engine
@@ -23,7 +24,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.store.db import make_engine, make_sessionmaker, upgrade
 
-__all__ = ["PG_URL", "engine", "factory"]
+__all__ = ["PG_URL", "engine", "factory", "fresh_pg_databases"]
 
 PG_URL = os.environ.get("SEGXFER_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
@@ -61,3 +62,28 @@ def factory(engine: Engine) -> sessionmaker[Session]:
     """A session factory on the engine's database migrated to head."""
     upgrade(engine)
     return make_sessionmaker(engine)
+
+
+@contextmanager
+def fresh_pg_databases(prefix: str, n: int = 1) -> Iterator[tuple[Engine, list[str]]]:
+    """An AUTOCOMMIT admin engine on :data:`PG_URL` and the names of ``n`` new, empty
+    Postgres databases (``<prefix>_<hex>``), dropped afterwards; skips the test, naming
+    why, when the server is unreachable."""
+    admin = make_engine(PG_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
+    try:
+        with admin.connect():
+            pass
+    except OperationalError as exc:
+        admin.dispose()
+        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
+    names = [f"{prefix}_{secrets.token_hex(5)}" for _ in range(n)]
+    with admin.connect() as conn:
+        for name in names:
+            conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield admin, names
+    finally:
+        with admin.connect() as conn:
+            for name in names:
+                conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()

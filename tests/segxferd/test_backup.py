@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import io
 import json
-import secrets
 import shutil
 import tarfile
 from collections.abc import Iterator
@@ -19,7 +18,6 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import make_url, text
-from sqlalchemy.exc import OperationalError
 from typer.testing import CliRunner
 
 import segxferd.cli as cli
@@ -28,7 +26,7 @@ from segxferd.store import backup as bk
 from segxferd.store.db import make_engine, make_sessionmaker, session_scope, upgrade
 from segxferd.store.models import Category
 from segxferd.store.repo import create_category
-from tests.segxferd._db import PG_URL
+from tests.segxferd._db import PG_URL, fresh_pg_databases
 from tests.segxferd._populate import populate, row_counts, table_contents
 
 runner = CliRunner()
@@ -68,28 +66,12 @@ def sites(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[tuple[Site
         return
     if shutil.which("pg_dump") is None and not list(Path(bk.PG_BIN_ROOT).glob("*/bin/pg_dump")):
         pytest.skip("pg_dump is not installed")
-    admin = make_engine(PG_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-    try:
-        with admin.connect():
-            pass
-    except OperationalError as exc:
-        admin.dispose()
-        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
-    names = [f"segxfer_backup_{secrets.token_hex(5)}" for _ in range(2)]
-    with admin.connect() as conn:
-        for name in names:
-            conn.execute(text(f'CREATE DATABASE "{name}"'))
     base = make_url(PG_URL)
-    try:
+    with fresh_pg_databases("segxfer_backup", 2) as (_, names):
         yield tuple(
             Site(base.set(database=name).render_as_string(hide_password=False), tmp_path / name)
             for name in names
         )
-    finally:
-        with admin.connect() as conn:
-            for name in names:
-                conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 @pytest.fixture

@@ -23,7 +23,7 @@ from fastapi.testclient import TestClient
 from segxferd.api.app import create_app
 from segxferd.api.parse_pool import ParsePool
 from segxferd.errors import InvalidMeshError
-from tests.segxferd._apihelpers import make_settings, mug_off
+from tests.segxferd._apihelpers import make_settings, mug_off, record_parses
 
 pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
 
@@ -116,25 +116,8 @@ def test_parser_failures_are_422_naming_the_file(api: TestClient, body: bytes, r
     assert reason in resp.json()["detail"]
 
 
-def _recording(api: TestClient) -> list[list[str]]:
-    """Wrap the app's parse pool: record the names of each call's files, and that no
-    database connection is checked out while parsing."""
-    pool = api.app.state.parse_pool
-    engine = api.app.state.engine
-    calls: list[list[str]] = []
-    original = pool.parse
-
-    def parse(files):
-        assert engine.pool.checkedout() == 0, "a connection is held while parsing"
-        calls.append([name for name, _, _ in files])
-        return original(files)
-
-    pool.parse = parse
-    return calls
-
-
 def test_identical_files_are_parsed_once_and_stored_ones_not_again(api: TestClient) -> None:
-    calls = _recording(api)
+    calls = record_parses(api)
     cat = _category(api)
     (a, data_a), (b, data_b) = mug_off(2)
     resp = _upload(api, cat, [(a, data_a), ("copy.off", data_a), (b, data_b), ("c2.off", data_a)])

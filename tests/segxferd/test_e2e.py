@@ -21,7 +21,6 @@ goes to a file in ``tmp_path``; its tail is printed at teardown (shown on failur
 from __future__ import annotations
 
 import os
-import secrets
 import signal
 import socket
 import subprocess
@@ -38,7 +37,6 @@ import trimesh
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, func, select
-from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.grasp import Grasp as LibraryGrasp
@@ -65,7 +63,7 @@ from segxferd.store.models import (
 )
 from segxferd.store.repo import add_mesh, create_category
 from tests.segxferd._apihelpers import mug_off
-from tests.segxferd._db import PG_URL
+from tests.segxferd._db import fresh_pg_databases
 
 T = TypeVar("T")
 
@@ -211,22 +209,8 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'e2e.db'}"
         return
-    admin = make_engine(PG_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-    try:
-        with admin.connect():
-            pass
-    except OperationalError as exc:
-        admin.dispose()
-        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
-    name = f"segxfer_e2e_{secrets.token_hex(6)}"
-    with admin.connect() as conn:
-        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
-    try:
+    with fresh_pg_databases("segxfer_e2e") as (admin, [name]):
         yield admin.url.set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        admin.dispose()
 
 
 @pytest.fixture

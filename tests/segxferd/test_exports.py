@@ -51,7 +51,7 @@ from segxferd.store.models import Cluster, GraspKind, Job, JobStatus, Mesh
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
-from tests.segxferd._apihelpers import make_settings
+from tests.segxferd._apihelpers import make_settings, record_parses
 from tests.segxferd._grasphelpers import handle_spec
 
 pytest_plugins = ["tests.segxferd._db", "tests.segxferd._api"]
@@ -450,19 +450,11 @@ def _import(api: TestClient, snapshot: CategoryExport, **params) -> dict:
 def test_api_import_parses_its_meshes_in_the_pool_outside_any_transaction(
     api: TestClient, snapshot, monkeypatch
 ) -> None:
-    pool, engine = api.app.state.parse_pool, api.app.state.engine
-    calls: list[list[str]] = []
-    original = pool.parse
-
-    def parse(files):
-        assert engine.pool.checkedout() == 0, "a connection is held while parsing"
-        calls.append([name for name, _, _ in files])
-        return original(files)
+    calls = record_parses(api)
 
     def no_parse_in_the_transaction(*args, **kwargs):
         raise AssertionError("a mesh file parsed inside the import's transaction")
 
-    monkeypatch.setattr(pool, "parse", parse)
     monkeypatch.setattr(repo, "parse_mesh_file", no_parse_in_the_transaction)
     out = _import(api, snapshot)
     assert calls == [[m.name for m in snapshot.meshes]]

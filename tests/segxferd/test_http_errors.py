@@ -4,19 +4,17 @@ every response carries the security headers, JSON ones ``Cache-Control: no-store
 
 from __future__ import annotations
 
-import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy.exc import OperationalError
 
 from segxferd.api.app import create_app
 from segxferd.api.security_headers import CONTENT_SECURITY_POLICY
 from segxferd.store.db import make_engine
 from tests.segxferd._apihelpers import make_settings
-from tests.segxferd._db import PG_URL
+from tests.segxferd._db import fresh_pg_databases
 
 PROBLEM = "application/problem+json"
 #: A data route and the readiness probe: both need the database.
@@ -55,23 +53,12 @@ def test_sqlite_unmigrated_database_is_503(tmp_path: Path) -> None:
 @pytest.fixture
 def pg_database() -> Iterator[tuple[str, object]]:
     """A new Postgres database's URL and an admin engine (skipped without a server)."""
-    admin = make_engine(PG_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-    try:
-        with admin.connect():
-            pass
-    except OperationalError as exc:
-        admin.dispose()
-        pytest.skip(f"Postgres not reachable at {PG_URL}: {exc.orig}")
-    name = f"segxfer_outage_{secrets.token_hex(6)}"
-    with admin.connect() as conn:
-        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
-    try:
-        yield name, admin
-    finally:
-        with admin.connect() as conn:
-            conn.exec_driver_sql(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
-            conn.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-        admin.dispose()
+    with fresh_pg_databases("segxfer_outage") as (admin, [name]):
+        try:
+            yield name, admin
+        finally:  # the test closed it to connections: open it again to drop it
+            with admin.connect() as conn:
+                conn.exec_driver_sql(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
 
 
 def test_postgres_outage_is_503_then_recovers(tmp_path: Path, pg_database) -> None:
