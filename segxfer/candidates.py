@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -175,14 +176,14 @@ def union_statistics(
 
 
 def _merge_candidates(
-    seg_area: np.ndarray, seg_pairs: np.ndarray, shared: np.ndarray
+    seg_area: np.ndarray, seg_pairs: np.ndarray, shared: np.ndarray, backend: str = "auto"
 ) -> np.ndarray:
     """Membership rows of the refined segments and of every merge from k down to 2."""
     k = len(seg_area)
     member = np.eye(k, dtype=bool)
     rows = [member[i].copy() for i in range(k)]
     if k > 2:
-        merges = agglomerate(seg_area, seg_pairs, shared, 2).merges
+        merges = agglomerate(seg_area, seg_pairs, shared, 2, backend=backend).merges
         for i, j in merges.tolist():
             member[i] |= member[j]
             rows.append(member[i].copy())
@@ -329,6 +330,7 @@ def generate_candidates(
     d2_samples: int = 10_000,
     d2_bins: int = 128,
     d2_max_distance: float = 6.0,
+    backend: Literal["auto", "compiled", "python"] = "auto",
 ) -> Candidates:
     """Candidates of one mesh (``2k - 2`` of them when the mesh has at least ``k`` faces).
 
@@ -344,18 +346,21 @@ def generate_candidates(
         Fuzzy-region fraction (paper: 0.25); 0 skips refinement.
     d2_samples, d2_bins, d2_max_distance
         D2 descriptor parameters, see :func:`segxfer.d2.d2_histograms`.
+    backend : {"auto", "compiled", "python"}
+        Merge loop of both clusterings, see :func:`segxfer.hierarchical.agglomerate`
+        (the same candidates from each).
     """
     if k < 2:
         raise ParameterError(f"k must be >= 2, got {k}")
     m = graph.n_faces
     k_eff = min(k, m)
-    initial = agglomerate(graph.face_areas, graph.pairs, graph.cost, k_eff).labels
+    initial = agglomerate(graph.face_areas, graph.pairs, graph.cost, k_eff, backend=backend).labels
     base = refine_boundaries(graph, initial, beta) if beta > 0 else initial
     n_base = int(base.max()) + 1
 
     seg_area = np.bincount(base, weights=graph.face_areas, minlength=n_base)
     seg_pairs, shared_cost = segment_adjacency(graph.pairs, base, graph.cost)
-    membership = _merge_candidates(seg_area, seg_pairs, shared_cost)
+    membership = _merge_candidates(seg_area, seg_pairs, shared_cost, backend)
     base_cost, base_length, base_area, base_first, base_second = base_sums(graph, base)
     stats = union_statistics(membership, base_cost, base_length, base_area, base_first, base_second)
     d2 = union_d2(

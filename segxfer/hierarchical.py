@@ -12,18 +12,51 @@ folds the smaller neighbour map into the larger one and pushes the new pair
 priorities onto a max-heap whose stale entries are skipped lazily (a version
 counter per cluster). Face sets are never copied; membership is a union-find
 parent array resolved once at the end. The whole run is O(n log n).
+
+The merge loop runs compiled (``segxfer._agglomerate``, C, built with the
+package when a compiler is present) or in pure Python (the reference); both give
+the same merges in the same order with bit-identical savings, ties included
+(the heap orders ``(-saving, i, j, version_i, version_j)`` like Python tuples).
+``backend="auto"`` takes the compiled loop when it is importable and logs once
+when it is not.
 """
 
 from __future__ import annotations
 
 import heapq
+import logging
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from segxfer.errors import ParameterError
 
-__all__ = ["Agglomeration", "agglomerate", "initial_cut_costs", "merge_saving"]
+try:
+    from segxfer import _agglomerate
+except ImportError:  # built optionally: no compiler at install time
+    _agglomerate = None
+
+__all__ = [
+    "BACKENDS",
+    "Agglomeration",
+    "agglomerate",
+    "compiled_available",
+    "initial_cut_costs",
+    "merge_saving",
+]
+
+log = logging.getLogger(__name__)
+
+#: Values of ``agglomerate(backend=...)``.
+BACKENDS = ("auto", "compiled", "python")
+
+_fallback_logged = False
+
+
+def compiled_available() -> bool:
+    """Whether the compiled merge loop (``segxfer._agglomerate``) was built and imports."""
+    return _agglomerate is not None
 
 
 def merge_saving(c_i: float, a_i: float, c_j: float, a_j: float, c_ij: float) -> float:
@@ -85,48 +118,18 @@ def _resolve_roots(parent: np.ndarray) -> np.ndarray:
         root = nxt
 
 
-def agglomerate(
-    areas: np.ndarray,
+def _merge_loop_python(
+    area: list[float],
+    cost: list[float],
     pairs: np.ndarray,
     shared: np.ndarray,
     n_segments: int,
-    cut: np.ndarray | None = None,
-) -> Agglomeration:
-    """Merge adjacent clusters greedily by Eq. 4 until ``n_segments`` remain.
+) -> tuple[np.ndarray, list[tuple[int, int]], list[float]]:
+    """The reference merge loop (Eq. 4 on a lazy max-heap); returns (parent, merges, savings).
 
-    Parameters
-    ----------
-    areas : (n,) float64
-        Area of each node (must be positive).
-    pairs : (e, 2) int64
-        Adjacent node pairs, each undirected pair at most once.
-    shared : (e,) float64
-        Cut cost of the boundary between each pair (Eq. 1 summed over the edges).
-    n_segments : int
-        Number of clusters to stop at (clamped to at least the number of
-        connected components of the graph).
-    cut : (n,) float64, optional
-        Cut cost of each node (Eq. 2); defaults to the sum of its incident
-        ``shared`` costs, which is right when the nodes are faces or when the
-        pairs list every boundary of a segmentation.
-
-    Returns
-    -------
-    Agglomeration
+    ``area`` and ``cost`` (one float per node) are updated in place.
     """
-    areas = np.asarray(areas, dtype=np.float64)
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    shared = np.asarray(shared, dtype=np.float64)
-    n = len(areas)
-    if n_segments < 1:
-        raise ParameterError(f"n_segments must be >= 1, got {n_segments}")
-    if np.any(areas <= 0):
-        raise ParameterError("every node needs a positive area")
-    if cut is None:
-        cut = initial_cut_costs(n, pairs, shared)
-
-    area = areas.tolist()
-    cost = np.asarray(cut, dtype=np.float64).tolist()
+    n = len(area)
     neighbours: list[dict[int, float]] = [dict() for _ in range(n)]
     for (i, j), w in zip(pairs.tolist(), shared.tolist(), strict=True):
         if i == j:
@@ -182,6 +185,123 @@ def agglomerate(
                 push(heap, (-saving, i, t, vi, version[t]))
             else:
                 push(heap, (-saving, t, i, version[t], vi))
+    return parent, merges, savings
+
+
+def _merge_loop_compiled(
+    area: np.ndarray,
+    cost: np.ndarray,
+    pairs: np.ndarray,
+    shared: np.ndarray,
+    n_segments: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The same loop in C; ``None`` where it does not apply (the reference is used).
+
+    That is when an input or a saving is not finite (Python's tuple order on NaN is
+    not a total order, so C could not reproduce it), a node id is outside
+    ``0..n-1`` (Python would wrap a negative one around) or the lengths disagree.
+    """
+    n = len(area)
+    if len(cost) != n or len(shared) != len(pairs):
+        return None  # the reference raises its own error
+    if n >= 2**31 - 1:
+        return None  # the C heap stores node ids in 32 bits
+    if len(pairs) and (pairs.min() < 0 or pairs.max() >= n):
+        return None
+    if not (np.isfinite(area).all() and np.isfinite(cost).all() and np.isfinite(shared).all()):
+        return None
+    parent = np.empty(n, dtype=np.int64)
+    merges = np.empty((max(n - 1, 0), 2), dtype=np.int64)
+    savings = np.empty(max(n - 1, 0), dtype=np.float64)
+    n_merges = _agglomerate.merge_loop(
+        area.copy(),
+        cost.copy(),
+        np.ascontiguousarray(pairs),
+        np.ascontiguousarray(shared),
+        int(n_segments),
+        parent,
+        merges,
+        savings,
+    )
+    if n_merges < 0:
+        return None
+    return parent, merges[:n_merges], savings[:n_merges]
+
+
+def _use_compiled(backend: str) -> bool:
+    global _fallback_logged
+    if backend not in BACKENDS:
+        raise ParameterError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "python":
+        return False
+    if _agglomerate is not None:
+        return True
+    if backend == "compiled":
+        raise ParameterError(
+            "backend='compiled': segxfer._agglomerate is not built (no C compiler when "
+            "segxfer was installed); reinstall with one, or use backend='auto'"
+        )
+    if not _fallback_logged:
+        _fallback_logged = True
+        log.info(
+            "segxfer._agglomerate is not built: hierarchical clustering uses the "
+            "pure-Python merge loop (same result, about 4x slower)"
+        )
+    return False
+
+
+def agglomerate(
+    areas: np.ndarray,
+    pairs: np.ndarray,
+    shared: np.ndarray,
+    n_segments: int,
+    cut: np.ndarray | None = None,
+    backend: Literal["auto", "compiled", "python"] = "auto",
+) -> Agglomeration:
+    """Merge adjacent clusters greedily by Eq. 4 until ``n_segments`` remain.
+
+    Parameters
+    ----------
+    areas : (n,) float64
+        Area of each node (must be positive).
+    pairs : (e, 2) int64
+        Adjacent node pairs, each undirected pair at most once.
+    shared : (e,) float64
+        Cut cost of the boundary between each pair (Eq. 1 summed over the edges).
+    n_segments : int
+        Number of clusters to stop at (clamped to at least the number of
+        connected components of the graph).
+    cut : (n,) float64, optional
+        Cut cost of each node (Eq. 2); defaults to the sum of its incident
+        ``shared`` costs, which is right when the nodes are faces or when the
+        pairs list every boundary of a segmentation.
+    backend : {"auto", "compiled", "python"}
+        Merge loop: ``"compiled"`` (C; :class:`~segxfer.errors.ParameterError` if
+        it was not built), ``"python"`` (the reference) or ``"auto"`` (compiled
+        when built, else the reference, logged once). Same result from each.
+
+    Returns
+    -------
+    Agglomeration
+    """
+    areas = np.asarray(areas, dtype=np.float64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    shared = np.asarray(shared, dtype=np.float64)
+    n = len(areas)
+    if n_segments < 1:
+        raise ParameterError(f"n_segments must be >= 1, got {n_segments}")
+    if np.any(areas <= 0):
+        raise ParameterError("every node needs a positive area")
+    if cut is None:
+        cut = initial_cut_costs(n, pairs, shared)
+    cost = np.asarray(cut, dtype=np.float64)
+
+    result = None
+    if _use_compiled(backend):
+        result = _merge_loop_compiled(areas, cost, pairs, shared, n_segments)
+    if result is None:
+        result = _merge_loop_python(areas.tolist(), cost.tolist(), pairs, shared, n_segments)
+    parent, merges, savings = result
 
     roots = _resolve_roots(parent)
     _, first, inverse = np.unique(roots, return_index=True, return_inverse=True)

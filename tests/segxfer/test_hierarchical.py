@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from segxfer import hierarchical
 from segxfer.errors import ParameterError
 from segxfer.hierarchical import agglomerate, initial_cut_costs, merge_saving
 from tests import _meshes
@@ -243,3 +246,124 @@ def test_areas_must_be_positive(bad):
     areas[3] = bad
     with pytest.raises(ParameterError, match="area"):
         agglomerate(areas, GRID_PAIRS, GRID_COSTS, 2)
+
+
+# --- compiled merge loop (segxfer._agglomerate) against the pure-Python reference ---
+
+needs_compiled = pytest.mark.skipif(
+    not hierarchical.compiled_available(),
+    reason="segxfer._agglomerate is not built (reinstall segxfer with a C compiler)",
+)
+
+
+def random_graph(rng: np.random.Generator, n: int, n_edges: int, levels: int | None):
+    """Random pairs (self-loops and repeats included) with areas and costs.
+
+    ``levels``: draw areas and costs from that many integer values, so that many
+    Eq. 4 savings tie exactly and the heap's tie order decides; ``None``: uniform.
+    """
+    pairs = rng.integers(0, n, size=(n_edges, 2))
+    if levels is None:
+        return rng.uniform(0.1, 3.0, n), pairs, rng.uniform(0.0, 2.0, n_edges)
+    return (
+        rng.integers(1, levels + 1, n).astype(np.float64),
+        pairs,
+        rng.integers(0, levels + 1, n_edges).astype(np.float64),
+    )
+
+
+def assert_same_agglomeration(a, b):
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.merges, b.merges)
+    # bit for bit: the same operations in the same order
+    np.testing.assert_array_equal(a.savings.view(np.int64), b.savings.view(np.int64))
+
+
+@needs_compiled
+@settings(max_examples=200, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 60),
+    density=st.floats(0.0, 4.0),
+    levels=st.sampled_from([None, 1, 2, 3]),
+    n_segments=st.integers(1, 8),
+    explicit_cut=st.booleans(),
+)
+def test_compiled_equals_python_on_random_graphs(
+    seed, n, density, levels, n_segments, explicit_cut
+):
+    rng = np.random.default_rng(seed)
+    areas, pairs, costs = random_graph(rng, n, int(density * n), levels)
+    cut = None
+    if explicit_cut:
+        cut = initial_cut_costs(n, pairs, costs) + rng.integers(0, 3, n)
+    ref = agglomerate(areas, pairs, costs, n_segments, cut=cut, backend="python")
+    got = agglomerate(areas, pairs, costs, n_segments, cut=cut, backend="compiled")
+    assert_same_agglomeration(ref, got)
+
+
+@needs_compiled
+def test_compiled_breaks_ties_like_python_on_a_uniform_grid():
+    # Every area and cost equal: every first merge ties, and so do most later ones.
+    areas, pairs, _ = grid_graph(12, 15, np.random.default_rng(0))
+    ones = np.ones(len(pairs))
+    for k in (1, 7, 40):
+        ref = agglomerate(np.ones(len(areas)), pairs, ones, k, backend="python")
+        got = agglomerate(np.ones(len(areas)), pairs, ones, k, backend="compiled")
+        assert_same_agglomeration(ref, got)
+        assert (ref.savings == ref.savings[0]).sum() > 1  # the test does exercise ties
+
+
+@needs_compiled
+@pytest.mark.parametrize("graph", ["stem_graph", "fine_stem_graph"])
+def test_compiled_equals_python_on_meshes(graph, request):
+    g = request.getfixturevalue(graph)
+    for k in (1, 2, 10):
+        ref = agglomerate(g.face_areas, g.pairs, g.cost, k, backend="python")
+        assert_same_agglomeration(
+            ref, agglomerate(g.face_areas, g.pairs, g.cost, k, backend="compiled")
+        )
+
+
+@needs_compiled
+@pytest.mark.parametrize(
+    "make",
+    [
+        # a NaN cost: Python's tuple order is not total there, so the reference runs
+        lambda a, p, c: (a, p, np.where(np.arange(len(c)) == 2, np.nan, c)),
+        # finite inputs whose Eq. 4 savings overflow to inf
+        lambda a, p, c: (a * 1e-300, p, c * 1e300),
+        # a negative node id (the reference wraps it around)
+        lambda a, p, c: (a, np.where(p == 5, -1, p), c),
+    ],
+)
+def test_compiled_hands_what_it_cannot_reproduce_to_the_reference(make):
+    areas, pairs, costs = make(GRID_AREAS, GRID_PAIRS, GRID_COSTS)
+    cut = initial_cut_costs(6, GRID_PAIRS, GRID_COSTS)  # bincount refuses negative ids
+    with np.errstate(all="ignore"):
+        # the compiled loop declines (the C side returns -2 on the overflow)...
+        assert hierarchical._merge_loop_compiled(areas, cut, pairs, costs, 2) is None
+        # ... and agglomerate then runs the reference
+        ref = agglomerate(areas, pairs, costs, 2, cut=cut, backend="python")
+        got = agglomerate(areas, pairs, costs, 2, cut=cut, backend="compiled")
+    assert_same_agglomeration(ref, got)
+
+
+def test_auto_falls_back_to_python_and_logs_once(monkeypatch, caplog):
+    monkeypatch.setattr(hierarchical, "_agglomerate", None)
+    monkeypatch.setattr(hierarchical, "_fallback_logged", False)
+    ref = agglomerate(GRID_AREAS, GRID_PAIRS, GRID_COSTS, 2, backend="python")
+    with caplog.at_level(logging.INFO, logger="segxfer.hierarchical"):
+        first = agglomerate(GRID_AREAS, GRID_PAIRS, GRID_COSTS, 2)
+        second = agglomerate(GRID_AREAS, GRID_PAIRS, GRID_COSTS, 1)
+    assert_same_agglomeration(ref, first)
+    assert second.n_clusters == 1
+    notes = [r for r in caplog.records if "not built" in r.getMessage()]
+    assert len(notes) == 1
+    with pytest.raises(ParameterError, match="backend='compiled'"):
+        agglomerate(GRID_AREAS, GRID_PAIRS, GRID_COSTS, 2, backend="compiled")
+
+
+def test_unknown_backend_is_refused():
+    with pytest.raises(ParameterError, match="backend must be one of"):
+        agglomerate(GRID_AREAS, GRID_PAIRS, GRID_COSTS, 2, backend="numba")
