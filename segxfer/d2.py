@@ -187,14 +187,26 @@ def _sample_triangles(
     n: int,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """``n`` points uniform on triangles ``origin + u e1 + v e2``, triangles drawn by ``weight``."""
+    """``n`` points uniform on triangles ``origin + u e1 + v e2``, triangles drawn by ``weight``.
+
+    The triangle of each draw is searched for in order of the draws (a sorted
+    search is several times faster than one of random keys, and each key's result
+    is the same either way).
+    """
     cdf = np.cumsum(weight)
-    pick = np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right")
-    pick = np.minimum(pick, len(origin) - 1)
+    keys = rng.random(n) * cdf[-1]
+    order = np.argsort(keys)
+    pick = np.empty(n, dtype=np.intp)
+    pick[order] = np.searchsorted(cdf, keys[order], side="right")
+    np.minimum(pick, len(origin) - 1, out=pick)
     u, v = rng.random(n), rng.random(n)
     flip = u + v > 1.0
-    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
-    return origin[pick] + u[:, None] * e1[pick] + v[:, None] * e2[pick]
+    u[flip] = 1.0 - u[flip]
+    v[flip] = 1.0 - v[flip]
+    points = np.take(origin, pick, axis=0)
+    points += u[:, None] * np.take(e1, pick, axis=0)
+    points += v[:, None] * np.take(e2, pick, axis=0)
+    return points
 
 
 def d2_histograms(
