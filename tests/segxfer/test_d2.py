@@ -317,3 +317,29 @@ def test_distance_matrix_of_a_set_with_itself():
     assert np.allclose(np.diag(d), 0.0, atol=1e-7)
     assert np.allclose(d, d.T)
     assert np.all(d >= 0)
+
+
+def _direct_sample(triangles, n, rng):
+    """The sampler as first written: one searchsorted on the draws in their own order."""
+    origin = triangles[:, 0]
+    e1, e2 = triangles[:, 1] - origin, triangles[:, 2] - origin
+    cdf = np.cumsum(np.linalg.norm(np.cross(e1, e2), axis=1))
+    pick = np.minimum(np.searchsorted(cdf, rng.random(n) * cdf[-1], side="right"), len(e1) - 1)
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1.0
+    u, v = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - v, v)
+    return origin[pick] + u[:, None] * e1[pick] + v[:, None] * e2[pick]
+
+
+@pytest.mark.parametrize("n_triangles", [1, 7, 5000])
+def test_sorted_search_draws_exactly_the_direct_samples(n_triangles):
+    # Triangles of very unequal areas, some degenerate (zero area: never drawn), so
+    # many draws share a triangle and some cdf steps are flat.
+    rng = np.random.default_rng(n_triangles)
+    tri = rng.normal(size=(n_triangles, 3, 3)) * rng.uniform(0.0, 3.0, (n_triangles, 1, 1)) ** 3
+    tri[::4, 2] = tri[::4, 1]
+    if n_triangles == 1:
+        tri[0, 2] = tri[0, 0] + 1.0
+    got = sample_surface(tri, 20_000, np.random.default_rng(3))
+    want = _direct_sample(tri, 20_000, np.random.default_rng(3))
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
