@@ -19,10 +19,18 @@ WORKDIR /app
 
 # Only what the package needs (see .dockerignore); tests and benchmarks stay out.
 # Installed with the lock (the exact versions the test suite last passed with).
-COPY pyproject.toml README.md constraints.txt ./
+# gcc builds the compiled clustering loop (segxfer/_agglomerate.c, see setup.py) and
+# leaves again in the same layer; the check fails the build if it did not compile
+# (without it segxfer would still install, with the pure-Python loop, 5-8x slower).
+COPY pyproject.toml setup.py README.md constraints.txt ./
 COPY segxfer ./segxfer
 COPY segxferd ./segxferd
-RUN pip install -c constraints.txt ".[dask]"
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install -c constraints.txt ".[dask]" \
+    && python -c "import sys, segxfer.hierarchical as h; sys.exit(not h.compiled_available())" \
+    && apt-get purge -y --auto-remove gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
 
 # Run as an unprivileged user; the default SQLite database lives in /data.
 RUN useradd --create-home --uid 10001 segxfer \

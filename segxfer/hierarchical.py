@@ -245,7 +245,7 @@ def _use_compiled(backend: str) -> bool:
         _fallback_logged = True
         log.info(
             "segxfer._agglomerate is not built: hierarchical clustering uses the "
-            "pure-Python merge loop (same result, about 4x slower)"
+            "pure-Python merge loop (the same result, several times slower)"
         )
     return False
 
