@@ -20,15 +20,16 @@ WORKDIR /app
 # Only what the package needs (see .dockerignore); tests and benchmarks stay out.
 # Installed with the lock (the exact versions the test suite last passed with).
 # gcc builds the compiled clustering loop (segxfer/_agglomerate.c, see setup.py) and
-# leaves again in the same layer; the check fails the build if it did not compile
-# (without it segxfer would still install, with the pure-Python loop, 5-8x slower).
+# leaves again in the same layer. The check fails the build if the module did not
+# compile (segxfer would still install, with the pure-Python loop, 6-9x slower); -P
+# makes it import the installed package, not the ./segxfer sources in /app.
 COPY pyproject.toml setup.py README.md constraints.txt ./
 COPY segxfer ./segxfer
 COPY segxferd ./segxferd
 RUN apt-get update \
     && apt-get install -y --no-install-recommends gcc libc6-dev \
     && pip install -c constraints.txt ".[dask]" \
-    && python -c "import sys, segxfer.hierarchical as h; sys.exit(not h.compiled_available())" \
+    && python -P -c "import sys, segxfer.hierarchical as h; sys.exit(not h.compiled_available())" \
     && apt-get purge -y --auto-remove gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
 
