@@ -71,6 +71,7 @@ from segxferd.store.models import (
     Grasp,
     GraspKind,
     Job,
+    JobPriority,
     LabelKind,
     Mesh,
     Transfer,
@@ -707,6 +708,7 @@ def import_acronym(
             enqueue(
                 session,
                 PropagateGrasps(grasp_ids=ids[i : i + MAX_GRASP_IDS], category_id=mesh.category_id),
+                priority=JobPriority.BULK,  # a whole file's grasps: nobody waits on each
             )
             for i in range(0, len(ids), MAX_GRASP_IDS)
         ]

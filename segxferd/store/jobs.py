@@ -24,9 +24,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import update
 from sqlalchemy.orm import Session
 
-from segxferd.store.models import Job, JobStatus, aware_or_now, utcnow
+from segxferd.store.models import Job, JobPriority, JobStatus, aware_or_now, utcnow
 
 __all__ = [
+    "INTERACTIVE_KINDS",
     "MAX_GRASP_IDS",
     "MAX_SAMPLES",
     "PAYLOADS",
@@ -45,6 +46,7 @@ __all__ = [
     "enqueue",
     "insert_job",
     "parse_payload",
+    "priority_of",
 ]
 
 _KIND_MAX = 64  # jobs.kind is VARCHAR(64)
@@ -72,6 +74,21 @@ class JobKind(StrEnum):
     PROPAGATE_GRASPS = "propagate_grasps"
     #: Write a category's export to a file under the data dir (:mod:`segxferd.workers.export`).
     EXPORT_CATEGORY = "export_category"
+
+
+#: The kinds of job a person waits for: claimed before every other kind (bulk work:
+#: segmentation, alignment, adding a mesh, exports), see :func:`priority_of`. Labels
+#: are written by the API itself, in the request, and queue no job.
+INTERACTIVE_KINDS: frozenset[str] = frozenset(
+    {JobKind.SAMPLE_GRASPS.value, JobKind.PROPAGATE_GRASPS.value}
+)
+
+
+def priority_of(kind: str) -> JobPriority:
+    """The class a job of ``kind`` is queued with: :attr:`JobPriority.INTERACTIVE` for
+    :data:`INTERACTIVE_KINDS`, :attr:`JobPriority.BULK` for every other kind (any kind
+    the service does not know too, such as the queue tests' own)."""
+    return JobPriority.INTERACTIVE if kind in INTERACTIVE_KINDS else JobPriority.BULK
 
 
 #: A row id: a strict positive integer (JSON booleans and strings are refused).
@@ -216,13 +233,16 @@ def enqueue(
     *,
     max_attempts: int = 3,
     run_after: datetime | None = None,
+    priority: JobPriority | None = None,
 ) -> Job:
     """Queue the job ``payload`` describes (its kind from its model), in the caller's
     transaction, flushed (so ``job.id`` is set).
 
     Nothing is committed: the job becomes visible to workers when the caller commits,
     together with whatever else the transaction wrote (and disappears on rollback).
-    ``run_after`` (timezone-aware, default now) delays the first claim.
+    ``run_after`` (timezone-aware, default now) delays the first claim; ``priority``
+    (default :func:`priority_of` the kind) its class, e.g. ``BULK`` for the
+    propagation of a whole imported file.
     """
     if not isinstance(payload, JobPayload):
         raise TypeError(f"expected a JobPayload model, got {type(payload).__name__}")
@@ -232,6 +252,7 @@ def enqueue(
         payload.model_dump(mode="json"),
         max_attempts=max_attempts,
         run_after=run_after,
+        priority=priority,
     )
 
 
@@ -242,9 +263,11 @@ def insert_job(
     *,
     max_attempts: int = 3,
     run_after: datetime | None = None,
+    priority: JobPriority | int | None = None,
 ) -> Job:
     """The queue's untyped insert: a ``queued`` row of any ``kind`` with a JSON
-    ``payload``, as :func:`enqueue` writes it.
+    ``payload``, as :func:`enqueue` writes it; ``priority`` default
+    :func:`priority_of` the kind.
 
     For the queue itself (its tests run handlers of their own kinds) and for rows a
     producer cannot build from a model (a test of what a worker does with a stored
@@ -261,6 +284,7 @@ def insert_job(
         status=JobStatus.QUEUED,
         attempts=0,
         max_attempts=max_attempts,
+        priority=int(priority_of(kind) if priority is None else priority),
         run_after=aware_or_now(run_after) if run_after is not None else now,
         progress=0.0,
         created_at=now,

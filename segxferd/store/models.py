@@ -57,6 +57,7 @@ __all__ = [
     "Grasp",
     "GraspKind",
     "Job",
+    "JobPriority",
     "JobStatus",
     "Label",
     "LabelKind",
@@ -175,6 +176,19 @@ class JobStatus(enum.StrEnum):
     SUCCEEDED = "succeeded"
     FAILED = "failed"
     CANCELLED = "cancelled"
+
+
+class JobPriority(enum.IntEnum):
+    """A job's class (``jobs.priority``): a worker claims the lowest value first.
+
+    ``INTERACTIVE`` is work a person waits for (adding, sampling, propagating grasps);
+    ``BULK`` is long background work (segmentation, alignment, exports, imports), which
+    yields its worker between chunks while interactive work is queued
+    (:meth:`segxferd.workers.queue.JobContext.yield_to_interactive`).
+    """
+
+    INTERACTIVE = 0
+    BULK = 10
 
 
 class Base(DeclarativeBase):
@@ -538,13 +552,15 @@ class Job(Base):
 
     ``payload``/``result`` JSON; ``run_after`` delays (retries with backoff);
     ``progress`` in [0, 1]; ``started_at`` the last claim, ``finished_at`` when it
-    succeeded, failed or was cancelled.
+    succeeded, failed or was cancelled. ``priority`` (:class:`JobPriority`, derived
+    from the kind when the job is queued) orders the claim before ``created_at``.
     """
 
     __tablename__ = "jobs"
     __table_args__ = (
         Index(None, "status", "run_after"),
         Index(None, "status", "created_at"),
+        Index(None, "status", "priority", "created_at"),
         CheckConstraint("progress >= 0 AND progress <= 1", name="progress_range"),
         CheckConstraint("attempts >= 0 AND max_attempts >= 1", name="attempts_range"),
     )
@@ -561,6 +577,9 @@ class Job(Base):
     error: Mapped[str | None] = mapped_column(Text)
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     max_attempts: Mapped[int] = mapped_column(Integer, default=3, server_default="3")
+    priority: Mapped[int] = mapped_column(
+        Integer, default=int(JobPriority.BULK), server_default=str(int(JobPriority.BULK))
+    )
     lease_owner: Mapped[str | None] = mapped_column(String(128))
     lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     run_after: Mapped[datetime] = mapped_column(

@@ -6,11 +6,20 @@ on it" (docs/ARCHITECTURE.md, data flow step 3), done ahead of time: afterwards 
 anything (the pair alignments dominated propagation). Pairs already stored with the
 same parameters are skipped, so a re-run adds nothing; propagation computes (and
 stores) whatever is still missing, so nothing depends on this job having run.
+
+A bulk job that yields: the pairs still missing are registered in chunks of about
+:data:`CHUNK_SECONDS` of work each (:func:`chunk_size`, from the time per pair of the
+chunk before), each chunk stored in its own transaction; before each chunk the job
+asks whether interactive work is queued
+(:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so gives its
+worker back: it is re-queued, the worker runs the interactive job, then claims this
+one again, which loads what the earlier chunks stored and goes on from there.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
@@ -27,9 +36,17 @@ from segxferd.store.workflows import ensure_ready
 from segxferd.workers.fanout import fanout
 from segxferd.workers.queue import JobContext
 
-__all__ = ["align_category", "cluster_pairs"]
+__all__ = ["CHUNK_SECONDS", "FIRST_CHUNK_PAIRS", "align_category", "chunk_size", "cluster_pairs"]
 
 log = logging.getLogger(__name__)
+
+#: Seconds of registration a chunk aims at: about the longest an interactive job
+#: queued meanwhile waits for this job to give the worker back.
+CHUNK_SECONDS = 1.0
+#: Pairs in the first chunk, before the time per pair is known.
+FIRST_CHUNK_PAIRS = 8
+#: Most pairs in one chunk (one transaction's rows), however fast a pair is.
+MAX_CHUNK_PAIRS = 500
 
 
 def cluster_pairs(cluster_of: dict[tuple[int, int], int]) -> list[tuple[tuple, tuple]]:
@@ -44,6 +61,21 @@ def cluster_pairs(cluster_of: dict[tuple[int, int], int]) -> list[tuple[tuple, t
     return [(s, t) for keys in members.values() for s in keys for t in keys if s[0] != t[0]]
 
 
+def chunk_size(seconds_per_pair: float, n_jobs: int, target: float = CHUNK_SECONDS) -> int:
+    """Pairs in the next chunk: ``target`` seconds at ``seconds_per_pair`` (the last
+    chunk's wall time over its pairs), at least one pair per fan-out worker
+    (``n_jobs``; -1, a Dask cluster of unknown size, counts as 2) and at most
+    :data:`MAX_CHUNK_PAIRS`."""
+    if seconds_per_pair < 0 or target <= 0:
+        raise ValueError(
+            f"seconds_per_pair must be >= 0 and target > 0, got {seconds_per_pair}, {target}"
+        )
+    floor = n_jobs if n_jobs > 0 else 2
+    if seconds_per_pair == 0:
+        return MAX_CHUNK_PAIRS
+    return int(min(MAX_CHUNK_PAIRS, max(floor, target / seconds_per_pair)))
+
+
 def align_category(
     ctx: JobContext,
     payload: AlignCategory,
@@ -51,9 +83,12 @@ def align_category(
     settings: Settings | None = None,
 ) -> dict[str, Any]:
     """Align every same-cluster segment pair of the category ``payload.category_id``
-    and store the alignments.
+    and store the alignments, chunk by chunk, yielding the worker between chunks while
+    interactive work is queued (:class:`~segxferd.workers.queue.JobYielded`).
 
-    Returns ``{"pairs", "stored_before", "computed", "stored"}``.
+    Returns ``{"pairs", "stored_before", "computed", "stored", "chunks"}`` of this run
+    (a run resumed after a yield counts what the earlier runs stored in
+    ``stored_before``).
     """
     category_id = payload.category_id
     with factory() as session:
@@ -75,16 +110,39 @@ def align_category(
     segment_ids = segment_id_map(meshes)
     with factory() as session:
         before = load_alignments(session, transferer, pairs, segment_ids)
-    ctx.progress(0.02, f"{len(pairs)} segment pairs, {before} stored already")
-
-    def on_alignment(done: int, total: int) -> None:
-        ctx.progress(0.02 + 0.93 * done / max(total, 1), f"alignments {done}/{total}")
-
+    ctx.progress(
+        0.02 + 0.96 * before / max(len(pairs), 1),
+        f"{len(pairs)} segment pairs, {before} stored already",
+    )
+    cached = transferer.alignments
+    todo = [p for p in pairs if p not in cached]
+    computed = stored = chunks = 0
+    size = FIRST_CHUNK_PAIRS
     with fanout(settings) as n_jobs:
-        computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
-    ctx.progress(0.96, "writing alignments")
-    with session_scope(factory) as session:
-        stored = store_alignments(session, transferer, segment_ids, only=pairs)
-    result = {"pairs": len(pairs), "stored_before": before, "computed": computed, "stored": stored}
+        while computed < len(todo):
+            ctx.yield_to_interactive()
+            chunk = todo[computed : computed + size]
+            offset = before + computed
+
+            def on_alignment(done: int, total: int, offset: int = offset) -> None:
+                ctx.progress(
+                    0.02 + 0.96 * (offset + done) / len(pairs),
+                    f"alignments {offset + done}/{len(pairs)}",
+                )
+
+            started = time.monotonic()
+            transferer.prefetch(chunk, n_jobs=n_jobs, progress=on_alignment)
+            with session_scope(factory) as session:
+                stored += store_alignments(session, transferer, segment_ids, only=chunk)
+            computed += len(chunk)
+            chunks += 1
+            size = chunk_size((time.monotonic() - started) / len(chunk), n_jobs)
+    result = {
+        "pairs": len(pairs),
+        "stored_before": before,
+        "computed": computed,
+        "stored": stored,
+        "chunks": chunks,
+    }
     log.info("category %d aligned: %s", category_id, result)
     return result

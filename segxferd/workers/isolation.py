@@ -18,6 +18,11 @@ lease. The parent meanwhile:
   seconds more, then kills it and gives it back to the queue
   (:func:`~segxferd.workers.queue.release`, the attempt not counted).
 
+A bulk job that yields to interactive work
+(:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive` in the child) ends its
+child with the outcome ``yielded``; the parent gives the job back to the queue the same
+way, and its next claim takes the interactive job first.
+
 Killing is ``SIGTERM`` to the child's process group (the child makes one of its own, so
 its joblib/loky fan-out processes go with it), ``SIGKILL`` two seconds later. A child
 whose parent dies (a worker ``SIGKILL``-ed) kills its own group when the pipe it holds
@@ -70,6 +75,7 @@ from segxferd.workers.queue import (
     Handler,
     JobContext,
     JobInterrupted,
+    JobYielded,
     PermanentJobError,
     Worker,
     claim,
@@ -135,6 +141,8 @@ class _ChildJob:
     lease_seconds: float
     memory_limit: int
     log_level: int = logging.INFO
+    priority: int = 10
+    kinds: tuple[str, ...] | None = None
 
 
 def _human_bytes(n: int) -> str:
@@ -184,7 +192,14 @@ def _child_main(job: _ChildJob, result: Connection, alive: Connection) -> None:
             attempt=job.attempt,
             max_attempts=job.max_attempts,
             worker_id=job.worker_id,
-            _worker=Worker(factory, {}, worker_id=job.worker_id, lease_seconds=job.lease_seconds),
+            _worker=Worker(
+                factory,
+                {},
+                worker_id=job.worker_id,
+                lease_seconds=job.lease_seconds,
+                kinds=job.kinds,
+            ),
+            priority=job.priority,
         )
         outcome: tuple[Any, ...]
         try:
@@ -193,6 +208,8 @@ def _child_main(job: _ChildJob, result: Connection, alive: Connection) -> None:
             if not isinstance(value, Mapping):
                 raise TypeError(f"handler returned {type(value).__name__}, expected a dict")
             outcome = ("ok", dict(value))
+        except JobYielded as exc:
+            outcome = ("yielded", str(exc))
         except JobInterrupted as exc:
             outcome = ("interrupted", str(exc))
         except MemoryError as exc:
@@ -299,6 +316,8 @@ class ChildProcessWorker(Worker):
             lease_seconds=self.lease_seconds,
             memory_limit=self.limits.memory_limit,
             log_level=logging.getLogger().getEffectiveLevel(),
+            priority=job.priority,
+            kinds=tuple(self.kinds) if self.kinds is not None else None,
         )
 
     def _still_ours(self, job_id: int) -> bool:
@@ -419,6 +438,9 @@ class ChildProcessWorker(Worker):
                         jid,
                         self._why_lost(jid).__doc__,
                     )
+            elif what == "yielded":
+                log.info("job %d re-queued: %s", jid, outcome[1])
+                release(self.factory, jid, me)
             elif what == "interrupted":
                 log.info("job %d stopped: %s", jid, outcome[1])
             elif what == "memory":

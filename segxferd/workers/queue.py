@@ -39,7 +39,7 @@ from sqlalchemy import String, and_, cast, literal, or_, select, update
 from sqlalchemy.orm import Session, aliased, sessionmaker
 
 from segxferd.store.jobs import cancel, enqueue, insert_job
-from segxferd.store.models import Job, JobStatus, aware_or_now, utcnow
+from segxferd.store.models import Job, JobPriority, JobStatus, aware_or_now, utcnow
 
 __all__ = [
     "BACKOFF_BASE_SECONDS",
@@ -48,6 +48,7 @@ __all__ = [
     "JobCancelled",
     "JobContext",
     "JobInterrupted",
+    "JobYielded",
     "LeaseLost",
     "PermanentJobError",
     "Worker",
@@ -60,6 +61,7 @@ __all__ = [
     "fail_unknown_kind",
     "heartbeat",
     "insert_job",
+    "interactive_waiting",
     "release",
 ]
 
@@ -114,11 +116,12 @@ def claim(
     *,
     now: datetime | None = None,
 ) -> Job | None:
-    """Take the oldest runnable job, lease it to ``worker_id`` and commit; or ``None``.
+    """Take the most urgent runnable job, lease it to ``worker_id`` and commit; or ``None``.
 
     Runnable: ``queued`` with ``run_after <= now``, or ``running`` with an expired lease
-    (the redelivery of a job whose worker died), of one of ``kinds`` (default any),
-    oldest ``created_at`` first. The job comes back ``running`` with ``lease_owner =
+    (the redelivery of a job whose worker died), of one of ``kinds`` (default any).
+    Lowest ``priority`` first (:class:`~segxferd.store.models.JobPriority`: interactive
+    before bulk), then oldest ``created_at`` (FIFO within a class). The job comes back ``running`` with ``lease_owner =
     worker_id``, ``lease_expires_at = now + lease_seconds`` and ``attempts`` incremented.
 
     Before claiming, in the same transaction, every running job whose lease expired on
@@ -126,7 +129,8 @@ def claim(
     error saying so, instead of being delivered again.
 
     The claim is one statement, ``UPDATE jobs SET … WHERE id = (SELECT id … ORDER BY
-    created_at, id LIMIT 1) AND <runnable> RETURNING …``:
+    priority, created_at, id LIMIT 1) AND <runnable> RETURNING …`` (the index
+    ``(status, priority, created_at)`` serves the order):
 
     - On Postgres the subquery is ``FOR UPDATE SKIP LOCKED``: concurrent claimers lock
       different rows and never wait on each other (or get the same job).
@@ -153,7 +157,7 @@ def claim(
         pick = (
             select(cand.id)
             .where(_runnable(cand, now, kinds))
-            .order_by(cand.created_at, cand.id)
+            .order_by(cand.priority, cand.created_at, cand.id)
             .limit(1)
             .with_for_update(skip_locked=True)  # Postgres; SQLite renders no FOR UPDATE
             .scalar_subquery()
@@ -197,6 +201,27 @@ def _runnable(j: Any, now: datetime, kinds: list[str] | None) -> Any:
     if kinds is not None:
         cond = and_(cond, j.kind.in_(kinds))
     return cond
+
+
+def interactive_waiting(
+    factory: sessionmaker[Session],
+    priority: int,
+    kinds: Sequence[str] | None = None,
+    *,
+    now: datetime | None = None,
+) -> bool:
+    """Whether a job more urgent than ``priority`` (a lower value) is runnable now, of
+    one of ``kinds`` (default any): what a running bulk job asks between its chunks
+    (:meth:`JobContext.yield_to_interactive`). One indexed ``SELECT … LIMIT 1``."""
+    kinds = list(kinds) if kinds is not None else None
+    if kinds is not None and not kinds:
+        return False
+    now = aware_or_now(now)
+    with factory() as session:
+        found = session.scalar(
+            select(Job.id).where(Job.priority < int(priority), _runnable(Job, now, kinds)).limit(1)
+        )
+    return found is not None
 
 
 def _expire_exhausted(session: Session, now: datetime) -> None:
@@ -378,8 +403,11 @@ def release(factory: sessionmaker[Session], job_id: int, worker_id: str) -> bool
     this attempt not counted), if ``worker_id`` still owns it.
 
     For a worker that stops before its job finished (a shutdown): another worker
-    claims it at once instead of waiting for the lease to lapse. Commits its own
-    transaction; ``False`` when the lease was lost or the job cancelled.
+    claims it at once instead of waiting for the lease to lapse; and for a bulk job
+    that yielded to interactive work (:class:`JobYielded`): its ``progress`` and
+    ``progress_message`` are kept, and it is claimed again once the more urgent jobs
+    are taken. Commits its own transaction; ``False`` when the lease was lost or the
+    job cancelled.
     """
     now = utcnow()
     with factory() as session, session.begin():
@@ -426,6 +454,11 @@ class LeaseLost(JobInterrupted):
     """The lease expired and the job was re-claimed (or finished) by someone else."""
 
 
+class JobYielded(JobInterrupted):
+    """The job gave its worker back to queued interactive work: the worker re-queues it
+    (:func:`release`, the attempt not counted) and it resumes from what it stored."""
+
+
 @dataclass
 class JobContext:
     """What a handler gets: the job's identity and payload, and a progress callback."""
@@ -438,6 +471,8 @@ class JobContext:
     worker_id: str
     _worker: Worker = field(repr=False)
     _interrupted: type[JobInterrupted] | None = field(default=None, repr=False)
+    #: The job's class (``jobs.priority``); see :meth:`yield_to_interactive`.
+    priority: int = int(JobPriority.BULK)
 
     def progress(self, fraction: float, message: str | None = None) -> None:
         """Report progress (``fraction`` in [0, 1]) and extend the lease.
@@ -461,6 +496,20 @@ class JobContext:
         """Raise if the background heartbeat found the job cancelled or the lease lost."""
         if self._interrupted is not None:
             raise self._interrupted(f"job {self.job_id}: {self._interrupted.__doc__}")
+
+    def yield_to_interactive(self) -> None:
+        """Between two chunks of a long job: raise :class:`JobYielded` when a more
+        urgent job this worker could run is queued (:func:`interactive_waiting`).
+
+        Call it only where everything done so far is stored, so that the re-run
+        (the job is re-queued, its attempt not counted) skips it. A job of the most
+        urgent class never yields.
+        """
+        self.check()
+        if self.priority <= min(JobPriority):
+            return
+        if interactive_waiting(self._worker.factory, self.priority, self._worker.kinds):
+            raise JobYielded(f"job {self.job_id}: yields its worker to interactive work")
 
 
 #: A job handler: takes the context, returns the job's result (a JSON-able dict).
@@ -493,7 +542,8 @@ class Worker:
 
     Outcome of a claimed job: handler returns → ``complete``; unknown kind → ``fail``
     without retry; handler raises → ``fail`` with retry (``"<Type>: <message>"``, the
-    traceback logged); :class:`JobCancelled`/:class:`LeaseLost` → left as it is
+    traceback logged); :class:`JobYielded` → :func:`release` (re-queued, the attempt
+    not counted); :class:`JobCancelled`/:class:`LeaseLost` → left as it is
     (cancelled, or someone else's).
     """
 
@@ -558,6 +608,7 @@ class Worker:
             max_attempts=job.max_attempts,
             worker_id=self.worker_id,
             _worker=self,
+            priority=job.priority,
         )
         stop = threading.Event()
         beater = threading.Thread(
@@ -570,6 +621,10 @@ class Worker:
                 result = {}
             if not isinstance(result, Mapping):
                 raise TypeError(f"handler returned {type(result).__name__}, expected a dict")
+        except JobYielded as exc:
+            log.info("job %d re-queued: %s", job.id, exc)
+            release(self.factory, job.id, self.worker_id)
+            return True
         except JobInterrupted as exc:
             log.info("job %d stopped: %s", job.id, exc)
             return True

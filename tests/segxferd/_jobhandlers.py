@@ -44,6 +44,21 @@ def _segv(ctx: JobContext) -> dict[str, Any]:
     return {}
 
 
+def _chunked(ctx: JobContext) -> dict[str, Any]:
+    """A bulk job of ``n`` chunks of ``seconds`` each, each chunk a line ``"<index> <pid>"``
+    appended to the payload's ``log`` (what it stored): a re-run goes on after the last
+    line, and it yields between chunks while interactive work is queued."""
+    log = Path(ctx.payload["log"])
+    n = ctx.payload["n"]
+    done = len(log.read_text().splitlines()) if log.exists() else 0
+    for index in range(done, n):
+        ctx.yield_to_interactive()
+        time.sleep(ctx.payload["seconds"])
+        with log.open("a") as f:
+            f.write(f"{index} {os.getpid()}\n")
+    return {"chunks": n}
+
+
 def _echo(ctx: JobContext) -> dict[str, Any]:
     ctx.progress(0.5, "half way")
     return {"pid": os.getpid(), "n": ctx.payload["n"]}
@@ -66,6 +81,7 @@ def test_handlers(factory: sessionmaker[Session], *, settings: Any = None) -> Ma
         "hog": _hog,
         "segv": _segv,
         "echo": _echo,
+        "chunked": _chunked,
     }
 
 

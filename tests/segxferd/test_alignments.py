@@ -99,9 +99,17 @@ def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
     assert len(pairs) == 2 * 3 * 2
     job = _run(factory, "align_category", None)  # the one segment_category queued
     assert job.status == JobStatus.SUCCEEDED, job.error
+    # chunks: FIRST_CHUNK_PAIRS (8) first, the other 4 in one or more (sized by time)
+    assert job.result.pop("chunks") >= 2
     assert job.result == {"pairs": 12, "stored_before": 0, "computed": 12, "stored": 12}
     again = _run(factory, "align_category", {"category_id": category})
-    assert again.result == {"pairs": 12, "stored_before": 12, "computed": 0, "stored": 0}
+    assert again.result == {
+        "pairs": 12,
+        "stored_before": 12,
+        "computed": 0,
+        "stored": 0,
+        "chunks": 0,
+    }
     with factory() as s:
         assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
         keys = set(s.scalars(select(SegmentAlignment.params_key)))

@@ -485,3 +485,31 @@ def test_a_sigkilled_worker_takes_its_child_along_and_the_job_is_redelivered(tmp
         if worker.poll() is None:
             worker.kill()
         engine.dispose()
+
+
+# --------------------------------------------------------------------------- yielding
+
+
+def test_a_bulk_job_in_a_child_yields_to_an_interactive_job_and_resumes(factory, tmp_path) -> None:
+    log = tmp_path / "chunks.log"
+    bulk = _queue(factory, "chunked", log=str(log), n=40, seconds=0.05)
+    worker = _worker(factory)
+    stop = threading.Event()
+    thread = _in_thread(lambda: worker.run(stop_event=stop))
+    _poll(lambda: log.exists() and len(log.read_text().splitlines()) >= 3)
+    with session_scope(factory) as session:
+        interactive = insert_job(session, "echo", {"n": 5}, priority=0).id
+    _poll(lambda: _job(factory, bulk).status == JobStatus.SUCCEEDED)
+    stop.set()
+    thread.join(WAIT)
+    first, second = _job(factory, interactive), _job(factory, bulk)
+    assert first.status == JobStatus.SUCCEEDED and first.result["n"] == 5
+    # the interactive job ran before the bulk one finished, in a child of its own
+    assert first.finished_at < second.finished_at
+    lines = [line.split() for line in log.read_text().splitlines()]
+    assert [int(i) for i, _ in lines] == list(range(40))  # every chunk once, in order
+    pids = list(dict.fromkeys(pid for _, pid in lines))
+    assert len(pids) == 2  # the bulk job's child before the yield, and after it
+    assert first.result["pid"] not in {int(p) for p in pids}
+    assert second.attempts == 1  # the yield did not count as an attempt
+    assert second.result == {"chunks": 40}

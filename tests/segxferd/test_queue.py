@@ -16,10 +16,12 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from segxferd.store.db import session_scope
-from segxferd.store.models import Job, JobStatus, utcnow
+from segxferd.store.jobs import INTERACTIVE_KINDS, JobKind, priority_of
+from segxferd.store.models import Job, JobPriority, JobStatus, utcnow
 from segxferd.workers import (
     JobCancelled,
     JobContext,
+    JobYielded,
     Worker,
     backoff_seconds,
     cancel,
@@ -29,6 +31,7 @@ from segxferd.workers import (
     heartbeat,
     insert_job,
 )
+from segxferd.workers.queue import interactive_waiting
 
 pytest_plugins = ["tests.segxferd._db"]
 
@@ -156,6 +159,99 @@ def test_fifo_and_kinds_filter(factory: SM) -> None:
     got = [claim(factory, "w2", now=later_on).id for _ in range(4)]
     assert got == [a, later, b, c]
     assert claim(factory, "w2", now=later_on) is None
+
+
+def test_priority_of_each_kind() -> None:
+    interactive = {JobKind.SAMPLE_GRASPS, JobKind.PROPAGATE_GRASPS}
+    assert INTERACTIVE_KINDS == {k.value for k in interactive}
+    for kind in JobKind:
+        want = JobPriority.INTERACTIVE if kind in interactive else JobPriority.BULK
+        assert priority_of(kind) == want, kind
+    assert priority_of("echo") == JobPriority.BULK  # a kind the service does not know
+
+
+def test_interactive_jobs_are_claimed_first_then_fifo(factory: SM) -> None:
+    now = utcnow()
+    bulk = [_enqueue(factory, "align_category"), _enqueue(factory, "segment_category")]
+    fast = [_enqueue(factory, "sample_grasps"), _enqueue(factory, "propagate_grasps")]
+    delayed = _enqueue(factory, "sample_grasps", run_after=now + timedelta(hours=1))
+    late_bulk = _enqueue(factory, "export_category")
+    late_fast = _enqueue(factory, "x", priority=JobPriority.INTERACTIVE)
+    with factory() as s:
+        stored = {i: p for i, p in s.execute(select(Job.id, Job.priority))}
+    assert [stored[i] for i in (*bulk, *fast, late_fast)] == [10, 10, 0, 0, 0]
+    got = [claim(factory, "w").id for _ in range(6)]
+    assert got == [*fast, late_fast, *bulk, late_bulk]
+    assert claim(factory, "w") is None
+    # an hour on: the delayed interactive job first, then the redeliveries (expired
+    # leases) by class and age
+    later = now + timedelta(hours=2)
+    got = [claim(factory, "w2", now=later).id for _ in range(7)]
+    assert got == [fast[0], fast[1], delayed, late_fast, *bulk, late_bulk]
+
+
+def test_interactive_waiting_sees_only_runnable_more_urgent_work(factory: SM) -> None:
+    now = utcnow()
+    assert not interactive_waiting(factory, JobPriority.BULK)
+    _enqueue(factory, "align_category")
+    assert not interactive_waiting(factory, JobPriority.BULK)  # bulk waits for nobody
+    _enqueue(factory, "sample_grasps", run_after=now + timedelta(minutes=5))
+    assert not interactive_waiting(factory, JobPriority.BULK)  # not runnable yet
+    assert interactive_waiting(factory, JobPriority.BULK, now=now + timedelta(minutes=5))
+    fast = _enqueue(factory, "propagate_grasps")
+    assert interactive_waiting(factory, JobPriority.BULK)
+    assert not interactive_waiting(factory, JobPriority.BULK, kinds=["align_category"])
+    assert not interactive_waiting(factory, JobPriority.INTERACTIVE)
+    assert claim(factory, "w").id == fast  # taken: nothing runnable waits any more
+    assert not interactive_waiting(factory, JobPriority.BULK)
+
+
+def test_a_bulk_job_yields_to_interactive_work_and_resumes(factory: SM) -> None:
+    """A chunked bulk handler (each chunk stored in ``done``) yields when an interactive
+    job is queued between its chunks; the worker runs that one, then resumes the bulk
+    job, which does each chunk exactly once and ends with the same result."""
+    done: list[int] = []
+    order: list[str] = []
+
+    def chunked(ctx: JobContext) -> dict:
+        order.append(f"bulk attempt {ctx.attempt}")
+        for index in range(len(done), 6):
+            ctx.yield_to_interactive()
+            done.append(index)
+            if index == 2 and not fast:
+                fast.append(_enqueue(factory, "sample_grasps"))
+        return {"chunks": len(done)}
+
+    def interactive(ctx: JobContext) -> dict:
+        order.append("interactive")
+        ctx.yield_to_interactive()  # the most urgent class never yields
+        return {}
+
+    fast: list[int] = []
+    bulk = _enqueue(factory, "align_category")
+    worker = Worker(
+        factory, {"align_category": chunked, "sample_grasps": interactive}, worker_id="w"
+    )
+    assert worker.run(max_jobs=3) == 3
+    assert order == ["bulk attempt 1", "interactive", "bulk attempt 1"]
+    assert done == list(range(6))
+    job = _job(factory, bulk)
+    assert (job.status, job.result, job.attempts) == (JobStatus.SUCCEEDED, {"chunks": 6}, 1)
+    assert _job(factory, fast[0]).status == JobStatus.SUCCEEDED
+
+
+def test_a_yielded_job_keeps_its_progress(factory: SM) -> None:
+    job_id = _enqueue(factory, "align_category")
+    _enqueue(factory, "sample_grasps", run_after=utcnow() + timedelta(hours=1))
+
+    def chunked(ctx: JobContext) -> dict:
+        ctx.progress(0.4, "alignments 40/100")
+        raise JobYielded("yield")
+
+    Worker(factory, {"align_category": chunked}, worker_id="w").run_once()
+    job = _job(factory, job_id)
+    assert (job.status, job.attempts, job.lease_owner) == (JobStatus.QUEUED, 0, None)
+    assert (job.progress, job.progress_message) == (0.4, "alignments 40/100")
 
 
 def test_run_after_delays_a_job(factory: SM) -> None:
