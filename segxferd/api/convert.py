@@ -4,13 +4,26 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy.orm import Session
+
 from segxferd.api.schemas import CategoryOut, JobOut, LabelOut, MeshOut
-from segxferd.store.models import Category, Job, Label, Mesh
+from segxferd.store.models import Category, Job, JobPriority, Label, Mesh
+from segxferd.store.queries import category_counts, category_stages
 
-__all__ = ["category_out", "job_out", "label_out", "mesh_out"]
+__all__ = ["category_out", "category_state_out", "job_out", "label_out", "mesh_out"]
 
 
-def category_out(c: Category, counts: dict[str, int] | None = None) -> CategoryOut:
+def category_state_out(session: Session, c: Category) -> CategoryOut:
+    """The category with its counts and stages, read in ``session``."""
+    counts = category_counts(session, c.id)
+    return category_out(c, counts, category_stages(session, c, counts))
+
+
+def category_out(
+    c: Category,
+    counts: dict[str, int] | None = None,
+    stages: dict[str, Any] | None = None,
+) -> CategoryOut:
     return CategoryOut(
         id=c.id,
         name=c.name,
@@ -18,6 +31,7 @@ def category_out(c: Category, counts: dict[str, int] | None = None) -> CategoryO
         status=c.status.value,
         error=c.error,
         counts=counts,
+        stages=stages,
         created_at=c.created_at,
         updated_at=c.updated_at,
     )
@@ -48,6 +62,7 @@ def job_out(j: Job) -> JobOut:
         id=j.id,
         kind=j.kind,
         status=j.status.value,
+        priority="interactive" if j.priority <= JobPriority.INTERACTIVE else "bulk",
         payload=dict(j.payload or {}),
         result=j.result,
         error=j.error,

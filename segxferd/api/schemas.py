@@ -104,6 +104,42 @@ class CategoryCounts(BaseModel):
     active_jobs: int
 
 
+class StageOut(BaseModel):
+    """Where one stage of a category's processing stands."""
+
+    state: Literal["done", "queued", "running", "failed", "cancelled", "not_started"] = Field(
+        description="done: its results are complete (and no job is redoing them); queued, "
+        "running: the job named works on it; failed, cancelled: its last job ended so "
+        "(job_id names it); not_started: no job has done it yet"
+    )
+    job_id: int | None = Field(
+        default=None, description="the job that works on this stage now, or did last"
+    )
+    progress: float | None = Field(
+        default=None, description="that job's progress in [0, 1] (1 when done)"
+    )
+
+
+class CategoryStages(BaseModel):
+    """Which stages of a category's processing are done. A ``ready`` category takes
+    grasps once ``clustered`` is done; ``aligned`` (the ahead-of-time registration of
+    its segment pairs) may still be running: propagation then registers the pairs it
+    needs itself, and interactive jobs run before the alignment job."""
+
+    segmented: StageOut = Field(
+        description="every mesh segmented (segment_category, or add_mesh for a mesh "
+        "uploaded to a processed category)"
+    )
+    clustered: StageOut = Field(
+        description="segments clustered and the category ready for grasps (the same job "
+        "as segmented)"
+    )
+    aligned: StageOut = Field(
+        description="the category's last align_category job succeeded (pairs of meshes "
+        "added since are registered when a propagation first needs them)"
+    )
+
+
 class CategoryOut(BaseModel):
     id: int
     name: str
@@ -111,6 +147,7 @@ class CategoryOut(BaseModel):
     status: Literal["pending", "processing", "ready", "failed"]
     error: str | None = None
     counts: CategoryCounts | None = None
+    stages: CategoryStages | None = None
     created_at: datetime
     updated_at: datetime
 
@@ -155,6 +192,12 @@ class JobOut(BaseModel):
     id: int
     kind: str
     status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    priority: Literal["interactive", "bulk"] = Field(
+        default="bulk",
+        description="interactive jobs (sampling, propagating grasps) are claimed before "
+        "bulk ones (segmentation, alignment, adding a mesh, exports); a long bulk job "
+        "yields its worker between chunks while interactive work is queued",
+    )
     payload: dict[str, Any]
     result: dict[str, Any] | None = None
     error: str | None = None

@@ -43,8 +43,10 @@ from segxfer.grasp import contact_points, grasp_poses
 from segxferd.errors import CursorError
 from segxferd.store.arrays import load_stacked
 from segxferd.store.ids import in_id_range, parse_id
+from segxferd.store.jobs import JobKind
 from segxferd.store.models import (
     Category,
+    CategoryStatus,
     Cluster,
     Grasp,
     GraspKind,
@@ -63,6 +65,7 @@ __all__ = [
     "GraspPage",
     "category_clusters",
     "category_counts",
+    "category_stages",
     "decode_cursor",
     "decode_id_cursor",
     "encode_cursor",
@@ -439,6 +442,60 @@ def category_counts(session: Session, category_id: int) -> dict[str, int]:
             )
         ),
         "active_jobs": active,
+    }
+
+
+#: The jobs that segment (and cluster) a category's meshes.
+_SEGMENTING_KINDS = (JobKind.SEGMENT_CATEGORY.value, JobKind.ADD_MESH.value)
+
+
+def _stage(done: bool, job: Any | None) -> dict[str, Any]:
+    """One stage: a job still working on it wins over ``done`` (a re-segmentation, a
+    re-alignment); else ``done``; else the last job's end (failed, cancelled); else
+    ``not_started``."""
+    active = job is not None and job.status in (JobStatus.QUEUED, JobStatus.RUNNING)
+    if done and not active:
+        return {"state": "done", "job_id": job.id if job is not None else None, "progress": 1.0}
+    if job is None or (job.status == JobStatus.SUCCEEDED and not done):
+        return {"state": "not_started", "job_id": None, "progress": None}
+    return {"state": JobStatus(job.status).value, "job_id": job.id, "progress": job.progress}
+
+
+def category_stages(
+    session: Session, category: Category, counts: dict[str, int]
+) -> dict[str, dict[str, Any]]:
+    """Which stages of ``category`` are done: ``{"segmented", "clustered", "aligned"}``,
+    each ``{"state", "job_id", "progress"}`` (:class:`segxferd.api.schemas.StageOut`).
+
+    ``counts`` is :func:`category_counts` of the category. Segmented: every mesh has a
+    segmentation; clustered: that, and the category ``ready`` (one job,
+    ``segment_category`` or ``add_mesh``, does both); aligned: clustered, and the
+    category's last ``align_category`` job succeeded. The job of a stage is the oldest
+    queued or running job of its kinds, else the last one.
+    """
+
+    def of_category(kinds: Sequence[str]) -> Any:
+        return select(Job.id, Job.status, Job.progress).where(
+            Job.kind.in_(kinds), Job.payload["category_id"].as_integer() == category.id
+        )
+
+    active = (JobStatus.QUEUED, JobStatus.RUNNING)
+    seg_job = (
+        session.execute(
+            of_category(_SEGMENTING_KINDS).where(Job.status.in_(active)).order_by(Job.id).limit(1)
+        ).first()
+        or session.execute(of_category(_SEGMENTING_KINDS).order_by(Job.id.desc()).limit(1)).first()
+    )
+    align_job = session.execute(
+        of_category([JobKind.ALIGN_CATEGORY.value]).order_by(Job.id.desc()).limit(1)
+    ).first()
+    segmented = counts["meshes"] > 0 and counts["segmented_meshes"] == counts["meshes"]
+    clustered = segmented and CategoryStatus(category.status) == CategoryStatus.READY
+    aligned = clustered and align_job is not None and align_job.status == JobStatus.SUCCEEDED
+    return {
+        "segmented": _stage(segmented, seg_job),
+        "clustered": _stage(clustered, seg_job),
+        "aligned": _stage(aligned, align_job),
     }
 
 

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query, status
 from sqlalchemy.exc import IntegrityError
 
-from segxferd.api.convert import category_out, label_out
+from segxferd.api.convert import category_state_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
 from segxferd.api.ids import CategoryId
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
@@ -15,7 +15,6 @@ from segxferd.errors import CategoryExistsError
 from segxferd.store.params import validate_category_params
 from segxferd.store.queries import (
     category_clusters,
-    category_counts,
     category_rows,
     decode_id_cursor,
 )
@@ -40,7 +39,7 @@ def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
         try:
             with session.begin():
                 category = create_category(session, body.name, body.params)
-                out = category_out(category, category_counts(session, category.id))
+                out = category_state_out(session, category)
         except IntegrityError as exc:  # the unique name: the one conflict a create can meet
             raise CategoryExistsError(body.name) from exc
         return out
@@ -59,7 +58,7 @@ def list_categories(
             session, limit=min(limit, settings.page_limit), after_id=after_id
         )
         return Page(
-            items=[category_out(c, category_counts(session, c.id)) for c in rows],
+            items=[category_state_out(session, c) for c in rows],
             next_cursor=None if after is None else str(after),
         )
 
@@ -67,13 +66,19 @@ def list_categories(
 @router.get(
     "/{category_id}",
     response_model=CategoryOut,
-    summary="Get a category with its status and counts",
+    summary="Get a category with its status, counts and stages",
+    description=(
+        "stages says which of segmented, clustered and aligned are done, each with the job "
+        "working on it (state, job_id, progress): a category is ready for grasps once "
+        "clustered is done, while its alignment job may still run (interactive jobs are "
+        "claimed before it)."
+    ),
     responses={404: {"description": "no such category"}},
 )
 def get(category_id: CategoryId, db: ReadSessionFactoryDep) -> CategoryOut:
     with db() as session:
         category = get_category(session, category_id)
-        return category_out(category, category_counts(session, category_id))
+        return category_state_out(session, category)
 
 
 @router.get(
