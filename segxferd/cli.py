@@ -47,7 +47,15 @@ from rich.text import Text
 
 import segxfer.cli as library
 from segxferd.cli_keys import check_serve_access, keys_app
-from segxferd.client import FINAL_STATES, ApiError, Client, JobFailed, NotFound
+from segxferd.client import (
+    FINAL_STATES,
+    STAGES,
+    ApiError,
+    Client,
+    JobFailed,
+    NotFound,
+    StageFailed,
+)
 
 __all__ = ["app", "main", "make_client"]
 
@@ -106,6 +114,15 @@ KeyOpt = Annotated[
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print the API's JSON instead of a table.")]
 WaitOpt = Annotated[bool, typer.Option("--wait", help="Follow the jobs until they finish.")]
+WaitForOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--wait-for",
+        metavar="STAGE",
+        help="Wait until the category's stage is done: segmented, clustered (ready for "
+        "grasps) or aligned (its segment pairs registered ahead of time too).",
+    ),
+]
 CategoryArg = Annotated[int, typer.Argument(help="Category id.")]
 
 
@@ -253,6 +270,57 @@ def _follow(client: Client, job_ids: Sequence[int], poll: float = 0.5) -> list[A
                 break
             time.sleep(poll)
     return [final[i] for i in job_ids]
+
+
+def _check_stage(stage: str | None) -> None:
+    if stage is not None and stage not in STAGES:
+        raise _fail(f"--wait-for must be one of {', '.join(STAGES)}, got {stage!r}")
+
+
+def _stage_text(stage: Any) -> str:
+    """``done``, or ``running (job 5, 41 %)``."""
+    if stage.state == "done":
+        return "done"
+    job = f"job {stage.job_id}" if stage.job_id is not None else ""
+    pct = f"{100 * stage.progress:.0f} %" if stage.progress is not None else ""
+    detail = ", ".join(x for x in (job, pct) if x)
+    return stage.state + (f" ({detail})" if detail else "")
+
+
+def _stages_line(cat: Any) -> str | None:
+    """``segmented done, clustered done, aligned running (job 5, 41 %)``, and a note
+    when the category takes grasps while its alignment is not done."""
+    if cat.stages is None:
+        return None
+    line = ", ".join(f"{name} {_stage_text(getattr(cat.stages, name))}" for name in STAGES)
+    if cat.stages.clustered.state == "done" and cat.stages.aligned.state != "done":
+        line += (
+            " — ready for grasps: grasp jobs run before the alignment, which registers "
+            "only what propagation has not yet"
+        )
+    return line
+
+
+def _follow_stage(client: Client, category_id: int, stage: str, poll: float = 0.5) -> Any:
+    """Poll the category until ``stage`` is done, with a progress bar (on a terminal)
+    for the job working on it. Returns the category, or raises :class:`StageFailed`."""
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f} %"),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[message]}"),
+        console=err,
+        disable=not err.is_terminal,
+    ) as bar:
+        task = bar.add_task(f"category {category_id} {stage}", total=1.0, message="")
+
+        def show(cat: Any) -> None:
+            if cat.stages is not None:
+                state = getattr(cat.stages, stage)
+                bar.update(task, completed=state.progress or 0.0, message=_stage_text(state))
+
+        return client.wait_for_stage(category_id, stage, poll=poll, on_progress=show)
 
 
 def _report_jobs(jobs: Sequence[Any], as_json: bool) -> None:
@@ -557,11 +625,15 @@ def upload(
         typer.Option(help="Metres of each mesh's longest oriented extent (as --units)."),
     ] = None,
     wait: WaitOpt = False,
+    wait_for: WaitForOpt = None,
     url: UrlOpt = None,
     key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
-    """Upload meshes into a category (created when missing); --wait follows the processing."""
+    """Upload meshes into a category (created when missing); --wait follows the jobs it
+    queued (segmentation and clustering: then the category takes grasps), --wait-for
+    STAGE waits until that stage is done (aligned: the alignment job too)."""
+    _check_stage(wait_for)
     parsed = None
     if params is not None:
         try:
@@ -577,10 +649,13 @@ def upload(
         cat = _resolve_category(client, category, create, parsed, size)
         result = client.upload(cat.id, paths, **size)
         finals = _follow(client, [j.id for j in result.jobs]) if wait and result.jobs else []
+        staged, stage_error = _wait_stage(client, cat.id, wait_for, wait or bool(finals))
     if as_json:
         body = result.model_dump(mode="json")
         if wait:
             body["jobs"] = [j.model_dump(mode="json") for j in finals] or body["jobs"]
+        if wait_for is not None and staged is not None:
+            body["category"] = staged.model_dump(mode="json")
         _print_json(body)
     else:
         out.print(
@@ -613,8 +688,32 @@ def upload(
         elif not result.jobs:
             typer.echo("every file was already in the category: nothing to do")
         _report_jobs(finals, as_json)
-    if any(j.status != "succeeded" for j in finals):
+        _report_stages(staged, stage_error)
+    if any(j.status != "succeeded" for j in finals) or stage_error is not None:
         raise typer.Exit(1)
+
+
+def _wait_stage(
+    client: Client, category_id: int, stage: str | None, read: bool
+) -> tuple[Any | None, str | None]:
+    """With ``stage``, wait until it is done; else, when ``read``, the category as it
+    is now. Returns ``(category or None, why the stage failed or None)``."""
+    if stage is None:
+        return (client.category(category_id) if read else None), None
+    try:
+        return _follow_stage(client, category_id, stage), None
+    except StageFailed as exc:
+        return exc.category, str(exc)
+
+
+def _report_stages(cat: Any | None, error: str | None) -> None:
+    if cat is None:
+        return
+    line = _stages_line(cat)
+    if line is not None:
+        typer.echo(f"category {cat.id}: {line}")
+    if error is not None:
+        err.print("[red]" + escape(error) + "[/]", highlight=False)
 
 
 @app.command()
@@ -635,10 +734,12 @@ def categories(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False)
         "grasps",
         "transferred",
         "jobs",
+        "aligned",
     )
     data = []
     for c in rows:
         n = c.counts
+        aligned = _stage_text(c.stages.aligned) if c.stages is not None else None
         data.append(
             [c.id, c.name, c.status + (f" ({c.error})" if c.error else "")]
             + (
@@ -653,6 +754,7 @@ def categories(url: UrlOpt = None, key: KeyOpt = None, as_json: JsonOpt = False)
                 if n is not None
                 else [None] * 6
             )
+            + [aligned]
         )
     out.print(_table("categories", cols, data))
 
@@ -977,23 +1079,30 @@ def process(
         typer.Option("--force", help="Re-segment a ready category (deletes transferred grasps)."),
     ] = False,
     wait: WaitOpt = False,
+    wait_for: WaitForOpt = None,
     url: UrlOpt = None,
     key: KeyOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Queue a category's segmentation again: after it failed or was cancelled (or, with
-    --force, on a ready one); --wait follows it (exit 1 if it fails)."""
+    --force, on a ready one); --wait follows it (exit 1 if it fails), --wait-for STAGE
+    waits until that stage is done (aligned: the alignment job it queues too)."""
+    _check_stage(wait_for)
     with _client(url, key) as client:
         cat = client.category(category)
         state = client.process_category(cat.id, force=force)
         final = _follow(client, [state.id])[0] if wait else state
+        staged, stage_error = (None, None)
+        if final.status == "succeeded" or not wait:
+            staged, stage_error = _wait_stage(client, cat.id, wait_for, wait)
     if as_json:
         _print_json(final)
     else:
         typer.echo(
             f"category {cat.name} (id {cat.id}): job {final.id} ({final.kind}) {final.status}"
         )
-    if wait and final.status != "succeeded":
+        _report_stages(staged, stage_error)
+    if (wait and final.status != "succeeded") or stage_error is not None:
         raise typer.Exit(1)
 
 

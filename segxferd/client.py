@@ -53,11 +53,13 @@ from segxferd.api.schemas import (
 
 __all__ = [
     "DEFAULT_URL",
+    "STAGES",
     "ApiError",
     "Client",
     "Conflict",
     "JobFailed",
     "NotFound",
+    "StageFailed",
 ]
 
 #: Where :class:`Client` connects when neither ``base_url`` nor ``SEGXFER_URL`` is given.
@@ -65,6 +67,9 @@ DEFAULT_URL = "http://127.0.0.1:8000"
 
 #: Job states after which a job never changes again.
 FINAL_STATES = frozenset({"succeeded", "failed", "cancelled"})
+
+#: A category's processing stages, in order (``CategoryOut.stages``).
+STAGES = ("segmented", "clustered", "aligned")
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -119,6 +124,17 @@ class JobFailed(Exception):
         reason = f": {job.error}" if job.error else ""
         super().__init__(f"job {job.id} ({job.kind}) {job.status}{reason}")
         self.job = job
+
+
+class StageFailed(Exception):
+    """:meth:`Client.wait_for_stage` saw the stage's job end ``failed`` or
+    ``cancelled``, or nothing left that would do it; ``category`` is the last state
+    read."""
+
+    def __init__(self, category: CategoryOut, stage: str, reason: str):
+        super().__init__(f"category {category.id}: {stage} {reason}")
+        self.category = category
+        self.stage = stage
 
 
 def _error(response: httpx.Response) -> ApiError:
@@ -284,8 +300,62 @@ class Client:
         return list(self.iter_categories())
 
     def category(self, category_id: int) -> CategoryOut:
-        """A category with its status and counts."""
+        """A category with its status, counts and stages (which of segmented,
+        clustered, aligned are done)."""
         return CategoryOut.model_validate(self._get(f"/v1/categories/{int(category_id)}"))
+
+    def wait_for_stage(
+        self,
+        category_id: int,
+        stage: str = "clustered",
+        timeout: float | None = None,
+        poll: float = 0.5,
+        on_progress: Callable[[CategoryOut], Any] | None = None,
+    ) -> CategoryOut:
+        """Poll a category until ``stage`` (one of :data:`STAGES`) is done; return it.
+
+        ``clustered`` (the default) is when the category takes grasps; ``aligned``
+        also waits for the ahead-of-time registration of its segment pairs, which
+        grasps do not need. ``on_progress`` is called with every state read.
+
+        Raises
+        ------
+        StageFailed
+            The stage's last job failed or was cancelled, or the stage has not
+            started while every stage before it is done and no job will start it.
+        TimeoutError
+            Not done after ``timeout`` seconds.
+        ValueError
+            ``stage`` is not one of :data:`STAGES`.
+        """
+        if stage not in STAGES:
+            raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            cat = self.category(category_id)
+            if on_progress is not None:
+                on_progress(cat)
+            if cat.stages is None:
+                raise StageFailed(cat, stage, "unknown: the service reports no stages")
+            state = getattr(cat.stages, stage)
+            if state.state == "done":
+                return cat
+            if state.state in ("failed", "cancelled"):
+                raise StageFailed(cat, stage, f"{state.state} (job {state.job_id})")
+            before = STAGES[: STAGES.index(stage)]
+            if state.state == "not_started" and all(
+                getattr(cat.stages, b).state == "done" for b in before
+            ):
+                raise StageFailed(cat, stage, "not started, and no job is queued to do it")
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(
+                        f"category {category_id}: {stage} still {state.state} after {timeout} s"
+                    )
+                time.sleep(min(poll, left))
+            else:
+                time.sleep(poll)
 
     def clusters(self, category_id: int) -> list[ClusterOut]:
         """The category's clusters with their segments and affordance labels."""

@@ -316,3 +316,89 @@ def test_serve_and_worker_log_the_service_messages_to_stderr():
             logger = logging.getLogger(name)
             logger.setLevel(level)
             logger.handlers[:] = handlers
+
+
+def _worker_thread(app, settings, kinds: list[str]):
+    """A real worker for ``kinds`` in a thread; returns its stop function."""
+    import threading
+
+    worker = make_worker(app.state.factory, settings, kinds=kinds, poll_interval=0.05)
+    stop = threading.Event()
+    thread = threading.Thread(target=worker.run, kwargs={"stop_event": stop}, daemon=True)
+    thread.start()
+
+    def halt() -> None:
+        stop.set()
+        thread.join(60)
+
+    return halt
+
+
+def test_cli_wait_follows_the_jobs_and_wait_for_a_stage(cli_service, settings, mugs, tmp_path):
+    """--wait returns once the category takes grasps and says its alignment is still
+    pending; --wait-for aligned waits for the alignment job too."""
+    app, api = cli_service
+    paths = []
+    for name, data in mugs:
+        (tmp_path / name).write_bytes(data)
+        paths.append(str(tmp_path / name))
+    bad = runner.invoke(cli.app, ["upload", "cups", paths[0], "--wait-for", "soon"])
+    assert bad.exit_code == 1 and "segmented, clustered, aligned" in bad.output
+    assert api.categories() == []  # refused before anything was sent
+
+    # a worker for everything but the alignment: it stays queued
+    halt = _worker_thread(app, settings, ["segment_category", "add_mesh", "sample_grasps"])
+    try:
+        result = runner.invoke(cli.app, ["upload", "cups", *paths, "--wait"])
+    finally:
+        halt()
+    assert result.exit_code == 0, result.output
+    cat = api.categories()[0]
+    align = cat.stages.aligned
+    assert cat.status == "ready" and cat.stages.clustered.state == "done"
+    assert align.state == "queued"
+    assert f"aligned queued (job {align.job_id}, 0 %)" in result.output
+    assert "ready for grasps" in result.output
+    table = runner.invoke(cli.app, ["categories"])
+    assert "queued (job" in table.output
+
+    # --wait-for a stage already done returns at once
+    done = runner.invoke(cli.app, ["process", str(cat.id), "--wait-for", "clustered"])
+    assert done.exit_code == 1 and "already ready" in done.output  # process refuses
+    again = runner.invoke(cli.app, ["upload", "cups", paths[0], "--wait-for", "clustered"])
+    assert again.exit_code == 0 and "nothing to do" in again.output
+
+    # --wait-for aligned: waits until the alignment job ran
+    halt = _worker_thread(app, settings, ["align_category"])
+    try:
+        result = runner.invoke(
+            cli.app, ["upload", "cups", paths[0], "--wait-for", "aligned", "--json"]
+        )
+    finally:
+        halt()
+    assert result.exit_code == 0, result.output
+    body = json.loads(result.stdout)
+    assert body["category"]["stages"]["aligned"] == {
+        "state": "done",
+        "job_id": align.job_id,
+        "progress": 1.0,
+    }
+    assert api.job(align.job_id).status == "succeeded"
+
+
+def test_wait_for_stage_refuses_what_will_never_happen(service, settings, mugs):
+    from segxferd.client import StageFailed
+
+    _, api = service
+    cat = api.create_category("mugs")
+    with pytest.raises(ValueError, match="stage must be one of"):
+        api.wait_for_stage(cat.id, "soon")
+    with pytest.raises(StageFailed, match="segmented not started, and no job is queued"):
+        api.wait_for_stage(cat.id, "segmented")  # no mesh, no job: it never would be
+    up = api.upload(cat.id, mugs)
+    with pytest.raises(TimeoutError, match=r"aligned still not_started after 0\.2 s"):
+        api.wait_for_stage(cat.id, "aligned", timeout=0.2, poll=0.05)  # no worker here
+    api.cancel_job(up.jobs[0])
+    with pytest.raises(StageFailed, match=r"clustered cancelled \(job") as failed:
+        api.wait_for_stage(cat.id, "clustered", poll=0.05)
+    assert failed.value.category.stages.segmented.job_id == up.jobs[0].id
