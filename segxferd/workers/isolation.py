@@ -57,6 +57,7 @@ import multiprocessing
 import os
 import resource
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -96,8 +97,9 @@ MakeHandlers = Callable[..., Mapping[str, Handler]]
 #: Seconds between ``SIGTERM`` and ``SIGKILL`` when a child is killed.
 TERM_GRACE_SECONDS = 2.0
 
-#: Seconds a child may take to exit after it sent its outcome, then it is killed.
-EXIT_GRACE_SECONDS = 30.0
+#: Seconds a child may take to exit after it sent its outcome, then it is killed (the
+#: outcome is recorded either way; the worker is not free for its next job until then).
+EXIT_GRACE_SECONDS = 5.0
 
 #: The modules the fork server imports once, so that each child starts warm.
 _PRELOAD = ["segxferd.workers.isolation", "segxferd.workers.handlers"]
@@ -171,6 +173,24 @@ def _die_with_parent(alive: Connection) -> None:
     os.killpg(os.getpgid(0), signal.SIGKILL)
 
 
+def _stop_local_fanout() -> None:
+    """Stop the joblib (loky) worker processes this child started, if any.
+
+    Without it the child does not exit when its job is done: ``multiprocessing`` joins
+    its child processes at exit, and loky's idle workers only leave after their idle
+    timeout (300 s), so every job that fanned out held the worker until the parent
+    killed it, :data:`EXIT_GRACE_SECONDS` later (30 s before issue 15), each time.
+    """
+    module = sys.modules.get("joblib.externals.loky.reusable_executor")
+    executor = getattr(module, "_executor", None) if module is not None else None
+    if executor is None:
+        return
+    try:
+        executor.shutdown(wait=True, kill_workers=True)
+    except Exception:  # the parent kills the group after the grace anyway
+        log.exception("stopping the fan-out processes failed")
+
+
 def _child_main(job: _ChildJob, result: Connection, alive: Connection) -> None:
     """Run one job in this (child) process and send its outcome to the parent."""
     os.setpgid(0, 0)  # a group of its own: the parent kills it with its fan-out processes
@@ -228,6 +248,7 @@ def _child_main(job: _ChildJob, result: Connection, alive: Connection) -> None:
             result.send(("error", type(exc).__name__, str(exc), False, traceback.format_exc()))
     finally:
         engine.dispose()
+        _stop_local_fanout()
 
 
 # --------------------------------------------------------------------------- the parent
@@ -387,6 +408,11 @@ class ChildProcessWorker(Worker):
             if outcome is not None:  # sent; the child is closing its engine and exiting
                 sent_at = sent_at if sent_at is not None else now
                 if now - sent_at > EXIT_GRACE_SECONDS:
+                    log.warning(
+                        "job %d: its process had not exited %g s after its outcome; killed",
+                        job.id,
+                        EXIT_GRACE_SECONDS,
+                    )
                     _kill_group(proc)
                     return outcome, None
                 continue

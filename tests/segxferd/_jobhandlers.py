@@ -59,6 +59,14 @@ def _chunked(ctx: JobContext) -> dict[str, Any]:
     return {"chunks": n}
 
 
+def _fanout(ctx: JobContext) -> dict[str, Any]:
+    """Squares ``n`` numbers on two joblib (loky) worker processes."""
+    from joblib import Parallel, delayed
+
+    squares = Parallel(n_jobs=2)(delayed(pow)(i, 2) for i in range(ctx.payload["n"]))
+    return {"sum": int(sum(squares))}
+
+
 def _echo(ctx: JobContext) -> dict[str, Any]:
     ctx.progress(0.5, "half way")
     return {"pid": os.getpid(), "n": ctx.payload["n"]}
@@ -82,6 +90,7 @@ def test_handlers(factory: sessionmaker[Session], *, settings: Any = None) -> Ma
         "segv": _segv,
         "echo": _echo,
         "chunked": _chunked,
+        "fanout": _fanout,
     }
 
 

@@ -487,6 +487,17 @@ def test_a_sigkilled_worker_takes_its_child_along_and_the_job_is_redelivered(tmp
         engine.dispose()
 
 
+def test_a_child_that_fanned_out_exits_without_being_killed(factory, caplog) -> None:
+    """Its loky worker processes are stopped, so the child exits at once instead of
+    waiting in multiprocessing's exit for them to time out (then killed)."""
+    job_id = _queue(factory, "fanout", n=6)
+    with caplog.at_level("WARNING", logger="segxferd.workers.isolation"):
+        assert _worker(factory).run_once()
+    job = _job(factory, job_id)
+    assert (job.status, job.result) == (JobStatus.SUCCEEDED, {"sum": 55})
+    assert not [r for r in caplog.records if "had not exited" in r.getMessage()]
+
+
 # --------------------------------------------------------------------------- yielding
 
 
