@@ -25,9 +25,27 @@ import joblib
 
 from segxferd.settings import Settings
 
-__all__ = ["FanoutError", "fanout"]
+__all__ = ["LOCAL_FANOUT_MIN_TASKS", "FanoutError", "fanout", "workers_for"]
 
 log = logging.getLogger(__name__)
+
+
+#: Fewer tasks than this run serially in the job's own process rather than on local
+#: fan-out processes: each job's child starts its own joblib (loky) processes, which
+#: import the library before their first task — 2-3 s of a one-grasp propagation on
+#: this 2-core machine under load (5.4 and 4.9 s serial against 8.0 and 7.7 s on 2
+#: processes), more than 2 workers save on a few dozen ~0.1 s registrations.
+LOCAL_FANOUT_MIN_TASKS = 32
+
+
+def workers_for(settings: Settings | None, n_jobs: int, n_tasks: int) -> int:
+    """The ``n_jobs`` to run ``n_tasks`` tasks with inside :func:`fanout`'s block: 1
+    (serial) for fewer than :data:`LOCAL_FANOUT_MIN_TASKS` on local processes, else
+    ``n_jobs`` (a Dask cluster's workers are running already: always ``n_jobs``)."""
+    settings = settings if settings is not None else Settings()
+    if settings.dask_scheduler.strip() or n_tasks >= LOCAL_FANOUT_MIN_TASKS:
+        return n_jobs
+    return 1
 
 
 class FanoutError(RuntimeError):

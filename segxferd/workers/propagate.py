@@ -86,7 +86,7 @@ from segxferd.store.segmentations import (
     segments_by_mesh,
 )
 from segxferd.store.workflows import ensure_ready
-from segxferd.workers.fanout import fanout
+from segxferd.workers.fanout import fanout, workers_for
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = [
@@ -390,7 +390,9 @@ def _compute(
         with factory() as session:  # a short read; the geometry holds no transaction
             out.reused_alignments = load_alignments(session, transferer, set(pairs), segment_ids)
     start = time.perf_counter()
+    missing = len(set(pairs) - transferer.alignments.keys())
     with fanout(settings) as n_jobs:
+        n_jobs = workers_for(settings, n_jobs, missing)  # a few pairs: no process start
         computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
     out.computed_alignments = computed
     out.aligned = (transferer, pairs, segment_ids)
@@ -419,7 +421,7 @@ def _compute(
             results.append((src, res))
     if p.fallback is not None:
         with fanout(settings) as n_jobs:
-            extra = _fallbacks(plan, transferer, results, target_mesh_id, n_jobs)
+            extra = _fallbacks(plan, transferer, results, target_mesh_id, n_jobs, settings)
         results.extend(extra)
         # The nearest-segment pairs are segment pairs too: store them with the others.
         pairs = pairs + [
@@ -479,6 +481,7 @@ def _fallbacks(
     results: Sequence[tuple[_Source, TransferResult]],
     target_mesh_id: int | None,
     n_jobs: int,
+    settings: Settings | None = None,
 ) -> list[tuple[_Source, TransferResult]]:
     """Step b': the fallback transfers of each source onto the meshes it has no grasp on.
 
@@ -487,7 +490,7 @@ def _fallbacks(
     nearest the source segment in D2, unless it was tried (by a stored row or in
     ``results``); then every mesh still not served, without a stored whole-mesh row
     (idempotence), gets the whole-mesh transfer, its alignments computed with
-    ``n_jobs`` workers.
+    ``n_jobs`` workers (serially when they are few: :func:`~segxferd.workers.fanout.workers_for`).
     """
     served = set(plan.served)
     tried: set[tuple[int, int, int]] = set()  # (source id, mesh id, segment index)
@@ -554,7 +557,7 @@ def _fallbacks(
         if targets:
             groups.setdefault((src.mesh_id, targets), []).append(src)
     pairs = [((m, None), (t, None)) for (m, targets) in groups for t in targets]
-    transferer.prefetch(pairs, n_jobs=n_jobs)
+    transferer.prefetch(pairs, n_jobs=workers_for(settings, n_jobs, len(pairs)))
     for (mesh_id, targets), members in groups.items():
         by_identity = {id(s.grasp): s for s in members}
         for res in transferer.transfer(

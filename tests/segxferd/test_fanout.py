@@ -18,7 +18,7 @@ from joblib import Parallel, delayed, parallel
 from segxfer.datasets.synthetic import make_category
 from segxfer.segmentation import segment_category
 from segxferd.settings import Settings
-from segxferd.workers.fanout import FanoutError, fanout
+from segxferd.workers.fanout import LOCAL_FANOUT_MIN_TASKS, FanoutError, fanout, workers_for
 
 try:
     import distributed
@@ -109,3 +109,14 @@ def test_unreachable_scheduler_is_a_clear_error() -> None:
         with pytest.raises(FanoutError, match="cannot connect to the Dask scheduler"):
             with fanout(Settings(dask_scheduler="tcp://127.0.0.1:1")):
                 pass
+
+
+def test_few_tasks_run_serially_on_local_processes_not_on_a_cluster() -> None:
+    local = Settings(n_jobs=2)
+    few, many = LOCAL_FANOUT_MIN_TASKS - 1, LOCAL_FANOUT_MIN_TASKS
+    assert workers_for(local, 2, few) == 1
+    assert workers_for(local, 2, 0) == 1
+    assert workers_for(local, 2, many) == 2
+    assert workers_for(local, -1, many) == -1
+    cluster = Settings(dask_scheduler="tcp://127.0.0.1:8786")
+    assert workers_for(cluster, -1, 1) == -1  # its workers run already: nothing to start
