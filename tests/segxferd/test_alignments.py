@@ -16,12 +16,20 @@ from segxferd.store.alignments import alignment_key, load_alignments
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PAYLOADS, JobKind
-from segxferd.store.models import Category, GraspKind, Job, JobStatus, Mesh, SegmentAlignment
+from segxferd.store.models import (
+    Category,
+    GraspKind,
+    Job,
+    JobPriority,
+    JobStatus,
+    Mesh,
+    SegmentAlignment,
+)
 from segxferd.store.params import category_params
 from segxferd.store.repo import add_mesh, create_category
 from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
-from segxferd.workers import Worker, enqueue
-from segxferd.workers.align import cluster_pairs
+from segxferd.workers import JobContext, Worker, enqueue, insert_job
+from segxferd.workers.align import MAX_CHUNK_PAIRS, chunk_size, cluster_pairs
 from segxferd.workers.handlers import make_handlers
 
 pytest_plugins = ["tests.segxferd._db"]
@@ -148,3 +156,60 @@ def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
     assert job.result["alignments_reused"] >= 2
     with factory() as s:
         assert s.scalar(select(func.count(SegmentAlignment.id))) == 12  # nothing added
+
+
+def test_chunk_size_aims_at_the_target_seconds_within_bounds() -> None:
+    assert chunk_size(0.1, 2, target=1.0) == 10  # 1 s of 0.1 s pairs
+    assert chunk_size(0.05, 2, target=0.5) == 10
+    assert chunk_size(2.0, 2, target=1.0) == 2  # slow pairs: one per fan-out worker
+    assert chunk_size(2.0, -1, target=1.0) == 2  # a Dask cluster of unknown size
+    assert chunk_size(2.0, 1, target=1.0) == 1
+    assert chunk_size(1e-6, 2) == MAX_CHUNK_PAIRS
+    assert chunk_size(0.0, 2) == MAX_CHUNK_PAIRS
+    with pytest.raises(ValueError, match="seconds_per_pair"):
+        chunk_size(-1.0, 2)
+
+
+def test_align_job_yields_to_interactive_work_and_resumes_with_the_same_alignments(
+    factory: SM, category: int, monkeypatch
+) -> None:
+    """An interactive job queued after the first chunk is stored: the alignment job
+    gives the worker back (re-queued, the attempt not counted), the interactive job
+    runs, the alignment resumes after the stored chunk and ends with every pair
+    stored once, as a run without a yield computes them."""
+    real_yield = JobContext.yield_to_interactive
+    asked: list[int] = []
+
+    def queue_then_ask(ctx: JobContext) -> None:
+        asked.append(ctx.job_id)
+        if len(asked) == 2:  # before the second chunk: the first is stored
+            with session_scope(factory) as s:
+                insert_job(s, "note", {}, priority=JobPriority.INTERACTIVE)
+        real_yield(ctx)
+
+    monkeypatch.setattr(JobContext, "yield_to_interactive", queue_then_ask)
+    ran: list[str] = []
+    handlers = {**make_handlers(factory), "note": lambda ctx: ran.append("note") or {}}
+    worker = Worker(factory, handlers, worker_id="w")
+    with factory() as s:
+        align_id = s.scalars(select(Job.id).where(Job.kind == "align_category")).one()
+
+    assert worker.run_once()  # the first chunk (FIRST_CHUNK_PAIRS = 8), then the yield
+    with factory() as s:
+        yielded = s.get(Job, align_id)
+        assert (yielded.status, yielded.attempts) == (JobStatus.QUEUED, 0)
+        assert s.scalar(select(func.count(SegmentAlignment.id))) == 8
+    assert worker.run_once() and ran == ["note"]  # the interactive job next
+    assert worker.run_once()  # the alignment again, from where it was
+    with factory() as s:
+        job = s.get(Job, align_id)
+        assert (job.status, job.attempts) == (JobStatus.SUCCEEDED, 1)
+        assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
+    assert job.result["stored_before"] == 8 and job.result["computed"] == 4
+    assert not worker.run_once()
+    transferer, pairs, segment_ids = _loaded(factory, category)
+    fresh, _, _ = _loaded(factory, category)
+    with factory() as s:
+        assert load_alignments(s, fresh, pairs, segment_ids) == 12
+    for pair in pairs:
+        assert np.allclose(fresh.alignments[pair].matrix, transferer.alignment(*pair).matrix)
