@@ -9,11 +9,12 @@ stores) whatever is still missing, so nothing depends on this job having run.
 
 A bulk job that yields: the pairs still missing are registered in chunks of about
 :data:`CHUNK_SECONDS` of work each (:func:`chunk_size`, from the time per pair of the
-chunk before), each chunk stored in its own transaction; before each chunk the job
-asks whether interactive work is queued
-(:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so gives its
-worker back: it is re-queued, the worker runs the interactive job, then claims this
-one again, which loads what the earlier chunks stored and goes on from there.
+chunk before), each chunk stored in its own transaction; before each chunk, and every
+:data:`ASK_SECONDS` within one (after a pair), the job asks whether interactive work
+is queued (:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so
+stores the pairs it has and gives its worker back: it is re-queued, the worker runs
+the interactive job, then claims this one again, which loads what was stored and
+goes on from there.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from segxferd.store.repo import get_category
 from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
 from segxferd.store.workflows import ensure_ready
 from segxferd.workers.fanout import fanout
-from segxferd.workers.queue import JobContext
+from segxferd.workers.queue import JobContext, JobYielded
 
 __all__ = ["CHUNK_SECONDS", "FIRST_CHUNK_PAIRS", "align_category", "chunk_size", "cluster_pairs"]
 
@@ -43,6 +44,9 @@ log = logging.getLogger(__name__)
 #: Seconds of registration a chunk aims at: about the longest an interactive job
 #: queued meanwhile waits for this job to give the worker back.
 CHUNK_SECONDS = 1.0
+#: Seconds between two asks for queued interactive work inside a chunk (after a pair):
+#: a yield there stores the chunk's pairs done so far and gives the worker back.
+ASK_SECONDS = 0.25
 #: Pairs in the first chunk, before the time per pair is known.
 FIRST_CHUNK_PAIRS = 8
 #: Most pairs in one chunk (one transaction's rows), however fast a pair is.
@@ -118,20 +122,29 @@ def align_category(
     todo = [p for p in pairs if p not in cached]
     computed = stored = chunks = 0
     size = FIRST_CHUNK_PAIRS
+    asked = time.monotonic()  # when interactive work was last asked for
+
+    def on_alignment(done: int, total: int) -> None:
+        nonlocal asked
+        ctx.progress(
+            0.02 + 0.96 * (before + computed + done) / len(pairs),
+            f"alignments {before + computed + done}/{len(pairs)}",
+        )
+        if time.monotonic() - asked >= ASK_SECONDS:
+            asked = time.monotonic()
+            ctx.yield_to_interactive()
+
     with fanout(settings) as n_jobs:
         while computed < len(todo):
             ctx.yield_to_interactive()
+            asked = started = time.monotonic()
             chunk = todo[computed : computed + size]
-            offset = before + computed
-
-            def on_alignment(done: int, total: int, offset: int = offset) -> None:
-                ctx.progress(
-                    0.02 + 0.96 * (offset + done) / len(pairs),
-                    f"alignments {offset + done}/{len(pairs)}",
-                )
-
-            started = time.monotonic()
-            transferer.prefetch(chunk, n_jobs=n_jobs, progress=on_alignment)
+            try:
+                transferer.prefetch(chunk, n_jobs=n_jobs, progress=on_alignment)
+            except JobYielded:  # keep the pairs of this chunk done so far
+                with session_scope(factory) as session:
+                    store_alignments(session, transferer, segment_ids, only=chunk)
+                raise
             with session_scope(factory) as session:
                 stored += store_alignments(session, transferer, segment_ids, only=chunk)
             computed += len(chunk)

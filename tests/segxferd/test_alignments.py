@@ -170,19 +170,30 @@ def test_chunk_size_aims_at_the_target_seconds_within_bounds() -> None:
         chunk_size(-1.0, 2)
 
 
+@pytest.mark.parametrize(
+    ("ask_seconds", "queued_at_ask", "stored_at_yield"),
+    [
+        (1e9, 2, 8),  # asked between chunks only: the first chunk (8 pairs) stored
+        (0.0, 3, 2),  # asked after every pair: queued after the second pair
+    ],
+    ids=["between-chunks", "within-a-chunk"],
+)
 def test_align_job_yields_to_interactive_work_and_resumes_with_the_same_alignments(
-    factory: SM, category: int, monkeypatch
+    factory: SM, category: int, monkeypatch, ask_seconds, queued_at_ask, stored_at_yield
 ) -> None:
-    """An interactive job queued after the first chunk is stored: the alignment job
-    gives the worker back (re-queued, the attempt not counted), the interactive job
-    runs, the alignment resumes after the stored chunk and ends with every pair
-    stored once, as a run without a yield computes them."""
+    """An interactive job queued while the alignment runs: the alignment job stores
+    the pairs it has and gives the worker back (re-queued, the attempt not counted),
+    the interactive job runs, the alignment resumes from what was stored and ends
+    with every pair stored once, as a run without a yield computes them."""
+    import segxferd.workers.align as align
+
+    monkeypatch.setattr(align, "ASK_SECONDS", ask_seconds)
     real_yield = JobContext.yield_to_interactive
     asked: list[int] = []
 
     def queue_then_ask(ctx: JobContext) -> None:
         asked.append(ctx.job_id)
-        if len(asked) == 2:  # before the second chunk: the first is stored
+        if len(asked) == queued_at_ask:
             with session_scope(factory) as s:
                 insert_job(s, "note", {}, priority=JobPriority.INTERACTIVE)
         real_yield(ctx)
@@ -194,18 +205,19 @@ def test_align_job_yields_to_interactive_work_and_resumes_with_the_same_alignmen
     with factory() as s:
         align_id = s.scalars(select(Job.id).where(Job.kind == "align_category")).one()
 
-    assert worker.run_once()  # the first chunk (FIRST_CHUNK_PAIRS = 8), then the yield
+    assert worker.run_once()  # up to the yield
     with factory() as s:
         yielded = s.get(Job, align_id)
         assert (yielded.status, yielded.attempts) == (JobStatus.QUEUED, 0)
-        assert s.scalar(select(func.count(SegmentAlignment.id))) == 8
+        assert s.scalar(select(func.count(SegmentAlignment.id))) == stored_at_yield
     assert worker.run_once() and ran == ["note"]  # the interactive job next
     assert worker.run_once()  # the alignment again, from where it was
     with factory() as s:
         job = s.get(Job, align_id)
         assert (job.status, job.attempts) == (JobStatus.SUCCEEDED, 1)
         assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
-    assert job.result["stored_before"] == 8 and job.result["computed"] == 4
+    assert job.result["stored_before"] == stored_at_yield
+    assert job.result["computed"] == 12 - stored_at_yield
     assert not worker.run_once()
     transferer, pairs, segment_ids = _loaded(factory, category)
     fresh, _, _ = _loaded(factory, category)
