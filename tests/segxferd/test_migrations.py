@@ -127,3 +127,28 @@ def test_every_migration_down_and_up_keeps_the_data(engine: Engine, tmp_path) ->
     upgrade(engine)
     assert _version(engine) == revisions[-1]
     assert set(row_counts(engine).values()) == {0}
+
+
+def test_0008_gives_queued_jobs_the_class_of_their_kind(engine: Engine) -> None:
+    """Jobs queued before 0008 are claimed in the new order once it ran: the
+    interactive kinds get priority 0, every other kind 10; the downgrade drops it."""
+    upgrade(engine, "0007")
+    kinds = ["align_category", "sample_grasps", "segment_category", "propagate_grasps", "x"]
+    with engine.begin() as conn:
+        for kind in kinds:
+            conn.execute(
+                text("INSERT INTO jobs (kind, payload, status) VALUES (:k, '{}', 'queued')"),
+                {"k": kind},
+            )
+    upgrade(engine, "0008")
+    with engine.connect() as conn:
+        rows = dict(conn.execute(text("SELECT kind, priority FROM jobs")).all())
+    assert rows == {
+        "align_category": 10,
+        "sample_grasps": 0,
+        "segment_category": 10,
+        "propagate_grasps": 0,
+        "x": 10,
+    }
+    downgrade(engine, "0007")
+    assert "priority" not in {c["name"] for c in inspect(engine).get_columns("jobs")}
