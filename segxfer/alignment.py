@@ -75,8 +75,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Values of :attr:`Alignment.path`.
-PATHS = ("frame", "super4pcs", "none")
+#: Values of :attr:`Alignment.path` (``"composed"``: through a representative,
+#: :mod:`segxfer.representatives`).
+PATHS = ("frame", "super4pcs", "composed", "none")
 
 _EIGEN_FLOOR = 1e-12
 
@@ -456,10 +457,15 @@ class Alignment:
         Truncated least-squares cost of the map (see :func:`score_map`), what
         candidate maps were ranked by.
     path : str
-        ``"frame"`` or ``"super4pcs"``; ``"none"`` when no alignment reached ``min_lcp``.
+        ``"frame"`` or ``"super4pcs"`` (registered), ``"composed"`` (composed through
+        the representative ``via``, :mod:`segxfer.representatives`); ``"none"`` when
+        no alignment reached ``min_lcp``.
     seconds : float
     super4pcs_ran : bool
         Whether Super4PCS was run for this pair (whichever path won).
+    via : hashable or None
+        The representative ``(mesh, segment)`` a composed map went through (not in
+        :meth:`to_arrays`: its key is the caller's; a store records it its own way).
     """
 
     matrix: np.ndarray
@@ -472,6 +478,7 @@ class Alignment:
     path: str
     seconds: float
     super4pcs_ran: bool = False
+    via: object = None
 
     @property
     def ok(self) -> bool:
@@ -506,8 +513,8 @@ class Alignment:
         for name, shape in shapes.items():
             if name not in arrays or np.shape(arrays[name]) != shape:
                 raise ParameterError(f"Alignment.{name} must be a {shape} array")
-        if "path" not in arrays or str(arrays["path"]) not in ("frame", "super4pcs", "none"):
-            raise ParameterError("Alignment.path must be 'frame', 'super4pcs' or 'none'")
+        if "path" not in arrays or str(arrays["path"]) not in PATHS:
+            raise ParameterError(f"Alignment.path must be one of {PATHS}")
         lcp, rms, cost, seconds = (float(x) for x in arrays["scores"])
         return cls(
             matrix=np.array(arrays["matrix"], dtype=np.float64),

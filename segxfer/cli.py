@@ -612,6 +612,22 @@ def experiment(
             "mapped ones (0 = no limit)."
         ),
     ] = 0.0,
+    alignment_pairs: Annotated[
+        str,
+        typer.Option(
+            help="Segment pairs registered: 'representatives' (each segment to a few "
+            "medoids of its cluster, other pairs composed through them) or 'all' "
+            "(every pair, the paper's)."
+        ),
+    ] = "representatives",
+    representatives: Annotated[
+        int,
+        typer.Option(help="Representatives per cluster (with --alignment-pairs representatives)."),
+    ] = 3,
+    compose_min_lcp: Annotated[
+        float,
+        typer.Option(help="A composed map scoring an LCP below this is registered directly."),
+    ] = 0.3,
 ) -> None:
     """Run the paper's experiment: both methods, success rates, ΔR, the table and Fig. 7."""
     from segxfer.experiment import CategoryInput, ExperimentConfig, run_experiment
@@ -634,6 +650,9 @@ def experiment(
             fallback=None if fallback == "none" else fallback,
             closure=closure,
             max_offset=max_offset or None,
+            alignment_pairs=alignment_pairs,
+            representatives=representatives,
+            compose_min_lcp=compose_min_lcp,
             gripper=GripperSpec(max_opening=max_opening),
         )
         if synthetic:

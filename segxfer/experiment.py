@@ -53,6 +53,11 @@ from segxfer.alignment import AlignmentParams
 from segxfer.errors import ParameterError
 from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams, replan_grasp
+from segxfer.representatives import (
+    ALIGNMENT_PAIRS,
+    DEFAULT_COMPOSE_MIN_LCP,
+    DEFAULT_REPRESENTATIVES,
+)
 from segxfer.robustness import RobustnessParams, grasp_robustness, nominal_force_closure
 from segxfer.sampling import SamplerParams, sample_antipodal_grasps
 from segxfer.scale import (
@@ -145,6 +150,15 @@ class ExperimentConfig:
         Not in the paper: a transferred grasp whose contacts lie farther than this
         many source widths from the mapped contacts fails ``off_target``
         (``GraspTransferer(max_offset=...)``; needs ``contacts="jaws"``). Both methods.
+    alignment_pairs : {"representatives", "all"}
+        Not in the paper: which segment pairs are registered
+        (``GraspTransferer(alignment_pairs=...)``, :mod:`segxfer.representatives`):
+        only pairs with one of ``representatives`` medoids of the cluster, the others
+        composed through them and registered directly when the composed map's LCP is
+        below ``compose_min_lcp``; ``"all"`` registers every pair (the paper's).
+        Segment method only (whole-mesh pairs are always registered).
+    representatives, compose_min_lcp
+        See ``alignment_pairs``.
     """
 
     sources: int = 5
@@ -159,6 +173,9 @@ class ExperimentConfig:
     fallback: str | None = "nearest"
     closure: bool = True
     max_offset: float | None = None
+    alignment_pairs: str = "representatives"
+    representatives: int = DEFAULT_REPRESENTATIVES
+    compose_min_lcp: float = DEFAULT_COMPOSE_MIN_LCP
     gripper: GripperSpec = field(default_factory=GripperSpec)
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     alignment: AlignmentParams = field(default_factory=AlignmentParams)
@@ -200,14 +217,31 @@ class ExperimentConfig:
                 f"longest_extent={self.longest_extent!r}, scale={self.scale!r}"
             )
         MeshSize(physical_size=self.longest_extent, scale=self.scale)  # positive, finite
+        if self.alignment_pairs not in ALIGNMENT_PAIRS:
+            raise ParameterError(
+                f"ExperimentConfig.alignment_pairs must be one of {ALIGNMENT_PAIRS}, "
+                f"got {self.alignment_pairs!r}"
+            )
+        if not (isinstance(self.representatives, int) and self.representatives >= 1):
+            raise ParameterError(
+                f"ExperimentConfig.representatives must be an integer >= 1, got {self.representatives!r}"
+            )
+        if not 0 <= self.compose_min_lcp <= 1:
+            raise ParameterError(
+                f"ExperimentConfig.compose_min_lcp must be in [0, 1], got {self.compose_min_lcp!r}"
+            )
 
     def as_dict(self) -> dict:
         """JSON-friendly; ``jobs`` omitted (results do not depend on it), ``scale`` too
-        when unset (so runs from before it keep their fingerprint)."""
+        when unset and the representatives' settings with ``alignment_pairs="all"`` (so
+        runs from before them keep their fingerprint)."""
         d = asdict(self)
         d.pop("jobs")
         if d["scale"] is None:
             d.pop("scale")
+        if d["alignment_pairs"] == "all":
+            for key in ("alignment_pairs", "representatives", "compose_min_lcp"):
+                d.pop(key)
         return json.loads(json.dumps(d, default=float))
 
     def fingerprint(self) -> str:
@@ -276,6 +310,19 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     }
     tms = {k: trimesh.Trimesh(m.vertices, m.faces, process=False) for k, m in meshes.items()}
     progress(cat.name, "segment", 1, 1)
+    # What aligning the whole category ahead of time (the service's align_category
+    # job) registers in each mode: counted, not run.
+    category_pairs = {
+        mode: len(
+            GraspTransferer(
+                meshes,
+                seed=config.seed,
+                alignment_pairs=mode,
+                representatives=config.representatives,
+            ).registration_pairs()
+        )
+        for mode in ALIGNMENT_PAIRS
+    }
     t_seg = time.perf_counter() - start
 
     # Sources and their grasps.
@@ -304,6 +351,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
 
     records = []
     timing = {"segmentation": t_seg}
+    alignments: dict[str, dict] = {}
     for method in METHODS:
         t0 = time.perf_counter()
         tr = GraspTransferer(
@@ -315,6 +363,9 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
             repair=config.repair,
             closure=config.robustness.friction_mean if config.closure else None,
             max_offset=config.max_offset,
+            alignment_pairs=config.alignment_pairs,
+            representatives=config.representatives,
+            compose_min_lcp=config.compose_min_lcp,
         )
         if config.jobs > 1:  # the same alignments as serial calls (prefetch's contract), sooner
             tr.prefetch(_planned_pairs(tr, grasps, source_names, method), n_jobs=config.jobs)
@@ -325,6 +376,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
                 results.append((name, gi, res))
         progress(cat.name, f"transfer ({method})", len(source_names), len(source_names))
         timing[f"transfer_{method}"] = time.perf_counter() - t0
+        alignments[method] = tr.alignment_counts
         # Robustness of the successes, batched per target mesh.
         t0 = time.perf_counter()
         r_new = np.full(len(results), np.nan)
@@ -424,6 +476,8 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         "segments_per_mesh": float(np.mean([len(s.segments) for s in seg.meshes])),
         "clusters": int(clusters.max() + 1),
         "seconds": timing,
+        "alignments": alignments,
+        "category_pairs": category_pairs,
         "records": records,
     }
 

@@ -57,6 +57,14 @@ from segxfer.grasp import (
     contacts_from_barycentric,
 )
 from segxfer.jaws import JAW_FAILURES, close_jaws, lines_near
+from segxfer.representatives import (
+    ALIGNMENT_PAIRS,
+    DEFAULT_COMPOSE_MIN_LCP,
+    DEFAULT_REPRESENTATIVES,
+    composed_alignment,
+    medoids,
+    representative_pairs,
+)
 from segxfer.robustness import force_closure
 
 __all__ = [
@@ -152,7 +160,8 @@ class TransferResult:
         Alignment score (largest common point fraction, inlier RMS as a fraction
         of the target segment's RMS radius).
     path : str
-        Which alignment path found it: ``"frame"``, ``"super4pcs"`` or ``"none"``.
+        Which alignment path found it: ``"frame"``, ``"super4pcs"``, ``"composed"``
+        (through a representative, ``alignment_pairs="representatives"``) or ``"none"``.
     seconds : float
         Time of this transfer, the pair's alignment included when it was computed for it.
     repaired : bool
@@ -270,6 +279,22 @@ class GraspTransferer:
         (:attr:`TransferResult.offset`) closed on other material than the map
         points at — a handle grasp's jaws on the cup's body — and fails
         ``off_target`` (the repair looks for a line that does not). None: no limit.
+    alignment_pairs : {"representatives", "all"}
+        Not in the paper. Which segment pairs are registered
+        (:mod:`segxfer.representatives`): ``"all"`` every pair a transfer needs, by
+        itself (the paper's); ``"representatives"`` (default) only pairs with one of
+        the ``representatives`` of the cluster (medoids in D2 descriptor, on distinct
+        meshes, :meth:`representatives_of`), any other same-cluster pair getting the
+        map composed through one, ``A_{s->t} = A_{r->t} ∘ A_{s->r}``, refined and
+        scored like a registration; it is registered directly only when the composed
+        map's LCP is below ``compose_min_lcp`` (the better map by cost is kept).
+        Pairs across clusters (the ``"nearest"`` fallback) and whole-mesh pairs are
+        always registered directly.
+    representatives : int
+        Representatives per cluster (default 3).
+    compose_min_lcp : float
+        LCP below which a composed map is replaced by a direct registration (default
+        0.3, :attr:`AlignmentParams.min_lcp`'s default).
     """
 
     def __init__(
@@ -285,7 +310,27 @@ class GraspTransferer:
         repair_angle: float = float(np.radians(20.0)),
         closure: float | None = None,
         max_offset: float | None = None,
+        alignment_pairs: str = "representatives",
+        representatives: int = DEFAULT_REPRESENTATIVES,
+        compose_min_lcp: float = DEFAULT_COMPOSE_MIN_LCP,
     ):
+        if alignment_pairs not in ALIGNMENT_PAIRS:
+            raise ParameterError(
+                f"alignment_pairs must be one of {ALIGNMENT_PAIRS}, got {alignment_pairs!r}"
+            )
+        if isinstance(representatives, bool) or not (
+            isinstance(representatives, (int, np.integer)) and representatives >= 1
+        ):
+            raise ParameterError(
+                f"representatives must be an integer >= 1, got {representatives!r}"
+            )
+        if isinstance(compose_min_lcp, bool) or not (
+            isinstance(compose_min_lcp, (int, float)) and 0 <= compose_min_lcp <= 1
+        ):
+            raise ParameterError(f"compose_min_lcp must be in [0, 1], got {compose_min_lcp!r}")
+        self.alignment_pairs = alignment_pairs
+        self.n_representatives = int(representatives)
+        self.compose_min_lcp = float(compose_min_lcp)
         if contacts not in CONTACT_RULES:
             raise ParameterError(f"contacts must be one of {CONTACT_RULES}, got {contacts!r}")
         if not (isinstance(repair, (int, np.integer)) and repair >= 0):
@@ -336,6 +381,9 @@ class GraspTransferer:
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._targets: dict[tuple, _Target] = {}
         self._alignments: dict[tuple, Alignment] = {}
+        self._representatives: dict[int, list[tuple]] = {}
+        self._counts = {"registered": 0, "composed": 0, "direct_after_composed": 0}
+        self._seconds = {"registered": 0.0, "composed": 0.0}
 
     # -- caches ---------------------------------------------------------------
     def cloud(self, mesh: Hashable, segment: int | None) -> SegmentCloud:
@@ -367,14 +415,186 @@ class GraspTransferer:
         return self._targets[key]
 
     def alignment(self, source: tuple, target: tuple) -> Alignment:
-        """Alignment of (mesh, segment) ``source`` onto ``target``, computed once per pair."""
+        """Alignment of (mesh, segment) ``source`` onto ``target``, computed once per pair:
+        registered, or composed through a representative (``alignment_pairs``)."""
         pair = (source, target)
         if pair not in self._alignments:
-            rng = np.random.default_rng(_stable_seed(self.seed, "align", pair))
-            self._alignments[pair] = align_clouds(
-                self.cloud(*source), self.cloud(*target), self.params, rng
-            )
+            if self.composable(source, target):
+                self._compose(pair)
+            else:
+                self._register(pair)
         return self._alignments[pair]
+
+    def _register(self, pair: tuple) -> Alignment:
+        """Register a pair directly (:func:`align_clouds`) and cache it."""
+        rng = np.random.default_rng(_stable_seed(self.seed, "align", pair))
+        alignment = align_clouds(self.cloud(*pair[0]), self.cloud(*pair[1]), self.params, rng)
+        self._cache_registered(pair, alignment)
+        return alignment
+
+    def _cache_registered(self, pair: tuple, alignment: Alignment) -> None:
+        self._alignments[pair] = alignment
+        self._counts["registered"] += 1
+        self._seconds["registered"] += float(alignment.seconds)
+
+    # -- representatives -------------------------------------------------------
+    def cluster_of(self, key: tuple) -> int | None:
+        """Cluster of a (mesh, segment) key; None for a whole mesh or an unclustered segment."""
+        mesh, segment = key
+        clusters = self.meshes[mesh].clusters
+        if segment is None or clusters is None or not 0 <= segment < len(clusters):
+            return None
+        c = int(clusters[segment])
+        return c if c >= 0 else None
+
+    def members_of(self, cluster: int) -> list[tuple]:
+        """The (mesh, segment) keys of a cluster, meshes in order."""
+        out = []
+        for key, m in self.meshes.items():
+            if m.clusters is not None:
+                out += [(key, int(s)) for s in np.flatnonzero(np.asarray(m.clusters) == cluster)]
+        return out
+
+    def set_representatives(self, representatives: dict[int, Sequence[tuple]]) -> None:
+        """Fix the representatives of clusters, ``{cluster: [(mesh, segment), ...]}``
+        (e.g. those a store chose once for the whole category: medoids of the loaded
+        meshes only would differ). Keys not among the meshes are dropped."""
+        for cluster, keys in representatives.items():
+            self._representatives[int(cluster)] = [(m, int(s)) for m, s in keys if m in self.meshes]
+
+    def representatives_of(self, cluster: int) -> list[tuple]:
+        """The cluster's representatives: those set by :meth:`set_representatives`, else
+        ``representatives`` medoids of its segments in D2 descriptor on distinct meshes
+        (:func:`segxfer.representatives.medoids`, seeded by the transferer's seed and the
+        cluster), chosen once."""
+        cluster = int(cluster)
+        if cluster not in self._representatives:
+            members = self.members_of(cluster)
+            if not members:
+                self._representatives[cluster] = []
+                return []
+            X = np.stack([self._descriptor(k) for k in members])
+            mesh_of = {k: i for i, k in enumerate(self.meshes)}
+            idx = medoids(
+                X,
+                self.n_representatives,
+                np.random.default_rng(_stable_seed(self.seed, "representatives", cluster)),
+                mesh_index=np.array([mesh_of[k[0]] for k in members], dtype=np.int64),
+            )
+            self._representatives[cluster] = [members[i] for i in idx.tolist()]
+        return list(self._representatives[cluster])
+
+    def _descriptor(self, key: tuple) -> np.ndarray:
+        """(d,) float64 D2 descriptor of a segment: the mesh's, else computed (seeded)."""
+        mesh, segment = key
+        m = self.meshes[mesh]
+        if m.descriptors is not None and segment < len(m.descriptors):
+            return np.asarray(m.descriptors[segment], dtype=np.float64)
+        from segxfer.d2 import d2_histograms, principal_frame, triangle_moments
+
+        tri = self._triangles(mesh, segment)
+        if len(tri) == 0:
+            return np.full(3 * 128, np.inf)
+        flat = tri.reshape(-1, 3)
+        area, first, second = triangle_moments(flat, np.arange(len(flat)).reshape(-1, 3))
+        frame = principal_frame(float(area.sum()), first.sum(0), second.sum(0))
+        rng = np.random.default_rng(_stable_seed(self.seed, "d2", mesh, segment))
+        return d2_histograms(tri, frame, rng).ravel()
+
+    def composable(self, source: tuple, target: tuple) -> bool:
+        """Whether the pair's map is composed (``alignment_pairs="representatives"``):
+        two segments of one cluster on different meshes, neither a representative."""
+        if self.alignment_pairs != "representatives" or source[0] == target[0]:
+            return False
+        cluster = self.cluster_of(source)
+        if cluster is None or self.cluster_of(target) != cluster:
+            return False
+        reps = self.representatives_of(cluster)
+        return source not in reps and target not in reps
+
+    def _routes(self, source: tuple, target: tuple) -> list[tuple]:
+        """Representatives a composed pair can go through: on neither mesh."""
+        reps = self.representatives_of(self.cluster_of(source))
+        return [r for r in reps if r[0] not in (source[0], target[0])]
+
+    def registration_pairs(self, segments: Iterable[tuple] | None = None) -> list[tuple]:
+        """The pairs registered with ``alignment_pairs="representatives"``: every
+        segment (of ``segments``, default all) to and from each representative of its
+        cluster on another mesh (:func:`segxfer.representatives.representative_pairs`;
+        linear in the number of segments). With ``"all"``: every ordered pair of one
+        cluster on different meshes with a segment of ``segments`` (quadratic)."""
+        wanted = None if segments is None else set(segments)
+        clusters = sorted(
+            {
+                c
+                for key, m in self.meshes.items()
+                if m.clusters is not None
+                for c in np.asarray(m.clusters).tolist()
+                if c >= 0
+            }
+        )
+        out = []
+        for cluster in clusters:
+            members = self.members_of(cluster)
+            if self.alignment_pairs == "representatives":
+                reps = self.representatives_of(cluster)
+                chosen = members if wanted is None else [k for k in members if k in wanted]
+                out += representative_pairs(chosen, reps)
+            else:
+                out += [
+                    (s, t)
+                    for s in members
+                    for t in members
+                    if s[0] != t[0] and (wanted is None or s in wanted or t in wanted)
+                ]
+        return list(dict.fromkeys(out))
+
+    def support_pairs(self, pairs: Iterable[tuple[tuple, tuple]]) -> list[tuple]:
+        """The registrations the composed maps of ``pairs`` go through: ``(s, r)`` and
+        ``(r, t)`` for each composable pair and representative on neither mesh."""
+        out = []
+        for s, t in pairs:
+            if self.composable(s, t):
+                for r in self._routes(s, t):
+                    out += [(s, r), (r, t)]
+        return list(dict.fromkeys(out))
+
+    def _compose(self, pair: tuple) -> Alignment:
+        """Compose a pair through its representatives (registering any missing route),
+        registering it directly when the composed LCP is below ``compose_min_lcp``."""
+        source, target = pair
+        routes = [
+            (r, self.alignment(source, r), self.alignment(r, target))
+            for r in self._routes(source, target)
+        ]
+        composed = composed_alignment(self.cloud(*source), self.cloud(*target), routes, self.params)
+        if composed is not None:
+            self._seconds["composed"] += float(composed.seconds)
+        if composed is not None and composed.lcp >= self.compose_min_lcp:
+            self._alignments[pair] = composed
+            self._counts["composed"] += 1
+            return composed
+        self._counts["direct_after_composed"] += 1
+        direct = self._register(pair)
+        self._keep_better(pair, composed, direct)
+        return self._alignments[pair]
+
+    def _keep_better(self, pair: tuple, composed: Alignment | None, direct: Alignment) -> None:
+        """Cache the composed map instead of the direct one when it scores a lower cost."""
+        if composed is not None and composed.ok and (not direct.ok or composed.cost < direct.cost):
+            self._alignments[pair] = composed
+
+    @property
+    def alignment_counts(self) -> dict[str, float]:
+        """What the alignments cost so far: ``registered`` (direct registrations),
+        ``composed`` (maps composed and kept), ``direct_after_composed`` (composed maps
+        below ``compose_min_lcp``, registered directly), ``registered_seconds`` and
+        ``composed_seconds`` (summed time of each kind, wherever it ran)."""
+        return {
+            **self._counts,
+            "registered_seconds": self._seconds["registered"],
+            "composed_seconds": self._seconds["composed"],
+        }
 
     def set_alignment(self, source: tuple, target: tuple, alignment: Alignment) -> None:
         """Put a known alignment of (mesh, segment) ``source`` onto ``target`` in the
@@ -414,10 +634,68 @@ class GraspTransferer:
             Alignments computed.
         """
         todo = list(dict.fromkeys(p for p in pairs if (p[0], p[1]) not in self._alignments))
+        if self.alignment_pairs == "representatives":
+            return self._prefetch_composed(todo, n_jobs, progress)
+        return self._register_many(todo, n_jobs, progress)
+
+    def _prefetch_composed(
+        self, todo: list[tuple], n_jobs: int, progress: Callable[[int, int], None] | None
+    ) -> int:
+        """:meth:`prefetch` with representatives: the direct pairs and the routes of the
+        composable ones registered (fanned out), then the compositions (here), then the
+        direct registration of those composing below ``compose_min_lcp`` (fanned out).
+        Returns registrations computed."""
+        composable = [p for p in todo if self.composable(*p)]
+        keep = set(composable)
+        first = [p for p in todo if p not in keep]
+        first += [p for p in self.support_pairs(composable) if p not in self._alignments]
+        first = list(dict.fromkeys(first))
+        total = len(first) + len(composable)
+
+        def step(done: int, _: int) -> None:
+            if progress:
+                progress(done, total)
+
+        computed = self._register_many(first, n_jobs, step)
+        low: dict[tuple, Alignment | None] = {}
+        for k, (source, target) in enumerate(composable, 1):
+            routes = [
+                (r, self._alignments[(source, r)], self._alignments[(r, target)])
+                for r in self._routes(source, target)
+            ]
+            composed = composed_alignment(
+                self.cloud(*source), self.cloud(*target), routes, self.params
+            )
+            if composed is not None:
+                self._seconds["composed"] += float(composed.seconds)
+            if composed is not None and composed.lcp >= self.compose_min_lcp:
+                self._alignments[(source, target)] = composed
+                self._counts["composed"] += 1
+            else:
+                low[(source, target)] = composed
+            step(len(first) + k, total)
+        if low:
+            self._counts["direct_after_composed"] += len(low)
+            computed += self._register_many(list(low), n_jobs)
+            for pair, composed in low.items():
+                self._keep_better(pair, composed, self._alignments[pair])
+        log.debug(
+            "prefetched %d pairs: %d registered, %d composed, %d registered after composing low",
+            len(todo),
+            computed,
+            len(composable) - len(low),
+            len(low),
+        )
+        return computed
+
+    def _register_many(
+        self, todo: list[tuple], n_jobs: int, progress: Callable[[int, int], None] | None = None
+    ) -> int:
+        """Register pairs directly (none cached yet), with ``n_jobs`` joblib workers."""
         total = len(todo)
         if n_jobs == 1 or total <= 1:
-            for done, (src, tgt) in enumerate(todo, 1):
-                self.alignment(src, tgt)
+            for done, pair in enumerate(todo, 1):
+                self._register(pair)
                 if progress:
                     progress(done, total)
             return total
@@ -437,7 +715,7 @@ class GraspTransferer:
         ]
         results = Parallel(n_jobs=n_jobs, return_as="generator")(jobs)
         for done, (pair, alignment) in enumerate(zip(todo, results, strict=True), 1):
-            self._alignments[pair] = alignment
+            self._cache_registered(pair, alignment)
             if progress:
                 progress(done, total)
         log.debug("prefetched %d alignments with n_jobs=%d", total, n_jobs)

@@ -1,0 +1,211 @@
+"""Linear alignment work (segxfer.representatives): medoids, the pairs registered, maps
+composed through a representative, and the direct registration when one scores low."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from segxfer.alignment import Alignment, AlignmentParams, Whitening
+from segxfer.datasets.synthetic import make_category
+from segxfer.errors import ParameterError
+from segxfer.representatives import compose, medoids, representative_pairs
+from segxfer.transfer import GraspTransferer, TransferMesh
+
+FAST = AlignmentParams(super4pcs=False)
+
+
+def _affine(rng: np.random.Generator) -> np.ndarray:
+    """A random proper affine map (4, 4): rotation, stretch, translation."""
+    m = np.eye(4)
+    m[:3, :3] = Rotation.random(random_state=rng).as_matrix() @ np.diag(rng.uniform(0.7, 1.4, 3))
+    m[:3, 3] = rng.normal(size=3)
+    return m
+
+
+def _alignment(matrix: np.ndarray) -> Alignment:
+    w = Whitening(np.zeros(3), np.eye(3), np.ones(3))
+    return Alignment(matrix, np.eye(3), w, w, 1.0, 0.0, 0.0, "frame", 0.0)
+
+
+def _rigid(rng: np.random.Generator) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    m[:3, 3] = rng.normal(scale=0.05, size=3)
+    return m
+
+
+def _copies(n: int, seed: int = 0) -> tuple[dict, list[np.ndarray]]:
+    """``n`` rigidly moved copies of one synthetic mug (body segment 0 in cluster 0,
+    handle 1 in cluster 1) and the motion of each copy (4, 4)."""
+    shape = make_category("mug", 1, seed=seed, target_faces=1200)[0]
+    rng = np.random.default_rng(seed)
+    meshes, motions = {}, []
+    for i in range(n):
+        m = np.eye(4) if i == 0 else _rigid(rng)
+        v = shape.vertices @ m[:3, :3].T + m[:3, 3]
+        meshes[i] = TransferMesh(v, shape.faces, shape.labels, np.array([0, 1]))
+        motions.append(m)
+    return meshes, motions
+
+
+# --------------------------------------------------------------------------- composition
+
+
+def test_composing_known_maps_is_their_product_and_maps_points_in_sequence() -> None:
+    rng = np.random.default_rng(3)
+    a_sr, a_rt = _affine(rng), _affine(rng)
+    product = compose(_alignment(a_sr), _alignment(a_rt))
+    assert np.allclose(product, a_rt @ a_sr)
+    points = rng.normal(size=(50, 3))
+    two_steps = _alignment(a_rt).map_points(_alignment(a_sr).map_points(points))
+    assert np.allclose(_alignment(product).map_points(points), two_steps)
+    # The direct map between the ends of two known motions is what the composition gives.
+    m_s, m_t, m_r = _affine(rng), _affine(rng), _affine(rng)
+    direct = m_t @ np.linalg.inv(m_s)
+    via = compose(_alignment(m_r @ np.linalg.inv(m_s)), _alignment(m_t @ np.linalg.inv(m_r)))
+    assert np.allclose(via, direct)
+
+
+def test_a_composed_map_between_moved_copies_recovers_their_motion() -> None:
+    meshes, motions = _copies(5)
+    tr = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    tr.set_representatives({0: [(0, 0), (1, 0)], 1: [(0, 1), (1, 1)]})
+    source, target = (3, 1), (4, 1)  # two handles, neither a representative
+    assert tr.composable(source, target)
+    a = tr.alignment(source, target)
+    assert a.path == "composed" and a.via in {(0, 1), (1, 1)}
+    truth = motions[4] @ np.linalg.inv(motions[3])
+    handle = meshes[3].vertices[np.unique(meshes[3].faces[meshes[3].labels == 1])]
+    err = np.linalg.norm(a.map_points(handle) - (handle @ truth[:3, :3].T + truth[:3, 3]), axis=1)
+    size = np.linalg.norm(handle - handle.mean(0), axis=1).max()
+    assert err.max() < 0.05 * size
+    assert a.lcp > 0.9
+    counts = tr.alignment_counts
+    # Two routes (through each representative), two registrations each, one composed map.
+    assert (counts["registered"], counts["composed"], counts["direct_after_composed"]) == (4, 1, 0)
+
+
+def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
+    meshes, _ = _copies(4)
+    reps = {0: [(0, 0)], 1: [(0, 1)]}
+    low = GraspTransferer(meshes, params=FAST, seed=0, representatives=1, compose_min_lcp=0.0)
+    low.set_representatives(reps)
+    composed = low.alignment((2, 1), (3, 1))
+    assert composed.path == "composed"
+    # No composed map reaches an LCP above 1: the pair is registered, and the better
+    # (lower cost) of the two maps is kept.
+    strict = GraspTransferer(meshes, params=FAST, seed=0, representatives=1, compose_min_lcp=1.0)
+    strict.set_representatives(reps)
+    if composed.lcp >= 1.0:
+        pytest.skip("the composed map put every sample within delta")
+    kept = strict.alignment((2, 1), (3, 1))
+    counts = strict.alignment_counts
+    assert counts["direct_after_composed"] == 1 and counts["composed"] == 0
+    assert counts["registered"] == 3  # the two routes' registrations, then the pair itself
+    direct = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
+    registered = direct.alignment((2, 1), (3, 1))
+    assert kept.cost == min(registered.cost, composed.cost)
+    assert kept.path == ("composed" if composed.cost < registered.cost else registered.path)
+
+
+def test_prefetch_composes_what_lazy_calls_compose() -> None:
+    meshes, _ = _copies(5, seed=1)
+    reps = {0: [(0, 0), (1, 0)], 1: [(0, 1), (1, 1)]}
+    pairs = [((s, 1), (t, 1)) for s in range(5) for t in range(5) if s != t]
+    lazy = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    lazy.set_representatives(reps)
+    eager = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    eager.set_representatives(reps)
+    computed = eager.prefetch(pairs)
+    assert computed == eager.alignment_counts["registered"]
+    for pair in pairs:
+        a, b = lazy.alignment(*pair), eager.alignment(*pair)
+        assert a.path == b.path and np.allclose(a.matrix, b.matrix)
+
+
+# --------------------------------------------------------------------------- pairs and medoids
+
+
+def _boxes(n: int) -> dict:
+    """``n`` one-triangle-per-segment meshes, two segments each (clusters 0 and 1),
+    descriptors spread along a line: enough to count pairs, nothing is registered."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [0, 1, 1]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    return {
+        i: TransferMesh(
+            v, f, np.array([0, 1]), np.array([0, 1]), descriptors=np.array([[i, 0.0], [i, 1.0]])
+        )
+        for i in range(n)
+    }
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_registered_pairs_grow_linearly_with_the_meshes(k: int) -> None:
+    counts = {}
+    for n in (4, 8, 16, 32):
+        tr = GraspTransferer(_boxes(n), seed=0, representatives=k)
+        pairs = tr.registration_pairs()
+        # Per cluster: each representative to and from the n - 1 segments on other
+        # meshes, the pairs between two representatives counted once per direction.
+        assert len(pairs) == 2 * (2 * k * (n - 1) - k * (k - 1))
+        reps = {c: set(tr.representatives_of(c)) for c in (0, 1)}
+        assert all(s in reps[tr.cluster_of(s)] or t in reps[tr.cluster_of(s)] for s, t in pairs)
+        assert all(tr.cluster_of(s) == tr.cluster_of(t) and s[0] != t[0] for s, t in pairs)
+        counts[n] = len(pairs)
+        every = GraspTransferer(_boxes(n), seed=0, alignment_pairs="all").registration_pairs()
+        assert len(every) == 2 * n * (n - 1)
+    # Linear: doubling the meshes (about) doubles the registrations.
+    assert counts[32] - counts[16] == 2 * (counts[16] - counts[8])
+
+
+def test_pairs_of_given_segments_only_pair_them_with_the_representatives() -> None:
+    tr = GraspTransferer(_boxes(8), seed=0, representatives=2)
+    new = [(7, 0), (7, 1)]
+    pairs = tr.registration_pairs(new)
+    reps = set(tr.representatives_of(0)) | set(tr.representatives_of(1))
+    assert (7, 0) not in reps  # the medoids sit in the middle of the line
+    assert len(pairs) == 2 * 2 * 2
+    assert {frozenset(p) for p in pairs} == {
+        frozenset((s, r)) for s in new for r in reps if tr.cluster_of(r) == s[1]
+    }
+    assert representative_pairs(new, []) == []
+
+
+def test_medoids_are_central_deterministic_and_on_distinct_meshes() -> None:
+    X = np.array([[0.0], [1.0], [2.0], [3.0], [4.0], [10.0], [11.0], [12.0]])
+    rng = np.random.default_rng
+    assert medoids(X, 1, rng(0)).tolist() == [3]  # least sum of distances
+    two = medoids(X, 2, rng(0))
+    assert sorted(two.tolist()) == [2, 6]  # one per group, each its group's centre
+    assert medoids(X, 2, rng(5)).tolist() == two.tolist()
+    # Rows 2 and 6 on one mesh: at most one of them.
+    mesh = np.array([0, 1, 2, 3, 4, 5, 2, 7])
+    picked = medoids(X, 2, rng(0), mesh_index=mesh)
+    assert len(set(mesh[picked])) == 2
+    # More medoids than meshes: one per mesh; non-finite rows never chosen.
+    assert len(medoids(X, 5, rng(0), mesh_index=np.array([0, 0, 0, 1, 1, 1, 1, 1]))) == 2
+    bad = X.copy()
+    bad[3] = np.inf
+    assert 3 not in medoids(bad, 3, rng(0)).tolist()
+    # A large cluster: medoids drawn from a seeded sample of candidates.
+    big = np.random.default_rng(1).normal(size=(600, 4))
+    a, b = medoids(big, 3, rng(7), max_candidates=50), medoids(big, 3, rng(7), max_candidates=50)
+    assert a.tolist() == b.tolist() and len(set(a.tolist())) == 3
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "words"),
+    [
+        ({"alignment_pairs": "some"}, "alignment_pairs"),
+        ({"representatives": 0}, "representatives"),
+        ({"representatives": True}, "representatives"),
+        ({"compose_min_lcp": 1.5}, "compose_min_lcp"),
+    ],
+)
+def test_bad_settings_are_refused(kwargs: dict, words: str) -> None:
+    with pytest.raises(ParameterError, match=words):
+        GraspTransferer({}, **kwargs)
+    with pytest.raises(ParameterError, match="count"):
+        medoids(np.zeros((3, 2)), 0, np.random.default_rng(0))
