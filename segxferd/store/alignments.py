@@ -1,7 +1,16 @@
-"""Stored segment-pair alignments: read them into a transferer, write new ones.
+"""Stored segment-pair alignments and cluster representatives: read them into a
+transferer, write new ones.
 
 A :class:`~segxfer.transfer.GraspTransferer` keys a pair by ``((mesh id, segment
 index), (mesh id, segment index))``; the table by segment ids and ``params_key``.
+A composed map (``path == "composed"``, :mod:`segxfer.representatives`) is stored
+like a registration with the representative it went through (``via_segment_id``);
+a transferer registering every pair (``alignment_pairs="all"``) does not read them.
+
+Representatives (``Segment.representative``, the rank in the cluster) are chosen once
+per cluster, over every segment of the cluster in the store
+(:func:`choose_representatives`), so every job composes through the same ones
+whichever meshes it loads, and a mesh added later is registered to them only.
 """
 
 from __future__ import annotations
@@ -12,14 +21,23 @@ import json
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from sqlalchemy import select, tuple_
+import numpy as np
+from sqlalchemy import select, tuple_, update
 from sqlalchemy.orm import Session
 
 from segxfer.alignment import Alignment
+from segxfer.representatives import medoids
 from segxfer.transfer import GraspTransferer
-from segxferd.store.models import SegmentAlignment
+from segxferd.store.models import Cluster, Segment, SegmentAlignment, Segmentation
 
-__all__ = ["alignment_key", "load_alignments", "store_alignments"]
+__all__ = [
+    "alignment_key",
+    "apply_representatives",
+    "choose_representatives",
+    "load_alignments",
+    "load_representatives",
+    "store_alignments",
+]
 
 #: ``((mesh id, segment index), (mesh id, segment index))``, a transferer's pair key.
 Pair = tuple[tuple[int, int], tuple[int, int]]
@@ -52,25 +70,30 @@ def load_alignments(
     if not wanted:
         return 0
     key = alignment_key(transferer)
+    key_of = {sid: k for k, sid in segment_ids.items()}
     found = 0
     ids = list(wanted)
     for start in range(0, len(ids), 500):
         chunk = ids[start : start + 500]
-        rows = session.execute(
-            select(
-                SegmentAlignment.source_segment_id,
-                SegmentAlignment.target_segment_id,
-                SegmentAlignment.arrays,
-            ).where(
-                SegmentAlignment.params_key == key,
-                tuple_(SegmentAlignment.source_segment_id, SegmentAlignment.target_segment_id).in_(
-                    chunk
-                ),
-            )
+        query = select(
+            SegmentAlignment.source_segment_id,
+            SegmentAlignment.target_segment_id,
+            SegmentAlignment.arrays,
+            SegmentAlignment.via_segment_id,
+        ).where(
+            SegmentAlignment.params_key == key,
+            tuple_(SegmentAlignment.source_segment_id, SegmentAlignment.target_segment_id).in_(
+                chunk
+            ),
         )
-        for src_id, tgt_id, arrays in rows:
+        if transferer.alignment_pairs == "all":  # registrations only: the paper's
+            query = query.where(SegmentAlignment.path != "composed")
+        for src_id, tgt_id, arrays, via_id in session.execute(query):
             source, target = wanted[(src_id, tgt_id)]
-            transferer.set_alignment(source, target, Alignment.from_arrays(arrays))
+            alignment = Alignment.from_arrays(arrays)
+            if via_id is not None:
+                alignment = dataclasses.replace(alignment, via=key_of.get(int(via_id)))
+            transferer.set_alignment(source, target, alignment)
             found += 1
     return found
 
@@ -89,8 +112,11 @@ def store_alignments(
     pairs = list(cached) if only is None else [p for p in only if p in cached]
     items: dict[tuple[int, int], Any] = {}
     for s, t in pairs:
+        a = cached[(s, t)]
+        if a.path == "composed" and a.via not in segment_ids:
+            continue  # its representative is not a stored segment: nothing to name
         if s in segment_ids and t in segment_ids:
-            items[(segment_ids[s], segment_ids[t])] = cached[(s, t)]
+            items[(segment_ids[s], segment_ids[t])] = a
     if not items:
         return 0
     existing: set[tuple[int, int]] = set()
@@ -118,6 +144,7 @@ def store_alignments(
             path=a.path,
             lcp=a.lcp if a.lcp == a.lcp else None,
             arrays=a.to_arrays(),
+            via_segment_id=segment_ids.get(a.via) if a.via is not None else None,
         )
         for (s, t), a in items.items()
         if (s, t) not in existing
@@ -125,3 +152,75 @@ def store_alignments(
     session.add_all(rows)
     session.flush()
     return len(rows)
+
+
+def load_representatives(session: Session, category_id: int) -> dict[int, list[int]]:
+    """``{cluster id: [segment id, ...]}``, each cluster's representatives by rank."""
+    rows = session.execute(
+        select(Segment.cluster_id, Segment.id)
+        .join(Cluster, Cluster.id == Segment.cluster_id)
+        .where(Cluster.category_id == category_id, Segment.representative.is_not(None))
+        .order_by(Segment.cluster_id, Segment.representative, Segment.id)
+    ).all()
+    out: dict[int, list[int]] = {}
+    for cluster_id, segment_id in rows:
+        out.setdefault(int(cluster_id), []).append(int(segment_id))
+    return out
+
+
+def choose_representatives(
+    session: Session,
+    category_id: int,
+    count: int,
+    seed: int,
+    clusters: Iterable[int] | None = None,
+) -> dict[int, list[int]]:
+    """Choose the representatives of the category's clusters that have none (of
+    ``clusters``, default all): ``count`` medoids of the cluster's segments in D2
+    descriptor, on distinct meshes (:func:`segxfer.representatives.medoids`, seeded by
+    ``seed`` and the cluster id), written as ``Segment.representative`` ranks in the
+    caller's transaction (flushed). Returns :func:`load_representatives` afterwards.
+    """
+    have = load_representatives(session, category_id)
+    query = (
+        select(Segment.cluster_id, Segment.id, Segmentation.mesh_id, Segment.descriptor)
+        .join(Segmentation, Segmentation.id == Segment.segmentation_id)
+        .join(Cluster, Cluster.id == Segment.cluster_id)
+        .where(Cluster.category_id == category_id)
+        .order_by(Segment.cluster_id, Segmentation.mesh_id, Segment.index)
+    )
+    if clusters is not None:
+        query = query.where(Segment.cluster_id.in_(sorted({int(c) for c in clusters})))
+    members: dict[int, list[tuple[int, int, np.ndarray]]] = {}
+    for cluster_id, segment_id, mesh_id, descriptor in session.execute(query):
+        if int(cluster_id) not in have:
+            members.setdefault(int(cluster_id), []).append(
+                (int(segment_id), int(mesh_id), np.asarray(descriptor, dtype=np.float64))
+            )
+    for cluster_id, rows in members.items():
+        lengths = {len(d) for _, _, d in rows}
+        width = max(lengths)
+        X = np.stack([d if len(d) == width else np.full(width, np.inf) for _, _, d in rows])
+        rng = np.random.default_rng([int(seed), int(cluster_id)])
+        picked = medoids(X, count, rng, mesh_index=np.array([m for _, m, _ in rows]))
+        for rank, i in enumerate(picked.tolist()):
+            session.execute(
+                update(Segment).where(Segment.id == rows[i][0]).values(representative=rank),
+                execution_options={"synchronize_session": False},
+            )
+    session.flush()
+    return load_representatives(session, category_id) if members else have
+
+
+def apply_representatives(
+    transferer: GraspTransferer,
+    representatives: Mapping[int, list[int]],
+    segment_ids: Mapping[tuple[int, int], int],
+) -> None:
+    """Give ``transferer`` the stored representatives (``{cluster id: [segment id]}``)
+    of its clusters, as ``(mesh id, segment index)`` keys; representatives on meshes
+    it does not hold are left out (their pairs then go direct)."""
+    key_of = {sid: k for k, sid in segment_ids.items()}
+    transferer.set_representatives(
+        {c: [key_of[s] for s in ids if s in key_of] for c, ids in representatives.items()}
+    )

@@ -304,7 +304,9 @@ class Segment(Base):
     """One segment (``index`` = its label value in the segmentation).
 
     ``eigenvalues`` ``(3,) float64`` (PCA of the segment's points); ``descriptor``
-    ``(384,) float64`` (D2: 128 bins × 3 scalings); ``cluster_id`` NULL until clustered.
+    ``(384,) float64`` (D2: 128 bins × 3 scalings); ``cluster_id`` NULL until clustered;
+    ``representative`` its rank among its cluster's representatives (0 first, migration
+    0009; :mod:`segxfer.representatives`), NULL for the other segments.
     """
 
     __tablename__ = "segments"
@@ -319,6 +321,7 @@ class Segment(Base):
     eigenvalues: Mapped[np.ndarray] = mapped_column(NumpyArray())
     descriptor: Mapped[np.ndarray] = mapped_column(NumpyArray())
     cluster_id: Mapped[int | None] = mapped_column(_fk("clusters.id", "SET NULL"), index=True)
+    representative: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
     segmentation: Mapped[Segmentation] = relationship(back_populates="segments")
     cluster: Mapped[Cluster | None] = relationship(back_populates="segments")
@@ -486,7 +489,9 @@ class SegmentAlignment(Base):
 
     ``arrays``: :meth:`segxfer.alignment.Alignment.to_arrays`; ``params_key``: the
     alignment parameters, samples and seed it was computed with
-    (:func:`segxferd.store.alignments.alignment_key`).
+    (:func:`segxferd.store.alignments.alignment_key`); ``via_segment_id``: for a map
+    composed through a representative (``path == "composed"``, migration 0009) that
+    representative, NULL for a registration.
     """
 
     __tablename__ = "segment_alignments"
@@ -499,6 +504,7 @@ class SegmentAlignment(Base):
     path: Mapped[str] = mapped_column(String(16))
     lcp: Mapped[float | None] = mapped_column(Float)
     arrays: Mapped[dict[str, np.ndarray]] = mapped_column(NumpyArchive())
+    via_segment_id: Mapped[int | None] = mapped_column(_fk("segments.id"), nullable=True)
     created_at: Mapped[datetime] = _created_at()
 
 

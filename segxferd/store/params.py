@@ -43,6 +43,7 @@ from segxfer.clustering import COVARIANCE_TYPES, TRANSFORMS, cluster_segments
 from segxfer.errors import ParameterError
 from segxfer.grasp import GripperSpec
 from segxfer.replan import ReplanParams
+from segxfer.representatives import ALIGNMENT_PAIRS, DEFAULT_REPRESENTATIVES
 from segxfer.robustness import RobustnessParams
 from segxfer.sampling import SamplerParams
 from segxfer.scale import UNITS, MeshSize
@@ -113,6 +114,8 @@ BOUNDS: Mapping[str, tuple[float, float]] = MappingProxyType(
         "sampler.max_rounds": (1, 100),
         "transfer.repair": (0, 1024),
         "transfer.n_points": (10, 20_000),
+        "transfer.representatives": (1, 32),
+        "transfer.compose_min_lcp": (0, 1),
         "transfer.alignment.score_points": (10, 20_000),
         "transfer.alignment.icp_points": (10, 20_000),
         "transfer.alignment.icp_iterations": (1, 1000),
@@ -148,6 +151,9 @@ _TRANSFER_KEYS = frozenset(
         "fallback",
         "closure",
         "max_offset",
+        "alignment_pairs",
+        "representatives",
+        "compose_min_lcp",
     }
 )
 
@@ -181,8 +187,13 @@ class CategoryParams:
         :class:`~segxfer.alignment.AlignmentParams` from ``transfer.alignment``),
         ``closure`` (with ``transfer.closure`` true, the default with jaws: a
         transferred grasp must be in force closure at the robustness model's mean
-        friction) and ``max_offset`` (its contacts at most that many source widths
-        from the mapped ones).
+        friction), ``max_offset`` (its contacts at most that many source widths
+        from the mapped ones), and which segment pairs are registered:
+        ``alignment_pairs`` (``"representatives"`` by default: each segment to
+        ``representatives`` medoids of its cluster, default 3, every other pair's map
+        composed through them and registered directly when it scores an LCP below
+        ``compose_min_lcp``, default 0.3; ``"all"``: every pair, the paper's;
+        :mod:`segxfer.representatives`).
     fallback : {"nearest", "full", None}
         ``transfer.fallback`` (default ``"nearest"``, as the experiment): onto every
         mesh an original grasp's cluster gave no working grasp, first the transfer
@@ -213,6 +224,17 @@ class CategoryParams:
     def contacts(self) -> str:
         """The transfer's contact rule, ``"jaws"`` or ``"segment"``."""
         return str(self.transfer["contacts"])
+
+    @property
+    def alignment_pairs(self) -> str:
+        """Which segment pairs are registered, ``"representatives"`` (the transferer's
+        default) or ``"all"`` (``transfer.alignment_pairs``)."""
+        return str(self.transfer.get("alignment_pairs", "representatives"))
+
+    @property
+    def representatives(self) -> int:
+        """Representatives per cluster (``transfer.representatives``)."""
+        return int(self.transfer.get("representatives", DEFAULT_REPRESENTATIVES))
 
     def transferer(self, meshes: Mapping[Any, Any]) -> GraspTransferer:
         """A :class:`~segxfer.transfer.GraspTransferer` over ``meshes`` (id →
@@ -357,11 +379,27 @@ def _transfer(
     transfer: dict[str, Any] = {"contacts": raw.get("contacts", DEFAULT_TRANSFER["contacts"])}
     jaws = transfer["contacts"] == "jaws"
     transfer["repair"] = raw.get("repair", DEFAULT_TRANSFER["repair"] if jaws else 0)
-    for key in ("repair_radius", "repair_angle", "n_points"):
+    for key in ("repair_radius", "repair_angle", "n_points", "representatives", "compose_min_lcp"):
         if key in raw:
             transfer[key] = raw[key]
     if "n_points" in transfer:
         _integer("transfer.n_points", transfer["n_points"], 10)
+    if "representatives" in transfer:
+        _integer("transfer.representatives", transfer["representatives"], 1)
+    if "compose_min_lcp" in transfer:
+        value = transfer["compose_min_lcp"]
+        if isinstance(value, bool) or not isinstance(value, Real):
+            raise CategoryParamsError(
+                "transfer.compose_min_lcp", f"must be a number in [0, 1], got {value!r}"
+            )
+        transfer["compose_min_lcp"] = float(value)
+    if "alignment_pairs" in raw:  # default: the transferer's, "representatives"
+        if raw["alignment_pairs"] not in ALIGNMENT_PAIRS:
+            raise CategoryParamsError(
+                "transfer.alignment_pairs",
+                f"must be one of {list(ALIGNMENT_PAIRS)}, got {raw['alignment_pairs']!r}",
+            )
+        transfer["alignment_pairs"] = raw["alignment_pairs"]
     for key in ("repair_radius", "repair_angle"):
         value = transfer.get(key, 0.0)
         if isinstance(value, bool) or not isinstance(value, Real):

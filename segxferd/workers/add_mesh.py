@@ -19,15 +19,20 @@ b. classify its segments with the category's stored mixture
    it can serve as a reference later) and its ``Segment`` rows in one transaction.
    Original grasps already on the mesh get their segment. A mesh that already has a
    segmentation (a re-run) keeps it;
+b'. with ``params.transfer.alignment_pairs = "representatives"`` (the default),
+   register the mesh's segments to and from the representatives of their clusters
+   only (:meth:`segxfer.transfer.GraspTransferer.registration_pairs`; the
+   representatives chosen when the category was aligned, or now if it was not) and
+   store them: propagation composes every other pair through them;
 c. transfer every original grasp of the category's other meshes whose segment's
    cluster matches a segment of this mesh onto this mesh's segments (only), and the
    original grasps on this mesh to every matching segment of the category, with
    :func:`segxferd.workers.propagate.propagate` (idempotent, labels inherited).
 
-Returns ``{"mesh_id", "segmented", "segments", "clusters", "propagation"}``:
-``segmented`` false when the segmentation existed already, ``clusters`` the cluster
-index of each segment, ``propagation`` the counts of step c (None when nothing
-matched).
+Returns ``{"mesh_id", "segmented", "segments", "clusters", "registered",
+"propagation"}``: ``segmented`` false when the segmentation existed already,
+``clusters`` the cluster index of each segment, ``registered`` the alignments step b'
+computed, ``propagation`` the counts of step c (None when nothing matched).
 """
 
 from __future__ import annotations
@@ -44,7 +49,14 @@ from segxfer.clustering import SegmentClusters
 from segxfer.errors import ParameterError
 from segxfer.segmentation import segment_mesh_against
 from segxfer.selection import CategoryReference
+from segxfer.transfer import TransferMesh
 from segxferd.settings import Settings
+from segxferd.store.alignments import (
+    apply_representatives,
+    choose_representatives,
+    load_alignments,
+    store_alignments,
+)
 from segxferd.store.db import session_scope
 from segxferd.store.jobs import AddMesh
 from segxferd.store.models import (
@@ -56,14 +68,20 @@ from segxferd.store.models import (
     Segment,
     Segmentation,
 )
-from segxferd.store.params import params_of, segmentation_used
+from segxferd.store.params import CategoryParams, params_of, segmentation_used
 from segxferd.store.repo import (
     get_mesh,
     load_category_reference,
     mesh_size_warnings,
 )
-from segxferd.store.segmentations import write_mesh_segmentation
+from segxferd.store.segmentations import (
+    load_mesh_data,
+    segment_id_map,
+    segments_by_mesh,
+    write_mesh_segmentation,
+)
 from segxferd.store.workflows import ensure_ready
+from segxferd.workers.fanout import fanout
 from segxferd.workers.propagate import propagate
 from segxferd.workers.queue import JobContext, PermanentJobError
 
@@ -105,6 +123,7 @@ def add_mesh(
                 f"category {category.id}"
             )
         ensure_ready(category, f"adding mesh {mesh_id}")
+        params = params_of(category)
         warnings = mesh_size_warnings([mesh])
         category_id = category.id
         existing = session.scalar(select(Segmentation.id).where(Segmentation.mesh_id == mesh_id))
@@ -126,7 +145,7 @@ def add_mesh(
             stored = session.scalar(
                 select(Segmentation.params).where(Segmentation.mesh_id == reference_ids[0])
             )
-            seg_params, seed = segmentation_used(stored, params_of(category))
+            seg_params, seed = segmentation_used(stored, params)
             vertices = np.asarray(mesh.vertices, dtype=np.float64)
             faces = np.asarray(mesh.faces, dtype=np.int64)
 
@@ -161,6 +180,11 @@ def add_mesh(
                     "reference_mesh_ids": list(reference_ids),
                 },
             )
+
+    registered = 0
+    if params.alignment_pairs == "representatives":
+        ctx.progress(0.42, f"registering mesh {mesh_id} to the representatives")
+        registered = _register_to_representatives(factory, category_id, mesh_id, params, settings)
 
     # (c) the category's grasps onto this mesh, and this mesh's grasps onto the category.
     with factory() as session:
@@ -221,11 +245,51 @@ def add_mesh(
         "segmented": segmented,
         "segments": len(segs),
         "clusters": [cluster_index.get(c, -1) if c is not None else -1 for _, c in segs],
+        "registered": registered,
         "propagation": propagation,
         "warnings": warnings,
     }
     log.info("add_mesh %d: %s", mesh_id, result)
     return result
+
+
+def _register_to_representatives(
+    factory: sessionmaker[Session],
+    category_id: int,
+    mesh_id: int,
+    params: CategoryParams,
+    settings: Settings | None,
+) -> int:
+    """Step b': register the mesh's clustered segments to and from their clusters'
+    representatives and store the alignments; returns how many were computed."""
+    with factory() as session:
+        segments = segments_by_mesh(session, category_id)
+        clusters = {c for _, _, c in segments.get(mesh_id, []) if c >= 0}
+        if not clusters:
+            return 0
+    with session_scope(factory) as session:
+        reps = choose_representatives(
+            session, category_id, params.representatives, params.seed, clusters=clusters
+        )
+    mesh_of = {sid: m for m, segs in segments.items() for _, sid, _ in segs}
+    involved = {mesh_id} | {mesh_of[s] for c in clusters for s in reps.get(c, [])}
+    with factory() as session:
+        meshes, _ = load_mesh_data(session, involved, segments)
+    transferer = params.transferer(
+        {k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids) for k, m in meshes.items()}
+    )
+    segment_ids = segment_id_map(meshes)
+    apply_representatives(transferer, reps, segment_ids)
+    own = [(mesh_id, i) for i, _, c in segments.get(mesh_id, []) if c >= 0]
+    pairs = transferer.registration_pairs(own)
+    with factory() as session:
+        load_alignments(session, transferer, pairs, segment_ids)
+    with fanout(settings) as n_jobs:
+        computed = transferer.prefetch(pairs, n_jobs=n_jobs)
+    with session_scope(factory) as session:
+        store_alignments(session, transferer, segment_ids, only=pairs)
+    log.info("mesh %d: %d alignments to the representatives", mesh_id, computed)
+    return computed
 
 
 def _merge(parts: list[dict[str, Any]]) -> dict[str, Any]:

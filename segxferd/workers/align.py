@@ -1,4 +1,4 @@
-"""The ``align_category`` job: register every pair of segments in one cluster, once.
+"""The ``align_category`` job: register the segment pairs of each cluster, once.
 
 Queued by ``segment_category`` when it writes a new segmentation. The rule "one
 alignment per (source segment, target segment) pair, cached and reused for every grasp
@@ -15,6 +15,13 @@ is queued (:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and 
 stores the pairs it has and gives its worker back: it is re-queued, the worker runs
 the interactive job, then claims this one again, which loads what was stored and
 goes on from there.
+
+Which pairs (``params.transfer.alignment_pairs``, :mod:`segxfer.representatives`):
+with ``"representatives"`` (the default) each cluster's representatives are chosen
+once (:func:`segxferd.store.alignments.choose_representatives`) and every segment is
+registered to and from each of them (linear in the segments); propagation composes
+every other pair through them. With ``"all"`` every ordered same-cluster pair on
+different meshes (:func:`cluster_pairs`, quadratic; the paper's).
 """
 
 from __future__ import annotations
@@ -27,7 +34,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.transfer import TransferMesh
 from segxferd.settings import Settings
-from segxferd.store.alignments import load_alignments, store_alignments
+from segxferd.store.alignments import (
+    apply_representatives,
+    choose_representatives,
+    load_alignments,
+    store_alignments,
+)
 from segxferd.store.db import session_scope
 from segxferd.store.jobs import AlignCategory
 from segxferd.store.params import params_of
@@ -86,13 +98,14 @@ def align_category(
     factory: sessionmaker[Session],
     settings: Settings | None = None,
 ) -> dict[str, Any]:
-    """Align every same-cluster segment pair of the category ``payload.category_id``
-    and store the alignments, chunk by chunk, yielding the worker between chunks while
-    interactive work is queued (:class:`~segxferd.workers.queue.JobYielded`).
+    """Register the segment pairs of the category ``payload.category_id`` (see the
+    module notes) and store the alignments, chunk by chunk, yielding the worker between
+    chunks while interactive work is queued (:class:`~segxferd.workers.queue.JobYielded`).
 
-    Returns ``{"pairs", "stored_before", "computed", "stored", "chunks"}`` of this run
-    (a run resumed after a yield counts what the earlier runs stored in
-    ``stored_before``).
+    Returns ``{"pairs", "stored_before", "computed", "stored", "chunks",
+    "alignment_pairs", "representatives"}`` of this run (a run resumed after a yield
+    counts what the earlier runs stored in ``stored_before``; ``representatives``: how
+    many segments are one).
     """
     category_id = payload.category_id
     with factory() as session:
@@ -110,8 +123,18 @@ def align_category(
         for idx, c in enumerate(m.cluster_ids)
         if m.segment_ids[idx] >= 0
     }
-    pairs = cluster_pairs(cluster_of)
     segment_ids = segment_id_map(meshes)
+    representatives = 0
+    if transferer.alignment_pairs == "representatives":
+        with session_scope(factory) as session:
+            reps = choose_representatives(
+                session, category_id, transferer.n_representatives, params.seed
+            )
+        apply_representatives(transferer, reps, segment_ids)
+        representatives = sum(len(v) for v in reps.values())
+        pairs = transferer.registration_pairs()
+    else:
+        pairs = cluster_pairs(cluster_of)
     with factory() as session:
         before = load_alignments(session, transferer, pairs, segment_ids)
     ctx.progress(
@@ -156,6 +179,8 @@ def align_category(
         "computed": computed,
         "stored": stored,
         "chunks": chunks,
+        "alignment_pairs": transferer.alignment_pairs,
+        "representatives": representatives,
     }
     log.info("category %d aligned: %s", category_id, result)
     return result

@@ -61,7 +61,13 @@ from segxfer.replan import replan_grasp
 from segxfer.robustness import grasp_robustness
 from segxfer.transfer import GraspTransferer, TransferMesh, TransferResult
 from segxferd.settings import Settings
-from segxferd.store.alignments import load_alignments, store_alignments
+from segxferd.store.alignments import (
+    apply_representatives,
+    choose_representatives,
+    load_alignments,
+    load_representatives,
+    store_alignments,
+)
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
     TransferRecord,
@@ -162,6 +168,8 @@ class _Plan:
     existing: set[tuple[int, int, int | None, str]]
     source_meshes: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     served: set[tuple[int, int]] = field(default_factory=set)  # (source id, mesh id) with a grasp
+    # cluster id -> representative segment ids (alignment_pairs="representatives")
+    representatives: dict[int, list[int]] = field(default_factory=dict)
 
 
 def _load(
@@ -235,6 +243,12 @@ def _load_category(
         # The fallback may reach every segmented mesh, not only those of the clusters.
         if params.fallback is not None or any(c in clusters for _, _, c in segs):
             involved.add(mesh_id)
+    representatives: dict[int, list[int]] = {}
+    if params.alignment_pairs == "representatives" and clusters:
+        representatives = _representatives(session, category_id, params, clusters)
+        # Composed maps go through them: their meshes are needed even for one target.
+        mesh_of = {sid: mesh_id for mesh_id, segs in segments.items() for _, sid, _ in segs}
+        involved |= {mesh_of[s] for c in clusters for s in representatives.get(c, [])}
     meshes, geometry = load_mesh_data(session, involved, segments)
     sources = []
     for r in rows:
@@ -257,7 +271,24 @@ def _load_category(
     stored = stored_transfers(session, ids)  # one read: the keys, and which meshes have a grasp
     existing = set(stored)
     served = {(key[0], key[1]) for key, ok in stored.items() if ok}
-    return _Plan(category_id, params, sources, meshes, existing, geometry, served)
+    return _Plan(category_id, params, sources, meshes, existing, geometry, served, representatives)
+
+
+def _representatives(
+    session: Session, category_id: int, params: CategoryParams, clusters: set[int]
+) -> dict[int, list[int]]:
+    """The stored representatives of the category's clusters, those of ``clusters``
+    that have none chosen (and committed) first: a category aligned before migration
+    0009, or propagated before its ``align_category`` job ran."""
+    stored = load_representatives(session, category_id)
+    missing = clusters - set(stored)
+    if not missing:
+        return stored
+    chosen = choose_representatives(
+        session, category_id, params.representatives, params.seed, clusters=missing
+    )
+    session.commit()
+    return chosen
 
 
 # --------------------------------------------------------------------------- compute
@@ -361,6 +392,8 @@ def _compute(
             for k, m in plan.meshes.items()
         }
     )
+    segment_ids = segment_id_map(plan.meshes)
+    apply_representatives(transferer, plan.representatives, segment_ids)
     groups: dict[tuple[int, int, tuple], list[_Source]] = {}
     for src in plan.sources:
         if src.segment_index is None or src.segment_id is None:
@@ -385,10 +418,11 @@ def _compute(
     def on_alignment(done: int, total: int) -> None:
         report(0.05 + 0.55 * done / max(total, 1), f"alignments {done}/{total}")
 
-    segment_ids = segment_id_map(plan.meshes)
     if factory is not None and pairs:
+        # The pairs and, for composed maps, the registrations they go through.
+        wanted = set(pairs) | set(transferer.support_pairs(pairs))
         with factory() as session:  # a short read; the geometry holds no transaction
-            out.reused_alignments = load_alignments(session, transferer, set(pairs), segment_ids)
+            out.reused_alignments = load_alignments(session, transferer, wanted, segment_ids)
     start = time.perf_counter()
     missing = len(set(pairs) - transferer.alignments.keys())
     with fanout(settings) as n_jobs:
@@ -648,7 +682,9 @@ def propagate(
         for outcome in outcomes:
             if outcome.aligned is not None:
                 transferer, pairs, segment_ids = outcome.aligned
-                store_alignments(session, transferer, segment_ids, only=pairs)
+                # The composed maps' routes first: a composed row names its representative.
+                only = transferer.support_pairs(pairs) + list(pairs)
+                store_alignments(session, transferer, segment_ids, only=only)
     failed = Counter()
     for outcome in outcomes:
         failed.update(outcome.unattempted)

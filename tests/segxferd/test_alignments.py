@@ -1,5 +1,6 @@
 """Stored segment-pair alignments: the library's array form, the align_category job and
-their reuse by propagation (SQLite and Postgres)."""
+their reuse by propagation, representatives (registrations to them only, composed maps
+stored with their route, a mesh added later) (SQLite and Postgres)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from segxfer.alignment import Alignment
 from segxfer.datasets.synthetic import make_category
+from segxfer.representatives import representative_pairs
 from segxfer.transfer import TransferMesh
-from segxferd.store.alignments import alignment_key, load_alignments
+from segxferd.store.alignments import alignment_key, load_alignments, load_representatives
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PAYLOADS, JobKind
@@ -23,7 +25,10 @@ from segxferd.store.models import (
     JobPriority,
     JobStatus,
     Mesh,
+    Segment,
     SegmentAlignment,
+    Segmentation,
+    Transfer,
 )
 from segxferd.store.params import category_params
 from segxferd.store.repo import add_mesh, create_category
@@ -109,7 +114,9 @@ def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
     assert job.status == JobStatus.SUCCEEDED, job.error
     # chunks: FIRST_CHUNK_PAIRS (8) first, the other 4 in one or more (sized by time)
     assert job.result.pop("chunks") >= 2
-    assert job.result == {"pairs": 12, "stored_before": 0, "computed": 12, "stored": 12}
+    # Three meshes, three representatives per cluster: every segment is one.
+    modes = {"alignment_pairs": "representatives", "representatives": 6}
+    assert job.result == {"pairs": 12, "stored_before": 0, "computed": 12, "stored": 12, **modes}
     again = _run(factory, "align_category", {"category_id": category})
     assert again.result == {
         "pairs": 12,
@@ -117,6 +124,7 @@ def test_align_job_stores_every_pair_once_and_propagation_reuses_them(
         "computed": 0,
         "stored": 0,
         "chunks": 0,
+        **modes,
     }
     with factory() as s:
         assert s.scalar(select(func.count(SegmentAlignment.id))) == 12
@@ -225,3 +233,183 @@ def test_align_job_yields_to_interactive_work_and_resumes_with_the_same_alignmen
         assert load_alignments(s, fresh, pairs, segment_ids) == 12
     for pair in pairs:
         assert np.allclose(fresh.alignments[pair].matrix, transferer.alignment(*pair).matrix)
+
+
+# --------------------------------------------------------------------------- representatives
+
+
+@pytest.fixture(scope="module")
+def six_mugs():
+    return make_category("mug", 6, seed=0, target_faces=1200)
+
+
+def _segmented(factory: SM, shapes, transfer: dict) -> int:
+    """A category of ``shapes`` with ``transfer`` parameters, segmented and clustered."""
+    with session_scope(factory) as s:
+        cat = create_category(
+            s, "many mugs", {"seed": 0, "robustness": {"n_samples": 10}, "transfer": transfer}
+        )
+        for m in shapes:
+            text = trimesh.Trimesh(m.vertices, m.faces, process=False).export(file_type="off")
+            add_mesh(s, cat, m.name, text.encode(), "off")
+        cat_id = cat.id
+    assert _run(factory, "segment_category", {"category_id": cat_id}).status == JobStatus.SUCCEEDED
+    return cat_id
+
+
+def _members(factory: SM, cat_id: int) -> dict[int, list[tuple[int, int]]]:
+    """cluster id -> [(mesh id, segment id)] of the category's clustered segments."""
+    with factory() as s:
+        rows = s.execute(
+            select(Segment.cluster_id, Segmentation.mesh_id, Segment.id)
+            .join(Segmentation, Segmentation.id == Segment.segmentation_id)
+            .join(Mesh, Mesh.id == Segmentation.mesh_id)
+            .where(Mesh.category_id == cat_id, Segment.cluster_id.is_not(None))
+            .order_by(Segment.id)
+        ).all()
+    out: dict[int, list[tuple[int, int]]] = {}
+    for c, m, sid in rows:
+        out.setdefault(int(c), []).append((int(m), int(sid)))
+    return out
+
+
+def _expected_pairs(members: dict, reps: dict, only_mesh: int | None = None) -> set:
+    """Segment-id pairs registered: each member (of ``only_mesh``) to and from each
+    representative of its cluster on another mesh."""
+    out = set()
+    for c, segs in members.items():
+        mesh_of = dict((sid, m) for m, sid in segs)
+        keys = [(m, sid) for m, sid in segs if only_mesh is None or m == only_mesh]
+        rep_keys = [(mesh_of[r], r) for r in reps.get(c, [])]
+        out |= {(s[1], t[1]) for s, t in representative_pairs(keys, rep_keys)}
+    return out
+
+
+def _stored_pairs(factory: SM) -> dict[tuple[int, int], tuple[str, int | None]]:
+    with factory() as s:
+        rows = s.execute(
+            select(
+                SegmentAlignment.source_segment_id,
+                SegmentAlignment.target_segment_id,
+                SegmentAlignment.path,
+                SegmentAlignment.via_segment_id,
+            )
+        ).all()
+    return {(a, b): (path, via) for a, b, path, via in rows}
+
+
+def _handle_grasps(factory: SM, mesh_id: int, shape) -> list[int]:
+    tm = shape.to_trimesh()
+    faces = np.nonzero(shape.labels == 1)[0]
+    ids = []
+    with session_scope(factory) as s:
+        mesh = s.get(Mesh, mesh_id)
+        for f in faces[::40][:8]:
+            spec = {
+                "center": (tm.triangles_center[f] - 0.004 * tm.face_normals[f]).tolist(),
+                "axis": (-tm.face_normals[f]).tolist(),
+            }
+            try:
+                ids += [r.id for r in add_grasps(s, mesh, [spec], GraspKind.HUMAN)]
+            except ValueError:
+                continue
+    assert ids
+    return ids
+
+
+def test_align_job_registers_to_representatives_and_propagation_composes(
+    factory: SM, six_mugs
+) -> None:
+    shapes = six_mugs[:5]
+    # No fallback: every pair propagation adds is one of the cluster's.
+    cat_id = _segmented(factory, shapes, {"representatives": 2, "fallback": None})
+    job = _run(factory, "align_category", None)
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    with factory() as s:
+        reps = load_representatives(s, cat_id)
+    members = _members(factory, cat_id)
+    assert set(reps) == set(members)
+    for c, ids in reps.items():  # two per cluster, on distinct meshes
+        mesh_of = dict((sid, m) for m, sid in members[c])
+        assert len(ids) == min(2, len({m for m, _ in members[c]}))
+        assert len({mesh_of[r] for r in ids}) == len(ids)
+    expected = _expected_pairs(members, reps)
+    stored = _stored_pairs(factory)
+    assert set(stored) == expected
+    assert all(path != "composed" and via is None for path, via in stored.values())
+    every = sum(
+        len({m for m, _ in segs}) * (len({m for m, _ in segs}) - 1) for segs in members.values()
+    )
+    assert len(expected) < every  # fewer than all ordered pairs
+    assert job.result["pairs"] == job.result["computed"] == job.result["stored"] == len(expected)
+    assert job.result["representatives"] == sum(len(v) for v in reps.values())
+
+    # Grasps on a mesh holding no representative, propagated: the pairs between two
+    # segments that are not representatives are composed (or registered when low).
+    rep_ids = {r for ids in reps.values() for r in ids}
+    with factory() as s:
+        mesh_ids = list(
+            s.scalars(select(Mesh.id).where(Mesh.category_id == cat_id).order_by(Mesh.id))
+        )
+    rep_meshes = {m for segs in members.values() for m, sid in segs if sid in rep_ids}
+    source = next(i for i, m in enumerate(mesh_ids) if m not in rep_meshes)
+    ids = _handle_grasps(factory, mesh_ids[source], shapes[source])
+    job = _run(factory, "propagate_grasps", {"grasp_ids": ids})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["succeeded"] > 0
+    after = _stored_pairs(factory)
+    added = {p: v for p, v in after.items() if p not in stored}
+    composed = {p: v for p, v in added.items() if v[0] == "composed"}
+    assert composed, added
+    assert all(
+        via in rep_ids and p[0] not in rep_ids and p[1] not in rep_ids
+        for p, (_, via) in composed.items()
+    )
+    # Registered during propagation: only pairs whose composed map scored low (kept
+    # when the registration is better), never a pair with a representative again.
+    direct = [p for p, v in added.items() if v[0] != "composed"]
+    assert all(p[0] not in rep_ids and p[1] not in rep_ids for p in direct)
+    assert len(direct) <= job.result["alignments_computed"] <= len(added)
+    with factory() as s:
+        paths = set(s.scalars(select(Transfer.path).where(Transfer.method == "segment")))
+    assert "composed" in paths
+    # Read back by a later propagation: nothing registered again.
+    more = _handle_grasps(factory, mesh_ids[source], shapes[source])
+    again = _run(factory, "propagate_grasps", {"grasp_ids": [i for i in more if i not in ids]})
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["alignments_computed"] == 0
+
+
+def test_an_added_mesh_is_registered_to_the_representatives_only(factory: SM, six_mugs) -> None:
+    cat_id = _segmented(factory, six_mugs[:5], {"representatives": 2})
+    assert _run(factory, "align_category", None).status == JobStatus.SUCCEEDED
+    with factory() as s:
+        reps = load_representatives(s, cat_id)
+    before = _stored_pairs(factory)
+    new = six_mugs[5]
+    with session_scope(factory) as s:
+        text = trimesh.Trimesh(new.vertices, new.faces, process=False).export(file_type="off")
+        new_id = add_mesh(s, s.get(Category, cat_id), new.name, text.encode(), "off").id
+    job = _run(factory, "add_mesh", {"mesh_id": new_id, "category_id": cat_id})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    with factory() as s:
+        assert load_representatives(s, cat_id) == reps  # chosen once, kept
+    added = set(_stored_pairs(factory)) - set(before)
+    expected = _expected_pairs(_members(factory, cat_id), reps, only_mesh=new_id)
+    assert added == expected and len(expected) > 0
+    assert job.result["registered"] == len(expected)
+    assert job.result["propagation"] is None  # no grasps yet
+
+
+def test_all_pairs_mode_registers_every_pair_and_ignores_composed_rows(
+    factory: SM, six_mugs
+) -> None:
+    cat_id = _segmented(factory, six_mugs[:4], {"alignment_pairs": "all"})
+    job = _run(factory, "align_category", None)
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    members = _members(factory, cat_id)
+    every = {(s, t) for segs in members.values() for ms, s in segs for mt, t in segs if ms != mt}
+    assert set(_stored_pairs(factory)) == every
+    assert job.result["alignment_pairs"] == "all" and job.result["representatives"] == 0
+    with factory() as s:
+        assert load_representatives(s, cat_id) == {}
