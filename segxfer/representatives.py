@@ -13,11 +13,11 @@ at most ``2 * count * n`` registrations), and give any other pair the composed m
 
 (the maps are affine 4 x 4 matrices, :attr:`segxfer.alignment.Alignment.matrix`, so
 the composition is the matrix product :func:`compose`). Each representative on
-neither mesh gives one candidate; each is refined by the same ICP as a direct
-registration's candidates (:func:`segxfer.alignment.refine_map`, when
-``AlignmentParams.refine``) and scored by the same LCP score
-(:func:`segxfer.alignment.score_map`); the lowest cost wins
-(:func:`composed_alignment`). When the winner's LCP is below ``min_lcp`` the pair is
+neither mesh gives one candidate; the candidate of least cost on a few samples is
+refined by the same ICP as a direct registration's candidates
+(:func:`segxfer.alignment.refine_map`, when ``AlignmentParams.refine``) and scored by
+the same LCP score (:func:`segxfer.alignment.score_map`), the others too only when it
+scores low (:func:`composed_alignment`). When the winner's LCP is below ``min_lcp`` the pair is
 registered directly instead (:class:`segxfer.transfer.GraspTransferer` does that and
 keeps the better of the two maps).
 """
@@ -220,8 +220,16 @@ def composed_alignment(
     tgt: SegmentCloud,
     routes: Sequence[tuple[Hashable, Alignment, Alignment]],
     params: AlignmentParams | None = None,
+    min_lcp: float = 0.0,
 ) -> Alignment | None:
     """The best map of ``src`` onto ``tgt`` composed through a representative.
+
+    Every route's composed map is first ranked by its cost on ``params.score_points``
+    source samples (as :func:`segxfer.alignment.align_clouds` ranks its starts); the
+    best is refined by the same ICP as a registration's candidates
+    (:func:`segxfer.alignment.refine_map`, when ``params.refine``) and scored by the
+    same LCP (:func:`segxfer.alignment.score_map`). Only when it scores an LCP below
+    ``min_lcp`` are the other routes refined and scored too; the lowest cost wins.
 
     Parameters
     ----------
@@ -231,32 +239,35 @@ def composed_alignment(
         One per representative ``via``; routes with a failed alignment
         (``path == "none"``) are skipped.
     params : AlignmentParams, optional
-        ``refine`` (ICP of each composed map, as a direct registration refines its
-        candidates), ``delta`` (the LCP inlier distance), ``min_lcp`` (below it the
-        result's path is ``"none"``).
+        ``score_points``, ``refine``, ``delta`` (the LCP inlier distance) and
+        ``min_lcp`` (below it the result's path is ``"none"``).
+    min_lcp : float
+        The LCP the first route must reach for the others to be skipped (the
+        caller's threshold for registering the pair directly).
 
     Returns
     -------
     Alignment or None
-        ``path="composed"`` and ``via`` the representative, scored by
-        :func:`segxfer.alignment.score_map` like a direct registration; the route
-        with the lowest cost wins. None when no route is usable.
+        ``path="composed"`` and ``via`` the representative, scored like a direct
+        registration. None when no route is usable.
     """
     params = params or AlignmentParams()
     start = time.perf_counter()
+    usable = [(via, a, b) for via, a, b in routes if a.ok and b.ok]
+    if not usable:
+        return None
+    maps = [compose(a, b) for _, a, b in usable]
+    quick = [score_map(src, tgt, m, params.delta, params.score_points)[2] for m in maps]
     best = None
-    for via, first, second in routes:
-        if not (first.ok and second.ok):
-            continue
-        matrix = compose(first, second)
-        if params.refine:
-            matrix = refine_map(src, tgt, matrix, params)
+    for k in np.argsort(quick, kind="stable").tolist():
+        via, first, second = usable[k]
+        matrix = refine_map(src, tgt, maps[k], params) if params.refine else maps[k]
         score = score_map(src, tgt, matrix, params.delta)
         if best is None or score[2] < best[1][2]:
             rotation = np.asarray(second.rotation) @ np.asarray(first.rotation)
             best = (via, score, matrix, rotation)
-    if best is None:
-        return None
+        if best[1][0] >= min_lcp:
+            break
     via, (lcp, rms, cost), matrix, rotation = best
     return Alignment(
         matrix=matrix,

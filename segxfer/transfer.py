@@ -567,7 +567,9 @@ class GraspTransferer:
             (r, self.alignment(source, r), self.alignment(r, target))
             for r in self._routes(source, target)
         ]
-        composed = composed_alignment(self.cloud(*source), self.cloud(*target), routes, self.params)
+        composed = composed_alignment(
+            self.cloud(*source), self.cloud(*target), routes, self.params, self.compose_min_lcp
+        )
         if composed is not None:
             self._seconds["composed"] += float(composed.seconds)
         if composed is not None and composed.lcp >= self.compose_min_lcp:
@@ -664,7 +666,7 @@ class GraspTransferer:
                 for r in self._routes(source, target)
             ]
             composed = composed_alignment(
-                self.cloud(*source), self.cloud(*target), routes, self.params
+                self.cloud(*source), self.cloud(*target), routes, self.params, self.compose_min_lcp
             )
             if composed is not None:
                 self._seconds["composed"] += float(composed.seconds)
