@@ -682,8 +682,8 @@ def propagate(
         for outcome in outcomes:
             if outcome.aligned is not None:
                 transferer, pairs, segment_ids = outcome.aligned
-                # The composed maps' routes first: a composed row names its representative.
-                only = transferer.support_pairs(pairs) + list(pairs)
+                # The pairs, and the registrations their composed maps went through.
+                only = list(pairs) + transferer.support_pairs(pairs)
                 store_alignments(session, transferer, segment_ids, only=only)
     failed = Counter()
     for outcome in outcomes:

@@ -3,6 +3,8 @@ composed through a representative, and the direct registration when one scores l
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -10,7 +12,12 @@ from scipy.spatial.transform import Rotation
 from segxfer.alignment import Alignment, AlignmentParams, Whitening
 from segxfer.datasets.synthetic import make_category
 from segxfer.errors import ParameterError
-from segxfer.representatives import compose, medoids, representative_pairs
+from segxfer.representatives import (
+    compose,
+    composed_alignment,
+    medoids,
+    representative_pairs,
+)
 from segxfer.transfer import GraspTransferer, TransferMesh
 
 FAST = AlignmentParams(super4pcs=False)
@@ -85,6 +92,23 @@ def test_a_composed_map_between_moved_copies_recovers_their_motion() -> None:
     counts = tr.alignment_counts
     # Two routes (through each representative), two registrations each, one composed map.
     assert (counts["registered"], counts["composed"], counts["direct_after_composed"]) == (4, 1, 0)
+
+
+def test_the_route_ranking_best_wins_and_a_broken_route_is_skipped() -> None:
+    meshes, _ = _copies(4)
+    tr = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
+    s, t, r1, r2 = (2, 1), (3, 1), (0, 1), (1, 1)
+    good = (r1, tr.alignment(s, r1), tr.alignment(r1, t))
+    wrong = _alignment(np.diag([1.0, -1.0, -1.0, 1.0]))  # turned half a turn: misplaced
+    bad = (r2, tr.alignment(s, r2), wrong)
+    failed = (r2, tr.alignment(s, r2), replace(tr.alignment(r2, t), path="none"))
+    src, tgt = tr.cloud(*s), tr.cloud(*t)
+    a = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=0.5)
+    assert a.via == r1 and a.path == "composed" and a.lcp > 0.9
+    # Every route tried when the best falls short: the lowest cost still wins.
+    b = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=1.01)
+    assert b.via == r1 and np.allclose(b.matrix, a.matrix)
+    assert composed_alignment(src, tgt, [failed], FAST) is None
 
 
 def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
