@@ -436,6 +436,14 @@ def transfer(
     physical_size: PhysicalSizeOpt = None,
     scale: ScaleOpt = None,
     units: UnitsOpt = None,
+    alignment_pairs: Annotated[
+        str,
+        typer.Option(
+            help="Segment pairs registered: 'all' (each source segment to each target, the "
+            "paper's; fewest registrations for grasps on a few meshes) or 'representatives' "
+            "(each segment to a few medoids of its cluster, other pairs composed)."
+        ),
+    ] = "all",
 ) -> None:
     """Transfer grasps from their meshes onto the matching segments of every other mesh.
 
@@ -482,7 +490,11 @@ def transfer(
             name: TransferMesh(metric[name].vertices, mesh.faces, labels, cluster_of[name])
             for name, (mesh, labels) in loaded.items()
         }
-        transferer = GraspTransferer(meshes, gripper=gripper, seed=seed)
+        # Grasps on a few meshes: registering their pairs alone is the least work
+        # (representatives pay 3 registrations per target before composing any).
+        transferer = GraspTransferer(
+            meshes, gripper=gripper, seed=seed, alignment_pairs=alignment_pairs
+        )
         records = []
         for k, item in enumerate(items):
             where = f"{grasps_file}: grasps[{k}]"
