@@ -76,8 +76,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Values of :attr:`Alignment.path` (``"composed"``: through a representative,
-#: :mod:`segxfer.representatives`).
-PATHS = ("frame", "super4pcs", "composed", "none")
+#: ``"flip"``: a sign flip of the pair's principal frames chosen where a composed map
+#: was asked for, no search; :mod:`segxfer.representatives`).
+PATHS = ("frame", "super4pcs", "composed", "flip", "none")
 
 _EIGEN_FLOOR = 1e-12
 
@@ -458,8 +459,9 @@ class Alignment:
         candidate maps were ranked by.
     path : str
         ``"frame"`` or ``"super4pcs"`` (registered), ``"composed"`` (composed through
-        the representative ``via``, :mod:`segxfer.representatives`); ``"none"`` when
-        no alignment reached ``min_lcp``.
+        the representative ``via``) or ``"flip"`` (a flip of the pair's principal
+        frames that beat the composed maps, :mod:`segxfer.representatives`);
+        ``"none"`` when no alignment reached ``min_lcp``.
     seconds : float
     super4pcs_ran : bool
         Whether Super4PCS was run for this pair (whichever path won).

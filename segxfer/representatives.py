@@ -13,11 +13,12 @@ at most ``2 * count * n`` registrations), and give any other pair the composed m
 
 (the maps are affine 4 x 4 matrices, :attr:`segxfer.alignment.Alignment.matrix`, so
 the composition is the matrix product :func:`compose`). Each representative on
-neither mesh gives one candidate; the candidate of least cost on a few samples is
-refined by the same ICP as a direct registration's candidates
+neither mesh gives one candidate, and the four sign flips of the pair's own principal
+frames (a registration's first starts) four more; they are ranked as a registration
+ranks its candidates, the best of each kind refined by the same ICP
 (:func:`segxfer.alignment.refine_map`, when ``AlignmentParams.refine``) and scored by
-the same LCP score (:func:`segxfer.alignment.score_map`), the others too only when it
-scores low (:func:`composed_alignment`). When the winner's LCP is below ``min_lcp`` the pair is
+the same LCP score (:func:`segxfer.alignment.score_map`), the others too only when
+the winner scores low (:func:`composed_alignment`). When the winner's LCP is below ``min_lcp`` the pair is
 registered directly instead (:class:`segxfer.transfer.GraspTransferer` does that and
 keeps the better of the two maps).
 """
@@ -30,7 +31,15 @@ from collections.abc import Hashable, Sequence
 
 import numpy as np
 
-from segxfer.alignment import Alignment, AlignmentParams, SegmentCloud, refine_map, score_map
+from segxfer.alignment import (
+    Alignment,
+    AlignmentParams,
+    SegmentCloud,
+    _whitened_maps,
+    frame_rotations,
+    refine_map,
+    score_map,
+)
 from segxfer.errors import ParameterError
 
 __all__ = [
@@ -224,12 +233,16 @@ def composed_alignment(
 ) -> Alignment | None:
     """The best map of ``src`` onto ``tgt`` composed through a representative.
 
-    Every route's composed map is first ranked by its cost on ``params.score_points``
-    source samples (as :func:`segxfer.alignment.align_clouds` ranks its starts); the
-    best is refined by the same ICP as a registration's candidates
-    (:func:`segxfer.alignment.refine_map`, when ``params.refine``) and scored by the
-    same LCP (:func:`segxfer.alignment.score_map`). Only when it scores an LCP below
-    ``min_lcp`` are the other routes refined and scored too; the lowest cost wins.
+    Candidates: each route's composed map and, as a registration's frame path starts
+    (:func:`segxfer.alignment.align_clouds`), the four sign flips of the pair's own
+    principal frames (whitened maps, no search). They are ranked by their cost on
+    ``params.score_points`` source samples, a composed map's cost counted
+    ``1 + params.frame_preference`` times as a registration counts a start other
+    than the flips; the best of each kind is refined by the same ICP as a
+    registration's candidates (:func:`segxfer.alignment.refine_map`, when
+    ``params.refine``), scored by the same LCP (:func:`segxfer.alignment.score_map`)
+    and ranked again the same way. Only when the winner scores an LCP below
+    ``min_lcp`` are the other candidates refined and scored too.
 
     Parameters
     ----------
@@ -239,45 +252,58 @@ def composed_alignment(
         One per representative ``via``; routes with a failed alignment
         (``path == "none"``) are skipped.
     params : AlignmentParams, optional
-        ``score_points``, ``refine``, ``delta`` (the LCP inlier distance) and
-        ``min_lcp`` (below it the result's path is ``"none"``).
+        ``score_points``, ``frame_preference``, ``refine``, ``delta`` (the LCP inlier
+        distance) and ``min_lcp`` (below it the result's path is ``"none"``).
     min_lcp : float
-        The LCP the first route must reach for the others to be skipped (the
+        The LCP the winner must reach for the other candidates to be skipped (the
         caller's threshold for registering the pair directly).
 
     Returns
     -------
     Alignment or None
-        ``path="composed"`` and ``via`` the representative, scored like a direct
-        registration. None when no route is usable.
+        ``path="composed"`` and ``via`` the representative when a route wins,
+        ``path="flip"`` (``via`` None) when a flip of the pair's frames does; scored
+        like a direct registration. None when no route is usable.
     """
     params = params or AlignmentParams()
     start = time.perf_counter()
     usable = [(via, a, b) for via, a, b in routes if a.ok and b.ok]
     if not usable:
         return None
-    maps = [compose(a, b) for _, a, b in usable]
-    quick = [score_map(src, tgt, m, params.delta, params.score_points)[2] for m in maps]
+    flips = frame_rotations()
+    maps = [compose(a, b) for _, a, b in usable] + list(_whitened_maps(src, tgt, flips))
+    rotations = [np.asarray(b.rotation) @ np.asarray(a.rotation) for _, a, b in usable]
+    rotations += list(flips)
+    vias = [via for via, _, _ in usable] + [None] * len(flips)
+    weight = np.array([1.0 + params.frame_preference] * len(usable) + [1.0] * len(flips))
+    quick = np.array([score_map(src, tgt, m, params.delta, params.score_points)[2] for m in maps])
+    order = np.argsort(quick * weight, kind="stable").tolist()
+    # The best composed map and the best flip first, then the rest if they score low.
+    first = [
+        next(k for k in order if vias[k] is not None),
+        next(k for k in order if vias[k] is None),
+    ]
+    queue = first + [k for k in order if k not in first]
     best = None
-    for k in np.argsort(quick, kind="stable").tolist():
-        via, first, second = usable[k]
+    for n, k in enumerate(queue):
         matrix = refine_map(src, tgt, maps[k], params) if params.refine else maps[k]
         score = score_map(src, tgt, matrix, params.delta)
-        if best is None or score[2] < best[1][2]:
-            rotation = np.asarray(second.rotation) @ np.asarray(first.rotation)
-            best = (via, score, matrix, rotation)
-        if best[1][0] >= min_lcp:
+        rank = score[2] * weight[k]
+        if best is None or rank < best[0]:
+            best = (rank, k, score, matrix)
+        if n >= 1 and best[2][0] >= min_lcp:
             break
-    via, (lcp, rms, cost), matrix, rotation = best
+    _, k, (lcp, rms, cost), matrix = best
+    path = "composed" if vias[k] is not None else "flip"
     return Alignment(
         matrix=matrix,
-        rotation=rotation,
+        rotation=np.asarray(rotations[k], dtype=np.float64),
         source=src.whitening,
         target=tgt.whitening,
         lcp=lcp,
         rms=rms,
         cost=cost,
-        path="composed" if lcp >= params.min_lcp else "none",
+        path=path if lcp >= params.min_lcp else "none",
         seconds=time.perf_counter() - start,
-        via=via,
+        via=vias[k],
     )

@@ -161,7 +161,8 @@ class TransferResult:
         of the target segment's RMS radius).
     path : str
         Which alignment path found it: ``"frame"``, ``"super4pcs"``, ``"composed"``
-        (through a representative, ``alignment_pairs="representatives"``) or ``"none"``.
+        (through a representative, ``alignment_pairs="representatives"``), ``"flip"``
+        (a flip of the pair's principal frames that beat the composed maps) or ``"none"``.
     seconds : float
         Time of this transfer, the pair's alignment included when it was computed for it.
     repaired : bool

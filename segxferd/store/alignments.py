@@ -4,8 +4,9 @@ transferer, write new ones.
 A :class:`~segxfer.transfer.GraspTransferer` keys a pair by ``((mesh id, segment
 index), (mesh id, segment index))``; the table by segment ids and ``params_key``.
 A composed map (``path == "composed"``, :mod:`segxfer.representatives`) is stored
-like a registration with the representative it went through (``via_segment_id``);
-a transferer registering every pair (``alignment_pairs="all"``) does not read them.
+like a registration with the representative it went through (``via_segment_id``),
+a pair's own frame flip that beat them (``path == "flip"``) without one; a
+transferer registering every pair (``alignment_pairs="all"``) reads neither.
 
 Representatives (``Segment.representative``, the rank in the cluster) are chosen once
 per cluster, over every segment of the cluster in the store
@@ -31,6 +32,7 @@ from segxfer.transfer import GraspTransferer
 from segxferd.store.models import Cluster, Segment, SegmentAlignment, Segmentation
 
 __all__ = [
+    "COMPOSED_PATHS",
     "alignment_key",
     "apply_representatives",
     "choose_representatives",
@@ -41,6 +43,10 @@ __all__ = [
 
 #: ``((mesh id, segment index), (mesh id, segment index))``, a transferer's pair key.
 Pair = tuple[tuple[int, int], tuple[int, int]]
+
+
+#: Paths of the maps the composition step gives (no registration): skipped in "all" mode.
+COMPOSED_PATHS = ("composed", "flip")
 
 
 def alignment_key(transferer: GraspTransferer) -> str:
@@ -87,7 +93,7 @@ def load_alignments(
             ),
         )
         if transferer.alignment_pairs == "all":  # registrations only: the paper's
-            query = query.where(SegmentAlignment.path != "composed")
+            query = query.where(SegmentAlignment.path.not_in(COMPOSED_PATHS))
         for src_id, tgt_id, arrays, via_id in session.execute(query):
             source, target = wanted[(src_id, tgt_id)]
             alignment = Alignment.from_arrays(arrays)

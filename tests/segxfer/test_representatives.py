@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from segxfer.alignment import Alignment, AlignmentParams, Whitening
+from segxfer.alignment import Alignment, AlignmentParams, Whitening, refine_map, score_map
 from segxfer.datasets.synthetic import make_category
 from segxfer.errors import ParameterError
 from segxfer.representatives import (
@@ -82,7 +82,9 @@ def test_a_composed_map_between_moved_copies_recovers_their_motion() -> None:
     source, target = (3, 1), (4, 1)  # two handles, neither a representative
     assert tr.composable(source, target)
     a = tr.alignment(source, target)
-    assert a.path == "composed" and a.via in {(0, 1), (1, 1)}
+    # Composed through a representative, or a flip of the pair's own frames when that
+    # fits as well (rigid copies: the flips are exact too, and preferred).
+    assert (a.path, a.via in {(0, 1), (1, 1)}) in {("composed", True), ("flip", False)}
     truth = motions[4] @ np.linalg.inv(motions[3])
     handle = meshes[3].vertices[np.unique(meshes[3].faces[meshes[3].labels == 1])]
     err = np.linalg.norm(a.map_points(handle) - (handle @ truth[:3, :3].T + truth[:3, 3]), axis=1)
@@ -94,8 +96,8 @@ def test_a_composed_map_between_moved_copies_recovers_their_motion() -> None:
     assert (counts["registered"], counts["composed"], counts["direct_after_composed"]) == (4, 1, 0)
 
 
-def test_the_route_ranking_best_wins_and_a_broken_route_is_skipped() -> None:
-    meshes, _ = _copies(4)
+def test_the_lowest_ranked_candidate_wins_and_broken_routes_are_skipped() -> None:
+    meshes, motions = _copies(4)
     tr = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
     s, t, r1, r2 = (2, 1), (3, 1), (0, 1), (1, 1)
     good = (r1, tr.alignment(s, r1), tr.alignment(r1, t))
@@ -103,12 +105,34 @@ def test_the_route_ranking_best_wins_and_a_broken_route_is_skipped() -> None:
     bad = (r2, tr.alignment(s, r2), wrong)
     failed = (r2, tr.alignment(s, r2), replace(tr.alignment(r2, t), path="none"))
     src, tgt = tr.cloud(*s), tr.cloud(*t)
-    a = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=0.5)
-    assert a.via == r1 and a.path == "composed" and a.lcp > 0.9
-    # Every route tried when the best falls short: the lowest cost still wins.
-    b = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=1.01)
-    assert b.via == r1 and np.allclose(b.matrix, a.matrix)
+    # Every candidate refined (no LCP reaches 1.01): the winner is the least cost, a
+    # composed map's cost counted (1 + frame_preference) times.
+    a = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=1.01)
+    ranks = {}
+    for via, first, second in (bad, good):
+        m = refine_map(src, tgt, compose(first, second), FAST)
+        ranks[via] = score_map(src, tgt, m, FAST.delta)[2] * (1 + FAST.frame_preference)
+    assert a.via != r2  # the misplaced route loses
+    if a.path == "composed":
+        assert a.cost * (1 + FAST.frame_preference) == pytest.approx(min(ranks.values()))
+    truth = motions[3] @ np.linalg.inv(motions[2])
+    pts = src.samples
+    err = np.linalg.norm(a.map_points(pts) - (pts @ truth[:3, :3].T + truth[:3, 3]), axis=1)
+    assert err.max() < 0.05 * src.size and a.lcp > 0.9
+    # Stopping at the first good candidate gives the same winner here.
+    b = composed_alignment(src, tgt, [bad, good], FAST, min_lcp=0.5)
+    assert b.path == a.path and b.lcp > 0.9
     assert composed_alignment(src, tgt, [failed], FAST) is None
+
+
+def test_a_flip_of_the_frames_wins_over_a_route_as_good() -> None:
+    meshes, _ = _copies(4)
+    tr = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
+    s, t, r = (2, 1), (3, 1), (0, 1)
+    route = (r, tr.alignment(s, r), tr.alignment(r, t))
+    a = composed_alignment(tr.cloud(*s), tr.cloud(*t), [route], FAST, min_lcp=0.5)
+    # Rigid copies: a flip fits exactly, and a registration prefers the flips.
+    assert a.path == "flip" and a.via is None and a.lcp > 0.9
 
 
 def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
@@ -117,7 +141,7 @@ def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
     low = GraspTransferer(meshes, params=FAST, seed=0, representatives=1, compose_min_lcp=0.0)
     low.set_representatives(reps)
     composed = low.alignment((2, 1), (3, 1))
-    assert composed.path == "composed"
+    assert composed.path in ("composed", "flip")
     # No composed map reaches an LCP above 1: the pair is registered, and the better
     # (lower cost) of the two maps is kept.
     strict = GraspTransferer(meshes, params=FAST, seed=0, representatives=1, compose_min_lcp=1.0)
@@ -131,7 +155,7 @@ def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
     direct = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
     registered = direct.alignment((2, 1), (3, 1))
     assert kept.cost == min(registered.cost, composed.cost)
-    assert kept.path == ("composed" if composed.cost < registered.cost else registered.path)
+    assert kept.path == (composed.path if composed.cost < registered.cost else registered.path)
 
 
 def test_prefetch_composes_what_lazy_calls_compose() -> None:

@@ -359,20 +359,20 @@ def test_align_job_registers_to_representatives_and_propagation_composes(
     assert job.result["succeeded"] > 0
     after = _stored_pairs(factory)
     added = {p: v for p, v in after.items() if p not in stored}
-    composed = {p: v for p, v in added.items() if v[0] == "composed"}
+    # Composed through a representative (which the row names), or a flip of the
+    # pair's own frames that beat the composed maps (no representative).
+    composed = {p: v for p, v in added.items() if v[0] in ("composed", "flip")}
     assert composed, added
-    assert all(
-        via in rep_ids and p[0] not in rep_ids and p[1] not in rep_ids
-        for p, (_, via) in composed.items()
-    )
+    assert all(p[0] not in rep_ids and p[1] not in rep_ids for p in composed)
+    assert all((via in rep_ids) == (path == "composed") for path, via in composed.values())
     # Registered during propagation: only pairs whose composed map scored low (kept
     # when the registration is better), never a pair with a representative again.
-    direct = [p for p, v in added.items() if v[0] != "composed"]
+    direct = [p for p, v in added.items() if v[0] not in ("composed", "flip")]
     assert all(p[0] not in rep_ids and p[1] not in rep_ids for p in direct)
     assert len(direct) <= job.result["alignments_computed"] <= len(added)
     with factory() as s:
         paths = set(s.scalars(select(Transfer.path).where(Transfer.method == "segment")))
-    assert "composed" in paths
+    assert paths & {"composed", "flip"}
     # Read back by a later propagation: nothing registered again.
     more = _handle_grasps(factory, mesh_ids[source], shapes[source])
     again = _run(factory, "propagate_grasps", {"grasp_ids": [i for i in more if i not in ids]})
