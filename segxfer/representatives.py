@@ -69,9 +69,10 @@ DEFAULT_REPRESENTATIVES = 3
 #: :attr:`segxfer.alignment.AlignmentParams.min_lcp`'s default, the score below which a
 #: registration itself reports no alignment. Composed and direct maps of the same
 #: PSB pairs score alike (mean LCP 0.648 vs 0.653 on 24 cup pairs, 0.679 vs 0.675 on
-#: 24 airplane pairs); a pair composing between 0.3 and 0.5 is mostly one whose
-#: direct registration scores as low (BENCHMARKS.md, "Linear alignment through
-#: representatives"), so registering it again would buy little for much.
+#: 24 airplane pairs, composed through the routes alone), and a pair composing
+#: between 0.3 and 0.5 is mostly one whose registration scores as low; at 0.3, 91 of
+#: the ~8,100 maps the nine-category experiment composed were registered again
+#: (BENCHMARKS.md, "Linear alignment through representatives").
 DEFAULT_COMPOSE_MIN_LCP = 0.3
 
 #: Medoid candidates drawn per cluster at most (:func:`medoids`): the distance matrix
