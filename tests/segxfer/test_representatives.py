@@ -168,9 +168,13 @@ def test_prefetch_composes_what_lazy_calls_compose() -> None:
     eager.set_representatives(reps)
     computed = eager.prefetch(pairs)
     assert computed == eager.alignment_counts["registered"]
+    fanned = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    fanned.set_representatives(reps)
+    assert fanned.prefetch(pairs, n_jobs=2) == computed  # registrations in workers
     for pair in pairs:
-        a, b = lazy.alignment(*pair), eager.alignment(*pair)
-        assert a.path == b.path and np.allclose(a.matrix, b.matrix)
+        a, b, c = lazy.alignment(*pair), eager.alignment(*pair), fanned.alignment(*pair)
+        assert a.path == b.path == c.path
+        assert np.allclose(a.matrix, b.matrix) and np.allclose(a.matrix, c.matrix)
 
 
 # --------------------------------------------------------------------------- pairs and medoids
