@@ -64,7 +64,15 @@ def _free_port() -> int:
 
 @contextmanager
 def server(env: dict[str, str], worker: bool, processes: int = 1):
-    """uvicorn serving segxferd.service:create_service on ``env`` (``processes`` workers)."""
+    """uvicorn serving segxferd.service:create_service on ``env`` (``processes`` workers):
+    its base URL."""
+    with server_process(env, worker, processes) as (url, _pid):
+        yield url
+
+
+@contextmanager
+def server_process(env: dict[str, str], worker: bool, processes: int = 1):
+    """As :func:`server`: ``(base URL, pid of the uvicorn process)``."""
     port = _free_port()
     full = {**os.environ, **env}
     full.setdefault("SEGXFER_POLL_SECONDS", "0.2")
@@ -99,7 +107,7 @@ def server(env: dict[str, str], worker: bool, processes: int = 1):
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"server did not start (exit {proc.poll()})")
             time.sleep(0.2)
-        yield url
+        yield url, proc.pid
     finally:
         proc.terminate()
         try:
@@ -213,15 +221,16 @@ class Conn:
     """One keep-alive HTTP/1.1 connection (a minimal client: the generator must cost
     far less CPU than the server it measures)."""
 
-    def __init__(self, host: str, port: int):
+    def __init__(self, host: str, port: int, token: str | None = None):
         self.host, self.port = host, port
+        self.extra = f"Authorization: Bearer {token}\r\n" if token else ""
         self.reader = self.writer = None
 
     async def open(self) -> None:
         self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
 
     async def get(self, path: str) -> int:
-        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n\r\n".encode())
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n{self.extra}\r\n".encode())
         head = await self.reader.readuntil(b"\r\n\r\n")
         status = int(head[9:12])
         length = 0
@@ -245,9 +254,11 @@ def _paths(mesh_ids: list[int], n: int, seed: int) -> list[str]:
     return [f"/v1/meshes/{r.choice(mesh_ids)}/grasps?label=pour&limit=50" for _ in range(n)]
 
 
-async def closed_loop(url: str, mesh_ids, clients: int, seconds: float) -> dict:
+async def closed_loop(
+    url: str, mesh_ids, clients: int, seconds: float, token: str | None = None
+) -> dict:
     host, port = url.split("//")[1].split(":")
-    conns = [Conn(host, int(port)) for _ in range(clients)]
+    conns = [Conn(host, int(port), token) for _ in range(clients)]
     await _connect(conns)
     latencies: list[float] = []
     errors = 0
@@ -273,9 +284,11 @@ async def closed_loop(url: str, mesh_ids, clients: int, seconds: float) -> dict:
     return _summary(latencies, wall, errors)
 
 
-async def open_loop(url: str, mesh_ids, clients: int, rate: float, seconds: float) -> dict:
+async def open_loop(
+    url: str, mesh_ids, clients: int, rate: float, seconds: float, token: str | None = None
+) -> dict:
     host, port = url.split("//")[1].split(":")
-    conns = [Conn(host, int(port)) for _ in range(clients)]
+    conns = [Conn(host, int(port), token) for _ in range(clients)]
     await _connect(conns)
     free: asyncio.Queue[Conn] = asyncio.Queue()
     for c in conns:
@@ -323,50 +336,181 @@ def _summary(latencies: list[float], wall: float, errors: int) -> dict:
     }
 
 
+class CpuMeter:
+    """CPU seconds spent by the server (uvicorn and its worker processes), by the
+    Postgres backends serving the benchmark's database, and by this load generator,
+    over one phase: each side's cost per request, since all share the 2 cores."""
+
+    def __init__(self, server_pid: int, database: str | None):
+        import psutil
+
+        self._psutil = psutil
+        self.server = psutil.Process(server_pid)
+        self.database = database
+
+    def _server_cpu(self) -> float:
+        total = 0.0
+        for p in [self.server, *self.server.children(recursive=True)]:
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except self._psutil.NoSuchProcess:
+                pass
+        return total
+
+    def _postgres_cpu(self) -> float:
+        if self.database is None:
+            return 0.0
+        total = 0.0
+        for p in self._psutil.process_iter(["cmdline"]):
+            cmd = " ".join(p.info["cmdline"] or ())
+            # A backend's title: "postgres: <user> <database> <client> <state>".
+            if cmd.startswith("postgres: ") and f" {self.database} " in cmd:
+                try:
+                    t = p.cpu_times()
+                    total += t.user + t.system
+                except self._psutil.NoSuchProcess:
+                    pass
+        return total
+
+    def measure(self, phase) -> dict:
+        """Run ``phase()`` (returns a summary dict) and add the CPU ms per request."""
+        s0, p0, g0 = self._server_cpu(), self._postgres_cpu(), time.process_time()
+        out = phase()
+        s1, p1, g1 = self._server_cpu(), self._postgres_cpu(), time.process_time()
+        n = max(out["requests"], 1)
+        out["server_cpu_ms"] = (s1 - s0) * 1000 / n
+        out["postgres_cpu_ms"] = (p1 - p0) * 1000 / n if self.database else None
+        out["generator_cpu_ms"] = (g1 - g0) * 1000 / n
+        return out
+
+
+def _stored(url: str) -> tuple[int, list[int]] | None:
+    """``(grasps, mesh ids)`` of the store at ``url``, or None when it has no schema yet."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from segxferd.store.db import make_engine
+
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            n = int(conn.execute(text("SELECT count(*) FROM grasps")).scalar_one())
+            ids = list(conn.execute(text("SELECT id FROM meshes ORDER BY id")).scalars())
+            return n, ids
+    except SQLAlchemyError:
+        return None
+    finally:
+        engine.dispose()
+
+
+def _bench_key(url: str) -> str:
+    """A new read-scope API key in the store at ``url`` (so the service requires keys)."""
+    from segxferd.store.db import make_engine, session_scope
+    from segxferd.store.keys import create_key
+
+    engine = make_engine(url)
+    with session_scope(engine) as s:
+        _, token = create_key(s, "benchmark", "read")
+    engine.dispose()
+    return token
+
+
+def _drop_bench_keys(url: str) -> None:
+    """Delete the keys :func:`_bench_key` made, so a reused store serves open again."""
+    from sqlalchemy import delete
+
+    from segxferd.store.db import make_engine, session_scope
+    from segxferd.store.models import ApiKey
+
+    engine = make_engine(url)
+    with session_scope(engine) as s:
+        s.execute(delete(ApiKey).where(ApiKey.name == "benchmark"))
+    engine.dispose()
+
+
 def bench_query(args, backend: str) -> dict | None:
     with tempfile.TemporaryDirectory() as tmp:
+        keep = args.reuse_store is not None
+        database = None
         if backend == "sqlite":
-            url = f"sqlite:///{Path(tmp) / 'bench.db'}"
+            folder = Path(args.reuse_store) if keep else Path(tmp)
+            folder.mkdir(parents=True, exist_ok=True)
+            url = f"sqlite:///{folder / f'bench_{args.grasps}.db'}"
             cleanup = None
         else:
-            from sqlalchemy.exc import OperationalError
+            from sqlalchemy.exc import OperationalError, ProgrammingError
 
             from segxferd.store.db import make_engine
 
             admin = make_engine(
                 args.pg_url, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3}
             )
-            name = f"segxfer_bench_{secrets.token_hex(4)}"
+            name = (
+                f"segxfer_bench_{args.grasps}" if keep else f"segxfer_bench_{secrets.token_hex(4)}"
+            )
             try:
                 with admin.connect() as conn:
                     conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+            except ProgrammingError:
+                if not keep:
+                    raise
             except OperationalError as exc:
                 print(f"postgres: skipped, not reachable at {args.pg_url}: {exc.orig}")
                 return None
             url = args.pg_url.rsplit("/", 1)[0] + f"/{name}"
+            database = name
 
             def cleanup() -> None:
-                with admin.connect() as conn:
-                    conn.exec_driver_sql(f'DROP DATABASE "{name}" WITH (FORCE)')
+                if not keep:
+                    with admin.connect() as conn:
+                        conn.exec_driver_sql(f'DROP DATABASE "{name}" WITH (FORCE)')
                 admin.dispose()
 
         try:
-            t0 = time.perf_counter()
-            mesh_ids = populate(url, args.grasps)
-            print(f"{backend}: {args.grasps} grasps stored in {time.perf_counter() - t0:.1f} s")
-            with server(
-                {"SEGXFER_DATABASE_URL": url, "SEGXFER_DATA_DIR": tmp}, worker=False
-            ) as base:
+            stored = _stored(url) if keep else None
+            if stored is not None and stored[0] == args.grasps:
+                mesh_ids = stored[1]
+                print(f"{backend}: reusing the store of {args.grasps} grasps at {url}")
+            else:
+                if stored is not None:
+                    raise SystemExit(f"{url} holds {stored[0]} grasps, not {args.grasps}")
+                t0 = time.perf_counter()
+                mesh_ids = populate(url, args.grasps)
+                print(f"{backend}: {args.grasps} grasps stored in {time.perf_counter() - t0:.1f} s")
+            token = _bench_key(url) if args.auth_key else None
+            env = {"SEGXFER_DATABASE_URL": url, "SEGXFER_DATA_DIR": tmp, **_server_env(args)}
+            with server_process(env, worker=False, processes=args.processes) as (base, pid):
+                meter = CpuMeter(pid, database)
                 # Warm up (connections, caches), then measure.
-                asyncio.run(closed_loop(base, mesh_ids, args.clients, 1.0))
-                closed = asyncio.run(closed_loop(base, mesh_ids, args.clients, args.seconds))
-                opened = asyncio.run(
-                    open_loop(base, mesh_ids, args.clients, args.rate, args.seconds)
+                asyncio.run(closed_loop(base, mesh_ids, args.clients, 1.0, token))
+                closed = meter.measure(
+                    lambda: asyncio.run(
+                        closed_loop(base, mesh_ids, args.clients, args.seconds, token)
+                    )
+                )
+                opened = meter.measure(
+                    lambda: asyncio.run(
+                        open_loop(base, mesh_ids, args.clients, args.rate, args.seconds, token)
+                    )
                 )
         finally:
+            if keep and args.auth_key:
+                _drop_bench_keys(url)
             if cleanup is not None:
                 cleanup()
     return {"backend": backend, "closed": closed, "open": opened}
+
+
+def _server_env(args) -> dict[str, str]:
+    """``--env NAME=VALUE`` settings for the served API."""
+    out = {}
+    for item in args.env:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--env {item!r}: expected NAME=VALUE")
+        out[name] = value
+    return out
 
 
 # --------------------------------------------------------------------------- upload
@@ -487,6 +631,25 @@ def main(argv: list[str] | None = None) -> None:
         ),
     )
     p.add_argument("--processes", type=int, default=1, help="uvicorn worker processes")
+    p.add_argument(
+        "--auth-key",
+        action="store_true",
+        help="create a read key and send it (keys required), instead of an open service",
+    )
+    p.add_argument(
+        "--env",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a setting of the served API (repeatable), e.g. SEGXFER_THREADS=4",
+    )
+    p.add_argument(
+        "--reuse-store",
+        default=None,
+        metavar="DIR",
+        help="keep the query stores (SQLite in DIR, Postgres database segxfer_bench_N) "
+        "and reuse one that holds --grasps grasps already",
+    )
     p.add_argument("--psb", default=None)
     p.add_argument("--n-jobs", type=int, default=2)
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -506,13 +669,23 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"\n## Grasp query: {args.grasps} grasps, {args.clients} connections, label filter, limit 50\n"
         )
-        print("| backend | load | requests | rps | p50 ms | p90 ms | p99 ms | max ms | errors |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print(
+            f"(uvicorn processes {args.processes}, {'API key sent' if args.auth_key else 'open service'}"
+            f"{', ' + ' '.join(args.env) if args.env else ''}; CPU ms per request of the "
+            "server, of Postgres's backends and of this generator)\n"
+        )
+        print(
+            "| backend | load | requests | rps | p50 ms | p90 ms | p99 ms | max ms | errors "
+            "| server CPU ms | Postgres CPU ms | generator CPU ms |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in results["query"]:
             for mode, label in (("closed", "closed loop"), ("open", f"open loop {args.rate:g}/s")):
                 s = r[mode]
+                pg = "–" if s["postgres_cpu_ms"] is None else f"{s['postgres_cpu_ms']:.2f}"
                 print(
-                    f"| {r['backend']} | {label} | {s['requests']} | {s['rps']:.0f} | {s['p50_ms']:.2f} | {s['p90_ms']:.2f} | {s['p99_ms']:.2f} | {s['max_ms']:.1f} | {s['errors']} |"
+                    f"| {r['backend']} | {label} | {s['requests']} | {s['rps']:.0f} | {s['p50_ms']:.2f} | {s['p90_ms']:.2f} | {s['p99_ms']:.2f} | {s['max_ms']:.1f} | {s['errors']} "
+                    f"| {s['server_cpu_ms']:.2f} | {pg} | {s['generator_cpu_ms']:.2f} |"
                 )
     if args.part in ("all", "upload"):
         r = bench_upload(args)

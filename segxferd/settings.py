@@ -57,7 +57,8 @@ class Settings(StoreSettings):
         ``SEGXFER_BOOTSTRAP_KEY`` (an ``sgx_…`` token created as an admin key on start
         when the database has no key), ``SEGXFER_AUTH_CACHE_SECONDS`` (how long a
         verified key is trusted without a database look-up: a revocation takes effect
-        within it).
+        within it; and how long an ``auto`` service without keys trusts that answer: the
+        first key takes effect within it).
     """
 
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, gt=0)

@@ -15,9 +15,10 @@ A request sends ``Authorization: Bearer sgx_<id>_<secret>`` (keys:
 
 When keys are needed (``SEGXFER_AUTH``): ``keys`` always; ``open`` never; ``auto`` (the
 default) once the database has a key — revoked ones count, so revoking every key
-never reopens a service — and open until then. An ``auto`` service without keys checks
-for one on each request, so the first ``segxfer keys create`` takes effect at once;
-once it has seen one it stops looking.
+never reopens a service — and open until then. An ``auto`` service without keys looks
+for one at most once per ``SEGXFER_AUTH_CACHE_SECONDS`` (per process), so the first
+``segxfer keys create`` takes effect within that time (at once with 0) and an open
+service's requests cost no look-up in between; once it has seen a key it stops looking.
 
 A verified key is trusted for ``SEGXFER_AUTH_CACHE_SECONDS`` (default 5 s) without a
 database look-up, so a revocation takes effect within that time. Its last use is
@@ -109,6 +110,8 @@ class Authenticator:
         self._factory = factory
         self._read = read_factory
         self._seen_keys = settings.auth == "keys"
+        # monotonic time until which "no key in the database" is trusted (auto mode)
+        self._no_keys_until = 0.0
         # sha256(token) -> (key, monotonic expiry); the hash, not the id, so a wrong
         # secret for a cached id is never a hit.
         self._cache: dict[str, tuple[KeyInfo, float]] = {}
@@ -155,12 +158,18 @@ class Authenticator:
             return False
         if self._seen_keys:
             return True
+        now = time.monotonic()
+        if now < self._no_keys_until:
+            return False
         try:
-            return await anyio.to_thread.run_sync(self._keys_required_now)
+            required = await anyio.to_thread.run_sync(self._keys_required_now)
         except SQLAlchemyError as exc:
             raise DatabaseNotReadyError(
                 f"cannot check for API keys: database error {type(exc).__name__}"
             ) from exc
+        if not required:
+            self._no_keys_until = now + self.settings.auth_cache_seconds
+        return required
 
     async def authenticate(self, authorization: str | None) -> KeyInfo:
         """The key of an ``Authorization`` header value, or :class:`AuthenticationError`."""

@@ -225,6 +225,35 @@ def test_auto_mode_is_open_until_a_key_exists_and_never_reopens(tmp_path, caplog
         _problem(client.get("/v1/categories"), 401, "unauthorized")
 
 
+def test_auto_mode_without_keys_looks_up_once_per_cache_window(tmp_path, monkeypatch) -> None:
+    """An open ``auto`` service trusts "no key yet" for SEGXFER_AUTH_CACHE_SECONDS: the
+    hot routes cost no look-up per request, and a new key takes effect after it."""
+    import time
+
+    looked: list[int] = []
+    real_any_keys = keys.any_keys
+
+    def counted(session: Session) -> bool:
+        looked.append(1)
+        return real_any_keys(session)
+
+    monkeypatch.setattr(keys, "any_keys", counted)
+    url = f"sqlite:///{tmp_path / 'auto_cache.db'}"
+    settings = Settings(data_dir=tmp_path, database_url=url, auth="auto", auth_cache_seconds=60)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        looked.clear()  # start-up's own check
+        for _ in range(5):
+            assert client.get("/v1/categories").status_code == 200
+        assert len(looked) == 1
+    short = Settings(data_dir=tmp_path, database_url=url, auth="auto", auth_cache_seconds=0.2)
+    with TestClient(create_app(short), raise_server_exceptions=False) as client:
+        assert client.get("/v1/categories").status_code == 200
+        token = _add_key(client.app.state.factory, "read")
+        time.sleep(0.3)  # past the window: the key is found and required
+        _problem(client.get("/v1/categories"), 401, "unauthorized")
+        assert client.get("/v1/categories", headers=_bearer(token)).status_code == 200
+
+
 def test_open_mode_ignores_keys_and_keys_mode_needs_one(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'modes.db'}"
     factory = make_sessionmaker(make_engine(url))
