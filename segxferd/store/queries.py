@@ -187,6 +187,13 @@ def _sort_key() -> Any:
     return func.coalesce(Grasp.robustness, literal_column("-1.0"))
 
 
+#: A grasp kind's JSON text (a dict look-up: ``Enum.value`` is a descriptor call).
+_KIND_TEXT: dict[Any, str] = {
+    **{k: k.value for k in GraspKind},
+    **{k.value: k.value for k in GraspKind},
+}
+
+
 def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
     """Rows of :data:`_GRASP_COLUMNS` as JSON-ready dicts (arrays as nested lists).
 
@@ -195,38 +202,46 @@ def grasp_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
     besides its face and barycentric coordinates, and each grasp its 4x4 gripper
     ``pose`` (:func:`segxfer.grasp.grasp_poses`, :data:`segxfer.grasp.POSE_CONVENTION`),
     both computed for the whole page at once.
+
+    The rows are unpacked by position, in :data:`_GRASP_COLUMNS`' order: a result
+    row's attribute access by name cost about 0.3 µs each, 650 of them per page of
+    50 — more than the arrays' decoding.
     """
     if not rows:
         return []
-    bary = load_stacked([r.barycentrics for r in rows], (2, 3)).tolist()
-    centers = load_stacked([r.center for r in rows], (3,))
-    axes = load_stacked([r.axis for r in rows], (3,))
-    widths = np.fromiter((r.width for r in rows), dtype=np.float64, count=len(rows))
-    points = contact_points(centers, axes, widths).tolist()
+    columns = list(zip(*rows, strict=True))
+    (ids, mesh_ids, segment_ids, cluster_ids, kinds, parent_ids, root_ids, c1_faces) = columns[:8]
+    c2_faces, bary_blobs, center_blobs, axis_blobs = columns[8:12]
+    widths, robustness, confidence, created_at = columns[12:]
+    bary = load_stacked(bary_blobs, (2, 3)).tolist()
+    centers = load_stacked(center_blobs, (3,))
+    axes = load_stacked(axis_blobs, (3,))
+    points = contact_points(centers, axes, np.asarray(widths, dtype=np.float64)).tolist()
     poses = grasp_poses(centers, axes).tolist()
     center, axis = centers.tolist(), axes.tolist()
+    kind_text = _KIND_TEXT
     return [
         {
-            "id": r.id,
-            "mesh_id": r.mesh_id,
-            "segment_id": r.segment_id,
-            "cluster_id": r.cluster_id,
-            "kind": r.kind.value if isinstance(r.kind, GraspKind) else r.kind,
-            "parent_id": r.parent_id,
-            "root_id": r.root_id,
+            "id": ids[i],
+            "mesh_id": mesh_ids[i],
+            "segment_id": segment_ids[i],
+            "cluster_id": cluster_ids[i],
+            "kind": kind_text.get(kinds[i], kinds[i]),
+            "parent_id": parent_ids[i],
+            "root_id": root_ids[i],
             "contacts": [
-                {"face": r.c1_face, "barycentric": bary[i][0], "point": points[i][0]},
-                {"face": r.c2_face, "barycentric": bary[i][1], "point": points[i][1]},
+                {"face": c1_faces[i], "barycentric": bary[i][0], "point": points[i][0]},
+                {"face": c2_faces[i], "barycentric": bary[i][1], "point": points[i][1]},
             ],
             "center": center[i],
             "axis": axis[i],
-            "width": r.width,
+            "width": widths[i],
             "pose": poses[i],
-            "robustness": r.robustness,
-            "confidence": r.confidence,
-            "created_at": r.created_at,
+            "robustness": robustness[i],
+            "confidence": confidence[i],
+            "created_at": created_at[i],
         }
-        for i, r in enumerate(rows)
+        for i in range(len(ids))
     ]
 
 
@@ -326,7 +341,9 @@ def list_grasps(
         cursor is not None,
         filters.min_confidence is not None,
     )
-    rows = session.execute(stmt, params).all()
+    # On the session's connection, not session.execute: a Core statement needs none of
+    # the ORM's execution layer (about 0.1 ms of a 1.5 ms request).
+    rows = session.connection().execute(stmt, params).all()
     more = len(rows) > limit
     rows = rows[:limit]
     next_cursor = encode_cursor(rows[-1].robustness, rows[-1].id) if more else None
