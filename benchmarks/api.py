@@ -513,6 +513,64 @@ def _server_env(args) -> dict[str, str]:
     return out
 
 
+# --------------------------------------------------------------------------- start
+
+
+def _import_seconds() -> float:
+    """Seconds a fresh interpreter takes to import the API's composition root."""
+    code = (
+        "import time; t = time.perf_counter(); import segxferd.service; "
+        "print(time.perf_counter() - t)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def bench_start(args) -> dict:
+    """The API's start: from spawning uvicorn to the first ``/readyz`` 200, on a SQLite
+    store that is migrated already (the first run migrates it and is not counted), and
+    the import of ``segxferd.service`` alone; ``--start-runs`` times each."""
+    import httpx
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, **sqlite_service_env(Path(tmp), 1)}
+        starts = []
+        for i in range(args.start_runs + 1):
+            port = _free_port()
+            t0 = time.perf_counter()
+            proc = subprocess.Popen(
+                [
+                    *(sys.executable, "-m", "uvicorn", "benchmarks.api:_app", "--factory"),
+                    *("--port", str(port), "--log-level", "warning"),
+                ],
+                env=env,
+                cwd=Path(__file__).resolve().parents[1],
+            )
+            try:
+                while True:
+                    try:
+                        if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).is_success:
+                            break
+                    except httpx.HTTPError:
+                        pass
+                    if proc.poll() is not None:
+                        raise RuntimeError(f"server did not start (exit {proc.poll()})")
+                    time.sleep(0.02)
+                if i > 0:
+                    starts.append(time.perf_counter() - t0)
+            finally:
+                proc.terminate()
+                proc.wait(timeout=20)
+    imports = [_import_seconds() for _ in range(args.start_runs)]
+    return {"start_s": starts, "import_s": imports}
+
+
 # --------------------------------------------------------------------------- upload
 
 
@@ -618,7 +676,8 @@ def bench_propagation(client, mesh_id: int) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--part", choices=["all", "query", "upload"], default="all")
+    p.add_argument("--part", choices=["all", "query", "upload", "start"], default="all")
+    p.add_argument("--start-runs", type=int, default=3, help="API starts timed (--part start)")
     p.add_argument("--grasps", type=int, default=100_000)
     p.add_argument("--clients", type=int, default=50)
     p.add_argument("--rate", type=float, default=300.0)
@@ -687,6 +746,17 @@ def main(argv: list[str] | None = None) -> None:
                     f"| {r['backend']} | {label} | {s['requests']} | {s['rps']:.0f} | {s['p50_ms']:.2f} | {s['p90_ms']:.2f} | {s['p99_ms']:.2f} | {s['max_ms']:.1f} | {s['errors']} "
                     f"| {s['server_cpu_ms']:.2f} | {pg} | {s['generator_cpu_ms']:.2f} |"
                 )
+    if args.part == "start":
+        r = results["start"] = bench_start(args)
+        print("\n## API start (SQLite, migrated store, no worker)\n")
+        print("| measure | runs (s) | median s |")
+        print("|---|---|---|")
+        for key, label in (
+            ("start_s", "spawn to first /readyz 200"),
+            ("import_s", "import segxferd.service"),
+        ):
+            runs = ", ".join(f"{v:.2f}" for v in r[key])
+            print(f"| {label} | {runs} | {float(np.median(r[key])):.2f} |")
     if args.part in ("all", "upload"):
         r = bench_upload(args)
         if r is not None:

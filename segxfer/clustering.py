@@ -106,8 +106,6 @@ import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.mixture import GaussianMixture
 
 from segxfer._validation import check_int_seed
 from segxfer.errors import ParameterError
@@ -681,6 +679,11 @@ def _fit_mixture(
             "n_iter": 0,
             "lower_bound": float("nan"),
         }
+    # Imported here, not at the top: scikit-learn (and the scipy.stats it loads) took
+    # about 3.5 s of the API's start, and only a clustering job fits a mixture.
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.mixture import GaussianMixture
+
     gm = GaussianMixture(
         n_components=g,
         covariance_type=covariance_type,
