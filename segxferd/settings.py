@@ -36,7 +36,10 @@ class Settings(StoreSettings):
     file may add), ``SEGXFER_POOL_PRE_PING`` (test each pooled connection before use: survives a
     database restart without one failed request per stale connection, at one more
     round trip per request — about a fifth of a grasp query on Postgres; off by
-    default, a dropped connection is replaced when it fails).
+    default, a dropped connection is replaced when it fails), ``SEGXFER_GC_FREEZE``
+    (after start-up, move the objects alive to the garbage collector's permanent
+    generation so a full collection does not walk them: an 80-100 ms stall of every
+    request otherwise; default on).
 
         Workers: ``SEGXFER_DASK_SCHEDULER`` (address of a ``dask.distributed`` scheduler;
         empty = local processes), ``SEGXFER_N_JOBS`` (processes for fan-out inside a job,
@@ -71,6 +74,7 @@ class Settings(StoreSettings):
     page_limit: int = Field(default=500, gt=0)
     threads: int = Field(default=2, gt=0)
     pool_pre_ping: bool = False
+    gc_freeze: bool = True
 
     dask_scheduler: str = ""
     n_jobs: int = 1

@@ -9,6 +9,7 @@ job; it never runs geometry in a request. On start it runs the Alembic migration
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 from collections.abc import AsyncIterator, Callable
@@ -58,6 +59,21 @@ Lengths are metres. Long work (segmentation, sampling, propagation) answers
 **202 Accepted** with a job: poll `GET /v1/jobs/{id}`. Errors are RFC 9457
 `application/problem+json`. Lists are paged with an opaque `cursor`.
 """
+
+
+def freeze_startup_objects() -> None:
+    """Collect the start-up's garbage, then move every object alive (modules, the app,
+    schemas: about 200,000) to the garbage collector's permanent generation.
+
+    A full (generation 2) collection walks every tracked object: 80-100 ms in a
+    started API process on the 2-core machine, a stall of every request in flight
+    that set the grasp query's p99 (BENCHMARKS.md "The hot query on Postgres").
+    After the freeze it walks only what was made since. ``SEGXFER_GC_FREEZE=false``
+    leaves the collector as it is.
+    """
+    gc.collect()
+    gc.freeze()
+    log.debug("froze %d start-up objects out of the garbage collector", gc.get_freeze_count())
 
 
 def create_app(
@@ -114,9 +130,13 @@ def create_app(
             on_startup(factory, settings)
         stop = threading.Event()
         thread = background(factory, settings, stop) if background is not None else None
+        if settings.gc_freeze:
+            freeze_startup_objects()
         try:
             yield
         finally:
+            if settings.gc_freeze:
+                gc.unfreeze()  # collectable again (tests start many apps in one process)
             stop.set()
             if thread is not None:
                 thread.join(timeout=settings.lease_seconds)
