@@ -206,3 +206,23 @@ def test_segxfer_serve_applies_the_transport_limits(tmp_path: Path) -> None:
         proc.terminate()
         proc.wait(BOUND)
         log.close()
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_start_up_objects_are_frozen_out_of_the_collector_while_serving(
+    tmp_path: Path, freeze: bool
+) -> None:
+    """SEGXFER_GC_FREEZE: a full collection does not walk the start-up's objects while
+    the app serves (a stall of every request in flight otherwise); they are
+    collectable again after shutdown."""
+    import gc
+
+    from fastapi.testclient import TestClient
+
+    assert gc.get_freeze_count() == 0
+    app = create_app(make_settings(tmp_path, gc_freeze=freeze))
+    with TestClient(app) as client:
+        assert client.get("/healthz").status_code == 200
+        frozen = gc.get_freeze_count()
+    assert (frozen > 10_000) if freeze else (frozen == 0)
+    assert gc.get_freeze_count() == 0
