@@ -219,10 +219,13 @@ def test_start_up_objects_are_frozen_out_of_the_collector_while_serving(
 
     from fastapi.testclient import TestClient
 
-    assert gc.get_freeze_count() == 0
+    before = gc.get_freeze_count()  # another app of this process may be serving
     app = create_app(make_settings(tmp_path, gc_freeze=freeze))
     with TestClient(app) as client:
         assert client.get("/healthz").status_code == 200
         frozen = gc.get_freeze_count()
-    assert (frozen > 10_000) if freeze else (frozen == 0)
-    assert gc.get_freeze_count() == 0
+    if freeze:
+        assert frozen > max(before, 10_000)
+        assert gc.get_freeze_count() == 0
+    else:
+        assert frozen == before
