@@ -15,7 +15,13 @@ until clustered, and the propagation of one new grasp.
      omission). This is the target's p50/p99.
 
    On SQLite (a file, WAL) and on Postgres (a fresh database on
-   ``--pg-url``; skipped with the reason when unreachable).
+   ``--pg-url``; skipped with the reason when unreachable). Each phase also reports
+   the CPU per request of the server (every uvicorn process), of the Postgres
+   backends serving its database and of this generator: they share the cores.
+   ``--reuse-store DIR`` keeps the populated stores for the next run;
+   ``--processes`` uvicorn worker processes; ``--auth-key`` sends a read key
+   (keys required) instead of serving open; ``--env NAME=VALUE`` sets the API's
+   settings.
 2. **Upload** (``--part upload``): ``segxfer``'s API with its in-process worker
    (SQLite, ``SEGXFER_N_JOBS=2``) in a uvicorn process; the 20 PSB cups (``--psb``,
    ``$SEGXFER_PSB_DIR`` or ``../shared/data/psb``; skipped when absent) uploaded in
@@ -26,9 +32,12 @@ until clustered, and the propagation of one new grasp.
 3. **Propagation** (same server, after 2): one grasp sampled offline on the first
    cup is added with ``propagate=true``; timed from the POST until its
    ``propagate_grasps`` job has succeeded, with the job's own run time.
+4. **Start** (``--part start``, only when asked): spawn to the first ``/readyz`` 200
+   on a migrated SQLite store, and the import of ``segxferd.service``.
 
     python benchmarks/api.py
     python benchmarks/api.py --part query --grasps 20000 --seconds 5
+    python benchmarks/api.py --part query --grasps 1000000 --reuse-store /tmp/stores
 """
 
 from __future__ import annotations
