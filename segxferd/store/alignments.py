@@ -3,6 +3,9 @@ transferer, write new ones.
 
 A :class:`~segxfer.transfer.GraspTransferer` keys a pair by ``((mesh id, segment
 index), (mesh id, segment index))``; the table by segment ids and ``params_key``.
+Whole-mesh pairs (the fallback transfer's ``((mesh id, None), (mesh id, None))``)
+are stored in ``mesh_alignments`` by mesh ids and the same ``params_key``
+(:func:`load_mesh_alignments`, :func:`store_mesh_alignments`).
 A composed map (``path == "composed"``, :mod:`segxfer.representatives`) is stored
 like a registration with the representative it went through (``via_segment_id``),
 a pair's own frame flip that beat them (``path == "flip"``) without one; a
@@ -29,7 +32,13 @@ from sqlalchemy.orm import Session
 from segxfer.alignment import Alignment
 from segxfer.representatives import medoids
 from segxfer.transfer import GraspTransferer
-from segxferd.store.models import Cluster, Segment, SegmentAlignment, Segmentation
+from segxferd.store.models import (
+    Cluster,
+    MeshAlignment,
+    Segment,
+    SegmentAlignment,
+    Segmentation,
+)
 
 __all__ = [
     "COMPOSED_PATHS",
@@ -37,8 +46,10 @@ __all__ = [
     "apply_representatives",
     "choose_representatives",
     "load_alignments",
+    "load_mesh_alignments",
     "load_representatives",
     "store_alignments",
+    "store_mesh_alignments",
 ]
 
 #: ``((mesh id, segment index), (mesh id, segment index))``, a transferer's pair key.
@@ -151,6 +162,85 @@ def store_alignments(
             lcp=a.lcp if a.lcp == a.lcp else None,
             arrays=a.to_arrays(),
             via_segment_id=segment_ids.get(a.via) if a.via is not None else None,
+        )
+        for (s, t), a in items.items()
+        if (s, t) not in existing
+    ]
+    session.add_all(rows)
+    session.flush()
+    return len(rows)
+
+
+def _mesh_pairs(pairs: Iterable[tuple]) -> list[tuple[int, int]]:
+    """The ``(source mesh id, target mesh id)`` of the whole-mesh pairs among ``pairs``."""
+    return list(
+        dict.fromkeys((int(s[0]), int(t[0])) for s, t in pairs if s[1] is None and t[1] is None)
+    )
+
+
+def load_mesh_alignments(
+    session: Session, transferer: GraspTransferer, pairs: Iterable[tuple]
+) -> int:
+    """Put the stored whole-mesh alignments of ``pairs`` (``((mesh id, None), (mesh id,
+    None))``; other pairs are ignored) into ``transferer``'s cache. Returns how many
+    were found."""
+    wanted = _mesh_pairs(pairs)
+    if not wanted:
+        return 0
+    key = alignment_key(transferer)
+    found = 0
+    for start in range(0, len(wanted), 500):
+        chunk = wanted[start : start + 500]
+        query = select(
+            MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id, MeshAlignment.arrays
+        ).where(
+            MeshAlignment.params_key == key,
+            tuple_(MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id).in_(chunk),
+        )
+        for src_id, tgt_id, arrays in session.execute(query):
+            transferer.set_alignment(
+                (int(src_id), None), (int(tgt_id), None), Alignment.from_arrays(arrays)
+            )
+            found += 1
+    return found
+
+
+def store_mesh_alignments(
+    session: Session, transferer: GraspTransferer, pairs: Iterable[tuple]
+) -> int:
+    """Insert the cached whole-mesh alignments of ``pairs`` that are not stored yet
+    (pairs not cached, or not whole-mesh, are skipped). Returns rows added (in the
+    caller's transaction, flushed)."""
+    key = alignment_key(transferer)
+    cached = transferer.alignments
+    items = {
+        (s, t): cached[((s, None), (t, None))]
+        for s, t in _mesh_pairs(pairs)
+        if ((s, None), (t, None)) in cached
+    }
+    if not items:
+        return 0
+    existing: set[tuple[int, int]] = set()
+    ids = list(items)
+    for start in range(0, len(ids), 500):
+        chunk = ids[start : start + 500]
+        existing.update(
+            (int(a), int(b))
+            for a, b in session.execute(
+                select(MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id).where(
+                    MeshAlignment.params_key == key,
+                    tuple_(MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id).in_(chunk),
+                )
+            )
+        )
+    rows = [
+        MeshAlignment(
+            source_mesh_id=s,
+            target_mesh_id=t,
+            params_key=key,
+            path=a.path,
+            lcp=a.lcp if a.lcp == a.lcp else None,
+            arrays=a.to_arrays(),
         )
         for (s, t), a in items.items()
         if (s, t) not in existing

@@ -63,6 +63,7 @@ __all__ = [
     "LabelKind",
     "LabelTarget",
     "Mesh",
+    "MeshAlignment",
     "Segment",
     "SegmentAlignment",
     "Segmentation",
@@ -505,6 +506,30 @@ class SegmentAlignment(Base):
     lcp: Mapped[float | None] = mapped_column(Float)
     arrays: Mapped[dict[str, np.ndarray]] = mapped_column(NumpyArchive())
     via_segment_id: Mapped[int | None] = mapped_column(_fk("segments.id"), nullable=True)
+    created_at: Mapped[datetime] = _created_at()
+
+
+class MeshAlignment(Base):
+    """The stored whole-mesh alignment of a source mesh onto a target mesh (migration 0010).
+
+    What the whole-mesh fallback transfer (``params.transfer.fallback``) registers
+    onto a mesh the segment transfer does not serve: a transferer's ``((mesh, None),
+    (mesh, None))`` pair. ``arrays``: :meth:`segxfer.alignment.Alignment.to_arrays`;
+    ``params_key``: :func:`segxferd.store.alignments.alignment_key`, as for
+    :class:`SegmentAlignment`. A mesh's geometry never changes (content-addressed,
+    its scale fixed at upload), so rows stay valid until their meshes go.
+    """
+
+    __tablename__ = "mesh_alignments"
+    __table_args__ = (UniqueConstraint("source_mesh_id", "target_mesh_id", "params_key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    source_mesh_id: Mapped[int] = mapped_column(_fk("meshes.id"))
+    target_mesh_id: Mapped[int] = mapped_column(_fk("meshes.id"), index=True)
+    params_key: Mapped[str] = mapped_column(String(32))
+    path: Mapped[str] = mapped_column(String(16))
+    lcp: Mapped[float | None] = mapped_column(Float)
+    arrays: Mapped[dict[str, np.ndarray]] = mapped_column(NumpyArchive())
     created_at: Mapped[datetime] = _created_at()
 
 

@@ -37,7 +37,11 @@ mesh, target segment, method) are computed, so a re-run adds no rows; the
 seeds depend only on ids, so a partial earlier run and a full run agree.
 
 Returns ``{"grasps": n, "transfers": attempted, "succeeded": k, "failed_by_reason":
-{reason: count}, "existing": already stored, "replanned": improved by re-planning}``.
+{reason: count}, "existing": already stored, "replanned": improved by re-planning,
+"alignments_reused"/"alignments_computed": segment pairs read from ``segment_alignments``
+/ registered, "mesh_alignments_reused"/"mesh_alignments_computed": the same for the
+whole-mesh fallback's pairs and ``mesh_alignments``}``. Both kinds of new alignment
+are stored in step e, so a later grasp on the same meshes registers nothing.
 """
 
 from __future__ import annotations
@@ -65,8 +69,10 @@ from segxferd.store.alignments import (
     apply_representatives,
     choose_representatives,
     load_alignments,
+    load_mesh_alignments,
     load_representatives,
     store_alignments,
+    store_mesh_alignments,
 )
 from segxferd.store.db import session_scope
 from segxferd.store.grasps import (
@@ -306,6 +312,10 @@ class _Outcome:
     aligned: tuple[GraspTransferer, list, dict] | None = None
     reused_alignments: int = 0
     computed_alignments: int = 0
+    # The whole-mesh fallback pairs ((mesh id, None), (mesh id, None)), to store.
+    mesh_pairs: list = field(default_factory=list)
+    reused_mesh_alignments: int = 0
+    computed_mesh_alignments: int = 0
 
 
 def _segment_id(mesh: MeshData, index: int | None) -> int | None:
@@ -455,7 +465,9 @@ def _compute(
             results.append((src, res))
     if p.fallback is not None:
         with fanout(settings) as n_jobs:
-            extra = _fallbacks(plan, transferer, results, target_mesh_id, n_jobs, settings)
+            extra = _fallbacks(
+                plan, transferer, results, target_mesh_id, n_jobs, settings, out, factory
+            )
         results.extend(extra)
         # The nearest-segment pairs are segment pairs too: store them with the others.
         pairs = pairs + [
@@ -516,6 +528,8 @@ def _fallbacks(
     target_mesh_id: int | None,
     n_jobs: int,
     settings: Settings | None = None,
+    outcome: _Outcome | None = None,
+    factory: sessionmaker[Session] | None = None,
 ) -> list[tuple[_Source, TransferResult]]:
     """Step b': the fallback transfers of each source onto the meshes it has no grasp on.
 
@@ -523,8 +537,11 @@ def _fallbacks(
     working grasp of the source on it. ``"nearest"`` first tries the mesh's segment
     nearest the source segment in D2, unless it was tried (by a stored row or in
     ``results``); then every mesh still not served, without a stored whole-mesh row
-    (idempotence), gets the whole-mesh transfer, its alignments computed with
+    (idempotence), gets the whole-mesh transfer, its alignments read from
+    ``mesh_alignments`` when stored (with ``factory``), the others computed with
     ``n_jobs`` workers (serially when they are few: :func:`~segxferd.workers.fanout.workers_for`).
+    ``outcome`` gets the whole-mesh pairs (stored with the results) and how many were
+    reused and computed.
     """
     served = set(plan.served)
     tried: set[tuple[int, int, int]] = set()  # (source id, mesh id, segment index)
@@ -591,7 +608,16 @@ def _fallbacks(
         if targets:
             groups.setdefault((src.mesh_id, targets), []).append(src)
     pairs = [((m, None), (t, None)) for (m, targets) in groups for t in targets]
-    transferer.prefetch(pairs, n_jobs=workers_for(settings, n_jobs, len(pairs)))
+    reused = 0
+    if factory is not None and pairs:
+        with factory() as session:  # a short read, like the segment pairs'
+            reused = load_mesh_alignments(session, transferer, pairs)
+    missing = len(set(pairs) - transferer.alignments.keys())
+    computed = transferer.prefetch(pairs, n_jobs=workers_for(settings, n_jobs, missing))
+    if outcome is not None:
+        outcome.mesh_pairs = pairs
+        outcome.reused_mesh_alignments = reused
+        outcome.computed_mesh_alignments = computed
     for (mesh_id, targets), members in groups.items():
         by_identity = {id(s.grasp): s for s in members}
         for res in transferer.transfer(
@@ -685,6 +711,7 @@ def propagate(
                 # The pairs, and the registrations their composed maps went through.
                 only = list(pairs) + transferer.support_pairs(pairs)
                 store_alignments(session, transferer, segment_ids, only=only)
+                store_mesh_alignments(session, transferer, outcome.mesh_pairs)
     failed = Counter()
     for outcome in outcomes:
         failed.update(outcome.unattempted)
@@ -698,6 +725,8 @@ def propagate(
         "replanned": sum(o.replanned for o in outcomes),
         "alignments_reused": sum(o.reused_alignments for o in outcomes),
         "alignments_computed": sum(o.computed_alignments for o in outcomes),
+        "mesh_alignments_reused": sum(o.reused_mesh_alignments for o in outcomes),
+        "mesh_alignments_computed": sum(o.computed_mesh_alignments for o in outcomes),
     }
     log.info("propagated grasps %s: %s", list(grasp_ids)[:10], result)
     return result

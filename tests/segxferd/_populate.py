@@ -2,7 +2,8 @@
 
 Three synthetic mugs segmented and aligned by the real jobs, a labelled human grasp
 propagated by the real ``propagate_grasps`` job (transferred grasps, transfers, label
-copies), a sampled grasp, an affordance label on a cluster, and an ``export_category``
+copies; the third mug's handle taken out of its cluster, so a whole-mesh fallback
+alignment is stored too), a sampled grasp, an affordance label on a cluster, and an ``export_category``
 job whose file lands under the data dir.
 """
 
@@ -19,7 +20,7 @@ from segxferd.store.db import session_scope
 from segxferd.store.grasps import add_grasps
 from segxferd.store.keys import create_key, revoke_key
 from segxferd.store.labels import add_cluster_label, add_grasp_label
-from segxferd.store.models import Cluster, GraspKind, metadata
+from segxferd.store.models import Cluster, GraspKind, Segment, Segmentation, metadata
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
 from segxferd.workers.handlers import make_handlers
@@ -28,7 +29,7 @@ from tests.segxferd._grasphelpers import handle_spec
 
 __all__ = ["populate", "row_counts", "table_contents"]
 
-PARAMS = {"seed": 0, "robustness": {"n_samples": 10}}
+PARAMS = {"seed": 0, "robustness": {"n_samples": 10}, "transfer": {"fallback": "full"}}
 
 
 def _off(m) -> tuple[str, bytes]:
@@ -53,12 +54,24 @@ def populate(factory: sessionmaker[Session], data_dir: Path, name: str = "mugs")
         insert_job(s, "segment_category", {"category_id": cat_id})
     _run_all(factory, data_dir)  # segment_category, then align_category
     with session_scope(factory) as s:
-        first, second, _ = load_category_meshes(s, cat_id)
+        first, second, third = load_category_meshes(s, cat_id)
         (handle,) = add_grasps(s, first, [handle_spec(s, first.id)], GraspKind.HUMAN)
         add_grasp_label(s, handle.id, "hand-over")
         add_grasps(s, second, [handle_spec(s, second.id)], GraspKind.SAMPLED)
         cluster = s.scalars(select(Cluster).where(Cluster.category_id == cat_id)).first()
         add_cluster_label(s, cluster.id, "contain")
+        # The third mug's handle out of its cluster: the propagation falls back to the
+        # whole mesh there (a transfers row with fallback "full", a mesh_alignments row).
+        s.flush()
+        third_handle = s.scalars(
+            select(Segment)
+            .join(Segmentation, Segment.segmentation_id == Segmentation.id)
+            .where(
+                Segmentation.mesh_id == third.id,
+                Segment.cluster_id == s.get(Segment, handle.segment_id).cluster_id,
+            )
+        ).one()
+        third_handle.cluster_id = None
         insert_job(s, "propagate_grasps", {"grasp_ids": [handle.id]})
     _run_all(factory, data_dir)
     with session_scope(factory) as s:

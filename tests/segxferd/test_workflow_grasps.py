@@ -30,6 +30,7 @@ from segxferd.store.models import (
     JobStatus,
     Label,
     Mesh,
+    MeshAlignment,
     Segment,
     SegmentAlignment,
     Segmentation,
@@ -247,6 +248,46 @@ def test_propagate_falls_back_to_the_whole_mesh(factory: SM, mug_files, fallback
     assert again.status == JobStatus.SUCCEEDED, again.error
     assert again.result["transfers"] == 0 and again.result["existing"] == 1
     assert _count(factory, Transfer) == 2
+
+
+def test_a_stored_whole_mesh_alignment_serves_the_next_grasp(factory: SM, mug_files) -> None:
+    """The whole-mesh fallback's registration is stored (``mesh_alignments``) with the
+    first grasp's results; a second grasp of the same mesh reads it and registers
+    nothing, and lands where a fresh registration puts it."""
+    cat_id, mesh_ids = _processed(factory, mug_files)
+    with session_scope(factory) as s:
+        s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": "full"}}
+    first = _add_human(factory, mesh_ids[0])
+    _unclustered_handle(factory, first, mesh_ids[2])
+
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [first]})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert (job.result["mesh_alignments_computed"], job.result["mesh_alignments_reused"]) == (1, 0)
+    with factory() as s:
+        (row,) = s.scalars(select(MeshAlignment)).all()
+        assert (row.source_mesh_id, row.target_mesh_id) == (mesh_ids[0], mesh_ids[2])
+        assert row.arrays["matrix"].shape == (4, 4) and 0 < row.lcp <= 1
+
+    # A second handle grasp, 2 mm along the handle: a new source, the same mesh pair.
+    spec = _handle_spec(factory, mesh_ids[0])
+    spec["center"][2] += 0.002
+    with session_scope(factory) as s:
+        (second,) = add_grasps(s, s.get(Mesh, mesh_ids[0]), [spec], GraspKind.HUMAN)
+        second = second.id
+    again = _run(factory, "propagate_grasps", {"grasp_ids": [second]})
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["mesh_alignments_computed"] == 0
+    assert again.result["mesh_alignments_reused"] == 1
+    assert _count(factory, MeshAlignment) == 1  # nothing added
+    with factory() as s:
+        back = s.scalars(
+            select(Transfer).where(
+                Transfer.source_grasp_id == second, Transfer.target_mesh_id == mesh_ids[2]
+            )
+        ).one()
+        assert (back.method, back.fallback) == ("full", "full")
+        # The reused map is the registration the first job computed.
+        np.testing.assert_allclose(back.transform, row.arrays["matrix"])
 
 
 @pytest.mark.parametrize(
