@@ -215,6 +215,8 @@ def run(args) -> dict:
                     if what == "propagate":
                         result = client.get(f"/v1/jobs/{job_id}").json()["result"] or {}
                         row["alignments_computed"] = result.get("alignments_computed")
+                        row["mesh_alignments_computed"] = result.get("mesh_alignments_computed")
+                        row["mesh_alignments_reused"] = result.get("mesh_alignments_reused")
                     rows.append(row)
             final = _wait_job(client, align, 3600)
             align_wall = time.perf_counter() - align_started
@@ -267,6 +269,11 @@ def report(out: dict, argv: list[str]) -> None:
             if r.get("alignments_computed") is not None
             else ""
         )
+        if r.get("mesh_alignments_computed") is not None:
+            extra += (
+                f", whole-mesh {r['mesh_alignments_computed']} computed / "
+                f"{r['mesh_alignments_reused']} reused"
+            )
         print(
             f"- {r['what']} {r['index']}: {r['wall']:.2f} s (queued {r['queued'] or 0:.2f} s, "
             f"run {r['run'] or 0:.2f} s{extra}); alignment "

@@ -46,7 +46,14 @@ import trimesh
 from joblib import Parallel, delayed
 
 from segxfer._validation import check_int_seed
-from segxfer.alignment import Alignment, AlignmentParams, SegmentCloud, align_clouds, segment_cloud
+from segxfer.alignment import (
+    Alignment,
+    AlignmentParams,
+    SegmentCloud,
+    align_clouds,
+    segment_cloud,
+    whitening_of_surface,
+)
 from segxfer.errors import ParameterError
 from segxfer.grasp import (
     Contact,
@@ -380,6 +387,7 @@ class GraspTransferer:
         self.contacts = contacts
         self._whole: dict[Hashable, trimesh.Trimesh] = {}
         self._clouds: dict[tuple, SegmentCloud] = {}
+        self._sizes: dict[tuple, float] = {}
         self._targets: dict[tuple, _Target] = {}
         self._alignments: dict[tuple, Alignment] = {}
         self._representatives: dict[int, list[tuple]] = {}
@@ -396,6 +404,17 @@ class GraspTransferer:
                 m.vertices, m.faces, m.segment_faces(segment), rng, self.n_points
             )
         return self._clouds[key]
+
+    def size(self, mesh: Hashable, segment: int | None) -> float:
+        """A segment's RMS radius (all faces for None), as its :meth:`cloud`'s ``size``:
+        the whitening of its triangles' exact moments, without sampling the cloud (a
+        transfer whose alignment was stored needs no cloud)."""
+        key = (mesh, segment)
+        if key in self._clouds:
+            return self._clouds[key].size
+        if key not in self._sizes:
+            self._sizes[key] = float(whitening_of_surface(self._triangles(mesh, segment)).size)
+        return self._sizes[key]
 
     def _triangles(self, mesh: Hashable, segment: int | None) -> np.ndarray:
         """(f, 3, 3) float64 triangles of a segment (all faces for None)."""
@@ -1136,7 +1155,7 @@ class GraspTransferer:
         rng = np.random.default_rng(
             _stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes())
         )
-        radius = self.repair_radius * self.cloud(*target).size
+        radius = self.repair_radius * self.size(*target)
         unit = d[failed] / np.maximum(np.linalg.norm(d[failed], axis=1, keepdims=True), 1e-300)
         cand_c, cand_a, cost = [], [], []
         for i, k in enumerate(failed):

@@ -241,6 +241,7 @@ def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
     tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", repair=32)
     ((fixed, pick, repaired),) = tr._jaw_contacts(line, ("box", 0))
     assert fixed is None and repaired
+    assert tr._clouds == {}  # the repair radius needs the segment's size, not its cloud
     p1, p2 = pick[0][1], pick[1][1]
     assert abs(p1[1]) <= 0.03 + 1e-9 and np.linalg.norm(p2 - p1) <= GripperSpec().max_opening
     # Nearest working line: its centre within the repair radius of the mapped one.
@@ -251,6 +252,16 @@ def test_repair_finds_a_nearby_line_when_the_mapped_one_misses():
         GraspTransferer(meshes, contacts="segment", repair=4)
     with pytest.raises(ParameterError, match="contacts"):
         GraspTransferer(meshes, contacts="nearest")
+
+
+def test_size_is_the_clouds_size_without_sampling_it(mugs):
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    tr = GraspTransferer(meshes, params=FAST, seed=0)
+    name = mugs[0].name
+    sizes = [tr.size(name, 1), tr.size(name, None)]
+    assert tr._clouds == {}
+    assert sizes == [tr.cloud(name, 1).size, tr.cloud(name, None).size]
+    assert sizes[0] < sizes[1]  # the handle is smaller than the whole mug
 
 
 def test_closure_refuses_a_grasp_outside_the_friction_cones_and_repair_finds_one_inside():
