@@ -9,9 +9,9 @@ stores) whatever is still missing, so nothing depends on this job having run.
 
 A bulk job that yields: the pairs still missing are registered in chunks of about
 :data:`CHUNK_SECONDS` of work each (:func:`chunk_size`, from the time per pair of the
-chunk before), each chunk stored in its own transaction; before each chunk, and every
-:data:`ASK_SECONDS` within one (after a pair), the job asks whether interactive work
-is queued (:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so
+chunk before), each chunk stored in its own transaction; when it starts, after
+loading the category, before each chunk, and every :data:`ASK_SECONDS` within one
+(after a pair), the job asks whether interactive work is queued (:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so
 stores the pairs it has and gives its worker back: it is re-queued, the worker runs
 the interactive job, then claims this one again, which loads what was stored and
 goes on from there.
@@ -108,12 +108,17 @@ def align_category(
     many segments are one).
     """
     category_id = payload.category_id
+    # Asked before the (re)load too: a job resumed after a yield spends its first
+    # second or so loading the category, and interactive work sent meanwhile (the
+    # next request after the one it yielded to) would wait for all of it.
+    ctx.yield_to_interactive()
     with factory() as session:
         category = get_category(session, category_id)
         ensure_ready(category, "aligning segments")
         params = params_of(category)
         segments = segments_by_mesh(session, category_id)
         meshes, _ = load_mesh_data(session, set(segments), segments)
+    ctx.yield_to_interactive()
     transferer = params.transferer(
         {k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids) for k, m in meshes.items()}
     )

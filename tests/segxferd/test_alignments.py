@@ -181,10 +181,13 @@ def test_chunk_size_aims_at_the_target_seconds_within_bounds() -> None:
 @pytest.mark.parametrize(
     ("ask_seconds", "queued_at_ask", "stored_at_yield"),
     [
-        (1e9, 2, 8),  # asked between chunks only: the first chunk (8 pairs) stored
-        (0.0, 3, 2),  # asked after every pair: queued after the second pair
+        (1e9, 1, 0),  # queued as the job starts: it yields before loading anything
+        (1e9, 2, 0),  # queued while it loads the category: it yields once loaded
+        (1e9, 4, 8),  # asked between chunks only (after the start, the load and the
+        # first chunk's ask): the first chunk (8 pairs) stored
+        (0.0, 5, 2),  # asked after every pair: queued after the second pair
     ],
-    ids=["between-chunks", "within-a-chunk"],
+    ids=["at-the-start", "after-loading", "between-chunks", "within-a-chunk"],
 )
 def test_align_job_yields_to_interactive_work_and_resumes_with_the_same_alignments(
     factory: SM, category: int, monkeypatch, ask_seconds, queued_at_ask, stored_at_yield
