@@ -285,9 +285,15 @@ def d2_distance_matrix(
     -------
     d : (na, nb) float64
     """
-    sq = np.stack([_squared_distances(hist_a[:, i], hist_b[:, i]) for i in range(hist_a.shape[1])])
+    # Same arithmetic as sqrt(min_i sq_i + lam * eig), in place: two (na, nb) arrays
+    # live at a time, not five.
+    closest = _squared_distances(hist_a[:, 0], hist_b[:, 0])
+    for i in range(1, hist_a.shape[1]):
+        np.minimum(closest, _squared_distances(hist_a[:, i], hist_b[:, i]), out=closest)
     eig = _squared_distances(eig_a, eig_b)
-    return np.sqrt(sq.min(axis=0) + lam * eig)
+    eig *= lam
+    closest += eig
+    return np.sqrt(closest, out=closest)
 
 
 #: Squared distances below this share of ``||a||^2 + ||b||^2`` are recomputed directly.
@@ -314,11 +320,17 @@ def _squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     norm_a = (a**2).sum(1)[:, None]
     norm_b = (b**2).sum(1)[None, :]
-    sq = norm_a + norm_b - 2.0 * (a @ b.T)
-    rows, cols = np.nonzero(sq <= _CANCELLATION * (norm_a + norm_b))
+    # sq = (|a|^2 + |b|^2) - 2 a.b and the test sq <= c (|a|^2 + |b|^2), in place.
+    scale = norm_a + norm_b
+    sq = a @ b.T
+    sq *= 2.0
+    np.subtract(scale, sq, out=sq)
+    scale *= _CANCELLATION
+    rows, cols = np.nonzero(sq <= scale)
+    del scale
     if len(rows):
         sq[rows, cols] = ((a[rows] - b[cols]) ** 2).sum(1)
-    return np.maximum(sq, 0.0)
+    return np.maximum(sq, 0.0, out=sq)
 
 
 def d2_distance(

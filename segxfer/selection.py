@@ -23,7 +23,7 @@ same Eq. 7, with the category's ``eta_r`` and ``sigma_d`` kept fixed.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +49,7 @@ __all__ = [
     "round_selection",
     "select_segments",
     "solve_cover_lp",
+    "streamed_median",
 ]
 
 log = logging.getLogger(__name__)
@@ -186,8 +187,19 @@ def category_weights(
     gamma: float = float(np.log(4.0)),
     eta_floor: float = _ETA_FLOOR,
     match: str = "closest",
+    block_rows: int | None = None,
 ) -> CategoryWeights:
     """Eq. 7 weights computed jointly over all meshes of a category.
+
+    The ``n x n`` D2 distances between the category's ``n`` candidates (Eqs. 9-10)
+    are never held at once: they are computed ``block_rows`` rows at a time, and
+    Eq. 9's ``sigma_d`` (the median of ``n (n_mesh - 1)`` closest-match distances)
+    is selected exactly from the streamed blocks (:func:`streamed_median`), so
+    peak memory grows linearly with the category (``n`` candidates, not ``n**2``
+    pairs) while the time stays ``O(n**2)``. The result is that of the whole
+    matrix at once: every entry is the same arithmetic on the same numbers, so
+    the blocks change nothing but possibly the last bit of the BLAS dot
+    products (a row block is a smaller matrix product).
 
     Parameters
     ----------
@@ -208,21 +220,27 @@ def category_weights(
         (synthetic mugs: 0.013-0.021 with ``sigma_d`` 0.014), so the argmin, and
         with it ``H(S_k*)``, is close to arbitrary; the maximum does not jump
         between near-ties. ``sigma_d`` is the same in both modes.
+    block_rows : int, optional
+        Candidates whose distances to every candidate are computed at once
+        (>= 1). By default as many as keep a block near ``2**22`` distances
+        (32 MB), at least 256; a value of at least the category's candidate
+        count computes the whole matrix at once. Memory only: the result does
+        not depend on it beyond the last bit of a dot product.
 
     Raises
     ------
     ParameterError
-        No meshes, or an unknown ``match``.
+        No meshes, an unknown ``match``, a mesh without candidates or a
+        ``block_rows`` below 1.
     """
     _check_match(match)
     if not candidates:
         raise ParameterError("a category needs at least one mesh")
-    sizes = np.array([len(c) for c in candidates])
-    owner = np.repeat(np.arange(len(candidates)), sizes)
+    sizes = np.array([len(c) for c in candidates], dtype=np.int64)
+    if (sizes == 0).any():
+        raise ParameterError(f"meshes {np.flatnonzero(sizes == 0).tolist()} have no candidates")
     cut = np.concatenate([c.cut_cost for c in candidates])
     perim = np.concatenate([c.perimeter for c in candidates])
-    hist = np.concatenate([c.d2 for c in candidates])
-    eig = np.concatenate([c.eigenvalues for c in candidates])
     area_frac = np.concatenate([c.area / c.mesh_area for c in candidates])
     H, eta = concavity_weights(cut, perim, gamma, eta_floor)
 
@@ -231,28 +249,238 @@ def category_weights(
         weights = H * np.sqrt(area_frac) * H
         return CategoryWeights([weights], [H], eta, float("nan"))
 
-    dist = d2_distance_matrix(hist, eig, hist, eig, lam)
-    # Eq. 10: for each candidate and each mesh, the closest candidate of that mesh.
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    best = np.stack(
-        [
-            starts[k] + np.argmin(dist[:, starts[k] : starts[k] + sizes[k]], axis=1)
-            for k in range(n_mesh)
-        ],
-        axis=1,
-    )  # (n, n_mesh)
-    best_d = np.take_along_axis(dist, best, axis=1)
-    other = np.arange(n_mesh)[None, :] != owner[:, None]
-    sigma_d = float(np.median(best_d[other]))
+    pool = _CandidatePool(
+        hist=np.concatenate([c.d2 for c in candidates]),
+        eig=np.concatenate([c.eigenvalues for c in candidates]),
+        sizes=sizes,
+        lam=lam,
+    )
+    blocks = pool.row_blocks(block_rows)
+    sigma_d = streamed_median(
+        lambda: (pool.closest_distances(rows)[pool.others(rows)] for rows in blocks),
+        count=pool.n * (n_mesh - 1),
+    )
     if sigma_d <= 0:
         sigma_d = float(np.finfo(float).eps)
-    if match == "closest":
-        term = np.exp(-(best_d**2) / (2.0 * sigma_d**2)) * H[best]
-    else:
-        term = _support_per_mesh(np.exp(-(dist**2) / (2.0 * sigma_d**2)) * H[None, :], sizes)
-    weights = H * np.sqrt(area_frac) * np.where(other, term, 0.0).sum(axis=1)
+    # Eq. 7's sum over the other meshes, one row block at a time.
+    support = np.empty(pool.n)
+    for rows in blocks:
+        dist = pool.distances(rows)
+        if match == "closest":
+            best, best_d = _closest_per_mesh(dist, pool.starts, pool.sizes)
+            term = np.exp(-(best_d**2) / (2.0 * sigma_d**2)) * H[best]
+        else:
+            term = _support_per_mesh(_supports(dist, H, sigma_d), pool.sizes)
+        support[rows] = np.where(pool.others(rows), term, 0.0).sum(axis=1)
+    weights = H * np.sqrt(area_frac) * support
     split = np.cumsum(sizes)[:-1]
     return CategoryWeights(np.split(weights, split), np.split(H, split), eta, sigma_d)
+
+
+#: Distances per row block of :func:`category_weights` by default (32 MB of float64)...
+_BLOCK_DISTANCES = 1 << 22
+#: ...but at least this many rows: each block reads every candidate's histograms
+#: once, so thinner blocks are slower (at 18,000 candidates 16 rows took 5x as long
+#: per row as 512). Block sizes are multiples of 8, the row unroll of OpenBLAS's
+#: matrix kernels: with one BLAS thread the blocks then reproduce the whole product
+#: bit for bit (measured, OpenBLAS 0.3.31); otherwise the weights agree to about 1e-14.
+_MIN_BLOCK_ROWS = 256
+
+
+@dataclass(frozen=True, eq=False)
+class _CandidatePool:
+    """Every candidate of a category, concatenated mesh after mesh (for Eqs. 9-10 in blocks).
+
+    Attributes
+    ----------
+    hist : (n, 3, b) float64
+        D2 histograms.
+    eig : (n, 3) float64
+        Principal eigenvalues.
+    sizes : (n_mesh,) int64
+        Candidates per mesh, each at least 1.
+    lam : float
+        Eigenvalue weight of the D2 distance.
+    """
+
+    hist: np.ndarray
+    eig: np.ndarray
+    sizes: np.ndarray
+    lam: float
+
+    @property
+    def n(self) -> int:
+        return len(self.hist)
+
+    @property
+    def starts(self) -> np.ndarray:
+        """(n_mesh,) int64: index of each mesh's first candidate."""
+        return np.concatenate([[0], np.cumsum(self.sizes)[:-1]])
+
+    @property
+    def owner(self) -> np.ndarray:
+        """(n,) int64: the mesh of each candidate."""
+        return np.repeat(np.arange(len(self.sizes)), self.sizes)
+
+    def row_blocks(self, block_rows: int | None) -> list[slice]:
+        """Consecutive row ranges covering ``0..n`` of ``block_rows`` rows each (the last fewer)."""
+        if block_rows is None:
+            block_rows = max(_MIN_BLOCK_ROWS, _BLOCK_DISTANCES // self.n // 8 * 8)
+        if isinstance(block_rows, bool) or not isinstance(block_rows, (int, np.integer)):
+            raise ParameterError(f"block_rows must be an integer >= 1, got {block_rows!r}")
+        if block_rows < 1:
+            raise ParameterError(f"block_rows must be an integer >= 1, got {block_rows!r}")
+        return [slice(a, min(a + int(block_rows), self.n)) for a in range(0, self.n, block_rows)]
+
+    def distances(self, rows: slice) -> np.ndarray:
+        """(r, n) float64: D2 distance of candidates ``rows`` to every candidate."""
+        return d2_distance_matrix(self.hist[rows], self.eig[rows], self.hist, self.eig, self.lam)
+
+    def closest_distances(self, rows: slice) -> np.ndarray:
+        """(r, n_mesh) float64: Eq. 10's distance to the closest candidate of each mesh."""
+        return np.minimum.reduceat(self.distances(rows), self.starts, axis=1)
+
+    def others(self, rows: slice) -> np.ndarray:
+        """(r, n_mesh) bool: mesh ``k`` is not the one candidate ``i`` belongs to."""
+        return np.arange(len(self.sizes))[None, :] != self.owner[rows, None]
+
+
+def _supports(dist: np.ndarray, H: np.ndarray, sigma_d: float) -> np.ndarray:
+    """(r, n) float64: ``D(S_i, S_j) H(S_j)`` (Eq. 9 times Eq. 8) computed over ``dist`` itself.
+
+    Parameters
+    ----------
+    dist : (r, n) float64
+        D2 distances; overwritten.
+    H : (n,) float64
+        Eq. 8 concavity of each column's candidate.
+    sigma_d : float
+    """
+    np.square(dist, out=dist)
+    np.negative(dist, out=dist)
+    dist /= 2.0 * sigma_d**2
+    np.exp(dist, out=dist)
+    dist *= H[None, :]
+    return dist
+
+
+def _closest_per_mesh(
+    dist: np.ndarray, starts: np.ndarray, sizes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 10 for a block of rows: per row and mesh, the closest candidate and its distance.
+
+    Parameters
+    ----------
+    dist : (r, n) float64
+        Distances of ``r`` candidates to every candidate, columns grouped by mesh.
+    starts, sizes : (n_mesh,) int64
+        First column and number of columns of each mesh (sizes at least 1).
+
+    Returns
+    -------
+    best : (r, n_mesh) int64
+        Column of the closest candidate of each mesh; the first one on ties, as
+        ``argmin`` picks.
+    best_d : (r, n_mesh) float64
+        Its distance.
+    """
+    best_d = np.minimum.reduceat(dist, starts, axis=1)
+    at_min = dist == np.repeat(best_d, sizes, axis=1)
+    columns = np.where(at_min, np.arange(dist.shape[1])[None, :], dist.shape[1])
+    return np.minimum.reduceat(columns, starts, axis=1), best_d
+
+
+#: Most values :func:`streamed_median` gathers at once (32 MB of float64).
+_MEDIAN_GATHER = 1 << 22
+
+#: Bits of a value's float64 pattern :func:`streamed_median` resolves per counting pass.
+_RADIX_BITS = 16
+
+
+def streamed_median(
+    blocks: Callable[[], Iterable[np.ndarray]], count: int, gather: int | None = None
+) -> float:
+    """``np.median`` of every value a re-playable stream yields, without holding them all.
+
+    Exact radix selection on the values' bit patterns (for non-negative floats
+    their order as unsigned integers is their numeric order): each pass over
+    the stream counts, among the values sharing the bits resolved so far, the
+    next ``16`` bits, until the values left around the middle rank number at
+    most ``gather``; one more pass gathers those and picks the middle one (or
+    the mean of the middle two, as ``np.median`` does). With
+    ``count <= gather`` that is a single pass. Memory: ``2**16`` counters and
+    at most ``gather`` values, whatever ``count``.
+
+    Parameters
+    ----------
+    blocks : callable
+        Each call returns an iterable over the same 1-d float64 arrays, in any
+        order, non-negative and not NaN (e.g. distances recomputed block by block).
+    count : int
+        How many values the stream holds in all (>= 1).
+    gather : int, optional
+        Most values gathered at once (>= 1); default ``2**22`` (32 MB).
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    ParameterError
+        ``count`` or ``gather`` below 1, or the stream does not hold ``count`` values.
+    """
+    gather = _MEDIAN_GATHER if gather is None else gather
+    if count < 1 or gather < 1:
+        raise ParameterError(
+            f"streamed_median needs count >= 1 and gather >= 1, got {count}, {gather}"
+        )
+    ranks = sorted({(count - 1) // 2, count // 2})
+    # Per middle rank: [resolved bits, their value, rank among the values sharing them,
+    # how many share them]; both ranks usually share every pass.
+    states = [[0, 0, r, count] for r in ranks]
+    while True:
+        todo = {(known, prefix) for known, prefix, _, held in states if known < 64}
+        if not todo:
+            break
+        gathering = {key for key in todo if _held(states, key) <= gather}
+        counters = {key: np.zeros(1 << _RADIX_BITS, dtype=np.int64) for key in todo - gathering}
+        gathered: dict[tuple[int, int], list[np.ndarray]] = {key: [] for key in gathering}
+        seen = 0
+        for values in blocks():
+            keys = (np.asarray(values, dtype=np.float64).ravel() + 0.0).view(np.uint64)
+            seen += len(keys)
+            for known, prefix in todo:
+                mine = keys if known == 0 else keys[(keys >> np.uint64(64 - known)) == prefix]
+                if (known, prefix) in gathering:
+                    gathered[known, prefix].append(mine)
+                else:
+                    digit = (mine >> np.uint64(64 - known - _RADIX_BITS)) & np.uint64(0xFFFF)
+                    counters[known, prefix] += np.bincount(
+                        digit.astype(np.int64), minlength=1 << _RADIX_BITS
+                    )
+        if seen != count:
+            raise ParameterError(f"streamed_median: the stream held {seen} values, not {count}")
+        for state in states:
+            key = (state[0], state[1])
+            if key in gathering:
+                chosen = np.concatenate(gathered[key])
+                state[1] = int(np.partition(chosen, state[2])[state[2]])
+                state[0] = 64
+            elif key in counters:
+                cum = np.cumsum(counters[key])
+                digit = int(np.searchsorted(cum, state[2], side="right"))
+                state[2] -= int(cum[digit - 1]) if digit else 0
+                state[3] = int(counters[key][digit])
+                state[0] += _RADIX_BITS
+                state[1] = (state[1] << _RADIX_BITS) | digit
+    middle = np.array([s[1] for s in states], dtype=np.uint64).view(np.float64)
+    return float(middle[0]) if len(middle) == 1 else float((middle[0] + middle[1]) / 2.0)
+
+
+def _held(states: list[list[int]], key: tuple[int, int]) -> int:
+    """How many values share the resolved bits ``key`` (from whichever state has them)."""
+    return next(held for known, prefix, _, held in states if (known, prefix) == key)
 
 
 #: The arrays :class:`CategoryReference` keeps per mesh (keys of :meth:`~CategoryReference.mesh_arrays`).

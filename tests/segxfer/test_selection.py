@@ -23,6 +23,7 @@ from segxfer.selection import (
     round_selection,
     select_segments,
     solve_cover_lp,
+    streamed_median,
 )
 from tests import _meshes
 
@@ -461,6 +462,142 @@ def test_category_weights_recomputed_directly(category):
                 total += np.exp(-(d**2) / (2 * sigma**2)) * H[o][j]  # Eq. 9 times H(S_k*)
             want = H[m][i] * np.sqrt(c.area[i] / c.mesh_area) * total  # Eq. 7
             assert cw.weights[m][i] == pytest.approx(want, rel=1e-9, abs=1e-300)
+
+
+# ====================================================== Eqs. 9-10 in row blocks
+
+
+@pytest.fixture(scope="module")
+def mug_candidates():
+    """Candidates of seven synthetic mugs (126 candidates), as segment_category makes them."""
+    from segxfer.datasets.synthetic import make_category
+    from segxfer.segmentation import mesh_candidates
+
+    params = SegmentationParams(d2_samples=2000, d2_bins=32)
+    seeds = np.random.SeedSequence(0).spawn(7)
+    mugs = make_category("mug", 7, seed=0, target_faces=800)
+    return [
+        mesh_candidates(m.vertices, m.faces, params, s)[0] for m, s in zip(mugs, seeds, strict=True)
+    ]
+
+
+def pooled(cands):
+    """Concatenated D2 histograms (n, 3, b) and eigenvalues (n, 3) of every candidate."""
+    return np.concatenate([c.d2 for c in cands]), np.concatenate([c.eigenvalues for c in cands])
+
+
+def dense_category_weights(cands, dist, match):
+    """Eq. 7 from a whole n x n distance matrix ``dist`` (the computation before row blocks)."""
+    sizes = np.array([len(c) for c in cands])
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    owner = np.repeat(np.arange(len(cands)), sizes)
+    H, _ = concavity_weights(
+        np.concatenate([c.cut_cost for c in cands]), np.concatenate([c.perimeter for c in cands])
+    )
+    best = np.stack(
+        [s + np.argmin(dist[:, s : s + z], axis=1) for s, z in zip(starts, sizes, strict=True)],
+        axis=1,
+    )
+    best_d = np.take_along_axis(dist, best, axis=1)
+    other = np.arange(len(cands))[None, :] != owner[:, None]
+    sigma = float(np.median(best_d[other]))
+    if match == "closest":
+        term = np.exp(-(best_d**2) / (2 * sigma**2)) * H[best]
+    else:
+        dh = np.exp(-(dist**2) / (2 * sigma**2)) * H[None, :]
+        term = np.maximum.reduceat(dh, starts, axis=1)
+    area_frac = np.concatenate([c.area / c.mesh_area for c in cands])
+    return H * np.sqrt(area_frac) * np.where(other, term, 0.0).sum(axis=1), sigma
+
+
+@pytest.mark.parametrize("match", ["closest", "support"])
+def test_category_weights_of_a_small_category_are_the_dense_ones(mug_candidates, match):
+    """126 candidates fit one default block: bit for bit the whole-matrix computation."""
+    hist, eig = pooled(mug_candidates)
+    want, sigma = dense_category_weights(
+        mug_candidates, d2_distance_matrix(hist, eig, hist, eig, 0.1), match
+    )
+    cw = category_weights(mug_candidates, lam=0.1, match=match)
+    assert cw.sigma_d == sigma
+    assert np.array_equal(np.concatenate(cw.weights), want)
+
+
+@pytest.mark.parametrize("match", ["closest", "support"])
+@pytest.mark.parametrize("block_rows", [1, 7, 16, 125, 1000])
+def test_category_weights_in_blocks_equal_the_dense_computation(mug_candidates, match, block_rows):
+    """Blocks, the streamed median and the per-mesh argmin give exactly the dense Eq. 7 of
+    the same distances (a row block is a smaller BLAS product: its last bit may differ
+    from the whole matrix's, so the dense reference is built from the same blocks)."""
+    hist, eig = pooled(mug_candidates)
+    n = len(hist)
+    dist = np.vstack(
+        [
+            d2_distance_matrix(hist[a : a + block_rows], eig[a : a + block_rows], hist, eig, 0.1)
+            for a in range(0, n, block_rows)
+        ]
+    )
+    np.testing.assert_allclose(dist, d2_distance_matrix(hist, eig, hist, eig, 0.1), rtol=1e-12)
+    want, sigma = dense_category_weights(mug_candidates, dist, match)
+    cw = category_weights(mug_candidates, lam=0.1, match=match, block_rows=block_rows)
+    assert cw.sigma_d == sigma
+    assert np.array_equal(np.concatenate(cw.weights), want)
+
+
+def test_category_weights_memory_grows_with_rows_not_pairs(mug_candidates, monkeypatch):
+    """With small blocks the n x n distances are never held: traced peak far below one matrix."""
+    import tracemalloc
+    from dataclasses import replace
+
+    from segxfer import selection
+
+    # gather few median values at once, so what is left is the blocks' own memory
+    monkeypatch.setattr(selection, "_MEDIAN_GATHER", 10_000)
+    rng = np.random.default_rng(0)
+    base = mug_candidates[0]
+    cands = [replace(base, d2=base.d2 * rng.uniform(0.9, 1.1, base.d2.shape)) for _ in range(200)]
+    n = 200 * len(base)  # 3600 candidates: one n x n float64 matrix is 104 MB
+    tracemalloc.start()
+    try:
+        cw = category_weights(cands, block_rows=16, match="support")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert cw.sigma_d > 0
+    assert peak < n * n * 8 / 8  # below an eighth of one matrix (the dense path held several)
+
+
+def test_category_weights_rejects_bad_blocks(category):
+    _, cands = category
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ParameterError, match="block_rows"):
+            category_weights(cands, block_rows=bad)
+
+
+@pytest.mark.parametrize("count", [1, 2, 7, 1000, 1001])
+@pytest.mark.parametrize("gather", [1, 5, 10**6])
+def test_streamed_median_is_np_median(count, gather):
+    """Exact for odd and even counts, whatever gather forces (1: every radix level)."""
+    rng = np.random.default_rng(count)
+    values = np.round(rng.lognormal(-4.0, 0.5, count), 4)  # rounded: ties
+    values[: count // 5] = 0.0  # and a run of zeros
+    blocks = np.array_split(rng.permutation(values), 3)
+    got = streamed_median(lambda: iter(blocks), count, gather)
+    assert got == float(np.median(values))
+
+
+def test_streamed_median_of_equal_values_and_near_ties():
+    """Values equal in their first 48 bits resolve through all four 16-bit levels."""
+    values = np.full(9, 0.1)
+    values[4:] = np.nextafter(0.1, 1.0)  # differ only in the last bit
+    assert streamed_median(lambda: [values[:5], values[5:]], 9, 1) == float(np.median(values))
+    assert streamed_median(lambda: [values], 9, 1) == np.nextafter(0.1, 1.0)
+
+
+def test_streamed_median_checks_the_count():
+    with pytest.raises(ParameterError, match="held 3 values, not 4"):
+        streamed_median(lambda: [np.ones(3)], 4)
+    with pytest.raises(ParameterError, match="count >= 1"):
+        streamed_median(lambda: [], 0)
 
 
 def test_category_weights_needs_a_mesh():
