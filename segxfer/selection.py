@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import linprog
@@ -307,6 +307,7 @@ class _CandidatePool:
     eig: np.ndarray
     sizes: np.ndarray
     lam: float
+    _kept: dict = field(default_factory=dict, repr=False)
 
     @property
     def n(self) -> int:
@@ -333,7 +334,17 @@ class _CandidatePool:
         return [slice(a, min(a + int(block_rows), self.n)) for a in range(0, self.n, block_rows)]
 
     def distances(self, rows: slice) -> np.ndarray:
-        """(r, n) float64: D2 distance of candidates ``rows`` to every candidate."""
+        """(r, n) float64: D2 distance of candidates ``rows`` to every candidate.
+
+        The whole matrix (``rows`` all of them) is computed once and kept: one
+        block is what a small category fits in, and it is asked for twice.
+        """
+        if rows == slice(0, self.n):
+            if "whole" not in self._kept:
+                self._kept["whole"] = d2_distance_matrix(
+                    self.hist, self.eig, self.hist, self.eig, self.lam
+                )
+            return self._kept["whole"].copy()
         return d2_distance_matrix(self.hist[rows], self.eig[rows], self.hist, self.eig, self.lam)
 
     def closest_distances(self, rows: slice) -> np.ndarray:
