@@ -134,13 +134,17 @@ def psb_cup_files(psb: str | None) -> tuple[list[Path], str | None]:
 
 
 class RssSampler:
-    """Peak RSS per process role and of the whole service, per stage (a daemon thread).
+    """Peak memory per process role and of the whole service, per stage (a daemon thread).
 
-    Roles: ``api`` (the API process), ``api_children`` (its parse processes), ``worker``
-    (the worker process), ``job`` (its children: one per job), ``fanout`` (their
-    descendants: joblib's processes), ``dask`` (the cluster's processes, with
-    ``--backend dask``). ``total`` is the largest sum over every one of them at one
-    sampling instant.
+    Roles: ``api`` (the API process), ``api_children`` (its parse processes and their
+    forkserver), ``worker`` (the worker process), ``forkserver`` (the worker's
+    forkserver, which forks the job processes), ``job`` (a job's own process),
+    ``fanout`` (a job's descendants: joblib's processes), ``dask`` (the cluster's
+    processes, with ``--backend dask``). Each role's figure is the largest RSS of one
+    of its processes (``<role>_sum``: of all of them at one instant); ``total`` is the
+    largest RSS sum over every process at one instant, ``total_pss`` the same with each
+    process's proportional set size (pages shared between forked processes counted
+    once, split between them), the better measure of what the service holds.
     """
 
     def __init__(self, interval: float = 0.2) -> None:
@@ -159,45 +163,49 @@ class RssSampler:
         self._stop.set()
         self._thread.join(timeout=5)
 
-    def _rss(self, proc: psutil.Process) -> float:
+    @staticmethod
+    def _memory(proc: psutil.Process) -> tuple[float, float]:
+        """(RSS, PSS) in MB; zeros for a process that is gone."""
         with suppress(psutil.Error):
-            return proc.memory_info().rss / 2**20
-        return 0.0
+            info = proc.memory_full_info()
+            return info.rss / 2**20, info.pss / 2**20
+        return 0.0, 0.0
 
-    def sample(self) -> dict[str, list[float]]:
-        """RSS (MB) of every process now, by role."""
-        out: dict[str, list[float]] = defaultdict(list)
+    def _roles(self) -> dict[str, list[psutil.Process]]:
+        out: dict[str, list[psutil.Process]] = defaultdict(list)
         for name, pid in self.roots.items():
-            try:
+            with suppress(psutil.Error):
                 root = psutil.Process(pid)
-                kids = root.children(recursive=False)
-            except psutil.Error:
-                continue
-            out[name].append(self._rss(root))
-            for kid in kids:
-                try:
-                    grandkids = kid.children(recursive=True)
-                except psutil.Error:
-                    grandkids = []
-                if name == "worker":
-                    out["job"].append(self._rss(kid))
-                    out["fanout"] += [self._rss(g) for g in grandkids]
-                else:
-                    out[f"{name}_children"] += [self._rss(p) for p in [kid, *grandkids]]
+                out[name].append(root)
+                for kid in root.children(recursive=False):
+                    if name == "api":
+                        out["api_children"] += [kid, *kid.children(recursive=True)]
+                        continue
+                    forkserver = "forkserver" in " ".join(kid.cmdline())
+                    out["forkserver" if forkserver else "job"].append(kid)
+                    for job in kid.children(recursive=False) if forkserver else [kid]:
+                        if forkserver:
+                            out["job"].append(job)
+                        out["fanout"] += job.children(recursive=True)
         for pid in list(self.dask_pids):
             with suppress(psutil.Error):
-                out["dask"].append(self._rss(psutil.Process(pid)))
+                out["dask"].append(psutil.Process(pid))
         return out
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval):
-            now = self.sample()
             peaks = self.peaks[self.stage]
-            for role, values in now.items():
-                if values:
-                    peaks[role] = max(peaks[role], max(values))
-                    peaks[f"{role}_sum"] = max(peaks[f"{role}_sum"], sum(values))
-            peaks["total"] = max(peaks["total"], sum(sum(v) for v in now.values()))
+            rss_all = pss_all = 0.0
+            for role, procs in self._roles().items():
+                mem = [self._memory(p) for p in procs]
+                rss = [m[0] for m in mem]
+                rss_all += sum(rss)
+                pss_all += sum(m[1] for m in mem)
+                if rss:
+                    peaks[role] = max(peaks[role], max(rss))
+                    peaks[f"{role}_sum"] = max(peaks[f"{role}_sum"], sum(rss))
+            peaks["total"] = max(peaks["total"], rss_all)
+            peaks["total_pss"] = max(peaks["total_pss"], pss_all)
 
 
 # --------------------------------------------------------------------------- dask
@@ -540,7 +548,7 @@ def markdown(rows: list[dict]) -> str:
     head = (
         "| run | backend | meshes | upload s | segment s (job) | align s (job) | ready s "
         "| propagate s (job) | meshes reached | peak RSS MB: API / worker / job / fan-out max "
-        "(sum) / dask max (sum) | peak total MB | DB MB (data dir MB) | load |\n"
+        "(sum) / dask max (sum) | peak total MB, RSS (PSS) | DB MB (data dir MB) | load |\n"
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
@@ -564,7 +572,8 @@ def markdown(rows: list[dict]) -> str:
             f"{prop.get('meshes_reached', '—')} of {r['meshes'] - 1} | "
             f"{_f(peak('api'), 0)} / {_f(peak('worker'), 0)} / {_f(peak('job'), 0)} / "
             f"{_f(peak('fanout'), 0)} ({_f(peak('fanout_sum'), 0)}) / "
-            f"{_f(peak('dask'), 0)} ({_f(peak('dask_sum'), 0)}) | {_f(peak('total'), 0)} | "
+            f"{_f(peak('dask'), 0)} ({_f(peak('dask_sum'), 0)}) | {_f(peak('total'), 0)} "
+            f"({_f(peak('total_pss'), 0)}) | "
             f"{_f(size and size['db_mb'], 0)} ({_f(size and size['data_dir_mb'], 0)}) | "
             f"{r['load_before']:.2f}–{r.get('load_after', float('nan')):.2f} |"
         )
