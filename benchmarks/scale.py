@@ -372,9 +372,6 @@ def run_size(args, label: str, files: list[Path], params: dict, backend: str) ->
     """Upload ``files`` to a new category of a fresh service and time every stage."""
     admin = make_engine(args.pg_url, isolation_level="AUTOCOMMIT")
     db_url = make_url(args.pg_url).set(database=args.db).render_as_string(hide_password=False)
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{args.db}" WITH (FORCE)'))
-        conn.execute(text(f'CREATE DATABASE "{args.db}"'))
     folder = Path(tempfile.mkdtemp(prefix=f"segxfer-scale-{label}-"))
     data_dir = folder / "data"
     env = {
@@ -403,6 +400,9 @@ def run_size(args, label: str, files: list[Path], params: dict, backend: str) ->
         "notes": [],
     }
     with maybe_locked(args.lock), _backend(backend, env, sampler) as counter:
+        with admin.connect() as conn:  # under the lock: a queued run must not drop ours
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{args.db}" WITH (FORCE)'))
+            conn.execute(text(f'CREATE DATABASE "{args.db}"'))
         service = Service(env, folder, _free_port())
         try:
             service.start("worker")
