@@ -614,6 +614,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # the in-process scheduler
+    commit = subprocess.run(  # at the start: the checkout may move while the ladder runs
+        ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
+    ).stdout.strip()
     os.environ["PYTHONPATH"] = str(REPO)  # the Dask workers import this checkout's segxfer
 
     try:
@@ -640,9 +644,6 @@ def main(argv: list[str] | None = None) -> int:
             with args.json.open("a") as fh:
                 fh.write(json.dumps(row) + "\n")
         print(markdown([row]), flush=True)
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True
-    ).stdout.strip()
     print(
         f"date: {time.strftime('%Y-%m-%d %H:%M')}; machine: {platform.machine()}, "
         f"{os.cpu_count()} cores; commit {commit}; backend {args.backend}; "
