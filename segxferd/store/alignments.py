@@ -136,23 +136,12 @@ def store_alignments(
             items[(segment_ids[s], segment_ids[t])] = a
     if not items:
         return 0
-    existing: set[tuple[int, int]] = set()
-    ids = list(items)
-    for start in range(0, len(ids), 500):
-        chunk = ids[start : start + 500]
-        existing.update(
-            (int(a), int(b))
-            for a, b in session.execute(
-                select(
-                    SegmentAlignment.source_segment_id, SegmentAlignment.target_segment_id
-                ).where(
-                    SegmentAlignment.params_key == key,
-                    tuple_(
-                        SegmentAlignment.source_segment_id, SegmentAlignment.target_segment_id
-                    ).in_(chunk),
-                )
-            )
-        )
+    existing = _stored_pairs(
+        session,
+        (SegmentAlignment.source_segment_id, SegmentAlignment.target_segment_id),
+        SegmentAlignment.params_key == key,
+        list(items),
+    )
     rows = [
         SegmentAlignment(
             source_segment_id=s,
@@ -169,6 +158,22 @@ def store_alignments(
     session.add_all(rows)
     session.flush()
     return len(rows)
+
+
+def _stored_pairs(
+    session: Session, columns: tuple[Any, Any], where: Any, ids: list[tuple[int, int]]
+) -> set[tuple[int, int]]:
+    """Which ``(source id, target id)`` of ``ids`` already have a row: ``columns`` are
+    the two id columns, ``where`` the parameter filter; asked 500 pairs at a time (an
+    ``IN`` list that every backend takes)."""
+    existing: set[tuple[int, int]] = set()
+    for start in range(0, len(ids), 500):
+        chunk = ids[start : start + 500]
+        existing.update(
+            (int(a), int(b))
+            for a, b in session.execute(select(*columns).where(where, tuple_(*columns).in_(chunk)))
+        )
+    return existing
 
 
 def _mesh_pairs(pairs: Iterable[tuple]) -> list[tuple[int, int]]:
@@ -220,19 +225,12 @@ def store_mesh_alignments(
     }
     if not items:
         return 0
-    existing: set[tuple[int, int]] = set()
-    ids = list(items)
-    for start in range(0, len(ids), 500):
-        chunk = ids[start : start + 500]
-        existing.update(
-            (int(a), int(b))
-            for a, b in session.execute(
-                select(MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id).where(
-                    MeshAlignment.params_key == key,
-                    tuple_(MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id).in_(chunk),
-                )
-            )
-        )
+    existing = _stored_pairs(
+        session,
+        (MeshAlignment.source_mesh_id, MeshAlignment.target_mesh_id),
+        MeshAlignment.params_key == key,
+        list(items),
+    )
     rows = [
         MeshAlignment(
             source_mesh_id=s,
