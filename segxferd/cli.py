@@ -234,11 +234,10 @@ def _job_rows(jobs: Sequence[Any]) -> list[list[Any]]:
 JOB_COLUMNS = ("id", "kind", "status", "progress", "message", "attempts", "error")
 
 
-def _follow(client: Client, job_ids: Sequence[int], poll: float = 0.5) -> list[Any]:
-    """Poll jobs until every one ends, with a progress bar each (on a terminal).
-    Returns their final states."""
-    final: dict[int, Any] = {}
-    with Progress(
+def _job_progress() -> Progress:
+    """A progress bar per job or stage on stderr: description, bar, percent, elapsed
+    time and the job's message (hidden when stderr is not a terminal)."""
+    return Progress(
         TextColumn("{task.description}"),
         BarColumn(),
         TextColumn("{task.percentage:>3.0f} %"),
@@ -246,7 +245,14 @@ def _follow(client: Client, job_ids: Sequence[int], poll: float = 0.5) -> list[A
         TextColumn("{task.fields[message]}"),
         console=err,
         disable=not err.is_terminal,
-    ) as bar:
+    )
+
+
+def _follow(client: Client, job_ids: Sequence[int], poll: float = 0.5) -> list[Any]:
+    """Poll jobs until every one ends, with a progress bar each (on a terminal).
+    Returns their final states."""
+    final: dict[int, Any] = {}
+    with _job_progress() as bar:
         tasks: dict[int, TaskID] = {}
         while True:
             for job_id in job_ids:
@@ -304,15 +310,7 @@ def _stages_line(cat: Any) -> str | None:
 def _follow_stage(client: Client, category_id: int, stage: str, poll: float = 0.5) -> Any:
     """Poll the category until ``stage`` is done, with a progress bar (on a terminal)
     for the job working on it. Returns the category, or raises :class:`StageFailed`."""
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        TextColumn("{task.percentage:>3.0f} %"),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[message]}"),
-        console=err,
-        disable=not err.is_terminal,
-    ) as bar:
+    with _job_progress() as bar:
         task = bar.add_task(f"category {category_id} {stage}", total=1.0, message="")
 
         def show(cat: Any) -> None:

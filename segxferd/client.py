@@ -181,6 +181,18 @@ def _job_id(job: JobOut | int) -> int:
     return job.id if isinstance(job, JobOut) else int(job)
 
 
+def _sleep_until(deadline: float | None, poll: float, timed_out: str) -> None:
+    """Sleep one poll interval, never past ``deadline`` (``time.monotonic()``; None =
+    no deadline); raise :class:`TimeoutError` saying ``timed_out`` once it is reached."""
+    if deadline is None:
+        time.sleep(poll)
+        return
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise TimeoutError(timed_out)
+    time.sleep(min(poll, left))
+
+
 class Client:
     """The segxfer API v1 over HTTP.
 
@@ -347,15 +359,11 @@ class Client:
                 getattr(cat.stages, b).state == "done" for b in before
             ):
                 raise StageFailed(cat, stage, "not started, and no job is queued to do it")
-            if deadline is not None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(
-                        f"category {category_id}: {stage} still {state.state} after {timeout} s"
-                    )
-                time.sleep(min(poll, left))
-            else:
-                time.sleep(poll)
+            _sleep_until(
+                deadline,
+                poll,
+                f"category {category_id}: {stage} still {state.state} after {timeout} s",
+            )
 
     def clusters(self, category_id: int) -> list[ClusterOut]:
         """The category's clusters with their segments and affordance labels."""
@@ -693,15 +701,11 @@ class Client:
                 if state.status != "succeeded":
                     raise JobFailed(state)
                 return state
-            if deadline is not None:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise TimeoutError(
-                        f"job {job_id} ({state.kind}) still {state.status} after {timeout} s"
-                    )
-                time.sleep(min(poll, left))
-            else:
-                time.sleep(poll)
+            _sleep_until(
+                deadline,
+                poll,
+                f"job {job_id} ({state.kind}) still {state.status} after {timeout} s",
+            )
 
     # ------------------------------------------------------------------ exports and imports
 
