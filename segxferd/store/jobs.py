@@ -281,6 +281,7 @@ def insert_job(
     job = Job(
         kind=str(kind),
         payload=dict(payload),
+        category_id=_category_of(payload),
         status=JobStatus.QUEUED,
         attempts=0,
         max_attempts=max_attempts,
@@ -293,6 +294,12 @@ def insert_job(
     session.add(job)
     session.flush()
     return job
+
+
+def _category_of(payload: Mapping[str, Any]) -> int | None:
+    """The payload's ``category_id`` when it is an integer (a job's category column)."""
+    value = payload.get("category_id")
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
 def cancel(session: Session, job_id: int) -> bool:

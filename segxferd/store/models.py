@@ -585,6 +585,9 @@ class Job(Base):
     ``progress`` in [0, 1]; ``started_at`` the last claim, ``finished_at`` when it
     succeeded, failed or was cancelled. ``priority`` (:class:`JobPriority`, derived
     from the kind when the job is queued) orders the claim before ``created_at``.
+    ``category_id`` is the payload's, copied when the job is queued (NULL for a job
+    of no category; not a foreign key, so a job outlives its category) and indexed
+    with the kind, for a category's jobs.
     """
 
     __tablename__ = "jobs"
@@ -592,6 +595,7 @@ class Job(Base):
         Index(None, "status", "run_after"),
         Index(None, "status", "created_at"),
         Index(None, "status", "priority", "created_at"),
+        Index(None, "category_id", "kind"),
         CheckConstraint("progress >= 0 AND progress <= 1", name="progress_range"),
         CheckConstraint("attempts >= 0 AND max_attempts >= 1", name="attempts_range"),
     )
@@ -604,6 +608,7 @@ class Job(Base):
         server_default=JobStatus.QUEUED.value,
     )
     payload: Mapped[dict[str, Any]] = mapped_column(JSONType, default=dict)
+    category_id: Mapped[int | None] = mapped_column(Integer)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSONType)
     error: Mapped[str | None] = mapped_column(Text)
     attempts: Mapped[int] = mapped_column(Integer, default=0, server_default="0")

@@ -442,7 +442,7 @@ def category_counts(session: Session, category_id: int) -> dict[str, int]:
     active = count(
         select(func.count(Job.id)).where(
             Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
-            Job.payload["category_id"].as_integer() == category_id,
+            Job.category_id == category_id,
         )
     )
     return {
@@ -493,7 +493,7 @@ def category_stages(
 
     def of_category(kinds: Sequence[str]) -> Any:
         return select(Job.id, Job.status, Job.progress).where(
-            Job.kind.in_(kinds), Job.payload["category_id"].as_integer() == category.id
+            Job.kind.in_(kinds), Job.category_id == category.id
         )
 
     active = (JobStatus.QUEUED, JobStatus.RUNNING)
@@ -552,14 +552,14 @@ def job_rows(
     category_id: int | None = None,
 ) -> tuple[list[Job], int | None]:
     """Jobs newest first (ids below ``before_id``), filtered by ``status``, ``kind`` and
-    the payload's ``category_id``; and the next ``before_id`` or None."""
+    their ``category_id``; and the next ``before_id`` or None."""
     q = select(Job).order_by(Job.id.desc()).limit(limit + 1)
     if status is not None:
         q = q.where(Job.status == status)
     if kind is not None:
         q = q.where(Job.kind == kind)
     if category_id is not None:
-        q = q.where(Job.payload["category_id"].as_integer() == category_id)
+        q = q.where(Job.category_id == category_id)
     if before_id is not None:
         q = q.where(Job.id < before_id)
     rows = list(session.scalars(q))

@@ -85,7 +85,7 @@ def pending_segment_job(session: Session, category_id: int) -> Job | None:
         .where(
             Job.kind == JobKind.SEGMENT_CATEGORY,
             Job.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
-            Job.payload["category_id"].as_integer() == category_id,
+            Job.category_id == category_id,
         )
         .order_by(Job.id)
     ).first()

@@ -55,6 +55,25 @@ def test_enqueue_stores_what_the_worker_parses_back(factory: SM, payload) -> Non
         assert job.kind == payload.kind and job.status == JobStatus.QUEUED
         assert job.max_attempts == 2
         assert parse_payload(job.kind, job.payload) == payload
+        assert job.category_id == getattr(payload, "category_id", None)
+
+
+@pytest.mark.parametrize(
+    ("payload", "category_id"),
+    [
+        ({"category_id": 4}, 4),
+        ({}, None),
+        ({"category_id": "4"}, None),
+        ({"category_id": True}, None),
+    ],
+)
+def test_insert_job_copies_only_an_integer_category(factory: SM, payload, category_id) -> None:
+    """The column a category's jobs are found by holds the payload's integer
+    ``category_id`` only; an untyped row with anything else there belongs to none."""
+    with session_scope(factory) as s:
+        job_id = insert_job(s, "x", payload).id
+    with factory() as s:
+        assert s.get(Job, job_id).category_id == category_id
 
 
 def test_enqueue_refuses_a_plain_dict(factory: SM) -> None:

@@ -152,3 +152,34 @@ def test_0008_gives_queued_jobs_the_class_of_their_kind(engine: Engine) -> None:
     }
     downgrade(engine, "0007")
     assert "priority" not in {c["name"] for c in inspect(engine).get_columns("jobs")}
+
+
+def test_0011_copies_each_jobs_category_from_its_payload(engine: Engine) -> None:
+    """Jobs queued before 0011 get the integer ``category_id`` of their payload, and
+    NULL where the payload has none, a null or a non-integer one (stored payloads are
+    not validated); the index serves a category's jobs; the downgrade drops both."""
+    upgrade(engine, "0010")
+    payloads = [
+        '{"category_id": 3}',
+        '{"category_id": 3, "grasp_ids": [1]}',
+        '{"category_id": 7}',
+        "{}",
+        '{"category_id": null}',
+        '{"category_id": "4"}',
+        '{"category_id": true}',
+        '{"category_id": 2.5}',
+    ]
+    with engine.begin() as conn:
+        for payload in payloads:
+            conn.execute(
+                text("INSERT INTO jobs (kind, payload, status) VALUES ('x', :p, 'queued')"),
+                {"p": payload},
+            )
+    upgrade(engine, "0011")
+    with engine.connect() as conn:
+        got = [r[0] for r in conn.execute(text("SELECT category_id FROM jobs ORDER BY id"))]
+    assert got == [3, 3, 7, None, None, None, None, None]
+    indexes = {i["name"]: i["column_names"] for i in inspect(engine).get_indexes("jobs")}
+    assert indexes["ix_jobs_category_id_kind"] == ["category_id", "kind"]
+    downgrade(engine, "0010")
+    assert "category_id" not in {c["name"] for c in inspect(engine).get_columns("jobs")}

@@ -62,7 +62,7 @@ def test_upgrade_creates_exactly_the_models_tables(engine: Engine) -> None:
     with engine.connect() as conn:
         mc = MigrationContext.configure(conn, opts={"compare_type": True})
         assert compare_metadata(mc, metadata) == []
-        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0010"
+        assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0011"
         # The expression index survives every later migration (a SQLite batch copy of
         # grasps would drop it silently: it cannot be reflected).
         if engine.dialect.name == "sqlite":
