@@ -587,7 +587,8 @@ class Job(Base):
     from the kind when the job is queued) orders the claim before ``created_at``.
     ``category_id`` is the payload's, copied when the job is queued (NULL for a job
     of no category; not a foreign key, so a job outlives its category) and indexed
-    with the kind, for a category's jobs.
+    as ``(category_id, id)`` (a category's jobs, newest first), ``(category_id, kind,
+    id)`` (its newest of a kind) and ``(category_id, status)`` (its active ones).
     """
 
     __tablename__ = "jobs"
@@ -595,7 +596,9 @@ class Job(Base):
         Index(None, "status", "run_after"),
         Index(None, "status", "created_at"),
         Index(None, "status", "priority", "created_at"),
-        Index(None, "category_id", "kind"),
+        Index(None, "category_id", "id"),
+        Index(None, "category_id", "kind", "id"),
+        Index(None, "category_id", "status"),
         CheckConstraint("progress >= 0 AND progress <= 1", name="progress_range"),
         CheckConstraint("attempts >= 0 AND max_attempts >= 1", name="attempts_range"),
     )

@@ -496,16 +496,21 @@ def category_stages(
             Job.kind.in_(kinds), Job.category_id == category.id
         )
 
+    def newest(kinds: Sequence[str]) -> Any:
+        # One look-up per kind: each is the last entry of the (category_id, kind, id)
+        # index, where Postgres plans "kind IN (…) ORDER BY id DESC LIMIT 1" as a
+        # backward walk of the whole table from its newest row.
+        rows = [
+            session.execute(of_category([kind]).order_by(Job.id.desc()).limit(1)).first()
+            for kind in kinds
+        ]
+        return max((r for r in rows if r is not None), key=lambda r: r.id, default=None)
+
     active = (JobStatus.QUEUED, JobStatus.RUNNING)
-    seg_job = (
-        session.execute(
-            of_category(_SEGMENTING_KINDS).where(Job.status.in_(active)).order_by(Job.id).limit(1)
-        ).first()
-        or session.execute(of_category(_SEGMENTING_KINDS).order_by(Job.id.desc()).limit(1)).first()
-    )
-    align_job = session.execute(
-        of_category([JobKind.ALIGN_CATEGORY.value]).order_by(Job.id.desc()).limit(1)
-    ).first()
+    seg_job = session.execute(
+        of_category(_SEGMENTING_KINDS).where(Job.status.in_(active)).order_by(Job.id).limit(1)
+    ).first() or newest(_SEGMENTING_KINDS)
+    align_job = newest([JobKind.ALIGN_CATEGORY.value])
     segmented = counts["meshes"] > 0 and counts["segmented_meshes"] == counts["meshes"]
     clustered = segmented and CategoryStatus(category.status) == CategoryStatus.READY
     aligned = clustered and align_job is not None and align_job.status == JobStatus.SUCCEEDED

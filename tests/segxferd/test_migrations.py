@@ -180,6 +180,8 @@ def test_0011_copies_each_jobs_category_from_its_payload(engine: Engine) -> None
         got = [r[0] for r in conn.execute(text("SELECT category_id FROM jobs ORDER BY id"))]
     assert got == [3, 3, 7, None, None, None, None, None]
     indexes = {i["name"]: i["column_names"] for i in inspect(engine).get_indexes("jobs")}
-    assert indexes["ix_jobs_category_id_kind"] == ["category_id", "kind"]
+    assert indexes["ix_jobs_category_id_id"] == ["category_id", "id"]
+    assert indexes["ix_jobs_category_id_kind_id"] == ["category_id", "kind", "id"]
+    assert indexes["ix_jobs_category_id_status"] == ["category_id", "status"]
     downgrade(engine, "0010")
     assert "category_id" not in {c["name"] for c in inspect(engine).get_columns("jobs")}

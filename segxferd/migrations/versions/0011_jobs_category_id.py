@@ -5,9 +5,11 @@ list's ``category_id`` filter and the segmentation's "is a job pending" check ea
 filtered the jobs table on ``payload->>'category_id'``, which no index serves: every
 category read scanned every job row, and the table keeps every job ever run. The
 category a job belongs to is now a column of its own, set when the job is queued
-(from the payload's ``category_id``, NULL for a job of no category), indexed with the
-kind. It is not a foreign key: a job's row outlives a deleted category, as the
-payload did. Rows queued before this revision get it from their payload here.
+(from the payload's ``category_id``, NULL for a job of no category), with three
+indexes: ``(category_id, id)`` for a category's jobs newest first (the job list),
+``(category_id, kind, id)`` for its newest job of a kind (the stages) and
+``(category_id, status)`` for its active ones. It is not a foreign key: a job's row
+outlives a deleted category, as the payload did. Rows queued before this revision get it from their payload here.
 
 Revision ID: 0011
 Revises: 0010
@@ -34,7 +36,9 @@ def upgrade() -> None:
         sa.column("category_id", sa.Integer),
     )
     _backfill(op.get_bind(), jobs)
-    op.create_index(op.f("ix_jobs_category_id_kind"), "jobs", ["category_id", "kind"])
+    op.create_index(op.f("ix_jobs_category_id_id"), "jobs", ["category_id", "id"])
+    op.create_index(op.f("ix_jobs_category_id_kind_id"), "jobs", ["category_id", "kind", "id"])
+    op.create_index(op.f("ix_jobs_category_id_status"), "jobs", ["category_id", "status"])
 
 
 def _backfill(conn: sa.Connection, jobs: sa.TableClause) -> None:
@@ -56,6 +60,8 @@ def _backfill(conn: sa.Connection, jobs: sa.TableClause) -> None:
 
 
 def downgrade() -> None:
-    op.drop_index(op.f("ix_jobs_category_id_kind"), table_name="jobs")
+    op.drop_index(op.f("ix_jobs_category_id_status"), table_name="jobs")
+    op.drop_index(op.f("ix_jobs_category_id_kind_id"), table_name="jobs")
+    op.drop_index(op.f("ix_jobs_category_id_id"), table_name="jobs")
     # SQLite >= 3.35 drops a column in place.
     op.drop_column("jobs", "category_id")
