@@ -1,4 +1,5 @@
-"""Id parameters of the routes: plain ASCII digits, checked before the database.
+"""Id parameters of the routes (and page sizes): plain ASCII digits, checked before
+the database.
 
 One rule everywhere: an id is a positive integer written in ASCII digits (``+5``,
 `` 1``, ``１`` or ``²`` are refused 422 naming the parameter). A path id that names
@@ -24,7 +25,16 @@ from segxferd.errors import (
 )
 from segxferd.store.ids import MAX_ID, in_id_range, parse_id
 
-__all__ = ["CategoryId", "ClusterId", "FilterId", "GraspId", "JobId", "LabelId", "MeshId"]
+__all__ = [
+    "CategoryId",
+    "ClusterId",
+    "FilterId",
+    "GraspId",
+    "JobId",
+    "LabelId",
+    "MeshId",
+    "PageSize",
+]
 
 
 def _digits(value: Any) -> Any:
@@ -67,4 +77,13 @@ FilterId = Annotated[
     Ge(1),
     Le(MAX_ID),
     WithJsonSchema({"type": "integer", "minimum": 1, "maximum": MAX_ID}),
+]
+
+#: A page size (``limit=``): the ids' rule for how a count is written (``+5`` or
+#: `` 5`` are 422 naming ``limit``), at least 1; each list caps it at its maximum.
+PageSize = Annotated[
+    int,
+    BeforeValidator(_digits),
+    Ge(1),
+    WithJsonSchema({"type": "integer", "minimum": 1}),
 ]

@@ -142,3 +142,30 @@ def test_a_valid_grasp_cursor_still_pages(api: TestClient) -> None:
     cat = api.post("/v1/categories", json={"name": "mugs"}).json()["id"]
     resp = api.get(f"/v1/categories/{cat}/grasps", params={"cursor": _grasp_cursor("[0.5,7]")})
     assert resp.status_code == 200, resp.text
+
+
+def _list_routes(api: TestClient) -> list[str]:
+    """The path template of every GET route that takes a ``limit``."""
+    paths = api.app.openapi()["paths"]
+    return [
+        path
+        for path, operations in sorted(paths.items())
+        if any(p["name"] == "limit" for p in operations.get("get", {}).get("parameters", []))
+    ]
+
+
+@pytest.mark.parametrize("value", ["+5", " 5", "５", "²", "1_0", "5.0", "0", "-1", ""])
+def test_page_sizes_other_than_ascii_digits_are_422_naming_limit(
+    api: TestClient, value: str
+) -> None:
+    """``limit`` follows the ids' rule: a page size written any other way than plain
+    ASCII digits (or below 1) is refused on every list, naming the parameter."""
+    cat = api.post("/v1/categories", json={"name": "mugs"}).json()["id"]
+    routes = _list_routes(api)
+    assert len(routes) >= 6, routes
+    for template in routes:
+        path = _fill(template.replace("{category_id}", str(cat)), str(cat))
+        resp = api.get(path, params={"limit": value})
+        assert resp.status_code == 422, (template, value, resp.text)
+        assert resp.json()["errors"][0]["loc"] == ["query", "limit"], resp.json()
+        assert api.get(path, params={"limit": "5"}).status_code in (200, 404), template

@@ -9,7 +9,7 @@ from sqlalchemy.exc import IntegrityError
 
 from segxferd.api.convert import category_state_out, label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.ids import CategoryId
+from segxferd.api.ids import CategoryId, PageSize
 from segxferd.api.schemas import CategoryCreate, CategoryOut, ClusterOut, Page
 from segxferd.errors import CategoryExistsError
 from segxferd.store.params import validate_category_params
@@ -49,7 +49,7 @@ def create(body: CategoryCreate, db: SessionFactoryDep) -> CategoryOut:
 def list_categories(
     db: ReadSessionFactoryDep,
     settings: SettingsDep,
-    limit: Annotated[int, Query(ge=1)] = 50,
+    limit: Annotated[PageSize, Query()] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[CategoryOut]:
     after_id = decode_id_cursor(cursor)

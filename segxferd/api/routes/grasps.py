@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.ids import CategoryId, FilterId, GraspId, MeshId
+from segxferd.api.ids import CategoryId, FilterId, GraspId, MeshId, PageSize
 from segxferd.api.schemas import (
     GraspDetail,
     GraspOut,
@@ -198,7 +198,7 @@ MinCQ = Annotated[
 ]
 KindQ = Annotated[Kind | None, Query(description="only grasps of this kind")]
 ClusterQ = Annotated[FilterId | None, Query(description="only grasps on segments of this cluster")]
-LimitQ = Annotated[int, Query(ge=1, description="page size (capped by SEGXFER_PAGE_LIMIT)")]
+LimitQ = Annotated[PageSize, Query(description="page size (capped by SEGXFER_PAGE_LIMIT)")]
 CursorQ = Annotated[str | None, Query(description="next_cursor of the previous page")]
 LabelsQ = Annotated[bool, Query(description="list each grasp's label names")]
 

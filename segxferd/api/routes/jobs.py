@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query
 
 from segxferd.api.convert import job_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.ids import FilterId, JobId
+from segxferd.api.ids import FilterId, JobId, PageSize
 from segxferd.api.schemas import JobKindText, JobOut, Page
 from segxferd.errors import JobFinishedError, JobNotFoundError
 from segxferd.store.models import Job, JobStatus
@@ -27,7 +27,7 @@ def list_jobs(
     ] = None,
     kind: Annotated[JobKindText | None, Query()] = None,
     category: Annotated[FilterId | None, Query(description="jobs of this category")] = None,
-    limit: Annotated[int, Query(ge=1)] = 50,
+    limit: Annotated[PageSize, Query()] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[JobOut]:
     after_id = decode_id_cursor(cursor)

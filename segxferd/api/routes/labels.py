@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from segxferd.api.convert import label_out
 from segxferd.api.deps import ReadSessionFactoryDep, SessionFactoryDep, SettingsDep
-from segxferd.api.ids import ClusterId, GraspId, LabelId
+from segxferd.api.ids import ClusterId, GraspId, LabelId, PageSize
 from segxferd.api.schemas import LabelCreate, LabelCreated, LabelName, LabelOut, Page
 from segxferd.store import labels as store
 from segxferd.store.models import Label, LabelKind, LabelTarget
@@ -93,7 +93,7 @@ def list_labels(
     kind: Annotated[Literal["task", "affordance"] | None, Query()] = None,
     target: Annotated[Literal["grasp", "cluster"] | None, Query()] = None,
     direct_only: Annotated[bool, Query(description="omit propagated copies")] = True,
-    limit: Annotated[int, Query(ge=1)] = 50,
+    limit: Annotated[PageSize, Query()] = 50,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[LabelOut]:
     after_id = decode_id_cursor(cursor)

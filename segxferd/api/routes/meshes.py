@@ -17,7 +17,7 @@ from segxferd.api.deps import (
     SettingsDep,
 )
 from segxferd.api.disposition import content_disposition
-from segxferd.api.ids import CategoryId, MeshId
+from segxferd.api.ids import CategoryId, MeshId, PageSize
 from segxferd.api.schemas import (
     MeshOut,
     Page,
@@ -185,7 +185,7 @@ def list_meshes(
     category_id: CategoryId,
     db: ReadSessionFactoryDep,
     settings: SettingsDep,
-    limit: Annotated[int, Query(ge=1)] = 100,
+    limit: Annotated[PageSize, Query()] = 100,
     cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None,
 ) -> Page[MeshOut]:
     after_id = decode_id_cursor(cursor)
