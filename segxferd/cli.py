@@ -342,14 +342,32 @@ def _db_where(url: str) -> str:
 # --------------------------------------------------------------------------- server verbs
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A stream handler that writes to ``sys.stderr`` as it is at each record, not as
+    it was when the handler was made (a test runner's captured stream closes)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property  # type: ignore[override]
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:  # StreamHandler.__init__ and setStream set it
+        return None
+
+
 def _log_to_stderr(level: str) -> None:
     """Send the segxfer/segxferd loggers to stderr at ``level`` (uvicorn's names; its
     ``trace`` is debug here), in uvicorn's layout, so a service's own messages — a
-    failed job, the demo's check — appear beside the server's."""
+    failed job, the demo's check — appear beside the server's. They stop propagating
+    to the root logger, whose handler (the CLI's ``basicConfig``) would print each
+    one a second time in the other layout."""
     number = logging.getLevelName("DEBUG" if level.lower() == "trace" else level.upper())
     if not isinstance(number, int):
         raise typer.BadParameter(f"unknown log level {level!r}", param_hint="--log-level")
-    handler = logging.StreamHandler()
+    handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(levelname)-9s %(name)s: %(message)s"))
     for name in ("segxfer", "segxferd"):
         logger = logging.getLogger(name)
@@ -357,6 +375,7 @@ def _log_to_stderr(level: str) -> None:
             handler._segxfer_cli = True  # type: ignore[attr-defined]
             logger.addHandler(handler)
         logger.setLevel(number)
+        logger.propagate = False
 
 
 @app.command()

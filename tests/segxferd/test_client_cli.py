@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -293,13 +294,21 @@ def test_cli_worker_and_db_upgrade(settings, mugs, monkeypatch, tmp_path):
     assert unknown.exit_code == 2 and "unknown job kind 'segment'" in unknown.output
 
 
-def test_serve_and_worker_log_the_service_messages_to_stderr():
+def test_serve_and_worker_log_the_service_messages_to_stderr(monkeypatch, capsys):
+    import io
     import logging
 
     saved = {
-        n: (logging.getLogger(n).level, list(logging.getLogger(n).handlers))
+        n: (
+            logging.getLogger(n).level,
+            list(logging.getLogger(n).handlers),
+            logging.getLogger(n).propagate,
+        )
         for n in ("segxfer", "segxferd")
     }
+    root = logging.getLogger()
+    basic = logging.StreamHandler(sys.stderr)  # what the CLI's basicConfig puts on root
+    root.addHandler(basic)
     try:
         cli._log_to_stderr("warning")
         cli._log_to_stderr("warning")  # twice: still one handler
@@ -311,11 +320,20 @@ def test_serve_and_worker_log_the_service_messages_to_stderr():
         assert logging.getLogger("segxferd").level == logging.DEBUG
         with pytest.raises(typer.BadParameter, match="loud"):
             cli._log_to_stderr("loud")
+        capsys.readouterr()
+        logging.getLogger("segxferd.store.db").info("upgrading, once")
+        assert capsys.readouterr().err.count("upgrading, once") == 1  # not the root's too
+        later = io.StringIO()  # stderr replaced after the handler was made (CliRunner)
+        monkeypatch.setattr(sys, "stderr", later)
+        logging.getLogger("segxfer.transfer").warning("to the stderr of now")
+        assert "WARNING   segxfer.transfer: to the stderr of now" in later.getvalue()
     finally:
-        for name, (level, handlers) in saved.items():
+        root.removeHandler(basic)
+        for name, (level, handlers, propagate) in saved.items():
             logger = logging.getLogger(name)
             logger.setLevel(level)
             logger.handlers[:] = handlers
+            logger.propagate = propagate
 
 
 def _worker_thread(app, settings, kinds: list[str]):
