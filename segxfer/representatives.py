@@ -52,6 +52,7 @@ __all__ = [
     "descriptor_distances",
     "medoids",
     "representative_pairs",
+    "route_maps",
 ]
 
 log = logging.getLogger(__name__)
@@ -225,16 +226,48 @@ def compose(first: Alignment, second: Alignment) -> np.ndarray:
     return np.asarray(second.matrix, dtype=np.float64) @ np.asarray(first.matrix, dtype=np.float64)
 
 
+def route_maps(route: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The composed candidates of one route: ``[(matrix (4, 4), rotation (3, 3)), ...]``.
+
+    A route is ``(via, A_{s->r}, A_{r->t})`` or ``(via, A_{s->r}, A_{r->t}, A_{r->s},
+    A_{t->r})``. Each leg ``s -> r`` and ``r -> t`` is taken from its own registration
+    and, when given, from the inverse of the registration the other way
+    (``A_{r->s}^-1``, ``A_{t->r}^-1``): up to four products, each from legs with
+    ``ok`` alignments. The two registrations of a pair are not inverses of each
+    other: an LCP counts the source's samples that land on the target, so a segment
+    larger than the representative (a part with more around it) is fitted better by
+    the representative registered into it than by itself registered onto the
+    representative.
+    """
+    _, a, b, *reverse = route
+    rs, tr_ = reverse if reverse else (None, None)
+    firsts = [(np.asarray(a.matrix, dtype=np.float64), np.asarray(a.rotation))] if a.ok else []
+    if rs is not None and rs.ok:
+        firsts.append(_inverse(rs))
+    seconds = [(np.asarray(b.matrix, dtype=np.float64), np.asarray(b.rotation))] if b.ok else []
+    if tr_ is not None and tr_.ok:
+        seconds.append(_inverse(tr_))
+    return [(m2 @ m1, r2 @ r1) for m1, r1 in firsts for m2, r2 in seconds]
+
+
+def _inverse(a: Alignment) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 4) inverse of an alignment's affine map and (3, 3) inverse of its rotation."""
+    rotation = np.asarray(a.rotation, dtype=np.float64)
+    return np.linalg.inv(np.asarray(a.matrix, dtype=np.float64)), rotation.T
+
+
 def composed_alignment(
     src: SegmentCloud,
     tgt: SegmentCloud,
-    routes: Sequence[tuple[Hashable, Alignment, Alignment]],
+    routes: Sequence[tuple],
     params: AlignmentParams | None = None,
     min_lcp: float = 0.0,
 ) -> Alignment | None:
     """The best map of ``src`` onto ``tgt`` composed through a representative.
 
-    Candidates: each route's composed map and, as a registration's frame path starts
+    Candidates: each route's composed maps (:func:`route_maps`: each leg from its
+    registration, and from the inverse of the registration the other way when the
+    route gives it) and, as a registration's frame path starts
     (:func:`segxfer.alignment.align_clouds`), the four sign flips of the pair's own
     principal frames (whitened maps, no search). They are ranked by their cost on
     ``params.score_points`` source samples, a composed map's cost counted
@@ -249,8 +282,8 @@ def composed_alignment(
     ----------
     src, tgt : SegmentCloud
         The two segments' clouds (:meth:`segxfer.transfer.GraspTransferer.cloud`).
-    routes : sequence of (via, A_{s->r}, A_{r->t})
-        One per representative ``via``; routes with a failed alignment
+    routes : sequence of (via, A_{s->r}, A_{r->t}) or (via, A_{s->r}, A_{r->t}, A_{r->s}, A_{t->r})
+        One per representative ``via``; legs with a failed alignment
         (``path == "none"``) are skipped.
     params : AlignmentParams, optional
         ``score_points``, ``frame_preference``, ``refine``, ``delta`` (the LCP inlier
@@ -268,15 +301,14 @@ def composed_alignment(
     """
     params = params or AlignmentParams()
     start = time.perf_counter()
-    usable = [(via, a, b) for via, a, b in routes if a.ok and b.ok]
-    if not usable:
+    composed = [(route[0], m, r) for route in routes for m, r in route_maps(route)]
+    if not composed:
         return None
     flips = frame_rotations()
-    maps = [compose(a, b) for _, a, b in usable] + list(_whitened_maps(src, tgt, flips))
-    rotations = [np.asarray(b.rotation) @ np.asarray(a.rotation) for _, a, b in usable]
-    rotations += list(flips)
-    vias = [via for via, _, _ in usable] + [None] * len(flips)
-    weight = np.array([1.0 + params.frame_preference] * len(usable) + [1.0] * len(flips))
+    maps = [m for _, m, _ in composed] + list(_whitened_maps(src, tgt, flips))
+    rotations = [r for _, _, r in composed] + list(flips)
+    vias = [via for via, _, _ in composed] + [None] * len(flips)
+    weight = np.array([1.0 + params.frame_preference] * len(composed) + [1.0] * len(flips))
     quick = np.array([score_map(src, tgt, m, params.delta, params.score_points)[2] for m in maps])
     order = np.argsort(quick * weight, kind="stable").tolist()
     # The best composed map and the best flip first, then the rest if they score low.

@@ -570,21 +570,34 @@ class GraspTransferer:
         return list(dict.fromkeys(out))
 
     def support_pairs(self, pairs: Iterable[tuple[tuple, tuple]]) -> list[tuple]:
-        """The registrations the composed maps of ``pairs`` go through: ``(s, r)`` and
-        ``(r, t)`` for each composable pair and representative on neither mesh."""
+        """The registrations the composed maps of ``pairs`` go through: ``(s, r)``,
+        ``(r, t)`` and the other way, ``(r, s)`` and ``(t, r)`` (each leg is also taken
+        from the inverse of the reverse registration, :func:`segxfer.representatives.route_maps`),
+        for each composable pair and representative on neither mesh. All are
+        :meth:`registration_pairs` (each segment to and from each representative)."""
         out = []
         for s, t in pairs:
             if self.composable(s, t):
                 for r in self._routes(s, t):
-                    out += [(s, r), (r, t)]
+                    out += [(s, r), (r, t), (r, s), (t, r)]
         return list(dict.fromkeys(out))
+
+    def _route_legs(self, source: tuple, target: tuple, via: tuple, lookup: Callable) -> tuple:
+        """``(via, A_{s->r}, A_{r->t}, A_{r->s}, A_{t->r})`` with ``lookup(pair)``."""
+        return (
+            via,
+            lookup((source, via)),
+            lookup((via, target)),
+            lookup((via, source)),
+            lookup((target, via)),
+        )
 
     def _compose(self, pair: tuple) -> Alignment:
         """Compose a pair through its representatives (registering any missing route),
         registering it directly when the composed LCP is below ``compose_min_lcp``."""
         source, target = pair
         routes = [
-            (r, self.alignment(source, r), self.alignment(r, target))
+            self._route_legs(source, target, r, lambda p: self.alignment(*p))
             for r in self._routes(source, target)
         ]
         composed = composed_alignment(
@@ -682,7 +695,7 @@ class GraspTransferer:
         low: dict[tuple, Alignment | None] = {}
         for k, (source, target) in enumerate(composable, 1):
             routes = [
-                (r, self._alignments[(source, r)], self._alignments[(r, target)])
+                self._route_legs(source, target, r, self._alignments.__getitem__)
                 for r in self._routes(source, target)
             ]
             composed = composed_alignment(

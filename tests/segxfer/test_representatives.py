@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from segxfer.alignment import Alignment, AlignmentParams, Whitening, refine_map, score_map
+from segxfer.alignment import (
+    Alignment,
+    AlignmentParams,
+    Whitening,
+    refine_map,
+    score_map,
+    segment_cloud,
+)
 from segxfer.datasets.synthetic import make_category
 from segxfer.errors import ParameterError
 from segxfer.representatives import (
@@ -17,6 +24,7 @@ from segxfer.representatives import (
     composed_alignment,
     medoids,
     representative_pairs,
+    route_maps,
 )
 from segxfer.transfer import GraspTransferer, TransferMesh
 
@@ -92,8 +100,9 @@ def test_a_composed_map_between_moved_copies_recovers_their_motion() -> None:
     assert err.max() < 0.05 * size
     assert a.lcp > 0.9
     counts = tr.alignment_counts
-    # Two routes (through each representative), two registrations each, one composed map.
-    assert (counts["registered"], counts["composed"], counts["direct_after_composed"]) == (4, 1, 0)
+    # Two routes (through each representative), each leg registered both ways (four
+    # registrations a route), one composed map.
+    assert (counts["registered"], counts["composed"], counts["direct_after_composed"]) == (8, 1, 0)
 
 
 def test_the_lowest_ranked_candidate_wins_and_broken_routes_are_skipped() -> None:
@@ -125,6 +134,63 @@ def test_the_lowest_ranked_candidate_wins_and_broken_routes_are_skipped() -> Non
     assert composed_alignment(src, tgt, [failed], FAST) is None
 
 
+def test_a_route_gives_each_leg_from_both_registrations() -> None:
+    rng = np.random.default_rng(4)
+    m_s, m_r, m_t = _affine(rng), _affine(rng), _affine(rng)
+    sr, rt = m_r @ np.linalg.inv(m_s), m_t @ np.linalg.inv(m_r)
+    truth = m_t @ np.linalg.inv(m_s)
+    a_sr, a_rt = _alignment(sr), _alignment(rt)
+    a_rs, a_tr = _alignment(np.linalg.inv(sr)), _alignment(np.linalg.inv(rt))
+    # Consistent registrations: all four products are the direct map.
+    four = route_maps(("r", a_sr, a_rt, a_rs, a_tr))
+    assert len(four) == 4 and all(np.allclose(m, truth) for m, _ in four)
+    # Without the reverse registrations: the one product of the forward legs.
+    (only,) = route_maps(("r", a_sr, a_rt))
+    assert np.allclose(only[0], truth)
+    # A failed leg drops the products through it; the inverse of the other way stays.
+    failed = replace(a_sr, matrix=np.eye(4), path="none")
+    two = route_maps(("r", failed, a_rt, a_rs, a_tr))
+    assert len(two) == 2 and all(np.allclose(m, truth) for m, _ in two)
+    assert route_maps(("r", failed, a_rt, replace(a_rs, path="none"), a_tr)) == []
+    # The rotations compose the same way, an inverted leg's rotation transposed.
+    turn = Rotation.from_rotvec([0.0, 0.0, 0.5]).as_matrix()
+    a_rs_turned = replace(a_rs, rotation=turn)
+    rotations = [r for _, r in route_maps(("r", failed, a_rt, a_rs_turned, None))]
+    assert len(rotations) == 1 and np.allclose(rotations[0], turn.T)
+
+
+def test_the_reverse_registrations_recover_a_partial_target_the_forward_ones_miss() -> None:
+    """A target that is part of its representative's segment (a cropped handle): the
+    pair's frames do not match, the forward legs are misplaced, and the maps recovered
+    from the reverse registrations (r onto s, t onto r) compose to the true motion."""
+    meshes, motions = _copies(3, seed=2)
+    handle = np.flatnonzero(meshes[0].labels == 1)
+    m = meshes[2]
+    centres = m.vertices[m.faces[handle]].mean(axis=1)
+    height = centres @ motions[2][:3, :3][:, 2]  # the handle's own vertical axis
+    cropped = handle[height > np.median(height)]  # its upper half
+    rng = np.random.default_rng
+    src = segment_cloud(meshes[1].vertices, meshes[1].faces, handle, rng(1), 1500)
+    tgt = segment_cloud(m.vertices, m.faces, cropped, rng(2), 1500)
+    misplaced = _alignment(np.diag([1.0, -1.0, -1.0, 1.0]))
+    exact_rs = _alignment(motions[1] @ np.linalg.inv(motions[0]))  # r (copy 0) onto s
+    exact_tr = _alignment(motions[0] @ np.linalg.inv(motions[2]))  # t onto r
+    truth = motions[2] @ np.linalg.inv(motions[1])
+    # Unrefined, so the candidates' own maps are compared (the ICP is tested elsewhere).
+    plain = replace(FAST, refine=False)
+    forward = composed_alignment(src, tgt, [("r", misplaced, misplaced)], plain, min_lcp=1.01)
+    both = composed_alignment(
+        src, tgt, [("r", misplaced, misplaced, exact_rs, exact_tr)], plain, min_lcp=1.01
+    )
+    # The inverses of the two reverse registrations compose to the true motion, and win.
+    assert both.path == "composed" and both.via == "r"
+    assert np.allclose(both.matrix, truth)
+    assert both.cost < forward.cost
+    # Without them: a flip of the pair's frames or the misplaced product, not the motion.
+    assert not np.allclose(forward.matrix, truth, atol=0.05)
+    assert forward.lcp < both.lcp
+
+
 def test_a_flip_of_the_frames_wins_over_a_route_as_good() -> None:
     meshes, _ = _copies(4)
     tr = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
@@ -151,7 +217,7 @@ def test_a_composed_map_below_the_threshold_is_registered_directly() -> None:
     kept = strict.alignment((2, 1), (3, 1))
     counts = strict.alignment_counts
     assert counts["direct_after_composed"] == 1 and counts["composed"] == 0
-    assert counts["registered"] == 3  # the two routes' registrations, then the pair itself
+    assert counts["registered"] == 5  # the route's four registrations, then the pair itself
     direct = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
     registered = direct.alignment((2, 1), (3, 1))
     assert kept.cost == min(registered.cost, composed.cost)
