@@ -12,9 +12,11 @@ at most ``2 * count * n`` registrations), and give any other pair the composed m
     A_{s->t} = A_{r->t} ∘ A_{s->r}                                      (composition)
 
 (the maps are affine 4 x 4 matrices, :attr:`segxfer.alignment.Alignment.matrix`, so
-the composition is the matrix product :func:`compose`). Each representative on
-neither mesh gives one candidate, and the four sign flips of the pair's own principal
-frames (a registration's first starts) four more; they are ranked as a registration
+the composition is the matrix product :func:`compose`). Each leg is taken from its
+registration and from the inverse of the registration the other way,
+``A_{s->r} ≈ A_{r->s}^-1`` (both are registered): so each representative on neither
+mesh gives up to four candidates (:func:`route_maps`), and the four sign flips of the
+pair's own principal frames (a registration's first starts) four more; they are ranked as a registration
 ranks its candidates, the best of each kind refined by the same ICP
 (:func:`segxfer.alignment.refine_map`, when ``AlignmentParams.refine``) and scored by
 the same LCP score (:func:`segxfer.alignment.score_map`), the others too only when

@@ -293,8 +293,9 @@ class GraspTransferer:
         itself (the paper's); ``"representatives"`` (default) only pairs with one of
         the ``representatives`` of the cluster (medoids in D2 descriptor, on distinct
         meshes, :meth:`representatives_of`), any other same-cluster pair getting the
-        map composed through one, ``A_{s->t} = A_{r->t} ∘ A_{s->r}``, refined and
-        scored like a registration; it is registered directly only when the composed
+        map composed through one, ``A_{s->t} = A_{r->t} ∘ A_{s->r}`` (each leg also
+        from the inverse of the registration the other way), refined and scored like
+        a registration; it is registered directly only when the composed
         map's LCP is below ``compose_min_lcp`` (the better map by cost is kept).
         Pairs across clusters (the ``"nearest"`` fallback) and whole-mesh pairs are
         always registered directly.
