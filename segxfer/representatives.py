@@ -237,9 +237,11 @@ def route_maps(route: Sequence) -> list[tuple[np.ndarray, np.ndarray]]:
     (``A_{r->s}^-1``, ``A_{t->r}^-1``): up to four products, each from legs with
     ``ok`` alignments. The two registrations of a pair are not inverses of each
     other: an LCP counts the source's samples that land on the target, so a segment
-    larger than the representative (a part with more around it) is fitted better by
-    the representative registered into it than by itself registered onto the
-    representative.
+    with more material than the representative can be fitted better by the
+    representative registered into it than by itself registered onto the
+    representative (a PSB teddy segment: LCP 0.55 onto a representative, 0.68 the
+    other way; its composed maps 0.50-0.59 from the forward legs alone against
+    0.57-0.73 for the pair's own registrations).
     """
     _, a, b, *reverse = route
     rs, tr_ = reverse if reverse else (None, None)
