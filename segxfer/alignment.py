@@ -172,13 +172,16 @@ class SegmentCloud:
     spacing : float
         Median distance from a sample to its nearest other sample (original units).
     dense_cloud, dense_tree
-        small_gicp point cloud (with normals and covariances from 20 nearest
-        neighbours, for the point-to-plane and GICP variants) and KD-tree of
-        ``samples`` plus ``refine_factor`` times as many more drawn with them,
-        normalised to ``(x - centroid) / whitening.size``: the target of the ICP
-        refinement, whose accuracy is otherwise limited by the spacing of two
-        independent 2,000-point samples (known motions of PSB segments: 71 %
-        recovered without, 88 % with ``refine_factor=3``; BENCHMARKS.md).
+        small_gicp point cloud and KD-tree of ``samples`` plus ``refine_factor``
+        times as many more drawn with them, normalised to ``(x - centroid) /
+        whitening.size``: the target of the ICP refinement, whose accuracy is
+        otherwise limited by the spacing of two independent 2,000-point samples
+        (known motions of PSB segments: 71 % recovered without, 88 % with
+        ``refine_factor=3``; BENCHMARKS.md). Its normals and covariances (from 20
+        nearest neighbours), which only the point-to-plane and GICP variants read,
+        are estimated when one first asks for them (:meth:`dense_target`): the
+        default point-to-point ICP never does, which saves their time (about 30 ms
+        for 8,000 points) and memory (1.3 MB, three quarters of the cloud).
     """
 
     whitening: Whitening
@@ -188,6 +191,16 @@ class SegmentCloud:
     spacing: float
     dense_cloud: object = field(repr=False)
     dense_tree: object = field(repr=False)
+    _features: bool = field(default=False, repr=False)  # normals and covariances estimated
+
+    def dense_target(self, icp_type: str) -> object:
+        """``dense_cloud`` as ICP of ``icp_type`` (:data:`ICP_TYPES`) needs it: with its
+        normals and covariances for ``"PLANE_ICP"`` and ``"GICP"`` (estimated once, on
+        the first such call), as it is for ``"ICP"``, which reads only the points."""
+        if icp_type != "ICP" and not self._features:
+            small_gicp.estimate_normals_covariances(self.dense_cloud, self.dense_tree, 20)
+            self._features = True
+        return self.dense_cloud
 
     @property
     def size(self) -> float:
@@ -242,7 +255,6 @@ def segment_cloud(
     spacing = float(np.median(tree.query(samples, k=2)[0][:, 1]))
     dense = small_gicp.PointCloud((drawn - whitening.centroid) / whitening.size)
     dense_tree = small_gicp.KdTree(dense)
-    small_gicp.estimate_normals_covariances(dense, dense_tree, 20)
     return SegmentCloud(
         whitening, samples, whitening.apply(samples), tree, spacing, dense, dense_tree
     )
@@ -723,7 +735,7 @@ def _icp(
         if distance <= 0:
             continue
         result = small_gicp.align(
-            tgt.dense_cloud,
+            tgt.dense_target(params.icp_type),
             source,
             tgt.dense_tree,
             init_T_target_source=t,
