@@ -38,6 +38,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -246,6 +247,17 @@ class _Target:
     surface: trimesh.Trimesh = field(repr=False)  # the segment alone, target coordinates
 
 
+def _clear_caches(mesh: trimesh.Trimesh) -> None:
+    """Free a trimesh's cached arrays and its ray accelerator's (the embree scene) now:
+    the mesh and its ray, proximity and permutation helpers reference each other, so
+    dropping the mesh leaves them to the cyclic garbage collector, which may run much
+    later. Used again, the mesh rebuilds them, the same."""
+    mesh._cache.clear()
+    ray_cache = getattr(mesh.ray, "_cache", None)
+    if ray_cache is not None:
+        ray_cache.clear()
+
+
 def _stable_seed(*parts: Hashable) -> int:
     digest = hashlib.sha256(repr(parts).encode()).digest()
     return int.from_bytes(digest[:8], "little")
@@ -304,6 +316,16 @@ class GraspTransferer:
     compose_min_lcp : float
         LCP below which a composed map is replaced by a direct registration (default
         0.3, :attr:`AlignmentParams.min_lcp`'s default).
+    max_cached_meshes : int or None
+        Not in the paper; memory only. How many meshes keep their heavy per-mesh
+        caches — segment clouds (:meth:`cloud`: samples, KD-trees and the dense
+        small_gicp cloud, about 1.7 MB a segment of 2,000 points), the whole-mesh
+        trimesh with its ray accelerator (:meth:`surface`) and the segment
+        sub-meshes of ``contacts="segment"`` — the least recently used mesh's being
+        dropped (:meth:`release`) when one more would exceed it, and rebuilt from
+        the same seeds, with the same values, when needed again. None (default):
+        every mesh keeps them for the transferer's life. Alignments, sizes and
+        representatives are always kept (they are small).
     """
 
     def __init__(
@@ -322,7 +344,16 @@ class GraspTransferer:
         alignment_pairs: str = "representatives",
         representatives: int = DEFAULT_REPRESENTATIVES,
         compose_min_lcp: float = DEFAULT_COMPOSE_MIN_LCP,
+        max_cached_meshes: int | None = None,
     ):
+        if max_cached_meshes is not None and (
+            isinstance(max_cached_meshes, bool)
+            or not (isinstance(max_cached_meshes, (int, np.integer)) and max_cached_meshes >= 1)
+        ):
+            raise ParameterError(
+                f"max_cached_meshes must be an integer >= 1 or None, got {max_cached_meshes!r}"
+            )
+        self.max_cached_meshes = None if max_cached_meshes is None else int(max_cached_meshes)
         if alignment_pairs not in ALIGNMENT_PAIRS:
             raise ParameterError(
                 f"alignment_pairs must be one of {ALIGNMENT_PAIRS}, got {alignment_pairs!r}"
@@ -390,14 +421,49 @@ class GraspTransferer:
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._sizes: dict[tuple, float] = {}
         self._targets: dict[tuple, _Target] = {}
+        # Meshes holding heavy caches, least recently used first (max_cached_meshes).
+        self._recent: OrderedDict[Hashable, None] = OrderedDict()
         self._alignments: dict[tuple, Alignment] = {}
         self._representatives: dict[int, list[tuple]] = {}
         self._counts = {"registered": 0, "composed": 0, "direct_after_composed": 0}
         self._seconds = {"registered": 0.0, "composed": 0.0}
 
     # -- caches ---------------------------------------------------------------
+    def _touch(self, mesh: Hashable) -> None:
+        """Mark ``mesh``'s heavy caches as just used; with ``max_cached_meshes``, release
+        the least recently used meshes' beyond it."""
+        if self.max_cached_meshes is None:
+            return
+        self._recent[mesh] = None
+        self._recent.move_to_end(mesh)
+        while len(self._recent) > self.max_cached_meshes:
+            self.release(next(iter(self._recent)))
+
+    def release(self, mesh: Hashable) -> None:
+        """Drop ``mesh``'s heavy caches (its segment clouds, whole-mesh trimesh and
+        segment sub-meshes); they are rebuilt, identical, when needed again. The
+        caller's ``TransferMesh.surface`` itself is the caller's to keep or drop."""
+        self._recent.pop(mesh, None)
+        whole = self._whole.pop(mesh, None)
+        if whole is not None and whole is not self.meshes[mesh].surface:
+            _clear_caches(whole)
+        for key in [k for k in self._clouds if k[0] == mesh]:
+            del self._clouds[key]
+        for key in [k for k in self._targets if k[0] == mesh]:
+            _clear_caches(self._targets.pop(key).surface)
+
+    @property
+    def cached_meshes(self) -> list[Hashable]:
+        """Meshes holding heavy caches now (with ``max_cached_meshes``: least recently
+        used first, at most that many)."""
+        if self.max_cached_meshes is not None:
+            return list(self._recent)
+        keys = [k[0] for k in self._clouds] + [k[0] for k in self._targets] + list(self._whole)
+        return list(dict.fromkeys(keys))
+
     def cloud(self, mesh: Hashable, segment: int | None) -> SegmentCloud:
         key = (mesh, segment)
+        self._touch(mesh)
         if key not in self._clouds:
             m = self.meshes[mesh]
             rng = np.random.default_rng(_stable_seed(self.seed, "cloud", mesh, segment))
@@ -426,6 +492,7 @@ class GraspTransferer:
 
     def _target(self, mesh: Hashable, segment: int | None) -> _Target:
         key = (mesh, segment)
+        self._touch(mesh)
         if key not in self._targets:
             m = self.meshes[mesh]
             faces = m.segment_faces(segment)
@@ -1059,8 +1126,16 @@ class GraspTransferer:
             )
         return out
 
+    def surface(self, mesh: Hashable) -> trimesh.Trimesh:
+        """The whole mesh as a trimesh (the caller's ``surface`` when given; cached, and
+        released with the mesh's other heavy caches, see ``max_cached_meshes``): the
+        one the transfers cast their rays on, so robustness or re-planning on it
+        shares its ray accelerator."""
+        return self._whole_mesh(mesh)
+
     def _whole_mesh(self, mesh: Hashable) -> trimesh.Trimesh:
         """The whole mesh as a trimesh (the caller's ``surface`` when given; cached)."""
+        self._touch(mesh)
         if mesh not in self._whole:
             m = self.meshes[mesh]
             self._whole[mesh] = (

@@ -395,3 +395,85 @@ def test_nearest_fallback_tries_the_nearest_segment_in_d2_before_the_whole_mesh(
         grasps, mugs[0].name, fallback="nearest"
     )
     assert {r.fallback for r in plain if r.target_mesh == odd.name} == {"full"}
+
+
+def _seconds(tr) -> dict:
+    return {k: v for k, v in tr.alignment_counts.items() if k.endswith("seconds")}
+
+
+def _same_results(a, b) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert (x.target_mesh, x.target_segment, x.reason, x.path, x.repaired, x.fallback) == (
+            y.target_mesh,
+            y.target_segment,
+            y.reason,
+            y.path,
+            y.repaired,
+            y.fallback,
+        )
+        np.testing.assert_array_equal(x.transform, y.transform)
+        assert (x.lcp, x.rms) == (y.lcp, y.rms)
+        if x.ok:
+            assert (x.grasp.c1.face, x.grasp.c2.face) == (y.grasp.c1.face, y.grasp.c2.face)
+            np.testing.assert_array_equal(x.grasp.c1.point, y.grasp.c1.point)
+            np.testing.assert_array_equal(x.grasp.c2.point, y.grasp.c2.point)
+
+
+@pytest.mark.parametrize("contacts", ["segment", "jaws"])
+def test_a_bounded_mesh_cache_gives_the_same_transfers_and_stays_bounded(mugs, contacts):
+    """max_cached_meshes=1 releases each mesh's clouds and surfaces as the next one is
+    used (every later use rebuilds them from the same seeds): the alignments (composed
+    through representatives and registered) and transfers are bit for bit those of an
+    unbounded cache, and at most one mesh holds heavy caches at any time."""
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    kw = {"params": FAST, "seed": 0, "contacts": contacts, "representatives": 1}
+    if contacts == "jaws":
+        kw["repair"] = 8
+    grasps = _handle_grasps(mugs[0], 4) + _handle_grasps(mugs[1], 2, seed=5)
+    runs = []
+    for cap in (None, 1):
+        tr = GraspTransferer(meshes, max_cached_meshes=cap, **kw)
+        reps = {c: [(mugs[3].name, c)] for c in (0, 1)}  # composed maps for the others
+        tr.set_representatives(reps)
+        peak = 0
+        results = []
+        for k, source in enumerate((mugs[0], mugs[1])):
+            todo = grasps[:4] if k == 0 else grasps[4:]
+            targets = tr.targets_for(source.name, 1, "segment")
+            tr.prefetch([((source.name, 1), t) for t in targets])
+            peak = max(peak, len(tr.cached_meshes))
+            for t in targets:  # one target at a time, each surface built after the last
+                results += tr.transfer(todo, source.name, targets=[t], source_segment=1)
+                peak = max(peak, len(tr.cached_meshes))
+            results += tr.transfer(todo, source.name, method="full")
+        runs.append((tr, results, peak))
+    (full, a, peak_full), (small, b, peak_small) = runs
+    assert peak_small == 1 and len(small.cached_meshes) == 1
+    assert peak_full == len(mugs)  # unbounded: every mesh keeps its caches
+    assert full.alignments.keys() == small.alignments.keys()
+    for key, x in full.alignments.items():
+        y = small.alignments[key]
+        assert (x.path, x.lcp, x.rms, x.cost) == (y.path, y.lcp, y.rms, y.cost)
+        np.testing.assert_array_equal(x.matrix, y.matrix)
+    assert full.alignment_counts["composed"] > 0  # maps composed through the representative
+    assert full.alignment_counts == {**small.alignment_counts, **_seconds(full)}
+    _same_results(a, b)
+    assert sum(r.ok for r in a) >= len(a) // 2
+
+
+def test_release_drops_one_meshs_heavy_caches_and_the_cap_is_checked(mugs):
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    tr = GraspTransferer(meshes, params=FAST, seed=0)
+    a, b = mugs[0].name, mugs[1].name
+    cloud = tr.cloud(a, 1)
+    tr.surface(a), tr._target(a, 1), tr.cloud(b, 0)
+    assert tr.cached_meshes == [a, b]
+    tr.release(a)
+    assert tr.cached_meshes == [b] and list(tr._clouds) == [(b, 0)]
+    again = tr.cloud(a, 1)  # rebuilt, the same samples
+    assert again is not cloud
+    np.testing.assert_array_equal(again.samples, cloud.samples)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ParameterError, match="max_cached_meshes"):
+            GraspTransferer(meshes, max_cached_meshes=bad)
