@@ -236,10 +236,20 @@ class CategoryParams:
         """Representatives per cluster (``transfer.representatives``)."""
         return int(self.transfer.get("representatives", DEFAULT_REPRESENTATIVES))
 
-    def transferer(self, meshes: Mapping[Any, Any]) -> GraspTransferer:
+    def transferer(
+        self, meshes: Mapping[Any, Any], max_cached_meshes: int | None = None
+    ) -> GraspTransferer:
         """A :class:`~segxfer.transfer.GraspTransferer` over ``meshes`` (id →
-        :class:`~segxfer.transfer.TransferMesh`) with these parameters."""
-        return GraspTransferer(dict(meshes), gripper=self.gripper, seed=self.seed, **self.transfer)
+        :class:`~segxfer.transfer.TransferMesh`) with these parameters;
+        ``max_cached_meshes`` bounds its heavy per-mesh caches (memory only, the
+        results are the same: :class:`~segxfer.transfer.GraspTransferer`)."""
+        return GraspTransferer(
+            dict(meshes),
+            gripper=self.gripper,
+            seed=self.seed,
+            max_cached_meshes=max_cached_meshes,
+            **self.transfer,
+        )
 
 
 def seeded(seed: int, *parts: int) -> np.random.Generator:

@@ -118,6 +118,15 @@ FALLBACK_METHOD = "full"
 #: ``progress(fraction in [0, 1], message)``; :meth:`JobContext.progress` fits.
 Progress = Callable[[float, str], None]
 
+#: Meshes whose clouds and surfaces (trimesh, ray accelerator) the job's transferer
+#: keeps, least recently used released (``GraspTransferer(max_cached_meshes=...)``):
+#: about 3 MB a 3,000-face mesh, so a category of any size needs about 200 MB for them,
+#: where keeping every one took 3 GB at 1,000 meshes.
+CACHED_MESHES = 16
+#: Target meshes transferred, then scored (robustness, re-planning), at a time: fewer
+#: than CACHED_MESHES, so a target's surface is still cached when its grasps are scored.
+TARGET_CHUNK = CACHED_MESHES // 2
+
 # Seed tags: one stream per random step, so no two steps share samples.
 _SOURCE_R, _TRANSFER_R, _REPLAN, _FALLBACK_R, _FALLBACK_REPLAN = 1, 2, 3, 4, 5
 
@@ -389,18 +398,14 @@ def _compute(
     report(0.05, "source robustness done")
 
     # (b) targets still missing, and their alignments.
+    # No surface passed: the transferer builds each target's trimesh when it needs it
+    # and keeps CACHED_MESHES meshes' (with their clouds), not every one for the job.
     transferer: GraspTransferer = p.transferer(
         {
-            k: TransferMesh(
-                m.vertices,
-                m.faces,
-                m.labels,
-                m.cluster_ids,
-                surface=m.trimesh,
-                descriptors=m.descriptors,
-            )
+            k: TransferMesh(m.vertices, m.faces, m.labels, m.cluster_ids, descriptors=m.descriptors)
             for k, m in plan.meshes.items()
-        }
+        },
+        max_cached_meshes=CACHED_MESHES,
     )
     segment_ids = segment_id_map(plan.meshes)
     apply_representatives(transferer, plan.representatives, segment_ids)
@@ -448,27 +453,50 @@ def _compute(
         time.perf_counter() - start,
     )
 
+    # (b), (c) and (d) a chunk of target meshes at a time, so each target's surface
+    # (its trimesh and ray accelerator) is built once, for its transfers and their
+    # robustness, and released with the transferer's least recently used meshes.
     results: list[tuple[_Source, TransferResult]] = []
+    records: list[TransferRecord] = []  # one per results entry, in the same order
+    n_targets = sum(len(targets) * len(members) for (_, _, targets), members in groups.items())
+    done = 0
     for (mesh_id, segment, targets), members in groups.items():
         by_identity = {id(s.grasp): s for s in members}
-        for res in transferer.transfer(
-            [s.grasp for s in members],
-            mesh_id,
-            method=METHOD,
-            targets=list(targets),
-            source_segment=segment,
-        ):
-            src = by_identity[id(res.source_grasp)]
-            if res.target_mesh is None or res.target_segment is None:
-                out.unattempted[res.reason or "unknown"] += 1  # off_segment: no target row
-                continue
-            results.append((src, res))
+        # Per member, its results in target order: transfer() orders them by grasp,
+        # then target, and so do the rows, whatever the chunks.
+        per_member: dict[int, list[tuple[_Source, TransferResult, TransferRecord]]] = {
+            id(s): [] for s in members
+        }
+        for start in range(0, len(targets), TARGET_CHUNK):
+            chunk = list(targets[start : start + TARGET_CHUNK])
+            for res in transferer.transfer(
+                [s.grasp for s in members],
+                mesh_id,
+                method=METHOD,
+                targets=chunk,
+                source_segment=segment,
+            ):
+                src = by_identity[id(res.source_grasp)]
+                if res.target_mesh is None or res.target_segment is None:
+                    if start == 0:  # off_segment: no target row, the same in every chunk
+                        out.unattempted[res.reason or "unknown"] += 1
+                    continue
+                per_member[id(src)].append(
+                    (src, res, _finish(src, res, plan, transferer, replan, out))
+                )
+            done += len(chunk) * len(members)
+            report(0.6 + 0.3 * done / max(n_targets, 1), f"transfers {done}/{n_targets}")
+        for src in members:
+            for src_, res, record in per_member[id(src)]:
+                results.append((src_, res))
+                records.append(record)
     if p.fallback is not None:
         with fanout(settings) as n_jobs:
             extra = _fallbacks(
                 plan, transferer, results, target_mesh_id, n_jobs, settings, out, factory
             )
         results.extend(extra)
+        records.extend(_finish(src, res, plan, transferer, replan, out) for src, res in extra)
         # The nearest-segment pairs are segment pairs too: store them with the others.
         pairs = pairs + [
             ((src.mesh_id, res.source_segment), (int(res.target_mesh), res.target_segment))
@@ -476,49 +504,54 @@ def _compute(
             if res.target_segment is not None
         ]
         out.aligned = (transferer, pairs, segment_ids)
-    report(0.7, f"{len(results)} transfers")
-
-    # (c) robustness and (d) re-planning of the successes.
-    n_ok = sum(res.ok for _, res in results)
-    done = 0
-    for src, res in results:
-        record = _record(src, res, plan, p.contacts)
-        if res.ok:
-            target = plan.meshes[int(res.target_mesh)]
-            grasp = res.grasp
-            if res.target_segment is None:  # a fallback: seeded by the target mesh
-                r_seed = seeded(p.seed, _FALLBACK_R, src.id, res.target_mesh)
-                replan_seed = seeded(p.seed, _FALLBACK_REPLAN, src.id, res.target_mesh)
-                on = int(target.labels[grasp.c1.face])
-            else:
-                tseg_id = record.target_segment_id
-                r_seed = seeded(p.seed, _TRANSFER_R, src.id, tseg_id)
-                replan_seed = seeded(p.seed, _REPLAN, src.id, tseg_id)
-                on = res.target_segment
-            r = float(
-                grasp_robustness(target.trimesh, [grasp], p.gripper, p.robustness, seed=r_seed)[0]
-            )
-            if replan:
-                rp = replan_grasp(
-                    target.trimesh,
-                    grasp,
-                    p.gripper,
-                    np.flatnonzero(target.labels == on),
-                    p.replan,
-                    p.robustness,
-                    seed=replan_seed,
-                )
-                if rp.improved:
-                    grasp, r = rp.grasp, float(rp.robustness_after)
-                    out.replanned += 1
-            confidence = float(CONFIDENCE.score_results([res])[0])
-            record = dataclasses.replace(record, grasp=grasp, robustness=r, confidence=confidence)
-            done += 1
-            if done % 25 == 0:
-                report(0.7 + 0.25 * done / max(n_ok, 1), f"robustness {done}/{n_ok}")
-        out.records.append(record)
+    out.records = records
     report(1.0, "computed")
     return out
+
+
+def _finish(
+    src: _Source,
+    res: TransferResult,
+    plan: _Plan,
+    transferer: GraspTransferer,
+    replan: bool,
+    out: _Outcome,
+) -> TransferRecord:
+    """Steps c and d of one transfer: its record, and for a success its robustness
+    and confidence (and with ``replan`` its re-planned grasp when that scores higher),
+    on the target's surface as the transfer left it in ``transferer``'s cache."""
+    p = plan.params
+    record = _record(src, res, plan, p.contacts)
+    if not res.ok:
+        return record
+    target = plan.meshes[int(res.target_mesh)]
+    surface = transferer.surface(int(res.target_mesh))
+    grasp = res.grasp
+    if res.target_segment is None:  # a fallback: seeded by the target mesh
+        r_seed = seeded(p.seed, _FALLBACK_R, src.id, res.target_mesh)
+        replan_seed = seeded(p.seed, _FALLBACK_REPLAN, src.id, res.target_mesh)
+        on = int(target.labels[grasp.c1.face])
+    else:
+        tseg_id = record.target_segment_id
+        r_seed = seeded(p.seed, _TRANSFER_R, src.id, tseg_id)
+        replan_seed = seeded(p.seed, _REPLAN, src.id, tseg_id)
+        on = res.target_segment
+    r = float(grasp_robustness(surface, [grasp], p.gripper, p.robustness, seed=r_seed)[0])
+    if replan:
+        rp = replan_grasp(
+            surface,
+            grasp,
+            p.gripper,
+            np.flatnonzero(target.labels == on),
+            p.replan,
+            p.robustness,
+            seed=replan_seed,
+        )
+        if rp.improved:
+            grasp, r = rp.grasp, float(rp.robustness_after)
+            out.replanned += 1
+    confidence = float(CONFIDENCE.score_results([res])[0])
+    return dataclasses.replace(record, grasp=grasp, robustness=r, confidence=confidence)
 
 
 def _fallbacks(
