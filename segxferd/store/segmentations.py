@@ -57,6 +57,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+#: Mesh rows :func:`load_mesh_data` reads at a time.
+LOAD_BATCH = 64
+
+
 @dataclass(eq=False)
 class MeshData:
     """A segmented mesh: metres, labels, and per segment index its row and cluster ids."""
@@ -97,13 +101,11 @@ def load_mesh_data(
     segments: Mapping[int, list[tuple[int, int, int]]],
 ) -> tuple[dict[int, MeshData], dict[int, tuple[np.ndarray, np.ndarray]]]:
     """The segmented meshes among ``mesh_ids`` (metres, labels, segment and cluster
-    ids; ``segments`` from :func:`segments_by_mesh`) and every one's geometry."""
-    mesh_rows = session.scalars(
-        select(Mesh)
-        .where(Mesh.id.in_(mesh_ids))
-        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
-        .order_by(Mesh.id)
-    ).all()
+    ids; ``segments`` from :func:`segments_by_mesh`) and every one's geometry.
+
+    The mesh rows are read in batches of :data:`LOAD_BATCH` and each is dropped once
+    its arrays are taken, so a category's rows (their stored bytes and the decoded
+    arrays, twice the geometry) are never all held at once."""
     all_labels = dict(
         session.execute(
             select(Segmentation.mesh_id, Segmentation.labels).where(
@@ -122,6 +124,13 @@ def load_mesh_data(
         )
     meshes: dict[int, MeshData] = {}
     geometry: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    mesh_rows = session.scalars(
+        select(Mesh)
+        .where(Mesh.id.in_(mesh_ids))
+        .options(undefer(Mesh.vertices), undefer(Mesh.faces))
+        .order_by(Mesh.id)
+        .execution_options(yield_per=LOAD_BATCH)
+    )
     for m in mesh_rows:
         vertices, faces = mesh_geometry(m)
         geometry[m.id] = (vertices, faces)
