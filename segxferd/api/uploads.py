@@ -262,6 +262,9 @@ def _expand_zip(
 def collect_mesh_files(uploads: list[UploadFile], settings: Settings) -> list[MeshFile]:
     """Every mesh file of an upload, in order; a zip contributes its members.
 
+    Each upload's spooled file is closed once read (the request's own copy of the
+    bytes, freed before parsing rather than after the response).
+
     Raises a :class:`~segxferd.errors.ServiceError` (nothing read is kept): 400 an
     unsafe zip member path, 413 a file, the unzipped total, a compression ratio or the
     count over its limit, 415 a file that is not a mesh or zip, 422 an unreadable or
@@ -272,12 +275,17 @@ def collect_mesh_files(uploads: list[UploadFile], settings: Settings) -> list[Me
     for upload in uploads:
         name = upload.filename or "upload"
         _check_name(name)
-        if name.lower().endswith(".zip"):
-            files.extend(
-                _expand_zip(upload, name, settings, budget, settings.max_files - len(files))
-            )
-        else:
-            files.append(_read_plain(upload, name, settings, budget))
+        try:
+            if name.lower().endswith(".zip"):
+                files.extend(
+                    _expand_zip(upload, name, settings, budget, settings.max_files - len(files))
+                )
+            else:
+                files.append(_read_plain(upload, name, settings, budget))
+        finally:
+            # Read: its spooled copy (in memory up to 1 MB a file, so a 1,000-file
+            # request's whole body) is released now, not when the response is sent.
+            upload.file.close()
         if len(files) > settings.max_files:
             raise TooManyFilesError(
                 f"more than {settings.max_files} mesh files in one upload (SEGXFER_MAX_FILES)",
