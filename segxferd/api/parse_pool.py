@@ -76,19 +76,37 @@ def _parse_bounded(data: bytes, file_type: str, name: str, seconds: float) -> tu
         resource.setrlimit(resource.RLIMIT_CPU, (hard, hard))
 
 
+#: Seconds without a parse in flight after which the pool's processes are stopped.
+IDLE_SECONDS = 30.0
+
+
 class ParsePool:
     """A bounded pool of parser processes (see the module docstring).
 
     ``processes`` pool size; ``seconds`` CPU seconds per parse; ``memory_bytes`` the
-    address space of each process. Started on first use, thread-safe.
+    address space of each process. Started on first use, thread-safe. When no parse
+    has been in flight for ``idle_seconds`` (default :data:`IDLE_SECONDS`; None:
+    never) the processes are stopped, so the memory of an upload's parses (about
+    170 MB of resident pages a process after a 1,000-file upload, most of them the
+    imported library) is not held while the category is processed; the next upload
+    starts them again from the forkserver, in milliseconds.
     """
 
-    def __init__(self, processes: int, seconds: float, memory_bytes: int) -> None:
+    def __init__(
+        self,
+        processes: int,
+        seconds: float,
+        memory_bytes: int,
+        idle_seconds: float | None = IDLE_SECONDS,
+    ) -> None:
         self.processes = int(processes)
         self.seconds = float(seconds)
         self.memory_bytes = int(memory_bytes)
+        self.idle_seconds = None if idle_seconds is None else float(idle_seconds)
         self._lock = threading.Lock()
         self._executor: ProcessPoolExecutor | None = None
+        self._busy = 0  # parse() calls in flight
+        self._idle: threading.Timer | None = None
 
     def _pool(self) -> ProcessPoolExecutor:
         with self._lock:
@@ -114,8 +132,26 @@ class ParsePool:
         """Stop the pool's processes (the app's shutdown)."""
         with self._lock:
             executor, self._executor = self._executor, None
+            if self._idle is not None:
+                self._idle.cancel()
+                self._idle = None
         if executor is not None:
             executor.shutdown(wait=True, cancel_futures=True)
+
+    @property
+    def running(self) -> bool:
+        """Whether the pool's processes are started (not stopped as idle or closed)."""
+        with self._lock:
+            return self._executor is not None
+
+    def _stop_if_idle(self) -> None:
+        """The idle timer: stop the processes unless a parse started meanwhile."""
+        with self._lock:
+            if self._busy or self._executor is None:
+                return
+            executor, self._executor, self._idle = self._executor, None, None
+        log.debug("mesh parse pool idle for %.0f s: stopping its processes", self.idle_seconds)
+        executor.shutdown(wait=False)
 
     def parse(self, files: Sequence[tuple[str, bytes, str]]) -> list[ParsedMesh]:
         """Parse ``(name, data, file_type)`` files, in order; all or nothing.
@@ -124,6 +160,22 @@ class ParsePool:
         is not a valid mesh, needs more memory than the limit, or whose parse kills
         its process twice (the CPU limit, or the kernel's out-of-memory killer).
         """
+        with self._lock:
+            self._busy += 1
+            if self._idle is not None:
+                self._idle.cancel()
+                self._idle = None
+        try:
+            return self._parse(files)
+        finally:
+            with self._lock:
+                self._busy -= 1
+                if self._busy == 0 and self.idle_seconds is not None:
+                    self._idle = threading.Timer(self.idle_seconds, self._stop_if_idle)
+                    self._idle.daemon = True
+                    self._idle.start()
+
+    def _parse(self, files: Sequence[tuple[str, bytes, str]]) -> list[ParsedMesh]:
         results: list[ParsedMesh | None] = [None] * len(files)
         pending = list(range(len(files)))
         broke: set[int] = set()

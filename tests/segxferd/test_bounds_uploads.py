@@ -12,11 +12,13 @@ import json
 import subprocess
 import sys
 import textwrap
+import time
 import urllib.parse
 import zipfile
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 from fastapi.testclient import TestClient
 
@@ -157,6 +159,39 @@ def test_a_pool_found_shut_down_is_started_again() -> None:
         assert len(parsed[0].faces) > 0
     finally:
         pool.close()
+
+
+def test_an_idle_pool_stops_its_processes_and_starts_them_again() -> None:
+    """After ``idle_seconds`` without a parse the processes are gone (their memory
+    given back); the next parse starts them again and parses as before. A parse in
+    flight is never stopped: the timer only runs once the last one finished."""
+    name, data = mug_off(1)[0]
+    pool = ParsePool(1, 60, memory_bytes=4 * 1024**3, idle_seconds=0.2)
+    try:
+        first = pool.parse([(name, data, "off")])
+        pids = set(pool._executor._processes)
+        assert pool.running and pids
+        deadline = time.monotonic() + 30
+        while pool.running and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not pool.running
+        for pid in pids:  # the process exits (it was stopped, not only forgotten)
+            while psutil.pid_exists(pid) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == "zombie"
+        again = pool.parse([(name, data, "off")])
+        assert pool.running and set(pool._executor._processes).isdisjoint(pids)
+        np.testing.assert_array_equal(again[0].faces, first[0].faces)
+    finally:
+        pool.close()
+    assert not pool.running
+    never = ParsePool(1, 60, memory_bytes=4 * 1024**3, idle_seconds=None)
+    try:
+        never.parse([(name, data, "off")])
+        time.sleep(0.5)
+        assert never.running
+    finally:
+        never.close()
 
 
 def _grid_off(n: int) -> bytes:
