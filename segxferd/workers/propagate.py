@@ -619,6 +619,8 @@ def _fallbacks(
                     and plan.meshes[mesh_id].segment_ids[seg] >= 0
                 ):
                     near.setdefault((src.mesh_id, src.segment_index, mesh_id, seg), []).append(src)
+        if near:
+            _nearest_alignments(plan, transferer, near, outcome, factory)
         for (mesh_id, segment, target, seg), members in near.items():
             by_identity = {id(s.grasp): s for s in members}
             for res in transferer.transfer(
@@ -671,6 +673,27 @@ def _fallbacks(
             sum(res.ok for _, res in out),
         )
     return out
+
+
+def _nearest_alignments(
+    plan: _Plan,
+    transferer: GraspTransferer,
+    near: dict[tuple[int, int, int, int], list[_Source]],
+    outcome: _Outcome | None,
+    factory: sessionmaker[Session] | None,
+) -> None:
+    """The ``"nearest"`` fallback's segment pairs: read the stored ones into
+    ``transferer`` (an earlier grasp's propagation stored them with its segment
+    pairs), so that only new ones are registered, and count both in ``outcome``."""
+    cached = transferer.alignments.keys()
+    pairs = [((m, s), (t, g)) for m, s, t, g in near if ((m, s), (t, g)) not in cached]
+    reused = 0
+    if factory is not None and pairs:
+        with factory() as session:  # a short read, like the other pairs'
+            reused = load_alignments(session, transferer, pairs, segment_id_map(plan.meshes))
+    if outcome is not None:
+        outcome.reused_alignments += reused
+        outcome.computed_alignments += len(pairs) - reused
 
 
 # --------------------------------------------------------------------------- propagate
