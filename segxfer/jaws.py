@@ -119,6 +119,7 @@ def close_jaws(
     axes: np.ndarray,
     max_opening: float,
     min_opening: float = 0.0,
+    watertight: bool | None = None,
 ) -> JawContacts:
     """Close the jaws of many grasps on ``mesh``.
 
@@ -132,6 +133,9 @@ def close_jaws(
         Closing directions; normalised here (zero rows fail with ``miss``).
     max_opening, min_opening : float
         Gripper opening range (same units as the mesh).
+    watertight : bool, optional
+        ``mesh.is_watertight`` when the caller knows it already
+        (:func:`segxfer.mesh.is_watertight` of its faces); asked of ``mesh`` when None.
 
     Returns
     -------
@@ -160,7 +164,9 @@ def close_jaws(
     # A jaw that starts inside the solid first meets a face from behind, near or far.
     met = face >= 0
     inside = np.zeros(2 * n, dtype=bool)
-    if mesh.is_watertight:  # as Grasp.from_center_axis: only a closed surface has an inside
+    if watertight is None:
+        watertight = bool(mesh.is_watertight)
+    if watertight:  # as Grasp.from_center_axis: only a closed surface has an inside
         inside[met] = np.einsum("ij,ij->i", mesh.face_normals[face[met]], directions[met]) > 0
     hit = met & (t <= half + tol)
     face = np.where(hit, face, -1)

@@ -65,7 +65,7 @@ from segxfer.errors import (
     ParameterError,
 )
 
-__all__ = ["Mesh", "mesh_from_arrays"]
+__all__ = ["Mesh", "is_watertight", "mesh_from_arrays"]
 
 #: Largest absolute vertex coordinate accepted (file units): squared distances of
 #: coordinates near 1e154 overflow float64, and no physical object is 1e9 units across
@@ -393,6 +393,27 @@ def _edge_keys(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarr
     keys = np.minimum(start, end) * np.int64(n_vertices) + np.maximum(start, end)
     face_id = np.repeat(np.arange(len(faces), dtype=np.int64), 3)
     return keys, face_id, opposite
+
+
+def is_watertight(faces: np.ndarray) -> bool:
+    """Whether every undirected edge of ``faces (m, 3) int`` is shared by exactly two
+    faces: trimesh's ``Trimesh.is_watertight``, from the faces alone (False without
+    faces).
+
+    What :func:`segxfer.jaws.close_jaws` asks of a target mesh, in one sort of the
+    edge keys instead of trimesh's grouping of edge rows and its cache checks (about
+    a third of the time, paid for each mesh in each propagation job).
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        return False
+    keys = np.sort(_edge_keys(faces, int(faces.max()) + 1)[0])
+    # Sorted, every key twice: equal in pairs (0, 1), (2, 3)..., and no pair equal to the next.
+    return bool(
+        len(keys) % 2 == 0
+        and (keys[0::2] == keys[1::2]).all()
+        and (keys[1:-1:2] != keys[2::2]).all()
+    )
 
 
 def _edge_connected_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray, int]:

@@ -226,6 +226,7 @@ def robustness(
     gripper: GripperSpec,
     params: RobustnessParams | None = None,
     seed: int | np.random.Generator = 0,
+    watertight: bool | None = None,
 ) -> np.ndarray:
     """Monte Carlo probability of force closure of many grasps (Dex-Net 1.0 model).
 
@@ -244,6 +245,8 @@ def robustness(
         Uncertainty model; defaults to ``RobustnessParams()``.
     seed : int or numpy.random.Generator
         Seed of the perturbations; the result depends only on the inputs and it.
+    watertight : bool, optional
+        ``mesh.is_watertight``, when known (see :func:`~segxfer.jaws.close_jaws`).
 
     Returns
     -------
@@ -298,6 +301,7 @@ def robustness(
         axis_m.reshape(-1, 3),
         gripper.max_opening,
         gripper.min_opening,
+        watertight=watertight,
     )
     mu_lines = np.broadcast_to(mu, (n, s)).reshape(-1)
     closed = jaws.ok & force_closure(jaws.points, jaws.normals, mu_lines)
@@ -327,8 +331,10 @@ def grasp_robustness(
     gripper: GripperSpec,
     params: RobustnessParams | None = None,
     seed: int | np.random.Generator = 0,
+    watertight: bool | None = None,
 ) -> np.ndarray:
-    """:func:`robustness` of grasps, at their centers along their axes (c1 -> c2).
+    """:func:`robustness` of grasps, at their centers along their axes (c1 -> c2)
+    (``watertight``: ``mesh.is_watertight`` when known).
 
     Returns
     -------
@@ -338,7 +344,7 @@ def grasp_robustness(
     gs = _grasps(grasps)
     centers = np.array([g.center for g in gs], dtype=np.float64).reshape(-1, 3)
     axes = np.array([g.axis for g in gs], dtype=np.float64).reshape(-1, 3)
-    return robustness(mesh, centers, axes, gripper, params, seed)
+    return robustness(mesh, centers, axes, gripper, params, seed, watertight=watertight)
 
 
 def nominal_force_closure(

@@ -65,6 +65,7 @@ from segxfer.grasp import (
     contacts_from_barycentric,
 )
 from segxfer.jaws import JAW_FAILURES, close_jaws, lines_near
+from segxfer.mesh import is_watertight
 from segxfer.representatives import (
     ALIGNMENT_PAIRS,
     DEFAULT_COMPOSE_MIN_LCP,
@@ -418,6 +419,7 @@ class GraspTransferer:
         self.seed = check_int_seed(seed)
         self.contacts = contacts
         self._whole: dict[Hashable, trimesh.Trimesh] = {}
+        self._watertight: dict[Hashable, bool] = {}
         self._clouds: dict[tuple, SegmentCloud] = {}
         self._sizes: dict[tuple, float] = {}
         self._targets: dict[tuple, _Target] = {}
@@ -1145,6 +1147,13 @@ class GraspTransferer:
             )
         return self._whole[mesh]
 
+    def watertight(self, mesh: Hashable) -> bool:
+        """Whether the whole mesh is watertight (:func:`segxfer.mesh.is_watertight` of
+        its faces, cached): what closing the jaws on it asks."""
+        if mesh not in self._watertight:
+            self._watertight[mesh] = is_watertight(self.meshes[mesh].faces)
+        return self._watertight[mesh]
+
     def _segment_contacts(self, mapped: np.ndarray, target: tuple) -> list[tuple]:
         """Per line ``mapped (n, 2, 3)``: (reason, ((face, point), (face, point))) on the target segment."""
         tgt = self._target(*target)
@@ -1183,7 +1192,14 @@ class GraspTransferer:
             pick = _choose_contacts(s, pts, tris, entering, mapped[k, 0], mapped[k, 1])
             if pick is not None:
                 centers[k] = 0.5 * (pick[0][0] + pick[1][0])
-        jaws = close_jaws(whole, centers, d, self.gripper.max_opening, self.gripper.min_opening)
+        jaws = close_jaws(
+            whole,
+            centers,
+            d,
+            self.gripper.max_opening,
+            self.gripper.min_opening,
+            watertight=self.watertight(mesh_key),
+        )
         labels = self.meshes[mesh_key].labels
         on = None
         if segment is not None and labels is not None:
@@ -1261,6 +1277,7 @@ class GraspTransferer:
             np.concatenate(cand_a),
             self.gripper.max_opening,
             self.gripper.min_opening,
+            watertight=self.watertight(target[0]),
         )
         near = self._near_mapped(
             jaws.points,

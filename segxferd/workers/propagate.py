@@ -536,7 +536,16 @@ def _finish(
         r_seed = seeded(p.seed, _TRANSFER_R, src.id, tseg_id)
         replan_seed = seeded(p.seed, _REPLAN, src.id, tseg_id)
         on = res.target_segment
-    r = float(grasp_robustness(surface, [grasp], p.gripper, p.robustness, seed=r_seed)[0])
+    r = float(
+        grasp_robustness(
+            surface,
+            [grasp],
+            p.gripper,
+            p.robustness,
+            seed=r_seed,
+            watertight=transferer.watertight(int(res.target_mesh)),
+        )[0]
+    )
     if replan:
         rp = replan_grasp(
             surface,

@@ -72,3 +72,21 @@ def test_rejects_bad_input(box):
         close_jaws(box, [[np.nan, 0, 0]], [[1, 0, 0]], 0.085)
     with pytest.raises(ParameterError, match="min_opening"):
         close_jaws(box, [[0, 0, 0]], [[1, 0, 0]], 0.01, min_opening=0.02)
+
+
+def test_a_known_watertightness_gives_the_same_contacts(box):
+    """``watertight=`` (the caller's :func:`segxfer.mesh.is_watertight`) stands for
+    ``mesh.is_watertight``: the same result; and it is what decides a jaw starting
+    inside the solid (``too_wide``) from one meeting the far wall."""
+    rng = np.random.default_rng(1)
+    centers = rng.uniform(-0.03, 0.03, (30, 3))
+    axes = rng.normal(size=(30, 3))
+    asked = close_jaws(box, centers, axes, 0.085)
+    known = close_jaws(box, centers, axes, 0.085, watertight=True)
+    for name in ("faces", "points", "normals", "failure"):
+        np.testing.assert_array_equal(getattr(asked, name), getattr(known, name))
+    # Along the box's 0.2 m, near its top: jaw 1 starts inside the solid.
+    opened = close_jaws(box, [[0.0, 0.0, 0.09]], [[0.0, 0.0, 1.0]], 0.085, watertight=False)
+    closed = close_jaws(box, [[0.0, 0.0, 0.09]], [[0.0, 0.0, 1.0]], 0.085, watertight=True)
+    assert JAW_FAILURES[int(closed.failure[0])] == "too_wide"  # a jaw starts inside
+    assert JAW_FAILURES[int(opened.failure[0])] == "one_jaw_misses"

@@ -21,7 +21,7 @@ from segxfer.errors import (
     ParameterError,
 )
 from segxfer.io import SUPPORTED_FILE_TYPES, load_mesh
-from segxfer.mesh import Mesh, mesh_from_arrays
+from segxfer.mesh import Mesh, is_watertight, mesh_from_arrays
 
 # ---------------------------------------------------------------------------- fixtures
 
@@ -592,3 +592,22 @@ def test_rigid_motion_and_permutations_keep_counts_and_inverse_map(
     np.testing.assert_array_equal(mesh.to_input_order(mesh.input_face_index), np.arange(12))
     expected_areas = trimesh.Trimesh(vertices, faces, process=False).area_faces
     np.testing.assert_allclose(mesh.to_input_order(mesh.face_areas), expected_areas, rtol=1e-9)
+
+
+def test_is_watertight_agrees_with_trimesh():
+    """Every edge in exactly two faces, from the faces alone: closed shapes, an open
+    one (a face removed), a triple edge, every edge four times, no faces."""
+    sphere = trimesh.creation.icosphere(2)
+    box, annulus = trimesh.creation.box(), trimesh.creation.annulus(0.5, 1.0, 1.0)
+    cases = [
+        (sphere.vertices, sphere.faces),
+        (box.vertices, box.faces),
+        (annulus.vertices, annulus.faces),
+        (sphere.vertices, sphere.faces[1:]),
+        (sphere.vertices, np.vstack([sphere.faces, sphere.faces[:1]])),
+        (sphere.vertices, np.vstack([sphere.faces, sphere.faces])),
+    ]
+    expected = [trimesh.Trimesh(v, f, process=False).is_watertight for v, f in cases]
+    assert expected == [True, True, True, False, False, False]
+    assert [is_watertight(f) for _, f in cases] == expected
+    assert is_watertight(np.zeros((0, 3), dtype=np.int64)) is False
