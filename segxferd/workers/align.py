@@ -46,7 +46,7 @@ from segxferd.store.params import params_of
 from segxferd.store.repo import get_category
 from segxferd.store.segmentations import load_mesh_data, segment_id_map, segments_by_mesh
 from segxferd.store.workflows import ensure_ready
-from segxferd.workers.fanout import fanout
+from segxferd.workers.fanout import fanout, warm_fanout
 from segxferd.workers.queue import JobContext, JobYielded
 
 __all__ = ["CHUNK_SECONDS", "FIRST_CHUNK_PAIRS", "align_category", "chunk_size", "cluster_pairs"]
@@ -163,12 +163,15 @@ def align_category(
             ctx.yield_to_interactive()
 
     with fanout(settings) as n_jobs:
+        # Serial, asking as usual, until the fan-out processes have started.
+        warm = warm_fanout(settings, n_jobs) if len(todo) > FIRST_CHUNK_PAIRS else None
         while computed < len(todo):
             ctx.yield_to_interactive()
             asked = started = time.monotonic()
             chunk = todo[computed : computed + size]
+            workers = n_jobs if warm is None or warm.is_set() else 1
             try:
-                transferer.prefetch(chunk, n_jobs=n_jobs, progress=on_alignment)
+                transferer.prefetch(chunk, n_jobs=workers, progress=on_alignment)
             except JobYielded:  # keep the pairs of this chunk done so far
                 with session_scope(factory) as session:
                     store_alignments(session, transferer, segment_ids, only=chunk)
@@ -177,7 +180,7 @@ def align_category(
                 stored += store_alignments(session, transferer, segment_ids, only=chunk)
             computed += len(chunk)
             chunks += 1
-            size = chunk_size((time.monotonic() - started) / len(chunk), n_jobs)
+            size = chunk_size((time.monotonic() - started) / len(chunk), workers)
     result = {
         "pairs": len(pairs),
         "stored_before": before,

@@ -18,6 +18,7 @@ where that work goes for the duration of a job:
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -25,7 +26,7 @@ import joblib
 
 from segxferd.settings import Settings
 
-__all__ = ["LOCAL_FANOUT_MIN_TASKS", "FanoutError", "fanout", "workers_for"]
+__all__ = ["LOCAL_FANOUT_MIN_TASKS", "FanoutError", "fanout", "warm_fanout", "workers_for"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,42 @@ def workers_for(settings: Settings | None, n_jobs: int, n_tasks: int) -> int:
     if settings.dask_scheduler.strip() or n_tasks >= LOCAL_FANOUT_MIN_TASKS:
         return n_jobs
     return 1
+
+
+def _ready() -> None:
+    return None
+
+
+def warm_fanout(settings: Settings | None, n_jobs: int) -> threading.Event:
+    """Start the local fan-out processes in the background; the event is set once
+    they can take work (at once when there are none to start: ``n_jobs`` 1 or a Dask
+    cluster, whose workers run already).
+
+    A job that yields to interactive work (``align_category``) starts its fan-out
+    processes again on every resume, and they import the library before their first
+    task (1–3 s on this 2-core machine under load): a job that waited for them could
+    not ask for interactive work meanwhile. Run serially (``n_jobs=1``) until the
+    event is set, then with ``n_jobs``: the same results either way
+    (:meth:`segxfer.transfer.GraspTransferer.prefetch`). Call inside :func:`fanout`'s
+    block; a start that fails leaves the event unset (the work stays serial).
+    """
+    ready = threading.Event()
+    settings = settings if settings is not None else Settings()
+    if n_jobs == 1 or settings.dask_scheduler.strip():
+        ready.set()
+        return ready
+
+    def start() -> None:
+        try:
+            # joblib's own loky executor, the one the job's Parallel calls reuse.
+            joblib.Parallel(n_jobs=n_jobs)(joblib.delayed(_ready)() for _ in range(abs(n_jobs)))
+        except Exception:  # stopped with the job's process, or could not start
+            log.debug("warming the fan-out processes failed", exc_info=True)
+            return
+        ready.set()
+
+    threading.Thread(target=start, name="segxfer-warm-fanout", daemon=True).start()
+    return ready
 
 
 class FanoutError(RuntimeError):

@@ -18,7 +18,13 @@ from joblib import Parallel, delayed, parallel
 from segxfer.datasets.synthetic import make_category
 from segxfer.segmentation import segment_category
 from segxferd.settings import Settings
-from segxferd.workers.fanout import LOCAL_FANOUT_MIN_TASKS, FanoutError, fanout, workers_for
+from segxferd.workers.fanout import (
+    LOCAL_FANOUT_MIN_TASKS,
+    FanoutError,
+    fanout,
+    warm_fanout,
+    workers_for,
+)
 
 try:
     import distributed
@@ -120,3 +126,22 @@ def test_few_tasks_run_serially_on_local_processes_not_on_a_cluster() -> None:
     assert workers_for(local, -1, many) == -1
     cluster = Settings(dask_scheduler="tcp://127.0.0.1:8786")
     assert workers_for(cluster, -1, 1) == -1  # its workers run already: nothing to start
+
+
+def test_warm_fanout_starts_the_local_processes_the_next_parallel_call_reuses() -> None:
+    """Nothing to start (serial, or a cluster's workers): ready at once. Local
+    processes: ready once joblib's executor has its workers, which the job's next
+    ``Parallel`` then runs on (the same process ids, none started again)."""
+    assert warm_fanout(Settings(n_jobs=1), 1).is_set()
+    assert warm_fanout(Settings(dask_scheduler="tcp://127.0.0.1:8786"), -1).is_set()
+    from joblib.externals.loky import reusable_executor
+
+    if reusable_executor._executor is not None:  # a cold start
+        reusable_executor._executor.shutdown(wait=True, kill_workers=True)
+    with fanout(Settings(n_jobs=2)) as n_jobs:
+        ready = warm_fanout(Settings(n_jobs=2), n_jobs)
+        assert ready.wait(120), "the fan-out processes did not start"
+        warmed = {p.pid for p in reusable_executor._executor._processes.values()}
+        assert len(warmed) == 2
+        pids = set(Parallel(n_jobs=n_jobs)(delayed(_pid)(i) for i in range(8)))
+        assert pids <= warmed and os.getpid() not in pids
