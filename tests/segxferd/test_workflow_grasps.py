@@ -290,6 +290,42 @@ def test_a_stored_whole_mesh_alignment_serves_the_next_grasp(factory: SM, mug_fi
         np.testing.assert_allclose(back.transform, row.arrays["matrix"])
 
 
+def test_a_stored_nearest_segment_alignment_serves_the_next_grasp(factory: SM, mug_files) -> None:
+    """The ``"nearest"`` fallback's segment pair is stored with the first grasp's
+    results and read back by the next grasp of the same segment, which registers
+    nothing (before, each grasp registered that pair again)."""
+    cat_id, mesh_ids = _processed(factory, mug_files)
+    with session_scope(factory) as s:
+        s.get(Category, cat_id).params = {**PARAMS, "transfer": {"fallback": "nearest"}}
+    first = _add_human(factory, mesh_ids[0])
+    handle = _unclustered_handle(factory, first, mesh_ids[2])
+
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [first]})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    computed = job.result["alignments_computed"]
+    assert computed >= 1  # the direct pair (unless the align job ran) and the nearest one
+
+    spec = _handle_spec(factory, mesh_ids[0])
+    spec["center"][2] += 0.002
+    with session_scope(factory) as s:
+        (second,) = add_grasps(s, s.get(Mesh, mesh_ids[0]), [spec], GraspKind.HUMAN)
+        second = second.id
+    stored = _count(factory, SegmentAlignment)
+    again = _run(factory, "propagate_grasps", {"grasp_ids": [second]})
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["alignments_computed"] == 0
+    assert again.result["alignments_reused"] == computed
+    assert _count(factory, SegmentAlignment) == stored  # nothing added
+    with factory() as s:
+        rows = {
+            t.source_grasp_id: t
+            for t in s.scalars(select(Transfer).where(Transfer.target_segment_id == handle))
+        }
+        assert rows[second].fallback == "nearest"
+        # The reused map is the registration the first job computed.
+        np.testing.assert_allclose(rows[second].transform, rows[first].transform)
+
+
 @pytest.mark.parametrize(
     ("payload", "needle"),
     [
