@@ -45,7 +45,6 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import trimesh
 from joblib import Parallel, delayed
-from joblib.parallel import get_active_backend
 
 from segxfer._validation import check_int_seed
 from segxfer.alignment import (
@@ -819,11 +818,7 @@ class GraspTransferer:
             )
             for src, tgt in todo
         ]
-        # Each result as it comes (progress), where the backend can; joblib's
-        # "multiprocessing" backend (forks, which segxferd uses for a few pairs) cannot.
-        backend, _ = get_active_backend()
-        streamed = getattr(backend, "supports_return_generator", True)
-        results = Parallel(n_jobs=n_jobs, return_as="generator" if streamed else "list")(jobs)
+        results = Parallel(n_jobs=n_jobs, return_as="generator")(jobs)
         for done, (pair, alignment) in enumerate(zip(todo, results, strict=True), 1):
             self._cache_registered(pair, alignment)
             if progress:

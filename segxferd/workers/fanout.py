@@ -18,8 +18,6 @@ where that work goes for the duration of a job:
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import os
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,15 +26,7 @@ import joblib
 
 from segxferd.settings import Settings
 
-__all__ = [
-    "FORK_FANOUT_MIN_TASKS",
-    "LOCAL_FANOUT_MIN_TASKS",
-    "FanoutError",
-    "fanout",
-    "few_tasks",
-    "warm_fanout",
-    "workers_for",
-]
+__all__ = ["LOCAL_FANOUT_MIN_TASKS", "FanoutError", "fanout", "warm_fanout", "workers_for"]
 
 log = logging.getLogger(__name__)
 
@@ -57,40 +47,6 @@ def workers_for(settings: Settings | None, n_jobs: int, n_tasks: int) -> int:
     if settings.dask_scheduler.strip() or n_tasks >= LOCAL_FANOUT_MIN_TASKS:
         return n_jobs
     return 1
-
-
-#: From this many tasks (and below :data:`LOCAL_FANOUT_MIN_TASKS`) :func:`few_tasks`
-#: runs them on forks of the job's process instead of serially in it: a fork has the
-#: library imported already (no loky start), so a propagation's first grasp on a cup
-#: registers its 10-30 pairs on both cores.
-FORK_FANOUT_MIN_TASKS = 6
-
-
-@contextmanager
-def few_tasks(settings: Settings | None, n_jobs: int, n_tasks: int) -> Iterator[int]:
-    """Inside :func:`fanout`'s block, the ``n_jobs`` to run ``n_tasks`` tasks with.
-
-    As :func:`workers_for`, except that from :data:`FORK_FANOUT_MIN_TASKS` tasks up to
-    :data:`LOCAL_FANOUT_MIN_TASKS` on local processes, the block runs joblib's
-    ``multiprocessing`` backend (a pool of ``fork``-ed copies of this process, made
-    for each ``Parallel`` call and ended with it; they inherit its imports and its
-    process group, so a killed job takes them along) with ``n_jobs`` of them. The
-    library gives the same results for any ``n_jobs``
-    (:meth:`segxfer.transfer.GraspTransferer.prefetch`). Where ``fork`` is not
-    available, serial.
-    """
-    workers = workers_for(settings, n_jobs, n_tasks)
-    if (
-        workers != 1
-        or n_jobs == 1
-        or n_tasks < FORK_FANOUT_MIN_TASKS
-        or "fork" not in multiprocessing.get_all_start_methods()
-    ):
-        yield workers
-        return
-    workers = min(n_jobs if n_jobs > 0 else (os.cpu_count() or 1), n_tasks)
-    with joblib.parallel_config(backend="multiprocessing"):
-        yield workers
 
 
 def _ready() -> None:

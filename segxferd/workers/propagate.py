@@ -98,7 +98,7 @@ from segxferd.store.segmentations import (
     segments_by_mesh,
 )
 from segxferd.store.workflows import ensure_ready
-from segxferd.workers.fanout import fanout, few_tasks
+from segxferd.workers.fanout import fanout, workers_for
 from segxferd.workers.queue import JobContext, PermanentJobError
 
 __all__ = [
@@ -440,8 +440,8 @@ def _compute(
             out.reused_alignments = load_alignments(session, transferer, wanted, segment_ids)
     start = time.perf_counter()
     missing = len(set(pairs) - transferer.alignments.keys())
-    # A few pairs: no fan-out process to start (forks of this one, or serial).
-    with fanout(settings) as n_jobs, few_tasks(settings, n_jobs, missing) as n_jobs:
+    with fanout(settings) as n_jobs:
+        n_jobs = workers_for(settings, n_jobs, missing)  # a few pairs: no process start
         computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
     out.computed_alignments = computed
     out.aligned = (transferer, pairs, segment_ids)
@@ -581,7 +581,7 @@ def _fallbacks(
     ``results``); then every mesh still not served, without a stored whole-mesh row
     (idempotence), gets the whole-mesh transfer, its alignments read from
     ``mesh_alignments`` when stored (with ``factory``), the others computed with
-    ``n_jobs`` workers (forks or serially when they are few: :func:`~segxferd.workers.fanout.few_tasks`).
+    ``n_jobs`` workers (serially when they are few: :func:`~segxferd.workers.fanout.workers_for`).
     ``outcome`` gets the whole-mesh pairs (stored with the results) and how many were
     reused and computed.
     """
@@ -657,8 +657,7 @@ def _fallbacks(
         with factory() as session:  # a short read, like the segment pairs'
             reused = load_mesh_alignments(session, transferer, pairs)
     missing = len(set(pairs) - transferer.alignments.keys())
-    with few_tasks(settings, n_jobs, missing) as workers:
-        computed = transferer.prefetch(pairs, n_jobs=workers)
+    computed = transferer.prefetch(pairs, n_jobs=workers_for(settings, n_jobs, missing))
     if outcome is not None:
         outcome.mesh_pairs = pairs
         outcome.reused_mesh_alignments = reused

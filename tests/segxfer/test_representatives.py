@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from joblib import parallel_config
 from scipy.spatial.transform import Rotation
 
 from segxfer.alignment import (
@@ -238,16 +237,10 @@ def test_prefetch_composes_what_lazy_calls_compose() -> None:
     fanned = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
     fanned.set_representatives(reps)
     assert fanned.prefetch(pairs, n_jobs=2) == computed  # registrations in workers
-    # joblib's "multiprocessing" backend (forks; no results as they come): the same.
-    forked = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
-    forked.set_representatives(reps)
-    with parallel_config(backend="multiprocessing"):
-        assert forked.prefetch(pairs, n_jobs=2, progress=lambda d, t: None) == computed
     for pair in pairs:
         a, b, c = lazy.alignment(*pair), eager.alignment(*pair), fanned.alignment(*pair)
-        assert a.path == b.path == c.path == forked.alignment(*pair).path
+        assert a.path == b.path == c.path
         assert np.allclose(a.matrix, b.matrix) and np.allclose(a.matrix, c.matrix)
-        np.testing.assert_array_equal(c.matrix, forked.alignment(*pair).matrix)
 
 
 # --------------------------------------------------------------------------- pairs and medoids

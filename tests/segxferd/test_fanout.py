@@ -19,11 +19,9 @@ from segxfer.datasets.synthetic import make_category
 from segxfer.segmentation import segment_category
 from segxferd.settings import Settings
 from segxferd.workers.fanout import (
-    FORK_FANOUT_MIN_TASKS,
     LOCAL_FANOUT_MIN_TASKS,
     FanoutError,
     fanout,
-    few_tasks,
     warm_fanout,
     workers_for,
 )
@@ -147,24 +145,3 @@ def test_warm_fanout_starts_the_local_processes_the_next_parallel_call_reuses() 
         assert len(warmed) == 2
         pids = set(Parallel(n_jobs=n_jobs)(delayed(_pid)(i) for i in range(8)))
         assert pids <= warmed and os.getpid() not in pids
-
-
-def test_a_few_tasks_run_on_forks_of_the_job_process() -> None:
-    """Below FORK_FANOUT_MIN_TASKS: serial; from it to LOCAL_FANOUT_MIN_TASKS: joblib's
-    "multiprocessing" backend (forks, no loky start) with n_jobs; from there on, and
-    on a cluster, as workers_for says, under the backend already active."""
-    local = Settings(n_jobs=2)
-    with few_tasks(local, 2, FORK_FANOUT_MIN_TASKS - 1) as n:
-        assert n == 1 and _backend_name() == "LokyBackend"
-    with few_tasks(local, 1, FORK_FANOUT_MIN_TASKS) as n:
-        assert n == 1
-    with few_tasks(local, 2, FORK_FANOUT_MIN_TASKS) as n:
-        assert n == 2 and _backend_name() == "MultiprocessingBackend"
-        pids = set(Parallel(n_jobs=n)(delayed(_pid)(i) for i in range(8)))
-        assert pids and os.getpid() not in pids
-    assert _backend_name() == "LokyBackend"  # only for the block
-    with few_tasks(local, 2, LOCAL_FANOUT_MIN_TASKS) as n:
-        assert n == 2 and _backend_name() == "LokyBackend"
-    cluster = Settings(dask_scheduler="tcp://127.0.0.1:8786")
-    with few_tasks(cluster, -1, FORK_FANOUT_MIN_TASKS) as n:
-        assert n == -1 and _backend_name() == "LokyBackend"  # fanout's block sets dask
