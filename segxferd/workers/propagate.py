@@ -32,6 +32,11 @@ e. one write transaction: a ``transfers`` row per attempt and a ``transferred``
    and missing segment of the sources, and the labels the new grasps inherit
    (:func:`segxferd.store.labels.inherit_labels`).
 
+With local fan-out (``SEGXFER_N_JOBS`` ≥ 2) and :data:`FORK_MIN_TARGETS` target meshes
+or more, steps b–d are split by target mesh between forks of the job's process
+(:func:`_compute_shared`; a transfer depends only on its target mesh), with the same
+results.
+
 Idempotent: only the targets without a ``transfers`` row for (source grasp, target
 mesh, target segment, method) are computed, so a re-run adds no rows; the
 seeds depend only on ids, so a partial earlier run and a full run agree.
@@ -48,6 +53,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import multiprocessing
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -370,17 +377,28 @@ def _compute(
     span: tuple[float, float],
     *,
     factory: sessionmaker[Session] | None = None,
+    share: frozenset[int] | None = None,
+    primary: bool = True,
 ) -> _Outcome:
+    """Steps a-d of one category's plan onto every target mesh (``target_mesh_id``
+    alone when given; of those, the ``share`` of them when given: see
+    :func:`_compute_shared`). The sources' own results (step a, their segments and
+    the grasps that cannot be attempted) only when ``primary``."""
     p = plan.params
     out = _Outcome()
     lo, hi = span
+    allowed: set[int] | None = None  # the target meshes, None for all
+    if target_mesh_id is not None or share is not None:
+        allowed = {target_mesh_id} if target_mesh_id is not None else set(plan.meshes)
+        if share is not None:
+            allowed &= share
 
     def report(fraction: float, message: str) -> None:
         progress(lo + (hi - lo) * fraction, f"category {plan.category_id}: {message}")
 
     # (a) robustness of the sources that have none yet.
     unsegmented: dict[int, trimesh.Trimesh] = {}
-    for src in plan.sources:
+    for src in plan.sources if primary else ():
         if src.robustness is None:
             if src.mesh_id in plan.meshes:
                 tm = plan.meshes[src.mesh_id].trimesh
@@ -412,14 +430,16 @@ def _compute(
     groups: dict[tuple[int, int, tuple], list[_Source]] = {}
     for src in plan.sources:
         if src.segment_index is None or src.segment_id is None:
-            out.unattempted["no_segment"] += 1
+            if primary:
+                out.unattempted["no_segment"] += 1
             continue
         if plan.meshes[src.mesh_id].cluster_ids[src.segment_index] < 0:
-            out.unattempted["no_cluster"] += 1
+            if primary:
+                out.unattempted["no_cluster"] += 1
             continue
         targets = []
         for tmesh, tseg in transferer.targets_for(src.mesh_id, src.segment_index, METHOD):
-            if target_mesh_id is not None and tmesh != target_mesh_id:
+            if allowed is not None and tmesh not in allowed:
                 continue
             key = (src.id, int(tmesh), int(plan.meshes[tmesh].segment_ids[tseg]), METHOD)
             if key in plan.existing:
@@ -492,9 +512,7 @@ def _compute(
                 records.append(record)
     if p.fallback is not None:
         with fanout(settings) as n_jobs:
-            extra = _fallbacks(
-                plan, transferer, results, target_mesh_id, n_jobs, settings, out, factory
-            )
+            extra = _fallbacks(plan, transferer, results, allowed, n_jobs, settings, out, factory)
         results.extend(extra)
         records.extend(_finish(src, res, plan, transferer, replan, out) for src, res in extra)
         # The nearest-segment pairs are segment pairs too: store them with the others.
@@ -563,11 +581,138 @@ def _finish(
     return dataclasses.replace(record, grasp=grasp, robustness=r, confidence=confidence)
 
 
+#: Target meshes from which a propagation's transfers are split between forks of the
+#: job's process (:func:`_compute_shared`), with local fan-out of 2 or more processes.
+FORK_MIN_TARGETS = 8
+
+# What the forks of _compute_shared compute: inherited by fork, never pickled.
+_FORKED: tuple | None = None
+
+
+def _shares(
+    plan: _Plan, settings: Settings | None, target_mesh_id: int | None
+) -> list[frozenset[int]] | None:
+    """The target meshes split between the local fan-out's processes (``SEGXFER_N_JOBS``,
+    at most one share per target), or None: fan-out on a cluster, one process, fewer
+    than :data:`FORK_MIN_TARGETS` targets, or no ``fork`` on this platform."""
+    settings = settings if settings is not None else Settings()
+    n = int(settings.n_jobs) if settings.n_jobs > 0 else (os.cpu_count() or 1)
+    targets = sorted(m for m in plan.meshes if target_mesh_id in (None, m))
+    if (
+        settings.dask_scheduler.strip()
+        or n < 2
+        or len(targets) < FORK_MIN_TARGETS
+        or "fork" not in multiprocessing.get_all_start_methods()
+    ):
+        return None
+    return [frozenset(targets[k::n]) for k in range(n)]
+
+
+def _compute_share(index: int) -> tuple[_Outcome, list, dict]:
+    """In a fork: :func:`_compute` of share ``index`` of :data:`_FORKED`; its outcome
+    without the transferer, its segment pairs, and the alignments to store."""
+    plan, replan, settings, target_mesh_id, shares, factory = _FORKED
+    factory.kw["bind"].dispose(close=False)  # the parent's pooled connections stay its own
+    out = _compute(
+        plan,
+        replan,
+        settings,
+        target_mesh_id,
+        _noop,
+        (0.0, 1.0),
+        factory=factory,
+        share=shares[index],
+        primary=False,
+    )
+    pairs: list = []
+    alignments: dict = {}
+    if out.aligned is not None:
+        transferer, pairs, _ = out.aligned
+        cached = transferer.alignments
+        wanted = [*pairs, *transferer.support_pairs(pairs), *out.mesh_pairs]
+        alignments = {k: cached[k] for k in wanted if k in cached}
+        out.aligned = None
+    return out, pairs, alignments
+
+
+def _compute_shared(
+    plan: _Plan,
+    replan: bool,
+    settings: Settings | None,
+    target_mesh_id: int | None,
+    progress: Progress,
+    span: tuple[float, float],
+    factory: sessionmaker[Session],
+) -> _Outcome:
+    """:func:`_compute`, its target meshes split between forks of this process.
+
+    A transfer onto a mesh depends only on that mesh (its seeds on ids; step b' on
+    what step b did on the same mesh), so each share of the targets (:func:`_shares`)
+    is computed in a process of its own with the same results: this process does the
+    first share (with the progress, and the sources' own results), forks of it (the
+    geometry inherited, nothing to load or import) the others, each registering
+    serially what its share needs that is not stored, and the outcomes are merged.
+    One more core and a larger share of a loaded machine for a propagation's fixed
+    per-mesh costs (the ray scenes, the meshes' caches, the rays).
+    ``alignments_reused``/``computed`` add up the shares' counts (a route pair that
+    two shares need is counted by each). The forks are in the job's process group.
+    """
+    global _FORKED
+    shares = _shares(plan, settings, target_mesh_id)
+    if shares is None:
+        return _compute(plan, replan, settings, target_mesh_id, progress, span, factory=factory)
+    serial = (settings if settings is not None else Settings()).model_copy(update={"n_jobs": 1})
+    _FORKED = (plan, replan, serial, target_mesh_id, shares, factory)
+    try:
+        with multiprocessing.get_context("fork").Pool(len(shares) - 1) as pool:
+            others = pool.map_async(_compute_share, range(1, len(shares)))
+            out = _compute(
+                plan,
+                replan,
+                serial,
+                target_mesh_id,
+                progress,
+                span,
+                factory=factory,
+                share=shares[0],
+            )
+            results = others.get()
+    finally:
+        _FORKED = None
+    transferer, pairs, segment_ids = out.aligned or (None, [], segment_id_map(plan.meshes))
+    pairs = list(pairs)
+    for share, share_pairs, alignments in results:
+        out.records += share.records
+        out.unattempted.update(share.unattempted)
+        out.existing += share.existing
+        out.replanned += share.replanned
+        out.reused_alignments += share.reused_alignments
+        out.computed_alignments += share.computed_alignments
+        out.reused_mesh_alignments += share.reused_mesh_alignments
+        out.computed_mesh_alignments += share.computed_mesh_alignments
+        out.mesh_pairs += share.mesh_pairs
+        pairs += share_pairs
+        if transferer is not None:
+            have = transferer.alignments.keys()
+            for (source, target), alignment in alignments.items():
+                if (source, target) not in have:
+                    transferer.set_alignment(source, target, alignment)
+    if transferer is not None:
+        out.aligned = (transferer, pairs, segment_ids)
+    log.info(
+        "category %d: transfers computed in %d processes (%s target meshes)",
+        plan.category_id,
+        len(shares),
+        "/".join(str(len(s)) for s in shares),
+    )
+    return out
+
+
 def _fallbacks(
     plan: _Plan,
     transferer: GraspTransferer,
     results: Sequence[tuple[_Source, TransferResult]],
-    target_mesh_id: int | None,
+    allowed: set[int] | None,
     n_jobs: int,
     settings: Settings | None = None,
     outcome: _Outcome | None = None,
@@ -608,7 +753,7 @@ def _fallbacks(
             mesh_id
             for mesh_id in plan.meshes
             if mesh_id != src.mesh_id
-            and (target_mesh_id is None or mesh_id == target_mesh_id)
+            and (allowed is None or mesh_id in allowed)
             and (src.id, mesh_id) not in served
         ]
 
@@ -764,7 +909,7 @@ def propagate(
     for k, plan in enumerate(plans):
         span = (0.02 + k * share, 0.02 + (k + 1) * share)
         outcomes.append(
-            _compute(plan, replan, settings, target_mesh_id, progress, span, factory=factory)
+            _compute_shared(plan, replan, settings, target_mesh_id, progress, span, factory)
         )
     progress(0.95, "writing results")
 

@@ -38,6 +38,7 @@ from segxferd.store.models import (
 )
 from segxferd.store.repo import add_mesh, create_category, load_category_meshes
 from segxferd.workers import Worker, insert_job
+from segxferd.workers import propagate as propagate_module
 from segxferd.workers.handlers import make_handlers
 from tests.segxferd._grasphelpers import handle_spec
 
@@ -324,6 +325,63 @@ def test_a_stored_nearest_segment_alignment_serves_the_next_grasp(factory: SM, m
         assert rows[second].fallback == "nearest"
         # The reused map is the registration the first job computed.
         np.testing.assert_allclose(rows[second].transform, rows[first].transform)
+
+
+def test_transfers_split_between_forks_are_the_serial_ones(
+    factory: SM, mug_files, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With local fan-out the target meshes are split between forks of the job's
+    process (here from 2 targets): the same attempts, maps, contacts and robustness
+    as one process computes, the same alignments to store; and a job so split stores
+    exactly those."""
+    monkeypatch.setattr(propagate_module, "FORK_MIN_TARGETS", 2)
+    _, mesh_ids = _processed(factory, mug_files)
+    gid = _add_human(factory, mesh_ids[0])
+    _unclustered_handle(factory, gid, mesh_ids[2])  # a fallback there (nearest segment)
+    with factory() as s:
+        (plan,) = propagate_module._load(s, [gid], None, None)
+    two = Settings(n_jobs=2)
+    assert propagate_module._shares(plan, two, None) == [
+        frozenset({mesh_ids[0], mesh_ids[2]}),
+        frozenset({mesh_ids[1]}),
+    ]
+    assert propagate_module._shares(plan, Settings(n_jobs=1), None) is None
+    assert propagate_module._shares(plan, two, mesh_ids[1]) is None  # one target
+    report = lambda fraction, message: None  # noqa: E731
+    one = propagate_module._compute(plan, False, Settings(n_jobs=1), None, report, (0, 1))
+    split = propagate_module._compute_shared(plan, False, two, None, report, (0, 1), factory)
+
+    def key(r):
+        return (r.target_mesh_id, r.target_segment_id, r.method, r.fallback)
+
+    assert sorted(map(key, one.records)) == sorted(map(key, split.records))
+    assert {key(r)[0] for r in split.records} == set(mesh_ids[1:])
+    for a, b in zip(sorted(one.records, key=key), sorted(split.records, key=key), strict=True):
+        assert (a.reason, a.path, a.robustness, a.confidence) == (
+            b.reason,
+            b.path,
+            b.robustness,
+            b.confidence,
+        )
+        np.testing.assert_array_equal(a.transform, b.transform)
+        if a.grasp is not None:
+            np.testing.assert_array_equal(a.grasp.center, b.grasp.center)
+            np.testing.assert_array_equal(a.grasp.axis, b.grasp.axis)
+    assert one.robustness == split.robustness and one.unattempted == split.unattempted
+    assert set(one.aligned[1]) == set(split.aligned[1]) and one.mesh_pairs == split.mesh_pairs
+    cached = split.aligned[0].alignments
+    for pair in [*one.aligned[1], *one.mesh_pairs]:
+        np.testing.assert_array_equal(one.aligned[0].alignments[pair].matrix, cached[pair].matrix)
+
+    job = _run(factory, "propagate_grasps", {"grasp_ids": [gid]}, settings=two)
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["transfers"] == len(one.records)
+    with factory() as s:
+        rows = s.scalars(select(Transfer)).all()
+        assert sorted((t.target_mesh_id, t.method, t.fallback, t.reason) for t in rows) == sorted(
+            (r.target_mesh_id, r.method, r.fallback, r.reason) for r in one.records
+        )
+    assert any(r.fallback == "nearest" for r in one.records)  # on the unclustered handle
 
 
 @pytest.mark.parametrize(
