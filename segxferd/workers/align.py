@@ -14,7 +14,9 @@ loading the category, before each chunk, and every :data:`ASK_SECONDS` within on
 (after a pair), the job asks whether interactive work is queued (:meth:`~segxferd.workers.queue.JobContext.yield_to_interactive`) and if so
 stores the pairs it has and gives its worker back: it is re-queued, the worker runs
 the interactive job, then claims this one again, which loads what was stored and
-goes on from there.
+goes on from there. It registers serially, asking as usual, until its fan-out
+processes have started (:func:`~segxferd.workers.fanout.warm_fanout`): a resumed job
+that waited for them could not ask meanwhile.
 
 Which pairs (``params.transfer.alignment_pairs``, :mod:`segxfer.representatives`):
 with ``"representatives"`` (the default) each cluster's representatives are chosen
