@@ -127,8 +127,8 @@ Progress = Callable[[float, str], None]
 
 #: Meshes whose clouds and surfaces (trimesh, ray accelerator) the job's transferer
 #: keeps, least recently used released (``GraspTransferer(max_cached_meshes=...)``):
-#: about 3 MB a 3,000-face mesh, so a category of any size needs about 200 MB for them,
-#: where keeping every one took 3 GB at 1,000 meshes.
+#: a few MB a 3,000-face mesh, so some tens of MB for a category of any size, where
+#: keeping every one took 3 GB at 1,000 meshes (BENCHMARKS.md, *A thousand meshes*).
 CACHED_MESHES = 16
 #: Target meshes transferred, then scored (robustness, re-planning), at a time: fewer
 #: than CACHED_MESHES, so a target's surface is still cached when its grasps are scored.
