@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 
 import pytest
@@ -16,6 +17,21 @@ from tests import _meshes
 settings.register_profile("deterministic", derandomize=True, database=None)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
+
+
+@pytest.fixture(autouse=True)
+def _library_loggers_restored():
+    """Each test leaves the segxfer/segxferd loggers as it found them: ``segxfer serve``,
+    ``worker`` and ``view`` invoked in-process (``CliRunner``) give them a stderr handler
+    and stop their propagation, which would mix every later CLI test's INFO messages
+    into its output and hide them from ``caplog``."""
+    loggers = [logging.getLogger(name) for name in ("segxfer", "segxferd")]
+    saved = [(lg.level, list(lg.handlers), lg.propagate) for lg in loggers]
+    yield
+    for lg, (level, handlers, propagate) in zip(loggers, saved, strict=True):
+        lg.setLevel(level)
+        lg.handlers[:] = handlers
+        lg.propagate = propagate
 
 
 @pytest.fixture(scope="session")
