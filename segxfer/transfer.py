@@ -427,7 +427,12 @@ class GraspTransferer:
         self._recent: OrderedDict[Hashable, None] = OrderedDict()
         self._alignments: dict[tuple, Alignment] = {}
         self._representatives: dict[int, list[tuple]] = {}
-        self._counts = {"registered": 0, "composed": 0, "direct_after_composed": 0}
+        self._counts = {
+            "registered": 0,
+            "composed": 0,
+            "direct_after_composed": 0,
+            "direct_unaligned": 0,
+        }
         self._seconds = {"registered": 0.0, "composed": 0.0}
 
     # -- caches ---------------------------------------------------------------
@@ -693,7 +698,9 @@ class GraspTransferer:
     def alignment_counts(self) -> dict[str, float]:
         """What the alignments cost so far: ``registered`` (direct registrations),
         ``composed`` (maps composed and kept), ``direct_after_composed`` (composed maps
-        below ``compose_min_lcp``, registered directly), ``registered_seconds`` and
+        below ``compose_min_lcp``, registered directly), ``direct_unaligned``
+        (composable pairs registered directly, ``prefetch(direct_when_unaligned=True)``),
+        ``registered_seconds`` and
         ``composed_seconds`` (summed time of each kind, wherever it ran)."""
         return {
             **self._counts,
@@ -716,6 +723,8 @@ class GraspTransferer:
         pairs: Iterable[tuple[tuple, tuple]],
         n_jobs: int = 1,
         progress: Callable[[int, int], None] | None = None,
+        *,
+        direct_when_unaligned: bool = False,
     ) -> int:
         """Compute the missing alignments of ``(source, target)`` pairs and cache them.
 
@@ -732,6 +741,15 @@ class GraspTransferer:
             ``n_jobs`` (seeds come from ``repr`` of the keys: use ints or strings).
         progress : callable, optional
             Called with ``(done, total)`` after each alignment.
+        direct_when_unaligned : bool
+            Not in the paper; with ``alignment_pairs="representatives"``. Register a
+            composable pair directly when none of its target's registrations to or
+            from the routes' representatives is cached (:meth:`target_aligned`): one
+            registration instead of the up to six legs its composition would
+            register first. For a caller that reads the registrations a category's
+            alignment stored and runs before it has reached every segment (a grasp
+            propagated right after an upload); False (default) composes every
+            composable pair, registering its missing legs.
 
         Returns
         -------
@@ -740,17 +758,36 @@ class GraspTransferer:
         """
         todo = list(dict.fromkeys(p for p in pairs if (p[0], p[1]) not in self._alignments))
         if self.alignment_pairs == "representatives":
-            return self._prefetch_composed(todo, n_jobs, progress)
+            return self._prefetch_composed(todo, n_jobs, progress, direct_when_unaligned)
         return self._register_many(todo, n_jobs, progress)
 
+    def target_aligned(self, source: tuple, target: tuple) -> bool:
+        """Whether a registration of ``target`` to or from one of the representatives
+        the pair ``(source, target)`` is composed through is cached (for a pair that
+        is not :meth:`composable`, True): the category's alignment has reached it."""
+        if not self.composable(source, target):
+            return True
+        return any(
+            (r, target) in self._alignments or (target, r) in self._alignments
+            for r in self._routes(source, target)
+        )
+
     def _prefetch_composed(
-        self, todo: list[tuple], n_jobs: int, progress: Callable[[int, int], None] | None
+        self,
+        todo: list[tuple],
+        n_jobs: int,
+        progress: Callable[[int, int], None] | None,
+        direct_when_unaligned: bool = False,
     ) -> int:
         """:meth:`prefetch` with representatives: the direct pairs and the routes of the
         composable ones registered (fanned out), then the compositions (here), then the
         direct registration of those composing below ``compose_min_lcp`` (fanned out).
         Returns registrations computed."""
         composable = [p for p in todo if self.composable(*p)]
+        if direct_when_unaligned:
+            unaligned = {p for p in composable if not self.target_aligned(*p)}
+            self._counts["direct_unaligned"] += len(unaligned)
+            composable = [p for p in composable if p not in unaligned]
         keep = set(composable)
         first = [p for p in todo if p not in keep]
         first += [p for p in self.support_pairs(composable) if p not in self._alignments]

@@ -12,7 +12,9 @@ b. transfer of each to every other segment of its segment's cluster
    ``repair=64``, ``closure`` on). One transferer per category and job: each (source segment,
    target segment) alignment is computed once (fanned out with
    :meth:`~segxfer.transfer.GraspTransferer.prefetch` through
-   :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it;
+   :func:`segxferd.workers.fanout.fanout`) and reused for every grasp on it; a target
+   segment the category's alignment job has not reached yet gets its pair registered
+   directly rather than composed (``prefetch(direct_when_unaligned=True)``);
 b'. with ``params.transfer.fallback`` set (default ``"full"``), onto every other
    segmented mesh that has no successful transfer of the grasp — stored or from
    step b (no segment in its cluster, or every attempt failed): with ``"nearest"``
@@ -462,7 +464,12 @@ def _compute(
     missing = len(set(pairs) - transferer.alignments.keys())
     with fanout(settings) as n_jobs:
         n_jobs = workers_for(settings, n_jobs, missing)  # a few pairs: no process start
-        computed = transferer.prefetch(pairs, n_jobs=n_jobs, progress=on_alignment)
+        # A target the category's alignment has not reached yet gets its pair
+        # registered directly, not the legs of its composition: that is the
+        # alignment job's work, six registrations a target against one.
+        computed = transferer.prefetch(
+            pairs, n_jobs=n_jobs, progress=on_alignment, direct_when_unaligned=True
+        )
     out.computed_alignments = computed
     out.aligned = (transferer, pairs, segment_ids)
     log.info(

@@ -246,6 +246,46 @@ def test_prefetch_composes_what_lazy_calls_compose() -> None:
 # --------------------------------------------------------------------------- pairs and medoids
 
 
+def test_an_unaligned_target_is_registered_directly_and_an_aligned_one_composed() -> None:
+    """``prefetch(direct_when_unaligned=True)``: a target with none of its
+    registrations to or from the representatives cached gets its pair registered
+    directly (one registration, not the route's legs); once they are cached, the
+    pair is composed exactly as without the option."""
+    meshes, _ = _copies(5, seed=1)
+    reps = {0: [(0, 0), (1, 0)], 1: [(0, 1), (1, 1)]}
+    pairs = [((2, 1), (t, 1)) for t in (3, 4)]  # neither end a representative
+    fresh = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    fresh.set_representatives(reps)
+    assert not any(fresh.target_aligned(*p) for p in pairs)
+    assert fresh.prefetch(pairs, direct_when_unaligned=True) == 2  # no legs at all
+    counts = fresh.alignment_counts
+    assert (counts["direct_unaligned"], counts["composed"], counts["registered"]) == (2, 0, 2)
+    assert set(fresh.alignments) == set(pairs)
+    assert all(fresh.alignments[p].path not in ("composed", "flip") for p in pairs)
+    direct = GraspTransferer(meshes, params=FAST, seed=0, alignment_pairs="all")
+    for pair in pairs:  # what the every-pair mode registers for the pair
+        assert np.allclose(fresh.alignments[pair].matrix, direct.alignment(*pair).matrix)
+
+    # Target 4 aligned (its legs cached, as the category's alignment job stores them):
+    # composed, the same map as a transferer that composes every pair gives.
+    aligned = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    aligned.set_representatives(reps)
+    composing = GraspTransferer(meshes, params=FAST, seed=0, representatives=2)
+    composing.set_representatives(reps)
+    aligned.prefetch(aligned.registration_pairs([(4, 1)]))
+    assert [aligned.target_aligned(*p) for p in pairs] == [False, True]
+    before = aligned.alignment_counts["registered"]
+    aligned.prefetch(pairs, direct_when_unaligned=True)
+    counts = aligned.alignment_counts
+    assert counts["direct_unaligned"] == 1  # target 3 only
+    # Target 3's pair, and the source's own legs for target 4's composition.
+    assert counts["registered"] - before == 1 + len(aligned.registration_pairs([(2, 1)]))
+    composing.prefetch(pairs)
+    a, b = aligned.alignments[pairs[1]], composing.alignments[pairs[1]]
+    assert a.path == b.path and np.allclose(a.matrix, b.matrix)
+    assert aligned.target_aligned((0, 1), (1, 1))  # not composable: nothing to wait for
+
+
 def _boxes(n: int) -> dict:
     """``n`` one-triangle-per-segment meshes, two segments each (clusters 0 and 1),
     descriptors spread along a line: enough to count pairs, nothing is registered."""

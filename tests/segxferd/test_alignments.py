@@ -20,6 +20,7 @@ from segxferd.store.grasps import add_grasps
 from segxferd.store.jobs import PAYLOADS, JobKind
 from segxferd.store.models import (
     Category,
+    Grasp,
     GraspKind,
     Job,
     JobPriority,
@@ -381,6 +382,46 @@ def test_align_job_registers_to_representatives_and_propagation_composes(
     again = _run(factory, "propagate_grasps", {"grasp_ids": [i for i in more if i not in ids]})
     assert again.status == JobStatus.SUCCEEDED, again.error
     assert again.result["alignments_computed"] == 0
+
+
+def test_a_grasp_propagated_before_the_alignment_registers_its_pairs_directly(
+    factory: SM, six_mugs
+) -> None:
+    """A propagation that comes before the category's ``align_category`` job (a grasp
+    added right after an upload) registers each of its pairs directly, one
+    registration a target, not the legs the alignment job will register; the stored
+    pairs serve the next grasp, and after the alignment nothing is registered again."""
+    shapes = six_mugs[:5]
+    cat_id = _segmented(factory, shapes, {"representatives": 2, "fallback": None})
+    members = _members(factory, cat_id)
+    with factory() as s:
+        mesh_ids = list(
+            s.scalars(select(Mesh.id).where(Mesh.category_id == cat_id).order_by(Mesh.id))
+        )
+    ids = _handle_grasps(factory, mesh_ids[0], shapes[0])
+    job = _run(factory, "propagate_grasps", {"grasp_ids": ids})
+    assert job.status == JobStatus.SUCCEEDED, job.error
+    assert job.result["succeeded"] > 0
+    with factory() as s:
+        reps = load_representatives(s, cat_id)  # chosen by the propagation
+        sources = set(s.scalars(select(Grasp.segment_id).where(Grasp.id.in_(ids))))
+    stored = _stored_pairs(factory)
+    assert stored and job.result["alignments_computed"] == len(stored)
+    # Every stored pair starts at a grasp's segment: no representative's legs, and
+    # one pair per target segment of the cluster (the representatives' included).
+    assert {a for a, _ in stored} == sources
+    cluster = next(c for c, segs in members.items() if any(sid in sources for _, sid in segs))
+    targets = {sid for m, sid in members[cluster] if m != mesh_ids[0]}
+    assert {b for _, b in stored} == targets
+    assert all(path != "composed" for path, _ in stored.values())
+    assert set(reps[cluster]) & targets  # the representatives were targets like any other
+
+    more = [i for i in _handle_grasps(factory, mesh_ids[0], shapes[0]) if i not in ids]
+    again = _run(factory, "propagate_grasps", {"grasp_ids": more})
+    assert again.status == JobStatus.SUCCEEDED, again.error
+    assert again.result["alignments_computed"] == 0  # the direct pairs read back
+    assert _run(factory, "align_category", None).status == JobStatus.SUCCEEDED
+    assert set(_expected_pairs(members, reps)) <= set(_stored_pairs(factory))
 
 
 def test_an_added_mesh_is_registered_to_the_representatives_only(factory: SM, six_mugs) -> None:
