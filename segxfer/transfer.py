@@ -1116,7 +1116,7 @@ class GraspTransferer:
         else:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
-        normals = self._whole_mesh(target[0]).face_normals
+        normals = self.surface(target[0]).face_normals
         out = []
         for k, (g, (reason, pick, repaired)) in enumerate(zip(grasps, picks, strict=True)):
             secs = (time.perf_counter() - start) / n
@@ -1170,10 +1170,6 @@ class GraspTransferer:
         released with the mesh's other heavy caches, see ``max_cached_meshes``): the
         one the transfers cast their rays on, so robustness or re-planning on it
         shares its ray accelerator."""
-        return self._whole_mesh(mesh)
-
-    def _whole_mesh(self, mesh: Hashable) -> trimesh.Trimesh:
-        """The whole mesh as a trimesh (the caller's ``surface`` when given; cached)."""
         self._touch(mesh)
         if mesh not in self._whole:
             m = self.meshes[mesh]
@@ -1217,7 +1213,7 @@ class GraspTransferer:
         """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``);
         ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``)."""
         mesh_key, segment = target
-        whole = self._whole_mesh(mesh_key)
+        whole = self.surface(mesh_key)
         d = mapped[:, 1] - mapped[:, 0]
         # Centre the jaws on the material the line crosses nearest the mapped contacts
         # (the entering and leaving crossings of the whole mesh, as for "segment"),

@@ -54,6 +54,7 @@ are stored in step e, so a later grasp on the same meshes registers nothing.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import multiprocessing
 import os
@@ -324,6 +325,9 @@ class _Outcome:
     robustness: dict[int, float] = field(default_factory=dict)  # source id -> R
     segments: dict[int, int] = field(default_factory=dict)  # source id -> segment id
     unattempted: Counter = field(default_factory=Counter)  # reason -> grasps
+    # (reason, source id) of the grasps no target can be attempted for (off_segment):
+    # a set, so that the shares of _compute_shared, which each see them, count them once.
+    untransferable: set[tuple[str, int]] = field(default_factory=set)
     existing: int = 0
     replanned: int = 0
     # The transferer, its pairs and segment ids, so new alignments can be stored.
@@ -505,8 +509,8 @@ def _compute(
             ):
                 src = by_identity[id(res.source_grasp)]
                 if res.target_mesh is None or res.target_segment is None:
-                    if start == 0:  # off_segment: no target row, the same in every chunk
-                        out.unattempted[res.reason or "unknown"] += 1
+                    # off_segment: no target row, the same in every chunk and share
+                    out.untransferable.add((res.reason or "unknown", src.id))
                     continue
                 per_member[id(src)].append(
                     (src, res, _finish(src, res, plan, transferer, replan, out))
@@ -618,19 +622,9 @@ def _shares(
 def _compute_share(index: int) -> tuple[_Outcome, list, dict]:
     """In a fork: :func:`_compute` of share ``index`` of :data:`_FORKED`; its outcome
     without the transferer, its segment pairs, and the alignments to store."""
-    plan, replan, settings, target_mesh_id, shares, factory = _FORKED
+    compute, shares, factory = _FORKED
     factory.kw["bind"].dispose(close=False)  # the parent's pooled connections stay its own
-    out = _compute(
-        plan,
-        replan,
-        settings,
-        target_mesh_id,
-        _noop,
-        (0.0, 1.0),
-        factory=factory,
-        share=shares[index],
-        primary=False,
-    )
+    out = compute(_noop, (0.0, 1.0), share=shares[index], primary=False)
     pairs: list = []
     alignments: dict = {}
     if out.aligned is not None:
@@ -669,28 +663,22 @@ def _compute_shared(
     if shares is None:
         return _compute(plan, replan, settings, target_mesh_id, progress, span, factory=factory)
     serial = (settings if settings is not None else Settings()).model_copy(update={"n_jobs": 1})
-    _FORKED = (plan, replan, serial, target_mesh_id, shares, factory)
+    compute = functools.partial(_compute, plan, replan, serial, target_mesh_id, factory=factory)
+    _FORKED = (compute, shares, factory)
     try:
         with multiprocessing.get_context("fork").Pool(len(shares) - 1) as pool:
             others = pool.map_async(_compute_share, range(1, len(shares)))
-            out = _compute(
-                plan,
-                replan,
-                serial,
-                target_mesh_id,
-                progress,
-                span,
-                factory=factory,
-                share=shares[0],
-            )
+            out = compute(progress, span, share=shares[0])
             results = others.get()
     finally:
         _FORKED = None
-    transferer, pairs, segment_ids = out.aligned or (None, [], segment_id_map(plan.meshes))
+    assert out.aligned is not None  # _compute always leaves its transferer
+    transferer, pairs, segment_ids = out.aligned
     pairs = list(pairs)
     for share, share_pairs, alignments in results:
         out.records += share.records
         out.unattempted.update(share.unattempted)
+        out.untransferable |= share.untransferable
         out.existing += share.existing
         out.replanned += share.replanned
         out.reused_alignments += share.reused_alignments
@@ -699,13 +687,11 @@ def _compute_shared(
         out.computed_mesh_alignments += share.computed_mesh_alignments
         out.mesh_pairs += share.mesh_pairs
         pairs += share_pairs
-        if transferer is not None:
-            have = transferer.alignments.keys()
-            for (source, target), alignment in alignments.items():
-                if (source, target) not in have:
-                    transferer.set_alignment(source, target, alignment)
-    if transferer is not None:
-        out.aligned = (transferer, pairs, segment_ids)
+        have = transferer.alignments.keys()
+        for (source, target), alignment in alignments.items():
+            if (source, target) not in have:
+                transferer.set_alignment(source, target, alignment)
+    out.aligned = (transferer, pairs, segment_ids)
     log.info(
         "category %d: transfers computed in %d processes (%s target meshes)",
         plan.category_id,
@@ -792,6 +778,8 @@ def _fallbacks(
                 source_segment=segment,
             ):
                 src = by_identity[id(res.source_grasp)]
+                if res.target_mesh is None:
+                    continue  # off its own segment: step b counted it
                 out.append((src, dataclasses.replace(res, fallback="nearest")))
                 if res.ok:
                     served.add((src.id, target))
@@ -932,6 +920,7 @@ def propagate(
     failed = Counter()
     for outcome in outcomes:
         failed.update(outcome.unattempted)
+        failed.update(reason for reason, _ in outcome.untransferable)
     failed.update(t.reason for t in transfers if t.reason is not None)
     result = {
         "grasps": sum(len(p.sources) for p in plans),
