@@ -327,6 +327,41 @@ def test_a_stored_nearest_segment_alignment_serves_the_next_grasp(factory: SM, m
         np.testing.assert_allclose(rows[second].transform, rows[first].transform)
 
 
+def test_a_grasp_off_its_segment_is_counted_once_however_the_targets_are_split(
+    factory: SM, mug_files, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A source grasp that touches no part of the segment it is filed under
+    (``off_segment``: no target can be attempted) is seen by every fork's share of the
+    targets; the job's summary counts it once, as one process does."""
+    monkeypatch.setattr(propagate_module, "FORK_MIN_TARGETS", 2)
+    _, mesh_ids = _processed(factory, mug_files)
+    gid = _add_human(factory, mesh_ids[0])
+    with factory() as s:
+        (plan,) = propagate_module._load(s, [gid], None, None)
+    (src,) = plan.sources
+    mesh = plan.meshes[src.mesh_id]
+    # File the handle grasp under another clustered segment of its mesh (the body's).
+    other = next(
+        i
+        for i in range(len(mesh.cluster_ids))
+        if i != src.segment_index and mesh.cluster_ids[i] >= 0
+    )
+    src.segment_index = other
+    report = lambda fraction, message: None  # noqa: E731
+    one = propagate_module._compute(plan, False, Settings(n_jobs=1), None, report, (0, 1))
+    two = Settings(n_jobs=2)
+    assert len(propagate_module._shares(plan, two, None)) == 2
+    split = propagate_module._compute_shared(plan, False, two, None, report, (0, 1), factory)
+    assert one.untransferable == split.untransferable == {("off_segment", gid)}
+    # No segment transfer anywhere; the whole-mesh fallback serves the same meshes.
+    assert {(r.target_mesh_id, r.fallback) for r in one.records} == {
+        (m, "full") for m in mesh_ids[1:]
+    }
+    assert sorted((r.target_mesh_id, r.fallback) for r in split.records) == sorted(
+        (r.target_mesh_id, r.fallback) for r in one.records
+    )
+
+
 def test_transfers_split_between_forks_are_the_serial_ones(
     factory: SM, mug_files, monkeypatch: pytest.MonkeyPatch
 ) -> None:
