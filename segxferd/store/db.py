@@ -17,6 +17,8 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import URL, Connection, Engine, create_engine, event, make_url
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import NullPool
@@ -193,10 +195,26 @@ def _run(fn: Any, target: str | URL | Engine | None, revision: str) -> None:
             engine.dispose()
 
 
+def _upgrade_if_behind(cfg: Config, revision: str) -> None:
+    """``alembic upgrade <revision>`` in the migration lock's transaction, logged only
+    when the schema is not at ``revision`` already (every process of a service
+    migrates on start; most find nothing to do)."""
+    current = set(MigrationContext.configure(cfg.attributes["connection"]).get_current_heads())
+    wanted = {s.revision for s in ScriptDirectory.from_config(cfg).get_revisions(revision) if s}
+    if current == wanted:
+        log.debug("database schema already at %s", revision)
+        return
+    log.info(
+        "upgrading database schema from %s to %s",
+        ", ".join(sorted(current)) or "an empty database",
+        revision,
+    )
+    command.upgrade(cfg, revision)
+
+
 def upgrade(target: str | URL | Engine | None = None, revision: str = "head") -> None:
     """Run ``alembic upgrade <revision>`` on a URL (default from settings) or an engine."""
-    log.info("upgrading database schema to %s", revision)
-    _run(command.upgrade, target, revision)
+    _run(_upgrade_if_behind, target, revision)
 
 
 def downgrade(target: str | URL | Engine | None = None, revision: str = "base") -> None:

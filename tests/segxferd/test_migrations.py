@@ -20,7 +20,14 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, inspect, select, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from segxferd.store.db import alembic_config, downgrade, make_sessionmaker, session_scope, upgrade
+from segxferd.store.db import (
+    alembic_config,
+    downgrade,
+    make_engine,
+    make_sessionmaker,
+    session_scope,
+    upgrade,
+)
 from segxferd.store.models import Grasp, Mesh, metadata
 from segxferd.store.queries import list_grasps
 from segxferd.store.repo import add_mesh, get_category
@@ -185,3 +192,26 @@ def test_0011_copies_each_jobs_category_from_its_payload(engine: Engine) -> None
     assert indexes["ix_jobs_category_id_status"] == ["category_id", "status"]
     downgrade(engine, "0010")
     assert "category_id" not in {c["name"] for c in inspect(engine).get_columns("jobs")}
+
+
+def test_an_upgrade_is_logged_only_when_the_schema_is_behind(tmp_path, caplog) -> None:
+    """Each process of a service migrates on start (``segxfer serve`` checks the keys,
+    then the app starts); only the one that finds the schema behind says so."""
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    first, last = _revisions()[0], _revisions()[-1]
+
+    def upgrading(revision: str) -> list[str]:
+        caplog.clear()
+        with caplog.at_level("INFO", logger="segxferd.store.db"):
+            upgrade(url, revision)
+        return [r.getMessage() for r in caplog.records if r.name == "segxferd.store.db"]
+
+    assert upgrading(first) == [f"upgrading database schema from an empty database to {first}"]
+    assert upgrading("head") == [f"upgrading database schema from {first} to head"]
+    assert upgrading("head") == []  # at head already: nothing to say
+    assert upgrading(last) == []
+    engine = make_engine(url)
+    try:
+        assert _version(engine) == last
+    finally:
+        engine.dispose()
