@@ -105,9 +105,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grasps", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument(
+        "--on-segment",
+        default="one",
+        choices=("one", "as_source"),
+        help="contacts of a transferred grasp on the target segment (GraspTransferer)",
+    )
     args = parser.parse_args(argv)
     config = ExperimentConfig(
-        sources=args.sources, grasps=args.grasps, seed=args.seed, jobs=args.jobs
+        sources=args.sources,
+        grasps=args.grasps,
+        seed=args.seed,
+        jobs=args.jobs,
+        on_segment=args.on_segment,
     )
 
     runs = []

@@ -624,6 +624,13 @@ def experiment(
             "mapped ones (0 = no limit)."
         ),
     ] = 0.0,
+    on_segment: Annotated[
+        str,
+        typer.Option(
+            help="Contacts of a transferred grasp on the target segment: 'one' (at least "
+            "one) or 'as_source' (both when the source grasp's two are on its segment)."
+        ),
+    ] = "one",
     alignment_pairs: Annotated[
         str,
         typer.Option(
@@ -662,6 +669,7 @@ def experiment(
             fallback=None if fallback == "none" else fallback,
             closure=closure,
             max_offset=max_offset or None,
+            on_segment=on_segment,
             alignment_pairs=alignment_pairs,
             representatives=representatives,
             compose_min_lcp=compose_min_lcp,

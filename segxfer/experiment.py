@@ -150,6 +150,10 @@ class ExperimentConfig:
         Not in the paper: a transferred grasp whose contacts lie farther than this
         many source widths from the mapped contacts fails ``off_target``
         (``GraspTransferer(max_offset=...)``; needs ``contacts="jaws"``). Both methods.
+    on_segment : {"one", "as_source"}
+        Not in the paper: how many contacts of a transferred grasp must touch the
+        target segment (``GraspTransferer(on_segment=...)``; needs ``contacts="jaws"``).
+        Segment method only (a whole-mesh transfer has no target segment).
     alignment_pairs : {"representatives", "all"}
         Not in the paper: which segment pairs are registered
         (``GraspTransferer(alignment_pairs=...)``, :mod:`segxfer.representatives`):
@@ -173,6 +177,7 @@ class ExperimentConfig:
     fallback: str | None = "nearest"
     closure: bool = True
     max_offset: float | None = None
+    on_segment: str = "one"
     alignment_pairs: str = "representatives"
     representatives: int = DEFAULT_REPRESENTATIVES
     compose_min_lcp: float = DEFAULT_COMPOSE_MIN_LCP
@@ -204,7 +209,15 @@ class ExperimentConfig:
             raise ParameterError(
                 f"ExperimentConfig.max_offset must be > 0 with contacts='jaws', got {self.max_offset!r}"
             )
-        from segxfer.transfer import FALLBACKS
+        from segxfer.transfer import FALLBACKS, ON_SEGMENT_RULES
+
+        if self.on_segment not in ON_SEGMENT_RULES or (
+            self.on_segment != "one" and self.contacts != "jaws"
+        ):
+            raise ParameterError(
+                f"ExperimentConfig.on_segment must be one of {ON_SEGMENT_RULES} "
+                f"('as_source' with contacts='jaws'), got {self.on_segment!r}"
+            )
 
         if self.fallback not in FALLBACKS:
             raise ParameterError(
@@ -233,8 +246,8 @@ class ExperimentConfig:
 
     def as_dict(self) -> dict:
         """JSON-friendly; ``jobs`` omitted (results do not depend on it), ``scale`` too
-        when unset and the representatives' settings with ``alignment_pairs="all"`` (so
-        runs from before them keep their fingerprint)."""
+        when unset, the representatives' settings with ``alignment_pairs="all"`` and
+        ``on_segment`` when ``"one"`` (so runs from before them keep their fingerprint)."""
         d = asdict(self)
         d.pop("jobs")
         if d["scale"] is None:
@@ -242,6 +255,8 @@ class ExperimentConfig:
         if d["alignment_pairs"] == "all":
             for key in ("alignment_pairs", "representatives", "compose_min_lcp"):
                 d.pop(key)
+        if d["on_segment"] == "one":
+            d.pop("on_segment")
         return json.loads(json.dumps(d, default=float))
 
     def fingerprint(self) -> str:
@@ -363,6 +378,7 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
             repair=config.repair,
             closure=config.robustness.friction_mean if config.closure else None,
             max_offset=config.max_offset,
+            on_segment=config.on_segment,
             alignment_pairs=config.alignment_pairs,
             representatives=config.representatives,
             compose_min_lcp=config.compose_min_lcp,

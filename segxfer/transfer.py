@@ -92,6 +92,9 @@ METHODS = ("segment", "full")
 
 #: How target contacts are chosen (``GraspTransferer(contacts=...)``).
 CONTACT_RULES = ("segment", "jaws")
+#: How many of a jaws transfer's contacts must touch the target segment
+#: (``GraspTransferer(on_segment=...)``).
+ON_SEGMENT_RULES = ("one", "as_source")
 
 #: What a segment-method transfer falls back to for a mesh it did not reach
 #: (``GraspTransferer.transfer(..., fallback=...)``): ``"full"`` the whole mesh,
@@ -300,6 +303,13 @@ class GraspTransferer:
         (:attr:`TransferResult.offset`) closed on other material than the map
         points at — a handle grasp's jaws on the cup's body — and fails
         ``off_target`` (the repair looks for a line that does not). None: no limit.
+    on_segment : {"one", "as_source"}
+        Not in the paper; with ``"jaws"``. How many contacts of a transferred grasp
+        must touch the target segment (else ``missed_segment``; the repair looks
+        for a line that does): ``"one"`` (default) at least one; ``"as_source"`` both
+        when both of the source grasp's contacts are on its source segment (a handle
+        grasp must hold the target's handle, not the handle and the body beside it),
+        one otherwise.
     alignment_pairs : {"representatives", "all"}
         Not in the paper. Which segment pairs are registered
         (:mod:`segxfer.representatives`): ``"all"`` every pair a transfer needs, by
@@ -346,6 +356,7 @@ class GraspTransferer:
         representatives: int = DEFAULT_REPRESENTATIVES,
         compose_min_lcp: float = DEFAULT_COMPOSE_MIN_LCP,
         max_cached_meshes: int | None = None,
+        on_segment: str = "one",
     ):
         if max_cached_meshes is not None and (
             isinstance(max_cached_meshes, bool)
@@ -407,6 +418,13 @@ class GraspTransferer:
                     f"max_offset must be a positive number or None, got {max_offset!r}"
                 )
         self.max_offset = None if max_offset is None else float(max_offset)
+        if on_segment not in ON_SEGMENT_RULES:
+            raise ParameterError(
+                f"on_segment must be one of {ON_SEGMENT_RULES}, got {on_segment!r}"
+            )
+        if on_segment != "one" and contacts != "jaws":
+            raise ParameterError("on_segment='as_source' needs contacts='jaws'")
+        self.on_segment = on_segment
         self.repair, self.repair_radius, self.repair_angle = (
             int(repair),
             float(repair_radius),
@@ -1112,7 +1130,11 @@ class GraspTransferer:
             widths = np.linalg.norm(
                 points.reshape(n, 2, 3)[:, 1] - points.reshape(n, 2, 3)[:, 0], axis=1
             )
-            picks = self._jaw_contacts(mapped, target, widths)
+            both = np.zeros(n, dtype=bool)
+            if self.on_segment == "as_source" and src.labels is not None:
+                if source_segment is not None:
+                    both = (np.asarray(src.labels)[faces] == source_segment).all(axis=1)
+            picks = self._jaw_contacts(mapped, target, widths, both)
         else:
             picks = self._segment_contacts(mapped, target)
         tmesh = self.meshes[target[0]]
@@ -1208,10 +1230,17 @@ class GraspTransferer:
         return out
 
     def _jaw_contacts(
-        self, mapped: np.ndarray, target: tuple, widths: np.ndarray | None = None
+        self,
+        mapped: np.ndarray,
+        target: tuple,
+        widths: np.ndarray | None = None,
+        both: np.ndarray | None = None,
     ) -> list[tuple]:
         """Per line: the jaws closed along it on the whole target mesh (see ``contacts="jaws"``);
-        ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``)."""
+        ``widths (n,) float64`` are the source grasps' widths (for ``max_offset``);
+        ``both (n,) bool`` marks the lines whose two contacts must touch the target
+        segment (``on_segment="as_source"``), the others need one."""
+        both = np.zeros(len(mapped), dtype=bool) if both is None else np.asarray(both, bool)
         mesh_key, segment = target
         whole = self.surface(mesh_key)
         d = mapped[:, 1] - mapped[:, 0]
@@ -1253,7 +1282,7 @@ class GraspTransferer:
                         False,
                     )
                 )
-            elif on is not None and not on[f].any():
+            elif on is not None and not (on[f].all() if both[k] else on[f].any()):
                 out.append(("missed_segment", None, False))
             elif not closed[k]:
                 out.append(("no_force_closure", None, False))
@@ -1263,7 +1292,7 @@ class GraspTransferer:
                 out.append((None, ((f[0], jaws.points[k, 0]), (f[1], jaws.points[k, 1])), False))
         failed = [k for k, o in enumerate(out) if o[0] is not None]
         if self.repair and failed:
-            self._repair(out, failed, whole, centers, d, on, target, mapped, widths)
+            self._repair(out, failed, whole, centers, d, on, target, mapped, widths, both)
         return out
 
     def _in_closure(self, jaws) -> np.ndarray:
@@ -1287,8 +1316,11 @@ class GraspTransferer:
             off = np.linalg.norm(points - mapped, axis=2).max(axis=1)
             return off <= self.max_offset * np.asarray(widths, dtype=np.float64)
 
-    def _repair(self, out, failed, whole, centers, d, on, target, mapped, widths=None) -> None:
-        """Replace failed entries of ``out`` by the nearest working line, when one is found."""
+    def _repair(
+        self, out, failed, whole, centers, d, on, target, mapped, widths=None, need_both=None
+    ) -> None:
+        """Replace failed entries of ``out`` by the nearest working line, when one is found
+        (for the lines of ``need_both (n,) bool``, one with both contacts on the segment)."""
         m = self.repair
         rng = np.random.default_rng(
             _stable_seed(self.seed, "repair", target, mapped[failed].round(12).tobytes())
@@ -1323,8 +1355,12 @@ class GraspTransferer:
         both = np.ones_like(good)
         if on is not None:
             touched = on[np.maximum(faces, 0)]
-            good &= touched.any(axis=2)
             both = touched.all(axis=2)
+            if need_both is None:
+                good &= touched.any(axis=2)
+            else:
+                rows = np.asarray(need_both, bool)[failed][:, None]
+                good &= np.where(rows, both, touched.any(axis=2))
         for i, k in enumerate(failed):
             if not good[i].any():
                 continue

@@ -48,7 +48,7 @@ from segxfer.robustness import RobustnessParams
 from segxfer.sampling import SamplerParams
 from segxfer.scale import UNITS, MeshSize
 from segxfer.segmentation import SegmentationParams
-from segxfer.transfer import FALLBACKS, GraspTransferer
+from segxfer.transfer import FALLBACKS, ON_SEGMENT_RULES, GraspTransferer
 from segxferd.errors import CategoryParamsError
 from segxferd.store.models import Category
 
@@ -151,6 +151,7 @@ _TRANSFER_KEYS = frozenset(
         "fallback",
         "closure",
         "max_offset",
+        "on_segment",
         "alignment_pairs",
         "representatives",
         "compose_min_lcp",
@@ -188,7 +189,9 @@ class CategoryParams:
         ``closure`` (with ``transfer.closure`` true, the default with jaws: a
         transferred grasp must be in force closure at the robustness model's mean
         friction), ``max_offset`` (its contacts at most that many source widths
-        from the mapped ones), and which segment pairs are registered:
+        from the mapped ones), ``on_segment`` (``"one"`` by default: at least one
+        contact on the target segment; ``"as_source"``: both when the source
+        grasp's two are on its segment), and which segment pairs are registered:
         ``alignment_pairs`` (``"representatives"`` by default: each segment to
         ``representatives`` medoids of its cluster, default 3, every other pair's map
         composed through them and registered directly when it scores an LCP below
@@ -403,6 +406,13 @@ def _transfer(
                 "transfer.compose_min_lcp", f"must be a number in [0, 1], got {value!r}"
             )
         transfer["compose_min_lcp"] = float(value)
+    if "on_segment" in raw:  # default: the transferer's, "one"
+        if raw["on_segment"] not in ON_SEGMENT_RULES:
+            raise CategoryParamsError(
+                "transfer.on_segment",
+                f"must be one of {list(ON_SEGMENT_RULES)}, got {raw['on_segment']!r}",
+            )
+        transfer["on_segment"] = raw["on_segment"]
     if "alignment_pairs" in raw:  # default: the transferer's, "representatives"
         if raw["alignment_pairs"] not in ALIGNMENT_PAIRS:
             raise CategoryParamsError(

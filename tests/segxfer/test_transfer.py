@@ -477,3 +477,66 @@ def test_release_drops_one_meshs_heavy_caches_and_the_cap_is_checked(mugs):
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ParameterError, match="max_cached_meshes"):
             GraspTransferer(meshes, max_cached_meshes=bad)
+
+
+def _split_box() -> TransferMesh:
+    """A 4 x 2 x 2 cm box whose faces are labelled by the side of x = 0 their centre
+    is on: segment 1 is the +x half (the +x face and half the side triangles)."""
+    box = trimesh.creation.box(extents=(0.04, 0.02, 0.02))
+    labels = (box.triangles_center[:, 0] > 0).astype(np.int64)
+    return TransferMesh(np.asarray(box.vertices), np.asarray(box.faces), labels, np.array([0, 1]))
+
+
+@pytest.mark.parametrize("repair", [0, 64])
+def test_a_line_that_needs_both_jaws_on_the_segment_fails_with_one(repair: int) -> None:
+    """A line along x closes the jaws on the -x face (segment 0) and the +x face
+    (segment 1): one contact on target segment 1, enough for a line that needs one;
+    a line that needs both fails ``missed_segment``, unless the repair finds a line
+    holding segment 1 with both jaws."""
+    box = _split_box()
+    mapped = np.array([[[-0.03, 0.001, 0.002], [0.03, 0.001, 0.002]]])
+    tr = GraspTransferer({"b": box}, params=FAST, seed=0, contacts="jaws", repair=repair)
+    reason, pick, repaired = tr._jaw_contacts(mapped, ("b", 1), None, np.array([False]))[0]
+    assert reason is None and not repaired
+    assert sorted(int(box.labels[f]) for f, _ in pick) == [0, 1]
+    reason, pick, repaired = tr._jaw_contacts(mapped, ("b", 1), None, np.array([True]))[0]
+    if reason is None:
+        assert repair and repaired and [int(box.labels[f]) for f, _ in pick] == [1, 1]
+    else:
+        assert reason == "missed_segment"
+    if not repair:
+        assert reason == "missed_segment"
+
+
+@pytest.mark.parametrize("rule", ["one", "as_source"])
+def test_on_segment_as_source_needs_both_jaws_for_a_grasp_held_by_its_segment(
+    mugs, rule: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``on_segment="as_source"``: a handle grasp (both contacts on the source's
+    handle) needs both jaws on the target handle; a grasp with one contact off its
+    segment, and every grasp with ``"one"``, needs one."""
+    meshes = {m.name: TransferMesh(m.vertices, m.faces, m.labels, np.array([0, 1])) for m in mugs}
+    tr = GraspTransferer(meshes, params=FAST, seed=0, contacts="jaws", on_segment=rule)
+    handle = _handle_grasps(mugs[0], 3)
+    body_face = int(np.nonzero(mugs[0].labels == 0)[0][0])
+    straddling = replace(handle[0], c2=replace(handle[0].c2, face=body_face))
+    seen: list[np.ndarray] = []
+    real = tr._jaw_contacts
+
+    def spy(mapped, target, widths=None, both=None):
+        seen.append(np.asarray(both).copy())
+        return real(mapped, target, widths, both)
+
+    monkeypatch.setattr(tr, "_jaw_contacts", spy)
+    tr.transfer([*handle, straddling], mugs[0].name, targets=[(mugs[1].name, 1)], source_segment=1)
+    assert len(seen) == 1  # one target: one call for the four lines
+    expected = [rule == "as_source"] * 3 + [False]
+    assert seen[0].tolist() == expected
+
+
+def test_on_segment_is_checked() -> None:
+    box = {"b": _split_box()}
+    with pytest.raises(ParameterError, match="on_segment must be one of"):
+        GraspTransferer(box, contacts="jaws", on_segment="both")
+    with pytest.raises(ParameterError, match="needs contacts='jaws'"):
+        GraspTransferer(box, contacts="segment", on_segment="as_source")

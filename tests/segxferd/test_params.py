@@ -51,6 +51,9 @@ def test_category_params_defaults_and_overrides() -> None:
     )
     assert category_params({"transfer": {"fallback": None}}).fallback is None
     assert category_params({"transfer": {"max_offset": 1.5}}).transferer({}).max_offset == 1.5
+    assert category_params({}).transferer({}).on_segment == "one"
+    as_source = category_params({"transfer": {"on_segment": "as_source"}})
+    assert as_source.transferer({}).on_segment == "as_source"
 
 
 @pytest.mark.parametrize(
@@ -70,6 +73,8 @@ def test_category_params_defaults_and_overrides() -> None:
         ({"transfer": {"fallback": "closest"}}, "transfer.fallback"),
         ({"transfer": {"max_offset": 0}}, "transfer.max_offset"),
         ({"transfer": {"max_offset": "far"}}, "transfer.max_offset"),
+        ({"transfer": {"on_segment": "both"}}, "transfer.on_segment"),
+        ({"transfer": {"contacts": "segment", "on_segment": "as_source"}}, "transfer"),
         ({"replan": {"radius": -1}}, "replan"),
         ({"sampler": {"friction": 0}}, "sampler"),
     ],
