@@ -673,8 +673,14 @@ def report_markdown(summary: dict, config: ExperimentConfig, meta: dict) -> str:
         "ΔR = R(transferred) − R(original) over successful transfers; CI = 95 % Welch confidence "
         "interval of mean ΔR(segment) − mean ΔR(full). Target contacts: "
         + (
-            "jaws closed along the mapped line on the target mesh, at least one contact on the target "
-            "segment; 'both on segment' is the share of successes with both there."
+            "jaws closed along the mapped line on the target mesh, "
+            + (
+                "at least one contact on the target segment"
+                if config.on_segment == "one"
+                else "both contacts on the target segment when the source grasp's two are "
+                "on its segment, else at least one (on_segment 'as_source')"
+            )
+            + "; 'both on segment' is the share of successes with both there."
             if config.contacts == "jaws"
             else "on the target segment alone (both contacts there)."
         )

@@ -10,7 +10,14 @@ from typer.testing import CliRunner
 
 from segxfer.cli import app
 from segxfer.errors import ParameterError
-from segxfer.experiment import NOT_ATTEMPTED, ExperimentConfig, _diff_ci, coverage, summarize
+from segxfer.experiment import (
+    NOT_ATTEMPTED,
+    ExperimentConfig,
+    _diff_ci,
+    coverage,
+    report_markdown,
+    summarize,
+)
 
 runner = CliRunner()
 ARGS = [
@@ -234,3 +241,19 @@ def test_a_fixed_scale_replaces_the_longest_extent(caplog):
     assert not caplog.records
     _scaled(box * 100, config, "mugs/b")  # 12 m
     assert "mugs/b" in caplog.text and "over 1 m" in caplog.text
+
+
+def test_on_segment_is_validated_fingerprinted_and_reported(run):
+    with pytest.raises(ParameterError, match="on_segment"):
+        ExperimentConfig(on_segment="both")
+    with pytest.raises(ParameterError, match="on_segment"):
+        ExperimentConfig(contacts="segment", repair=0, closure=False, on_segment="as_source")
+    one, strict = ExperimentConfig(), ExperimentConfig(on_segment="as_source")
+    # Runs from before the option keep their fingerprint; the strict rule gets its own.
+    assert "on_segment" not in one.as_dict() and strict.as_dict()["on_segment"] == "as_source"
+    assert one.fingerprint() != strict.fingerprint()
+    out, _ = run
+    summary = json.loads((out / "results.json").read_text())["summary"]
+    assert "at least one contact on the target segment;" in report_markdown(summary, one, {})
+    text = report_markdown(summary, strict, {})
+    assert "both contacts on the target segment when the source grasp's two are" in text
