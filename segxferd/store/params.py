@@ -406,20 +406,14 @@ def _transfer(
                 "transfer.compose_min_lcp", f"must be a number in [0, 1], got {value!r}"
             )
         transfer["compose_min_lcp"] = float(value)
-    if "on_segment" in raw:  # default: the transferer's, "one"
-        if raw["on_segment"] not in ON_SEGMENT_RULES:
-            raise CategoryParamsError(
-                "transfer.on_segment",
-                f"must be one of {list(ON_SEGMENT_RULES)}, got {raw['on_segment']!r}",
-            )
-        transfer["on_segment"] = raw["on_segment"]
-    if "alignment_pairs" in raw:  # default: the transferer's, "representatives"
-        if raw["alignment_pairs"] not in ALIGNMENT_PAIRS:
-            raise CategoryParamsError(
-                "transfer.alignment_pairs",
-                f"must be one of {list(ALIGNMENT_PAIRS)}, got {raw['alignment_pairs']!r}",
-            )
-        transfer["alignment_pairs"] = raw["alignment_pairs"]
+    # Named choices; unset, the transferer's defaults ("one", "representatives").
+    for key, allowed in (("on_segment", ON_SEGMENT_RULES), ("alignment_pairs", ALIGNMENT_PAIRS)):
+        if key in raw:
+            if raw[key] not in allowed:
+                raise CategoryParamsError(
+                    f"transfer.{key}", f"must be one of {list(allowed)}, got {raw[key]!r}"
+                )
+            transfer[key] = raw[key]
     for key in ("repair_radius", "repair_angle"):
         value = transfer.get(key, 0.0)
         if isinstance(value, bool) or not isinstance(value, Real):
