@@ -18,6 +18,12 @@ settings.register_profile("deterministic", derandomize=True, database=None)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
+# Every app the tests start would collect and freeze the test process's whole heap
+# (SEGXFER_GC_FREEZE, on by default for a served process): late in the suite that heap
+# holds millions of objects and each API fixture's start took ~5 s of gc.collect().
+# test_http_transport tests the freeze itself with the setting given explicitly.
+os.environ.setdefault("SEGXFER_GC_FREEZE", "false")
+
 
 @pytest.fixture(autouse=True)
 def _library_loggers_restored():
