@@ -1131,9 +1131,12 @@ class GraspTransferer:
                 points.reshape(n, 2, 3)[:, 1] - points.reshape(n, 2, 3)[:, 0], axis=1
             )
             both = np.zeros(n, dtype=bool)
-            if self.on_segment == "as_source" and src.labels is not None:
-                if source_segment is not None:
-                    both = (np.asarray(src.labels)[faces] == source_segment).all(axis=1)
+            if (
+                self.on_segment == "as_source"
+                and src.labels is not None
+                and source_segment is not None
+            ):
+                both = (np.asarray(src.labels)[faces] == source_segment).all(axis=1)
             picks = self._jaw_contacts(mapped, target, widths, both)
         else:
             picks = self._segment_contacts(mapped, target)
@@ -1317,7 +1320,7 @@ class GraspTransferer:
             return off <= self.max_offset * np.asarray(widths, dtype=np.float64)
 
     def _repair(
-        self, out, failed, whole, centers, d, on, target, mapped, widths=None, need_both=None
+        self, out, failed, whole, centers, d, on, target, mapped, widths, need_both
     ) -> None:
         """Replace failed entries of ``out`` by the nearest working line, when one is found
         (for the lines of ``need_both (n,) bool``, one with both contacts on the segment)."""
@@ -1356,11 +1359,7 @@ class GraspTransferer:
         if on is not None:
             touched = on[np.maximum(faces, 0)]
             both = touched.all(axis=2)
-            if need_both is None:
-                good &= touched.any(axis=2)
-            else:
-                rows = np.asarray(need_both, bool)[failed][:, None]
-                good &= np.where(rows, both, touched.any(axis=2))
+            good &= np.where(need_both[failed][:, None], both, touched.any(axis=2))
         for i, k in enumerate(failed):
             if not good[i].any():
                 continue

@@ -778,8 +778,10 @@ def _fallbacks(
                 source_segment=segment,
             ):
                 src = by_identity[id(res.source_grasp)]
-                if res.target_mesh is None:
-                    continue  # off its own segment: step b counted it
+                if res.target_mesh is None:  # off its own segment: no target row
+                    if outcome is not None:
+                        outcome.untransferable.add((res.reason or "unknown", src.id))
+                    continue
                 out.append((src, dataclasses.replace(res, fallback="nearest")))
                 if res.ok:
                     served.add((src.id, target))
