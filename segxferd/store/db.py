@@ -9,6 +9,8 @@ URLs use psycopg 3.
 from __future__ import annotations
 
 import logging
+import sqlite3
+import time
 import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -54,6 +56,30 @@ def normalize_url(url: str | URL | None = None) -> URL:
     return u
 
 
+#: Pause between tries of the switch to WAL while another connection holds a lock (s).
+WAL_RETRY_SECONDS = 0.01
+
+
+def _switch_to_wal(cur: sqlite3.Cursor) -> None:
+    """``PRAGMA journal_mode=WAL``, retried until :data:`SQLITE_BUSY_TIMEOUT_MS`.
+
+    On a file still in rollback mode (a new database) the switch needs the write lock
+    after a read lock, and SQLite answers "database is locked" at once rather than
+    calling the busy handler when another connection holds the write lock: processes
+    of a service started together on a new file hit it (an API and its workers).
+    Once the file is in WAL mode the pragma takes no lock and never waits.
+    """
+    deadline = time.monotonic() + SQLITE_BUSY_TIMEOUT_MS / 1000
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() >= deadline:
+                raise
+            time.sleep(WAL_RETRY_SECONDS)
+
+
 def _sqlite_setup(engine: Engine) -> None:
     memory = engine.url.database in (None, "", ":memory:")
 
@@ -66,7 +92,7 @@ def _sqlite_setup(engine: Engine) -> None:
             # another process may be doing the same at that moment.
             cur.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
             if not memory:
-                cur.execute("PRAGMA journal_mode=WAL")
+                _switch_to_wal(cur)
             cur.execute("PRAGMA foreign_keys=ON")
         finally:
             cur.close()

@@ -8,16 +8,19 @@ from __future__ import annotations
 
 import hashlib
 import io
+import sqlite3
+import threading
+import time
 
 import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import Engine, func, inspect, literal, select, text
-from sqlalchemy.exc import IntegrityError, StatementError
+from sqlalchemy.exc import IntegrityError, OperationalError, StatementError
 from sqlalchemy.orm import Session, sessionmaker
 
-from segxferd.store import NumpyArchive, NumpyArray
+from segxferd.store import NumpyArchive, NumpyArray, db
 from segxferd.store.db import downgrade, make_engine, session_scope, upgrade
 from segxferd.store.models import (
     Category,
@@ -114,6 +117,45 @@ def test_sqlite_pragmas(tmp_path) -> None:
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
         assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() > 0
     eng.dispose()
+
+
+def test_sqlite_wal_switch_waits_for_a_writer(tmp_path) -> None:
+    """A new file is in rollback mode, where SQLite refuses the switch to WAL at once
+    (no busy handler) while another connection writes: the connect waits instead."""
+    path = tmp_path / "new.db"
+    writer = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+    writer.execute("CREATE TABLE t (a)")
+    writer.execute("BEGIN IMMEDIATE")
+    writer.execute("INSERT INTO t VALUES (1)")
+    commit = threading.Timer(0.3, writer.execute, ("COMMIT",))
+    commit.start()
+    eng = make_engine(f"sqlite:///{path}")
+    try:
+        with eng.connect() as conn:
+            assert not commit.is_alive()  # the connect returned after the commit only
+            assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert conn.exec_driver_sql("SELECT count(*) FROM t").scalar() == 1
+    finally:
+        commit.join()
+        eng.dispose()
+        writer.close()
+
+
+def test_sqlite_wal_switch_gives_up_at_the_busy_timeout(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(db, "SQLITE_BUSY_TIMEOUT_MS", 200)
+    path = tmp_path / "held.db"
+    writer = sqlite3.connect(path, isolation_level=None)
+    writer.execute("CREATE TABLE t (a)")
+    writer.execute("BEGIN IMMEDIATE")
+    eng = make_engine(f"sqlite:///{path}")
+    start = time.monotonic()
+    try:
+        with pytest.raises(OperationalError, match="locked"), eng.connect():
+            pass
+        assert time.monotonic() - start >= 0.2  # it waited out the timeout first
+    finally:
+        eng.dispose()
+        writer.close()
 
 
 # --------------------------------------------------------------------------- arrays
