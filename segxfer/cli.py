@@ -587,7 +587,12 @@ def experiment(
     units: UnitsOpt = None,
     max_opening: Annotated[float, typer.Option(help="Gripper's maximum opening, metres.")] = 0.085,
     jobs: Annotated[
-        int, typer.Option("--jobs", "-j", help="Processes for the segmentation and the alignments.")
+        int,
+        typer.Option(
+            "--jobs",
+            "-j",
+            help="Processes for the segmentation, the alignments and the re-planning.",
+        ),
     ] = 1,
     resume: Annotated[
         bool, typer.Option("--resume", help="Keep categories an earlier run finished.")

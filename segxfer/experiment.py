@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from joblib import Parallel, delayed
 
 from segxfer._validation import check_int_seed
 from segxfer.alignment import AlignmentParams
@@ -126,8 +127,8 @@ class ExperimentConfig:
         longest bounding-box side is over 1 m or under 1 cm is logged as a warning
         (:func:`segxfer.scale.size_warning`).
     jobs : int
-        Processes for the segmentation and for the alignments the transfers
-        need before any fallback (the results do not depend on it).
+        Processes for the segmentation, for the alignments the transfers need
+        before any fallback, and for the re-planning (the results do not depend on it).
     repair : int
         Nearby lines tried when a mapped line fails (``contacts="jaws"`` only;
         0 = off). Success rates are reported with and without the repaired ones.
@@ -416,28 +417,9 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         r_replan = np.full(len(results), np.nan)
         if config.replan:
             t0 = time.perf_counter()
-            ok_idx = [j for j, (_, _, res) in enumerate(results) if res.ok]
-            for c, j in enumerate(ok_idx):
-                if c % 50 == 0:
-                    progress(cat.name, f"replan ({method})", c, len(ok_idx))
-                res = results[j][2]
-                target = meshes[res.target_mesh]
-                seg_id = (
-                    res.target_segment
-                    if res.target_segment is not None
-                    else int(target.labels[res.grasp.c1.face])
-                )
-                rp = replan_grasp(
-                    tms[res.target_mesh],
-                    res.grasp,
-                    config.gripper,
-                    target.segment_faces(seg_id),
-                    config.replanning,
-                    config.robustness,
-                    seed=_seed(config, cat.name, method, "replan", j),
-                )
-                r_replan[j] = rp.robustness_after
-            progress(cat.name, f"replan ({method})", len(ok_idx), len(ok_idx))
+            r_replan = _replan_successes(
+                cat.name, method, results, meshes, config, progress=progress
+            )
             timing[f"replan_{method}"] = time.perf_counter() - t0
         for j, (name, gi, res) in enumerate(results):
             r0 = float(r_source[name][gi])
@@ -496,6 +478,70 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         "category_pairs": category_pairs,
         "records": records,
     }
+
+
+def _replan_successes(
+    category: str,
+    method: str,
+    results: Sequence[tuple],
+    meshes: dict[str, TransferMesh],
+    config: ExperimentConfig,
+    progress: Progress = _noop,
+) -> np.ndarray:
+    """R after re-planning each successful transfer of ``results``; NaN for the others.
+
+    ``results`` are ``(source, grasp index, TransferResult)``. Each grasp is re-planned
+    on its target segment (the segment of its first contact's face after a whole-mesh
+    transfer) with a seed of its own index, so the figures do not depend on
+    ``config.jobs``: the work is split by target mesh over that many processes.
+
+    Returns
+    -------
+    (len(results),) float64
+    """
+    out = np.full(len(results), np.nan)
+    by_target: dict[str, list[tuple]] = {}
+    for j, (_, _, res) in enumerate(results):
+        if not res.ok:
+            continue
+        labels = meshes[res.target_mesh].labels
+        seg_id = (
+            res.target_segment if res.target_segment is not None else int(labels[res.grasp.c1.face])
+        )
+        seed = _seed(config, category, method, "replan", j)
+        by_target.setdefault(res.target_mesh, []).append((j, res.grasp, seg_id, seed))
+    total, done = sum(len(v) for v in by_target.values()), 0
+    progress(category, f"replan ({method})", 0, total)
+    tasks = (
+        delayed(_replan_on_target)(meshes[target], items, config)
+        for target, items in sorted(by_target.items())
+    )
+    for idx, r in Parallel(n_jobs=config.jobs, return_as="generator")(tasks):
+        out[idx] = r
+        done += len(idx)
+        progress(category, f"replan ({method})", done, total)
+    return out
+
+
+def _replan_on_target(
+    mesh: TransferMesh, items: Sequence[tuple], config: ExperimentConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices and R after re-planning of ``items`` ``(index, grasp, segment, seed)``,
+    all on ``mesh`` (one joblib task: the ray scene is built once)."""
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    idx = np.array([j for j, *_ in items], dtype=np.int64)
+    r = np.empty(len(items))
+    for k, (_, grasp, seg_id, seed) in enumerate(items):
+        r[k] = replan_grasp(
+            tm,
+            grasp,
+            config.gripper,
+            mesh.segment_faces(seg_id),
+            config.replanning,
+            config.robustness,
+            seed=seed,
+        ).robustness_after
+    return idx, r
 
 
 def _planned_pairs(

@@ -257,3 +257,75 @@ def test_on_segment_is_validated_fingerprinted_and_reported(run):
     assert "at least one contact on the target segment;" in report_markdown(summary, one, {})
     text = report_markdown(summary, strict, {})
     assert "both contacts on the target segment when the source grasp's two are" in text
+
+
+def test_replanning_over_two_processes_gives_the_same_records():
+    """The re-planning is split by target mesh over ``jobs`` processes; each grasp keeps
+    its own seed, so every record (R after re-planning included) is the serial one."""
+    from segxfer.datasets.synthetic import make_category
+    from segxfer.experiment import CategoryInput, run_category
+
+    shapes = make_category("mug", 3, seed=2)
+    cat = CategoryInput(
+        "mug", [s.name for s in shapes], [s.vertices for s in shapes], [s.faces for s in shapes]
+    )
+    runs = [
+        run_category(cat, ExperimentConfig(sources=2, grasps=3, seed=2, replan=True, jobs=j))
+        for j in (1, 2)
+    ]
+    serial, fanned = ([r for r in run["records"] if r["ok"]] for run in runs)
+    assert len(serial) > 0
+    assert [r["r_replanned"] for r in fanned] == [r["r_replanned"] for r in serial]
+    drop = ("seconds",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in runs[1]["records"]] == [
+        {k: v for k, v in r.items() if k not in drop} for r in runs[0]["records"]
+    ]
+
+
+def test_replan_successes_seeds_each_grasp_by_its_index_on_any_number_of_processes():
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from segxfer.experiment import _replan_successes, _seed
+    from segxfer.replan import replan_grasp
+    from segxfer.sampling import sample_antipodal_grasps
+    from segxfer.transfer import TransferMesh
+
+    boxes = {
+        name: trimesh.creation.box(extents=ext)
+        for name, ext in (("a", (0.04, 0.05, 0.08)), ("b", (0.05, 0.03, 0.06)))
+    }
+    meshes = {  # two segments each: the faces on either side of z = 0
+        k: TransferMesh(m.vertices, m.faces, (m.triangles_center[:, 2] > 0).astype(np.int64))
+        for k, m in boxes.items()
+    }
+    config = ExperimentConfig(seed=3, replan=True)
+    results = []
+    for name in ("a", "b", "a"):
+        g = sample_antipodal_grasps(boxes[name], 2, config.gripper, seed=len(results)).grasps
+        results += [
+            (None, 0, SimpleNamespace(ok=True, target_mesh=name, target_segment=None, grasp=x))
+            for x in g
+        ]
+        results.append((None, 0, SimpleNamespace(ok=False, target_mesh=name)))
+    results[0][2].target_segment = 1
+    expected = np.full(len(results), np.nan)
+    for j, (_, _, res) in enumerate(results):
+        if res.ok:
+            m = meshes[res.target_mesh]
+            seg = 1 if j == 0 else int(m.labels[res.grasp.c1.face])
+            expected[j] = replan_grasp(
+                boxes[res.target_mesh],
+                res.grasp,
+                config.gripper,
+                m.segment_faces(seg),
+                config.replanning,
+                config.robustness,
+                seed=_seed(config, "c", "segment", "replan", j),
+            ).robustness_after
+    assert np.isnan(expected).sum() == 3 and np.isfinite(expected).sum() >= 6
+    for jobs in (1, 2):
+        cfg = ExperimentConfig(seed=3, replan=True, jobs=jobs)
+        got = _replan_successes("c", "segment", results, meshes, cfg)
+        np.testing.assert_array_equal(got, expected)
