@@ -591,7 +591,7 @@ def experiment(
         typer.Option(
             "--jobs",
             "-j",
-            help="Processes for the segmentation, the alignments and the re-planning.",
+            help="Processes for the segmentation, alignments, transfers and re-planning.",
         ),
     ] = 1,
     resume: Annotated[

@@ -128,7 +128,9 @@ class ExperimentConfig:
         (:func:`segxfer.scale.size_warning`).
     jobs : int
         Processes for the segmentation, for the alignments the transfers need
-        before any fallback, and for the re-planning (the results do not depend on it).
+        before any fallback, for the transfers (one source mesh a task) and for the
+        re-planning (one target mesh a task). The records do not depend on it; the
+        alignment counts add up every process's work.
     repair : int
         Nearby lines tried when a mapped line fails (``contacts="jaws"`` only;
         0 = off). Success rates are reported with and without the repaired ones.
@@ -370,30 +372,14 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
     alignments: dict[str, dict] = {}
     for method in METHODS:
         t0 = time.perf_counter()
-        tr = GraspTransferer(
-            meshes,
-            gripper=config.gripper,
-            params=config.alignment,
-            seed=config.seed,
-            contacts=config.contacts,
-            repair=config.repair,
-            closure=config.robustness.friction_mean if config.closure else None,
-            max_offset=config.max_offset,
-            on_segment=config.on_segment,
-            alignment_pairs=config.alignment_pairs,
-            representatives=config.representatives,
-            compose_min_lcp=config.compose_min_lcp,
-        )
+        kwargs = _transferer_kwargs(config)
+        tr = GraspTransferer(meshes, **kwargs)
         if config.jobs > 1:  # the same alignments as serial calls (prefetch's contract), sooner
             tr.prefetch(_planned_pairs(tr, grasps, source_names, method), n_jobs=config.jobs)
-        results = []
-        for k, name in enumerate(source_names):
-            progress(cat.name, f"transfer ({method})", k, len(source_names))
-            for gi, res in _transfer_indexed(tr, grasps[name], name, method, config.fallback):
-                results.append((name, gi, res))
-        progress(cat.name, f"transfer ({method})", len(source_names), len(source_names))
+        results, alignments[method] = _transfer_sources(
+            tr, kwargs, grasps, source_names, method, config, cat.name, progress
+        )
         timing[f"transfer_{method}"] = time.perf_counter() - t0
-        alignments[method] = tr.alignment_counts
         # Robustness of the successes, batched per target mesh.
         t0 = time.perf_counter()
         r_new = np.full(len(results), np.nan)
@@ -478,6 +464,83 @@ def run_category(cat: CategoryInput, config: ExperimentConfig, progress: Progres
         "category_pairs": category_pairs,
         "records": records,
     }
+
+
+def _transferer_kwargs(config: ExperimentConfig) -> dict:
+    """:class:`GraspTransferer` keyword arguments of ``config`` (the same in every process)."""
+    return dict(
+        gripper=config.gripper,
+        params=config.alignment,
+        seed=config.seed,
+        contacts=config.contacts,
+        repair=config.repair,
+        closure=config.robustness.friction_mean if config.closure else None,
+        max_offset=config.max_offset,
+        on_segment=config.on_segment,
+        alignment_pairs=config.alignment_pairs,
+        representatives=config.representatives,
+        compose_min_lcp=config.compose_min_lcp,
+    )
+
+
+def _transfer_sources(
+    tr: GraspTransferer,
+    kwargs: dict,
+    grasps: dict[str, list],
+    source_names: Sequence[str],
+    method: str,
+    config: ExperimentConfig,
+    category: str,
+    progress: Progress = _noop,
+) -> tuple[list[tuple], dict[str, float]]:
+    """Every grasp of every source transferred with ``method``: ``(source, grasp index,
+    TransferResult)`` in source order, and the alignment counts.
+
+    With ``config.jobs > 1`` each source mesh is one joblib task on a transferer built
+    from ``kwargs`` and given ``tr``'s cached alignments; an alignment a task still needs
+    (a fallback's) is computed from its pair's seed, so every result is the serial one.
+    The counts then add up each process's work: a pair two sources' fallbacks both need
+    counts twice.
+    """
+    stage = f"transfer ({method})"
+    progress(category, stage, 0, len(source_names))
+    if config.jobs == 1:
+        results = []
+        for k, name in enumerate(source_names):
+            idx = _transfer_indexed(tr, grasps[name], name, method, config.fallback)
+            results += [(name, gi, res) for gi, res in idx]
+            progress(category, stage, k + 1, len(source_names))
+        return results, tr.alignment_counts
+    cached = tr.alignments
+    tasks = (
+        delayed(_transfer_source)(
+            tr.meshes, kwargs, cached, grasps[name], name, method, config.fallback
+        )
+        for name in source_names
+    )
+    results, counts = [], tr.alignment_counts
+    outs = Parallel(n_jobs=config.jobs, return_as="generator")(tasks)
+    for k, (name, (idx, task_counts)) in enumerate(zip(source_names, outs, strict=True)):
+        results += [(name, gi, res) for gi, res in idx]
+        counts = {key: counts[key] + task_counts[key] for key in counts}
+        progress(category, stage, k + 1, len(source_names))
+    return results, counts
+
+
+def _transfer_source(
+    meshes: dict[str, TransferMesh],
+    kwargs: dict,
+    alignments: dict[tuple, object],
+    grasps: Sequence,
+    source: str,
+    method: str,
+    fallback: str | None,
+) -> tuple[list[tuple], dict[str, float]]:
+    """One joblib task of :func:`_transfer_sources`: the grasps of one source mesh."""
+    tr = GraspTransferer(meshes, **kwargs)
+    for (src, tgt), alignment in alignments.items():
+        tr.set_alignment(src, tgt, alignment)
+    return _transfer_indexed(tr, grasps, source, method, fallback), tr.alignment_counts
 
 
 def _replan_successes(

@@ -202,27 +202,20 @@ def test_config_is_validated():
         ExperimentConfig(sources=0)
 
 
-def test_parallel_alignments_give_the_serial_records(run, tmp_path):
-    # The module's run used --jobs 1; two processes prefetch the alignments.
+def test_parallel_jobs_give_the_serial_records(run, tmp_path):
+    # The module's run used --jobs 1; with two processes the alignments are prefetched,
+    # and the transfers (by source) and re-planning (by target) fanned out.
     out, _ = run
     res = runner.invoke(app, [*ARGS, "--categories", "mug", "--out", str(tmp_path), "--jobs", "2"])
     assert res.exit_code == 0, res.output
     serial = json.loads((out / "categories" / "mug.json").read_text())["records"]
     parallel = json.loads((tmp_path / "categories" / "mug.json").read_text())["records"]
-    keys = (
-        "method",
-        "source",
-        "grasp",
-        "target",
-        "target_segment",
-        "ok",
-        "reason",
-        "lcp",
-        "r_transfer",
-    )
-    assert [tuple(r[k] for k in keys) for r in parallel] == [
-        tuple(r[k] for k in keys) for r in serial
-    ]
+    assert sum(r["ok"] for r in serial) > 0 and all("r_replanned" in r for r in serial if r["ok"])
+
+    def timeless(records):
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+
+    assert timeless(parallel) == timeless(serial)
 
 
 def test_a_fixed_scale_replaces_the_longest_extent(caplog):
@@ -257,29 +250,6 @@ def test_on_segment_is_validated_fingerprinted_and_reported(run):
     assert "at least one contact on the target segment;" in report_markdown(summary, one, {})
     text = report_markdown(summary, strict, {})
     assert "both contacts on the target segment when the source grasp's two are" in text
-
-
-def test_replanning_over_two_processes_gives_the_same_records():
-    """The re-planning is split by target mesh over ``jobs`` processes; each grasp keeps
-    its own seed, so every record (R after re-planning included) is the serial one."""
-    from segxfer.datasets.synthetic import make_category
-    from segxfer.experiment import CategoryInput, run_category
-
-    shapes = make_category("mug", 3, seed=2)
-    cat = CategoryInput(
-        "mug", [s.name for s in shapes], [s.vertices for s in shapes], [s.faces for s in shapes]
-    )
-    runs = [
-        run_category(cat, ExperimentConfig(sources=2, grasps=3, seed=2, replan=True, jobs=j))
-        for j in (1, 2)
-    ]
-    serial, fanned = ([r for r in run["records"] if r["ok"]] for run in runs)
-    assert len(serial) > 0
-    assert [r["r_replanned"] for r in fanned] == [r["r_replanned"] for r in serial]
-    drop = ("seconds",)
-    assert [{k: v for k, v in r.items() if k not in drop} for r in runs[1]["records"]] == [
-        {k: v for k, v in r.items() if k not in drop} for r in runs[0]["records"]
-    ]
 
 
 def test_replan_successes_seeds_each_grasp_by_its_index_on_any_number_of_processes():
