@@ -111,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
         choices=("one", "as_source"),
         help="contacts of a transferred grasp on the target segment (GraspTransferer)",
     )
+    parser.add_argument(
+        "--repair", type=int, default=64, help="nearby lines tried when a mapped line fails"
+    )
     args = parser.parse_args(argv)
     config = ExperimentConfig(
         sources=args.sources,
@@ -118,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         jobs=args.jobs,
         on_segment=args.on_segment,
+        repair=args.repair,
     )
 
     runs = []
