@@ -132,7 +132,7 @@ def test_sqlite_wal_switch_waits_for_a_writer(tmp_path) -> None:
     eng = make_engine(f"sqlite:///{path}")
     try:
         with eng.connect() as conn:
-            assert not commit.is_alive()  # the connect returned after the commit only
+            assert not writer.in_transaction  # the connect returned after the commit only
             assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
             assert conn.exec_driver_sql("SELECT count(*) FROM t").scalar() == 1
     finally:
